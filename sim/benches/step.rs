@@ -1,0 +1,77 @@
+//! Simulator throughput: raw `Env::step`, whole episodes with the level-0
+//! agents, and `BatchEnv::step` for N = 1, 64, 1024. Throughput is reported
+//! in environment steps.
+
+use criterion::{black_box, criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
+use lkmrl_sim::{
+    run_episode, Action, BatchEnv, Env, Level0Car, Level0Pedestrian, PedestrianType, ScenarioConfig,
+};
+
+/// A fixed action cycle so the benchmark measures the step, not a generator.
+const CYCLE: [(Action, Action); 4] = [
+    (Action::Accelerate, Action::Accelerate),
+    (Action::Cruise, Action::Accelerate),
+    (Action::Decelerate, Action::Cruise),
+    (Action::Cruise, Action::Decelerate),
+];
+
+fn single(c: &mut Criterion) {
+    let cfg = ScenarioConfig::default();
+    let mut g = c.benchmark_group("single_env");
+    const STEPS: u64 = 10_000;
+    g.throughput(Throughput::Elements(STEPS));
+    g.bench_function("step", |b| {
+        let mut env = Env::new(&cfg);
+        let mut episode = 0;
+        env.reset(episode);
+        b.iter(|| {
+            for k in 0..STEPS as usize {
+                let (car, ped) = CYCLE[k & 3];
+                if env.step(car, ped).outcome.is_some() {
+                    episode += 1;
+                    env.reset(episode);
+                }
+            }
+            black_box(env.observation())
+        })
+    });
+    g.finish();
+
+    let mut g = c.benchmark_group("episode_level0");
+    g.bench_function("type1_vs_level0_car", |b| {
+        let mut env = Env::new(&cfg);
+        let mut car = Level0Car::new(&cfg);
+        let mut ped = Level0Pedestrian::new(PedestrianType::Type1, &cfg);
+        let mut seed = 0;
+        b.iter(|| {
+            seed += 1;
+            black_box(run_episode(&mut env, &mut car, &mut ped, seed))
+        })
+    });
+    g.finish();
+}
+
+fn batched(c: &mut Criterion) {
+    let cfg = ScenarioConfig::default();
+    let mut g = c.benchmark_group("batch_env");
+    for n in [1usize, 64, 1024] {
+        let steps_per_iter = (16_384 / n).max(1);
+        g.throughput(Throughput::Elements((steps_per_iter * n) as u64));
+        g.bench_with_input(BenchmarkId::from_parameter(n), &n, |b, &n| {
+            let mut batch = BatchEnv::new(&cfg, n, 1);
+            let mut out = batch.new_step_buffer();
+            let cars: Vec<Vec<Action>> = (0..4).map(|k| vec![CYCLE[k].0; n]).collect();
+            let peds: Vec<Vec<Action>> = (0..4).map(|k| vec![CYCLE[k].1; n]).collect();
+            b.iter(|| {
+                for k in 0..steps_per_iter {
+                    batch.step(&cars[k & 3], &peds[k & 3], &mut out);
+                }
+                black_box(out.car_rewards[0])
+            })
+        });
+    }
+    g.finish();
+}
+
+criterion_group!(benches, single, batched);
+criterion_main!(benches);

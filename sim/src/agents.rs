@@ -1,0 +1,195 @@
+//! Agents: one trait for everything that picks an action from an
+//! observation, and the paper's scripted level-0 agents. Learned policies
+//! (in `lkmrl-agent`) implement the same trait.
+
+use crate::{obs, sample_action, Action, ActionProbs, Observation, ScenarioConfig, SimRng};
+use serde::{Deserialize, Serialize};
+
+/// An action together with the distribution it was drawn from, so a belief
+/// filter or COLA can reuse the probabilities without a second evaluation.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Decision {
+    pub action: Action,
+    pub probs: ActionProbs,
+}
+
+/// Observation in, action out.
+pub trait Agent {
+    /// Short stable name, e.g. `level0_type2`.
+    fn name(&self) -> &str;
+
+    /// The action distribution in this observation. Pure: it must not depend
+    /// on earlier calls, so a belief filter can evaluate it as a likelihood.
+    fn probabilities(&self, observation: &Observation) -> ActionProbs;
+
+    /// Called at the start of every episode (adaptive agents restore their base).
+    fn reset(&mut self) {}
+
+    /// Picks this step's action. Adaptive agents may also update themselves here.
+    fn act(&mut self, observation: &Observation, rng: &mut SimRng) -> Decision {
+        let probs = self.probabilities(observation);
+        Decision {
+            action: sample_action(&probs, rng),
+            probs,
+        }
+    }
+}
+
+impl<A: Agent + ?Sized> Agent for Box<A> {
+    fn name(&self) -> &str {
+        (**self).name()
+    }
+    fn probabilities(&self, observation: &Observation) -> ActionProbs {
+        (**self).probabilities(observation)
+    }
+    fn reset(&mut self) {
+        (**self).reset()
+    }
+    fn act(&mut self, observation: &Observation, rng: &mut SimRng) -> Decision {
+        (**self).act(observation, rng)
+    }
+}
+
+/// The paper's three level-0 pedestrian types.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum PedestrianType {
+    /// Random each step (cruise 0.20, accelerate 0.43, move backward 0.37).
+    Type1,
+    /// Accelerates to 5 km/h and holds it.
+    Type2,
+    /// Accelerates to 3 km/h and holds it.
+    Type3,
+}
+
+impl PedestrianType {
+    pub const ALL: [PedestrianType; 3] = [
+        PedestrianType::Type1,
+        PedestrianType::Type2,
+        PedestrianType::Type3,
+    ];
+
+    /// Stable name used in configs, messages and reports.
+    pub fn name(self) -> &'static str {
+        match self {
+            PedestrianType::Type1 => "level0_type1",
+            PedestrianType::Type2 => "level0_type2",
+            PedestrianType::Type3 => "level0_type3",
+        }
+    }
+
+    pub fn from_name(name: &str) -> Option<Self> {
+        Self::ALL.into_iter().find(|t| t.name() == name)
+    }
+}
+
+/// "Accelerate to a target speed and hold it" with discrete actions: speed
+/// up while more than half a speed increment below the target, slow down
+/// while more than half a decrement above, otherwise cruise. The held speed
+/// is within half an increment of the target.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct HoldSpeed {
+    target: f32,
+    up_margin: f32,
+    down_margin: f32,
+}
+
+impl HoldSpeed {
+    fn new(target: f32, acceleration: f32, deceleration: f32, dt: f32) -> Self {
+        Self {
+            target,
+            up_margin: 0.5 * acceleration * dt,
+            down_margin: 0.5 * deceleration * dt,
+        }
+    }
+
+    #[inline]
+    fn action(&self, speed: f32) -> Action {
+        if speed < self.target - self.up_margin {
+            Action::Accelerate
+        } else if speed > self.target + self.down_margin {
+            Action::Decelerate
+        } else {
+            Action::Cruise
+        }
+    }
+}
+
+fn one_hot(action: Action) -> ActionProbs {
+    let mut p = [0.0; 3];
+    p[action.index()] = 1.0;
+    p
+}
+
+/// A level-0 pedestrian: ignores the car.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Level0Pedestrian {
+    kind: PedestrianType,
+    random_probs: ActionProbs,
+    hold: HoldSpeed,
+}
+
+impl Level0Pedestrian {
+    pub fn new(kind: PedestrianType, cfg: &ScenarioConfig) -> Self {
+        let p = &cfg.pedestrian;
+        let kmh = match kind {
+            PedestrianType::Type3 => cfg.level0.type3_speed_kmh,
+            _ => cfg.level0.type2_speed_kmh,
+        };
+        let t1 = &cfg.level0.type1;
+        let mut random_probs = [0.0; 3];
+        random_probs[Action::Decelerate.index()] = t1.decelerate;
+        random_probs[Action::Cruise.index()] = t1.cruise;
+        random_probs[Action::Accelerate.index()] = t1.accelerate;
+        Self {
+            kind,
+            random_probs,
+            hold: HoldSpeed::new(kmh / 3.6, p.acceleration, p.deceleration, cfg.dt),
+        }
+    }
+
+    pub fn kind(&self) -> PedestrianType {
+        self.kind
+    }
+}
+
+impl Agent for Level0Pedestrian {
+    fn name(&self) -> &str {
+        self.kind.name()
+    }
+
+    #[inline]
+    fn probabilities(&self, observation: &Observation) -> ActionProbs {
+        match self.kind {
+            PedestrianType::Type1 => self.random_probs,
+            _ => one_hot(self.hold.action(observation[obs::PED_SPEED])),
+        }
+    }
+}
+
+/// The level-0 car: accelerates to the configured speed (10 m/s) and
+/// cruises, ignoring the pedestrian.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Level0Car {
+    hold: HoldSpeed,
+}
+
+impl Level0Car {
+    pub fn new(cfg: &ScenarioConfig) -> Self {
+        let c = &cfg.car;
+        Self {
+            hold: HoldSpeed::new(cfg.level0.car_speed, c.acceleration, c.braking, cfg.dt),
+        }
+    }
+}
+
+impl Agent for Level0Car {
+    fn name(&self) -> &str {
+        "level0_car"
+    }
+
+    #[inline]
+    fn probabilities(&self, observation: &Observation) -> ActionProbs {
+        one_hot(self.hold.action(observation[obs::CAR_SPEED]))
+    }
+}

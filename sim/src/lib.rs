@@ -1,0 +1,36 @@
+//! The LK-MRL jaywalking scenario (SPEC §2): a car driving along +x and a
+//! pedestrian crossing in front of it, the paper's level-0 agents, and a
+//! batched form for training.
+//!
+//! This crate knows nothing of ROS or libtorch. Everything here is
+//! deterministic from a seed: [`Env::reset`] takes the episode seed, agents
+//! sample with a caller-provided [`SimRng`].
+//!
+//! ```
+//! use lkmrl_sim::{Env, Level0Car, Level0Pedestrian, PedestrianType, ScenarioConfig, run_episode};
+//! let cfg = ScenarioConfig::default();
+//! let mut env = Env::new(&cfg);
+//! let mut car = Level0Car::new(&cfg);
+//! let mut ped = Level0Pedestrian::new(PedestrianType::Type2, &cfg);
+//! let summary = run_episode(&mut env, &mut car, &mut ped, 7);
+//! assert!(summary.steps > 0);
+//! ```
+
+mod action;
+mod agents;
+mod batch;
+mod config;
+mod env;
+mod runner;
+mod seed;
+
+pub use action::{sample_action, Action, ActionProbs, ACTION_COUNT};
+pub use agents::{Agent, Decision, Level0Car, Level0Pedestrian, PedestrianType};
+pub use batch::{BatchEnv, BatchStep};
+pub use config::{
+    CarConfig, CarReward, ConfigError, Level0Config, PedestrianConfig, PedestrianReward,
+    RoadConfig, ScenarioConfig, Type1Probabilities,
+};
+pub use env::{obs, Env, Observation, Outcome, StepResult, WorldState, OBS_DIM};
+pub use runner::{run_episode, run_episode_with, EpisodeSummary, StepRecord};
+pub use seed::{derive_seed, SimRng};
