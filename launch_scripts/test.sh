@@ -1,0 +1,23 @@
+#!/usr/bin/env bash
+# The whole test suite: set-up, format and lint checks, every Rust test and
+# the Python (rclpy / rosbags) harness. Tests that start DDS participants run
+# inside a loopback-only network namespace.
+set -euo pipefail
+source "$(dirname "${BASH_SOURCE[0]}")/common.sh"
+cd "$LKMRL_ROOT"
+
+"$LKMRL_ROOT/launch_scripts/setup.sh"
+
+log "cargo fmt --check"
+cargo fmt --all -- --check
+log "cargo clippy (all targets, warnings are errors)"
+cargo clippy --workspace --all-targets -- -D warnings
+log "building tests and release binaries"
+cargo test --workspace --no-run -q
+cargo build --workspace --release -q --bins
+
+log "Rust tests (loopback-only network namespace)"
+in_loopback_netns cargo test --workspace --offline -q
+
+log "Python harness (rclpy, rosbags) (loopback-only network namespace)"
+in_loopback_netns "$LKMRL_VENV/bin/python" -m pytest -q tests
