@@ -1,0 +1,102 @@
+//! Vehicle-side latencies: one decision (observation → probabilities →
+//! action), one belief update over the four SPEC hypotheses (one a level-1
+//! network), one COLA update with D = 200.
+
+#[path = "../tests/common/mod.rs"]
+mod common;
+
+use criterion::{criterion_group, criterion_main, Criterion};
+use lkmrl_agent::{
+    ActionSelection, BeliefConfig, BeliefFilter, ColaAdapter, ColaConfig, GradientDtype,
+    PolicyAgent,
+};
+use lkmrl_sim::{
+    run_episode_with, Agent, Env, Level0Car, Level0Pedestrian, Observation, PedestrianType,
+    ScenarioConfig, SimRng,
+};
+use rand::SeedableRng;
+use std::hint::black_box;
+
+fn decision(c: &mut Criterion) {
+    let mut agent = PolicyAgent::new(common::random_net(1), "bench", ActionSelection::Sample);
+    let mut rng = SimRng::seed_from_u64(0);
+    let observations = type1_stream(8);
+    let mut i = 0;
+    c.bench_function("decision/obs_to_action", |b| {
+        b.iter(|| {
+            i = (i + 1) % observations.len();
+            black_box(agent.act(black_box(&observations[i].1), &mut rng))
+        })
+    });
+}
+
+fn belief(c: &mut Criterion) {
+    let cfg = ScenarioConfig::default();
+    let mut filter =
+        BeliefFilter::standard(&cfg, Some(common::random_net(2)), BeliefConfig::default()).unwrap();
+    let stream = type1_stream(8);
+    let mut i = 0;
+    c.bench_function("belief/update_4_hypotheses", |b| {
+        b.iter(|| {
+            i += 1;
+            if i == stream.len() {
+                i = 0;
+                filter.reset();
+            }
+            let (step, o) = &stream[i];
+            black_box(filter.update(*step, o))
+        })
+    });
+}
+
+fn cola(c: &mut Criterion) {
+    let names = ["level0_type1", "level0_type2", "level0_type3", "level1"];
+    let belief = [0.4, 0.3, 0.2, 0.1];
+    let base = common::random_net(3);
+    let mut g = c.benchmark_group("cola/update_d200");
+    // (label, episodes per hypothesis, dtype): "shipped" is a committable
+    // buffer (4 × 10 × 30 windows, 7 MB in f16); "large" has 100 episodes
+    // per hypothesis (72 MB in f16), so draws rarely repeat and miss cache.
+    let cases = [
+        ("shipped_f16", 10, GradientDtype::F16),
+        ("shipped_f32", 10, GradientDtype::F32),
+        ("large_f16", 100, GradientDtype::F16),
+    ];
+    for (label, episodes, dtype) in cases {
+        let buffer = common::random_buffer(&names, episodes, 30, dtype, 4);
+        let mut adapter =
+            ColaAdapter::new(base.actor_params(), buffer, &names, ColaConfig::default()).unwrap();
+        let mut rng = SimRng::seed_from_u64(5);
+        let mut k = 0u32;
+        g.bench_function(label, |b| {
+            b.iter(|| {
+                // A step that triggers an update, windows 1..29 in turn.
+                k = k % 29 + 1;
+                black_box(adapter.on_step(10 * k, &belief, &mut rng))
+            })
+        });
+    }
+    g.finish();
+}
+
+/// `(step, s_t)` of a few episodes of a type-1 pedestrian against the
+/// level-0 car (mostly informative belief updates).
+fn type1_stream(episodes: u64) -> Vec<(u32, Observation)> {
+    let cfg = ScenarioConfig::default();
+    let mut env = Env::new(&cfg);
+    let mut car = Level0Car::new(&cfg);
+    let mut ped = Level0Pedestrian::new(PedestrianType::Type1, &cfg);
+    let mut out = Vec::new();
+    for seed in 0..episodes {
+        out.push((0, env.reset(seed)));
+        let mut step = 0;
+        run_episode_with(&mut env, &mut car, &mut ped as &mut dyn Agent, seed, |r| {
+            step += 1;
+            out.push((step, *r.next_observation));
+        });
+    }
+    out
+}
+
+criterion_group!(benches, decision, belief, cola);
+criterion_main!(benches);

@@ -1,0 +1,124 @@
+//! The decision path, the belief update and the COLA update allocate
+//! nothing (a counting global allocator in this test binary proves it).
+
+mod common;
+
+use lkmrl_agent::{
+    ActionSelection, BeliefConfig, BeliefFilter, ColaAdapter, ColaConfig, ColaPolicy,
+    GradientDtype, MixRule, PolicyAgent,
+};
+use lkmrl_sim::{Agent, Env, Level0Car, Level0Pedestrian, PedestrianType, ScenarioConfig, SimRng};
+use rand::SeedableRng;
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::sync::atomic::{AtomicUsize, Ordering};
+
+struct Counting;
+static ALLOCATIONS: AtomicUsize = AtomicUsize::new(0);
+
+thread_local! {
+    // Only the measured section of this test's thread is counted.
+    static COUNTING: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
+}
+
+unsafe impl GlobalAlloc for Counting {
+    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
+        if COUNTING.with(|c| c.get()) {
+            ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
+        }
+        unsafe { System.alloc(layout) }
+    }
+    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
+        unsafe { System.dealloc(ptr, layout) }
+    }
+}
+
+#[global_allocator]
+static GLOBAL: Counting = Counting;
+
+/// Allocations made by `f` on this thread.
+fn allocations_in(f: impl FnOnce()) -> usize {
+    COUNTING.with(|c| c.set(true));
+    let before = ALLOCATIONS.load(Ordering::Relaxed);
+    f();
+    let after = ALLOCATIONS.load(Ordering::Relaxed);
+    COUNTING.with(|c| c.set(false));
+    after - before
+}
+
+#[test]
+fn decisions_beliefs_and_cola_updates_allocate_nothing() {
+    let cfg = ScenarioConfig::default();
+    let names = ["level0_type1", "level0_type2", "level0_type3", "level1"];
+    let net = common::random_net(1);
+    let mut policy = PolicyAgent::new(net.clone(), "car", ActionSelection::Sample);
+    let mut greedy = PolicyAgent::new(net.clone(), "car", ActionSelection::Greedy);
+    let new_belief = || {
+        BeliefFilter::standard(&cfg, Some(common::random_net(2)), BeliefConfig::default()).unwrap()
+    };
+    let mut belief = new_belief();
+    let buffer = common::random_buffer(&names, 3, 30, GradientDtype::F16, 3);
+    let f32_buffer = common::random_buffer(&names, 3, 30, GradientDtype::F32, 3);
+    let votes = ColaConfig {
+        mix_rule: MixRule::ArgmaxVotes,
+        ..ColaConfig::default()
+    };
+    let mut adapters = [
+        ColaAdapter::new(
+            net.actor_params(),
+            buffer.clone(),
+            &names,
+            ColaConfig::default(),
+        )
+        .unwrap(),
+        ColaAdapter::new(net.actor_params(), f32_buffer, &names, votes).unwrap(),
+    ];
+    let mut cola_car = ColaPolicy::new(
+        net.clone(),
+        "cola_car",
+        ActionSelection::Sample,
+        new_belief(),
+        buffer,
+        ColaConfig::default(),
+    )
+    .unwrap();
+    let mut env = Env::new(&cfg);
+    let mut car = Level0Car::new(&cfg);
+    let mut ped = Level0Pedestrian::new(PedestrianType::Type1, &cfg);
+    let mut rng = SimRng::seed_from_u64(0);
+
+    let mut episode = 0;
+    let mut step = 0u32;
+    let mut updates = 0;
+    let mut o = env.reset(episode);
+    let count = allocations_in(|| {
+        for _ in 0..5_000 {
+            std::hint::black_box(policy.act(&o, &mut rng));
+            std::hint::black_box(greedy.act(&o, &mut rng));
+            std::hint::black_box(net.value(&o));
+            belief.update(step, &o);
+            for adapter in &mut adapters {
+                updates += usize::from(adapter.on_step(step, belief.probabilities(), &mut rng));
+            }
+            std::hint::black_box(cola_car.act(&o, &mut rng));
+            let a = car.act(&o, &mut rng).action;
+            let b = ped.act(&o, &mut rng).action;
+            step += 1;
+            if env.step(a, b).outcome.is_some() {
+                episode += 1;
+                o = env.reset(episode);
+                step = 0;
+                belief.reset();
+                adapters.iter_mut().for_each(ColaAdapter::reset);
+                cola_car.reset();
+            } else {
+                o = env.observation();
+            }
+        }
+    });
+    assert_eq!(count, 0, "allocations during 5 000 steps");
+    assert!(
+        episode > 10 && updates > 100,
+        "{episode} episodes, {updates} updates"
+    );
+    assert!(belief.update_count() > 0);
+}
