@@ -40,7 +40,10 @@ fn mlp_trains_deterministically() {
     let losses = train(42);
     let (first, last) = (losses[0], losses[STEPS - 1]);
     assert!(losses.iter().all(|l| l.is_finite()), "{losses:?}");
-    assert!(last < 0.9 * first, "loss did not decrease: {first} -> {last}");
+    assert!(
+        last < 0.9 * first,
+        "loss did not decrease: {first} -> {last}"
+    );
     // Same seed, same thread count: bit-identical losses.
     assert_eq!(losses, train(42));
 }

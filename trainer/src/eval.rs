@@ -1,0 +1,533 @@
+//! The paper's experiments (`lkmrl-train eval`), run through the agent
+//! crate — `PolicyAgent`, `BeliefFilter`, `ColaPolicy`: the code the nodes
+//! run — never through tch.
+//!
+//! Every cell plays the same episode seeds (`derive_seed(seed, e)`, common
+//! random numbers across cars), split over two threads; results do not
+//! depend on the split.
+
+use crate::plot::{self, Bar, BarPanel, Panel, Series};
+use anyhow::{Context, Result};
+use lkmrl_agent::{
+    ActionSelection, BeliefConfig, BeliefFilter, ColaConfig, ColaPolicy, GradientBuffer,
+    PolicyAgent, PolicyNet, LEVEL1_HYPOTHESIS,
+};
+use lkmrl_sim::{
+    derive_seed, Agent, Decision, Env, Level0Car, Level0Pedestrian, Observation, Outcome,
+    PedestrianType, ScenarioConfig, SimRng,
+};
+use rand::{Rng, SeedableRng};
+use serde::Serialize;
+use std::fmt::Write as _;
+use std::path::Path;
+
+/// How the car of a cell decides.
+#[derive(Clone)]
+pub enum CarSpec {
+    Level0,
+    Policy {
+        name: String,
+        net: Box<PolicyNet>,
+    },
+    Cola {
+        name: String,
+        net: Box<PolicyNet>,
+        level1: Option<Box<PolicyNet>>,
+        buffer: Box<GradientBuffer>,
+        config: ColaConfig,
+        oracle: bool,
+    },
+}
+
+impl CarSpec {
+    pub fn label(&self) -> String {
+        match self {
+            CarSpec::Level0 => "level-0 car".into(),
+            CarSpec::Policy { name, .. } => name.clone(),
+            CarSpec::Cola { name, .. } => name.clone(),
+        }
+    }
+}
+
+/// The pedestrian of a cell.
+#[derive(Clone)]
+pub enum PedSpec {
+    Level0(PedestrianType),
+    /// One level-0 type drawn uniformly per episode.
+    Mixture,
+    Level1(PolicyNet),
+}
+
+impl PedSpec {
+    pub fn label(&self) -> String {
+        match self {
+            PedSpec::Level0(t) => t.name().into(),
+            PedSpec::Mixture => "mixture".into(),
+            PedSpec::Level1(_) => "level1_pedestrian".into(),
+        }
+    }
+}
+
+enum CarAgent {
+    Plain(Box<dyn Agent + Send>),
+    Cola(Box<ColaPolicy>),
+}
+
+fn build_car(spec: &CarSpec, scenario: &ScenarioConfig) -> Result<CarAgent> {
+    Ok(match spec {
+        CarSpec::Level0 => CarAgent::Plain(Box::new(Level0Car::new(scenario))),
+        CarSpec::Policy { name, net } => CarAgent::Plain(Box::new(PolicyAgent::new(
+            (**net).clone(),
+            name.clone(),
+            ActionSelection::Sample,
+        ))),
+        CarSpec::Cola {
+            name,
+            net,
+            level1,
+            buffer,
+            config,
+            ..
+        } => {
+            let belief = BeliefFilter::standard(
+                scenario,
+                level1.as_deref().cloned(),
+                BeliefConfig::default(),
+            )?;
+            CarAgent::Cola(Box::new(ColaPolicy::new(
+                (**net).clone(),
+                name.clone(),
+                ActionSelection::Sample,
+                belief,
+                (**buffer).clone(),
+                config.clone(),
+            )?))
+        }
+    })
+}
+
+/// One episode's figures.
+#[derive(Debug, Clone)]
+pub struct EpisodeRecord {
+    pub truth: String,
+    pub ret: f32,
+    pub outcome: Outcome,
+    pub steps: u32,
+    pub mean_speed: f32,
+    pub belief_correct: u32,
+    pub belief_steps: u32,
+    pub car_speed: Vec<f32>,
+    pub ped_speed: Vec<f32>,
+}
+
+fn run_one(
+    car: &mut CarAgent,
+    cola_oracle: bool,
+    peds: &mut [(String, Box<dyn Agent + Send>)],
+    spec: &PedSpec,
+    env: &mut Env,
+    seed: u64,
+) -> Result<EpisodeRecord> {
+    let which = match spec {
+        PedSpec::Mixture => {
+            let mut r = SimRng::seed_from_u64(derive_seed(seed, 7));
+            r.random_range(0..peds.len())
+        }
+        _ => 0,
+    };
+    let (truth, ped) = &mut peds[which];
+    let mut rng = SimRng::seed_from_u64(derive_seed(seed, u64::MAX));
+    match car {
+        CarAgent::Plain(a) => a.reset(),
+        CarAgent::Cola(c) => {
+            c.belief_mut()
+                .set_oracle(cola_oracle.then_some(truth.as_str()))
+                .context("oracle type")?;
+            c.reset();
+        }
+    }
+    ped.reset();
+    let mut obs: Observation = env.reset(seed);
+    let mut rec = EpisodeRecord {
+        truth: truth.clone(),
+        ret: 0.0,
+        outcome: Outcome::Timeout,
+        steps: 0,
+        mean_speed: 0.0,
+        belief_correct: 0,
+        belief_steps: 0,
+        car_speed: Vec::new(),
+        ped_speed: Vec::new(),
+    };
+    loop {
+        let cd: Decision = match car {
+            CarAgent::Plain(a) => a.act(&obs, &mut rng),
+            CarAgent::Cola(c) => {
+                let d = c.act(&obs, &mut rng);
+                let b = c.belief();
+                let inferred = b.inferred_probabilities();
+                let best =
+                    (0..inferred.len())
+                        .fold(0, |m, i| if inferred[i] > inferred[m] { i } else { m });
+                rec.belief_steps += 1;
+                if b.index_of(truth) == Some(best) {
+                    rec.belief_correct += 1;
+                }
+                d
+            }
+        };
+        let pd = ped.act(&obs, &mut rng);
+        let r = env.step(cd.action, pd.action);
+        rec.car_speed.push(env.state().car_speed);
+        rec.ped_speed.push(env.state().ped_speed);
+        obs = env.observation();
+        if let Some(o) = r.outcome {
+            rec.outcome = o;
+            break;
+        }
+    }
+    rec.ret = env.car_return();
+    rec.steps = env.steps();
+    rec.mean_speed = env.mean_car_speed();
+    Ok(rec)
+}
+
+/// Runs `episodes` episodes of one cell on two threads.
+pub fn run_cell(
+    car: &CarSpec,
+    ped: &PedSpec,
+    scenario: &ScenarioConfig,
+    episodes: usize,
+    seed: u64,
+) -> Result<Vec<EpisodeRecord>> {
+    let threads = 2;
+    let oracle = matches!(car, CarSpec::Cola { oracle: true, .. });
+    let parts: Vec<Result<Vec<(usize, EpisodeRecord)>>> = std::thread::scope(|scope| {
+        let handles: Vec<_> = (0..threads)
+            .map(|t| {
+                scope.spawn(move || -> Result<Vec<(usize, EpisodeRecord)>> {
+                    let mut agent = build_car(car, scenario)?;
+                    let mut peds: Vec<(String, Box<dyn Agent + Send>)> = match ped {
+                        PedSpec::Level0(k) => vec![(
+                            k.name().into(),
+                            Box::new(Level0Pedestrian::new(*k, scenario)),
+                        )],
+                        PedSpec::Mixture => PedestrianType::ALL
+                            .iter()
+                            .map(|&k| {
+                                (
+                                    k.name().to_owned(),
+                                    Box::new(Level0Pedestrian::new(k, scenario))
+                                        as Box<dyn Agent + Send>,
+                                )
+                            })
+                            .collect(),
+                        PedSpec::Level1(net) => vec![(
+                            LEVEL1_HYPOTHESIS.into(),
+                            Box::new(PolicyAgent::new(
+                                net.clone(),
+                                "level1_pedestrian",
+                                ActionSelection::Sample,
+                            )),
+                        )],
+                    };
+                    let mut env = Env::new(scenario);
+                    let mut out = Vec::new();
+                    for e in (t..episodes).step_by(threads) {
+                        let rec = run_one(
+                            &mut agent,
+                            oracle,
+                            &mut peds,
+                            ped,
+                            &mut env,
+                            derive_seed(seed, e as u64),
+                        )?;
+                        out.push((e, rec));
+                    }
+                    Ok(out)
+                })
+            })
+            .collect();
+        handles
+            .into_iter()
+            .map(|h| h.join().expect("eval thread"))
+            .collect()
+    });
+    let mut all = Vec::with_capacity(episodes);
+    for p in parts {
+        all.extend(p?);
+    }
+    all.sort_by_key(|e| e.0);
+    Ok(all.into_iter().map(|e| e.1).collect())
+}
+
+/// 95 % Wilson score interval of `k` successes in `n`.
+pub fn wilson(k: usize, n: usize) -> (f64, f64) {
+    if n == 0 {
+        return (0.0, 1.0);
+    }
+    let z = 1.959_964f64;
+    let n = n as f64;
+    let p = k as f64 / n;
+    let d = 1.0 + z * z / n;
+    let c = (p + z * z / (2.0 * n)) / d;
+    let h = z * (p * (1.0 - p) / n + z * z / (4.0 * n * n)).sqrt() / d;
+    ((c - h).max(0.0), (c + h).min(1.0))
+}
+
+/// The reported figures of one cell.
+#[derive(Debug, Clone, Serialize)]
+pub struct CellStats {
+    pub car: String,
+    pub pedestrian: String,
+    pub episodes: usize,
+    pub mean_reward: f64,
+    pub std_reward: f64,
+    /// Half-width of the 95 % normal interval of the mean reward.
+    pub mean_reward_ci: f64,
+    pub collisions: usize,
+    pub collision_rate: f64,
+    pub collision_ci: (f64, f64),
+    pub arrival_rate: f64,
+    pub mean_step_speed: f64,
+    /// Mean time to destination over arrived episodes, s.
+    pub time_to_destination: Option<f64>,
+    pub time_to_destination_ci: Option<f64>,
+    /// Fraction of steps whose most likely inferred hypothesis is the truth.
+    pub belief_accuracy: Option<f64>,
+}
+
+pub fn stats(car: &str, ped: &str, recs: &[EpisodeRecord], dt: f32) -> CellStats {
+    let n = recs.len().max(1) as f64;
+    let mean = recs.iter().map(|r| r.ret as f64).sum::<f64>() / n;
+    let var = recs
+        .iter()
+        .map(|r| (r.ret as f64 - mean).powi(2))
+        .sum::<f64>()
+        / (n - 1.0).max(1.0);
+    let collisions = recs
+        .iter()
+        .filter(|r| r.outcome == Outcome::Collision)
+        .count();
+    let arrived: Vec<f64> = recs
+        .iter()
+        .filter(|r| r.outcome == Outcome::Arrived)
+        .map(|r| r.steps as f64 * dt as f64)
+        .collect();
+    let (tt, tt_ci) = if arrived.is_empty() {
+        (None, None)
+    } else {
+        let m = arrived.iter().sum::<f64>() / arrived.len() as f64;
+        let v = arrived.iter().map(|t| (t - m).powi(2)).sum::<f64>()
+            / (arrived.len() as f64 - 1.0).max(1.0);
+        (Some(m), Some(1.96 * (v / arrived.len() as f64).sqrt()))
+    };
+    let bsteps: u64 = recs.iter().map(|r| r.belief_steps as u64).sum();
+    let bcorrect: u64 = recs.iter().map(|r| r.belief_correct as u64).sum();
+    CellStats {
+        car: car.into(),
+        pedestrian: ped.into(),
+        episodes: recs.len(),
+        mean_reward: mean,
+        std_reward: var.sqrt(),
+        mean_reward_ci: 1.96 * (var / n).sqrt(),
+        collisions,
+        collision_rate: collisions as f64 / n,
+        collision_ci: wilson(collisions, recs.len()),
+        arrival_rate: arrived.len() as f64 / n,
+        mean_step_speed: recs.iter().map(|r| r.mean_speed as f64).sum::<f64>() / n,
+        time_to_destination: tt,
+        time_to_destination_ci: tt_ci,
+        belief_accuracy: (bsteps > 0).then(|| bcorrect as f64 / bsteps as f64),
+    }
+}
+
+/// Mean car speed at each step, counting finished episodes as 0 (the
+/// paper's "mean step speed": an earlier arrival drops to zero earlier).
+pub fn car_speed_profile(recs: &[EpisodeRecord], horizon: usize) -> Vec<f64> {
+    let mut sum = vec![0.0f64; horizon];
+    for r in recs {
+        for (t, v) in r.car_speed.iter().enumerate().take(horizon) {
+            sum[t] += *v as f64;
+        }
+    }
+    sum.iter().map(|s| s / recs.len().max(1) as f64).collect()
+}
+
+/// Mean and std of the pedestrian's speed at each step over the episodes
+/// still running (steps where fewer than `min_running` run are cut).
+pub fn ped_speed_profile(
+    recs: &[EpisodeRecord],
+    horizon: usize,
+    min_running: usize,
+) -> Vec<(f64, f64, f64)> {
+    let mut out = Vec::new();
+    for t in 0..horizon {
+        let vals: Vec<f64> = recs
+            .iter()
+            .filter_map(|r| r.ped_speed.get(t).map(|v| *v as f64))
+            .collect();
+        if vals.len() < min_running.max(1) {
+            break;
+        }
+        let m = vals.iter().sum::<f64>() / vals.len() as f64;
+        let s = (vals.iter().map(|v| (v - m).powi(2)).sum::<f64>() / vals.len() as f64).sqrt();
+        out.push((t as f64, m, s));
+    }
+    out
+}
+
+pub fn fmt_opt(v: Option<f64>, digits: usize) -> String {
+    v.map_or("—".into(), |x| format!("{x:.digits$}"))
+}
+
+/// Markdown table of cells.
+pub fn table(cells: &[CellStats]) -> String {
+    let mut s = String::from(
+        "| car | pedestrian | episodes | mean reward (±95%) | std reward | collision rate [95% Wilson] | arrival rate | mean step speed m/s | time to destination s (±95%) | belief accuracy |\n| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |\n",
+    );
+    for c in cells {
+        let _ = writeln!(
+            s,
+            "| {} | {} | {} | {:.2} ± {:.2} | {:.2} | {:.2}% [{:.2}, {:.2}] | {:.1}% | {:.2} | {} | {} |",
+            c.car,
+            c.pedestrian,
+            c.episodes,
+            c.mean_reward,
+            c.mean_reward_ci,
+            c.std_reward,
+            100.0 * c.collision_rate,
+            100.0 * c.collision_ci.0,
+            100.0 * c.collision_ci.1,
+            100.0 * c.arrival_rate,
+            c.mean_step_speed,
+            match (c.time_to_destination, c.time_to_destination_ci) {
+                (Some(t), Some(ci)) => format!("{t:.2} ± {ci:.2}"),
+                _ => "—".into(),
+            },
+            fmt_opt(c.belief_accuracy.map(|b| 100.0 * b), 1) + if c.belief_accuracy.is_some() { "%" } else { "" },
+        );
+    }
+    s
+}
+
+/// Reward and collision bars per pedestrian group, one series per car.
+pub fn plot_bars(
+    path: &Path,
+    title: &str,
+    groups: &[String],
+    cars: &[String],
+    cells: &[CellStats],
+) -> Result<()> {
+    let find = |car: &str, ped: &str| cells.iter().find(|c| c.car == car && c.pedestrian == ped);
+    let series = |f: &dyn Fn(&CellStats) -> Bar| -> Vec<(String, Vec<Bar>)> {
+        cars.iter()
+            .map(|car| {
+                (
+                    car.clone(),
+                    groups
+                        .iter()
+                        .map(|g| {
+                            find(car, g).map(f).unwrap_or(Bar {
+                                value: 0.0,
+                                lo: 0.0,
+                                hi: 0.0,
+                            })
+                        })
+                        .collect(),
+                )
+            })
+            .collect()
+    };
+    let t1 = format!("{title}: episode reward (mean ± std)");
+    let t2 = format!("{title}: collision rate (95% Wilson)");
+    plot::bar_panels(
+        path,
+        &[
+            BarPanel {
+                title: &t1,
+                y_label: "reward",
+                groups: groups.to_vec(),
+                series: series(&|c| Bar {
+                    value: c.mean_reward,
+                    lo: c.mean_reward - c.std_reward,
+                    hi: c.mean_reward + c.std_reward,
+                }),
+            },
+            BarPanel {
+                title: &t2,
+                y_label: "collision rate",
+                groups: groups.to_vec(),
+                series: series(&|c| Bar {
+                    value: c.collision_rate,
+                    lo: c.collision_ci.0,
+                    hi: c.collision_ci.1,
+                }),
+            },
+        ],
+    )
+}
+
+/// Named speed profiles of one panel.
+pub type SpeedLines = Vec<(String, Vec<f64>)>;
+
+/// Step-speed curves: one panel per group, one line per car.
+pub fn plot_speed(path: &Path, panels: &[(String, SpeedLines)], dt: f32) -> Result<()> {
+    let titles: Vec<String> = panels
+        .iter()
+        .map(|p| format!("mean step speed of the car vs {}", p.0))
+        .collect();
+    let ps: Vec<Panel<'_>> = panels
+        .iter()
+        .zip(&titles)
+        .map(|((_, lines), title)| Panel {
+            title,
+            x_label: "time s",
+            y_label: "car speed m/s",
+            series: lines
+                .iter()
+                .map(|(name, prof)| Series {
+                    name: name.clone(),
+                    points: prof
+                        .iter()
+                        .enumerate()
+                        .map(|(t, v)| (t as f64 * dt as f64, *v))
+                        .collect(),
+                    band: None,
+                })
+                .collect(),
+        })
+        .collect();
+    plot::line_panels(path, 900, &ps)
+}
+
+/// Pedestrian speed profiles (mean ± std), one line per (label, records).
+pub fn plot_ped_speed(
+    path: &Path,
+    title: &str,
+    lines: &[(String, &[EpisodeRecord])],
+    dt: f32,
+    horizon: usize,
+) -> Result<()> {
+    let series = lines
+        .iter()
+        .map(|(name, recs)| {
+            let prof = ped_speed_profile(recs, horizon, recs.len() / 10);
+            Series {
+                name: name.clone(),
+                points: prof.iter().map(|p| (p.0 * dt as f64, p.1)).collect(),
+                band: Some(prof.iter().map(|p| p.2).collect()),
+            }
+        })
+        .collect();
+    plot::line_panels(
+        path,
+        900,
+        &[Panel {
+            title,
+            x_label: "time s",
+            y_label: "pedestrian speed m/s (mean ± std)",
+            series,
+        }],
+    )
+}

@@ -1,0 +1,444 @@
+//! Mode 1 and mode 2 of the paper (Section IV), written to
+//! `docs/results/mode{1,2}.md` with PNG plots.
+
+use crate::eval::{
+    car_speed_profile, plot_bars, plot_ped_speed, plot_speed, run_cell, stats, table, CarSpec,
+    CellStats, EpisodeRecord, PedSpec, SpeedLines,
+};
+use crate::pipeline::{load_net, LEVEL1_CAR, LEVEL1_PEDESTRIAN, LEVEL2_CAR};
+use anyhow::{Context, Result};
+use lkmrl_agent::{ColaConfig, GradientBuffer};
+use lkmrl_sim::{PedestrianType, ScenarioConfig};
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+pub struct EvalOptions {
+    pub models: PathBuf,
+    pub buffer: PathBuf,
+    pub out: PathBuf,
+    pub episodes: usize,
+    pub seed: u64,
+    /// Extra COLA step sizes to try (investigation), besides the default α.
+    pub alpha_sweep: Vec<f32>,
+    /// The command line, for the report.
+    pub command: String,
+}
+
+pub const A3C: &str = "A3C (level-1 car)";
+pub const COLA_ORACLE: &str = "COLA oracle belief";
+pub const COLA_INFERRED: &str = "COLA inferred belief";
+
+/// Difference `a - b` of two means with its 95 % half-width.
+fn mean_diff(a: &CellStats, b: &CellStats) -> (f64, f64) {
+    let se = |c: &CellStats| c.mean_reward_ci / 1.96;
+    (
+        a.mean_reward - b.mean_reward,
+        1.96 * (se(a).powi(2) + se(b).powi(2)).sqrt(),
+    )
+}
+
+/// Difference of collision rates `a - b` with a 95 % normal half-width.
+fn rate_diff(a: &CellStats, b: &CellStats) -> (f64, f64) {
+    let v = |c: &CellStats| c.collision_rate * (1.0 - c.collision_rate) / c.episodes.max(1) as f64;
+    (
+        a.collision_rate - b.collision_rate,
+        1.96 * (v(a) + v(b)).sqrt(),
+    )
+}
+
+fn verdict(diff: f64, half: f64, better_if_positive: bool) -> &'static str {
+    let signed = if better_if_positive { diff } else { -diff };
+    if diff.abs() <= half {
+        "not significant (95% interval contains 0)"
+    } else if signed > 0.0 {
+        "HOLDS"
+    } else {
+        "FAILS (significantly the other way)"
+    }
+}
+
+fn claim_lines(better: &CellStats, worse: &CellStats, what: &str) -> String {
+    let mut s = String::new();
+    let (d, h) = mean_diff(better, worse);
+    let _ = writeln!(
+        s,
+        "- higher mean reward ({what}): {:.2} vs {:.2}, difference {:+.2} ± {:.2} → **{}**",
+        better.mean_reward,
+        worse.mean_reward,
+        d,
+        h,
+        verdict(d, h, true)
+    );
+    let _ = writeln!(
+        s,
+        "- lower variance: std {:.2} vs {:.2} → **{}**",
+        better.std_reward,
+        worse.std_reward,
+        if better.std_reward < worse.std_reward {
+            "HOLDS"
+        } else if better.std_reward == worse.std_reward {
+            "no difference"
+        } else {
+            "FAILS"
+        }
+    );
+    let (d, h) = rate_diff(better, worse);
+    let _ = writeln!(
+        s,
+        "- lower collision rate: {:.2}% [{:.2}, {:.2}] vs {:.2}% [{:.2}, {:.2}], difference {:+.2} ± {:.2} points → **{}**",
+        100.0 * better.collision_rate,
+        100.0 * better.collision_ci.0,
+        100.0 * better.collision_ci.1,
+        100.0 * worse.collision_rate,
+        100.0 * worse.collision_ci.0,
+        100.0 * worse.collision_ci.1,
+        100.0 * d,
+        100.0 * h,
+        verdict(d, h, false)
+    );
+    match (
+        better.time_to_destination,
+        worse.time_to_destination,
+        better.time_to_destination_ci,
+        worse.time_to_destination_ci,
+    ) {
+        (Some(a), Some(b), Some(ca), Some(cb)) => {
+            let h = (ca * ca + cb * cb).sqrt();
+            let _ = writeln!(
+                s,
+                "- earlier arrival: {:.2} s vs {:.2} s, difference {:+.2} ± {:.2} s → **{}**",
+                a,
+                b,
+                a - b,
+                h,
+                verdict(a - b, h, false)
+            );
+        }
+        _ => {
+            let _ = writeln!(s, "- earlier arrival: no arrivals in one of the cells");
+        }
+    }
+    s
+}
+
+fn find<'a>(cells: &'a [CellStats], car: &str, ped: &str) -> &'a CellStats {
+    cells
+        .iter()
+        .find(|c| c.car == car && c.pedestrian == ped)
+        .expect("cell exists")
+}
+
+fn rel(out: &Path, file: &str) -> String {
+    let _ = out;
+    file.to_owned()
+}
+
+/// Mode 1: level-1 car, A3C vs COLA, against each level-0 type and their mixture.
+pub fn mode1(o: &EvalOptions, scenario: &ScenarioConfig) -> Result<String> {
+    let t0 = Instant::now();
+    let (car, car_meta) = load_net(&o.models.join(LEVEL1_CAR))?;
+    let (ped1, _) = load_net(&o.models.join(LEVEL1_PEDESTRIAN))?;
+    let buffer = GradientBuffer::load(&o.buffer)
+        .with_context(|| format!("loading {}", o.buffer.display()))?;
+    let cola = |name: &str, oracle: bool, alpha: f32| CarSpec::Cola {
+        name: name.into(),
+        net: Box::new(car.clone()),
+        level1: Some(Box::new(ped1.clone())),
+        buffer: Box::new(buffer.clone()),
+        config: ColaConfig {
+            alpha,
+            seed: o.seed,
+            ..ColaConfig::default()
+        },
+        oracle,
+    };
+    let alpha0 = ColaConfig::default().alpha;
+    let cars = vec![
+        CarSpec::Policy {
+            name: A3C.into(),
+            net: Box::new(car.clone()),
+        },
+        cola(COLA_ORACLE, true, alpha0),
+        cola(COLA_INFERRED, false, alpha0),
+    ];
+    let peds: Vec<PedSpec> = PedestrianType::ALL
+        .iter()
+        .map(|&t| PedSpec::Level0(t))
+        .chain([PedSpec::Mixture])
+        .collect();
+    let mut cells = Vec::new();
+    let mut records: Vec<(String, String, Vec<EpisodeRecord>)> = Vec::new();
+    for c in &cars {
+        for p in &peds {
+            let recs = run_cell(c, p, scenario, o.episodes, o.seed)?;
+            let st = stats(&c.label(), &p.label(), &recs, scenario.dt);
+            eprintln!(
+                "mode1 {} vs {}: reward {:.2}, collisions {:.2}%",
+                st.car,
+                st.pedestrian,
+                st.mean_reward,
+                100.0 * st.collision_rate
+            );
+            cells.push(st);
+            records.push((c.label(), p.label(), recs));
+        }
+    }
+    // Investigation: COLA step size.
+    let mut sweep = Vec::new();
+    for &alpha in &o.alpha_sweep {
+        for (oracle, label) in [(true, "oracle"), (false, "inferred")] {
+            let name = format!("COLA {label} α={alpha:e}");
+            let recs = run_cell(
+                &cola(&name, oracle, alpha),
+                &PedSpec::Mixture,
+                scenario,
+                o.episodes,
+                o.seed,
+            )?;
+            let st = stats(&name, "mixture", &recs, scenario.dt);
+            eprintln!(
+                "mode1 sweep {}: reward {:.2}, collisions {:.2}%",
+                st.car,
+                st.mean_reward,
+                100.0 * st.collision_rate
+            );
+            sweep.push(st);
+        }
+    }
+
+    std::fs::create_dir_all(&o.out)?;
+    let groups: Vec<String> = peds.iter().map(PedSpec::label).collect();
+    let car_names: Vec<String> = cars.iter().map(CarSpec::label).collect();
+    plot_bars(
+        &o.out.join("mode1_bars.png"),
+        "mode 1",
+        &groups,
+        &car_names,
+        &cells,
+    )?;
+    let horizon = scenario.horizon as usize;
+    let speed_panels: Vec<(String, SpeedLines)> = groups
+        .iter()
+        .map(|g| {
+            (
+                g.clone(),
+                records
+                    .iter()
+                    .filter(|r| &r.1 == g)
+                    .map(|r| (r.0.clone(), car_speed_profile(&r.2, horizon)))
+                    .collect(),
+            )
+        })
+        .collect();
+    plot_speed(
+        &o.out.join("mode1_car_speed.png"),
+        &speed_panels,
+        scenario.dt,
+    )?;
+    let ped_lines: Vec<(String, &[EpisodeRecord])> = records
+        .iter()
+        .filter(|r| r.0 == A3C && r.1 != "mixture")
+        .map(|r| (r.1.clone(), r.2.as_slice()))
+        .collect();
+    plot_ped_speed(
+        &o.out.join("mode1_pedestrian_speed.png"),
+        "level-0 pedestrian speed per type (vs the A3C car; Fig. 2a)",
+        &ped_lines,
+        scenario.dt,
+        horizon,
+    )?;
+
+    let mut md = String::new();
+    let _ = writeln!(
+        md,
+        "# Mode 1: level-1 car, A3C vs COLA, against level-0 pedestrians\n"
+    );
+    let _ = writeln!(md, "Generated by `{}` ({} episodes per cell, seed {}, {:.0} s). Same episode seeds in every cell.", o.command, o.episodes, o.seed, t0.elapsed().as_secs_f64());
+    let _ = writeln!(md, "Models: `{}` (trained {} episodes), buffer `{}` ({} hypotheses: {}). COLA: α = {alpha0:e}, L = 10, D = 200, draws follow the belief (oracle: the true type, one-hot; inferred: the agent crate's Bayesian filter over level-0 types 1–3 and the level-1 pedestrian). Actions are sampled from the policy (stochastic, as trained).\n",
+        o.models.join(LEVEL1_CAR).display(),
+        car_meta.training.get("episodes").map_or("?".into(), |v| v.to_string()),
+        o.buffer.display(),
+        buffer.hypotheses().len(),
+        buffer.hypotheses().iter().map(|h| format!("{} ({} episodes)", h.name(), h.episodes())).collect::<Vec<_>>().join(", "));
+    let _ = writeln!(md, "Mean step speed = the car's mean speed over an episode's steps; time to destination = over arrived episodes; collision interval = 95% Wilson; reward interval = 95% normal.\n");
+    let _ = writeln!(md, "{}", table(&cells));
+    let _ = writeln!(
+        md,
+        "![reward and collision bars]({})\n",
+        rel(&o.out, "mode1_bars.png")
+    );
+    let _ = writeln!(
+        md,
+        "![car step speed]({})\n",
+        rel(&o.out, "mode1_car_speed.png")
+    );
+    let _ = writeln!(
+        md,
+        "![pedestrian speed per type]({})\n",
+        rel(&o.out, "mode1_pedestrian_speed.png")
+    );
+    let _ = writeln!(md, "## The paper's claim: COLA beats vanilla A3C\n");
+    for (cola_name, title) in [
+        (
+            COLA_ORACLE,
+            "COLA with the oracle belief (the paper's setting)",
+        ),
+        (COLA_INFERRED, "COLA with the inferred belief"),
+    ] {
+        let _ = writeln!(md, "### {title}, mixture of types\n");
+        let _ = write!(
+            md,
+            "{}",
+            claim_lines(
+                find(&cells, cola_name, "mixture"),
+                find(&cells, A3C, "mixture"),
+                "mixture"
+            )
+        );
+        let _ = writeln!(md);
+        let _ = writeln!(
+            md,
+            "Per type (collision rate difference COLA − A3C, points; reward difference):\n"
+        );
+        for g in groups.iter().filter(|g| *g != "mixture") {
+            let (a, b) = (find(&cells, cola_name, g), find(&cells, A3C, g));
+            let (dr, hr) = mean_diff(a, b);
+            let (dc, hc) = rate_diff(a, b);
+            let _ = writeln!(
+                md,
+                "- {g}: reward {dr:+.2} ± {hr:.2}, collisions {:+.2} ± {:.2}",
+                100.0 * dc,
+                100.0 * hc
+            );
+        }
+        let _ = writeln!(md);
+    }
+    if !sweep.is_empty() {
+        let _ = writeln!(md, "## Investigation: COLA step size α (mixture)\n");
+        let _ = writeln!(md, "The paper's α = 1e-3 with gradients of the size our buffer holds (see its provenance file: mean clipped norm ≈ 0.01–0.02 per window) moves the actor by ~1e-5 per update, so COLA at the default α is expected to act like the base policy. Larger α, same buffer and seeds:\n");
+        let _ = writeln!(md, "{}", table(&sweep));
+    }
+    std::fs::write(o.out.join("mode1.md"), &md)?;
+    Ok(md)
+}
+
+/// Mode 2: level-0, level-1 and level-2 cars against the level-1 pedestrian.
+pub fn mode2(o: &EvalOptions, scenario: &ScenarioConfig) -> Result<String> {
+    let t0 = Instant::now();
+    let (car1, _) = load_net(&o.models.join(LEVEL1_CAR))?;
+    let (car2, meta2) = load_net(&o.models.join(LEVEL2_CAR))?;
+    let (ped1, _) = load_net(&o.models.join(LEVEL1_PEDESTRIAN))?;
+    let buffer = GradientBuffer::load(&o.buffer)
+        .with_context(|| format!("loading {}", o.buffer.display()))?;
+    let cars = vec![
+        CarSpec::Level0,
+        CarSpec::Policy {
+            name: "level-1 car (A3C)".into(),
+            net: Box::new(car1.clone()),
+        },
+        CarSpec::Policy {
+            name: "level-2 car".into(),
+            net: Box::new(car2),
+        },
+        CarSpec::Cola {
+            name: "level-1 car + COLA (inferred)".into(),
+            net: Box::new(car1.clone()),
+            level1: Some(Box::new(ped1.clone())),
+            buffer: Box::new(buffer),
+            config: ColaConfig {
+                seed: o.seed,
+                ..ColaConfig::default()
+            },
+            oracle: false,
+        },
+    ];
+    let ped = PedSpec::Level1(ped1);
+    let mut cells = Vec::new();
+    let mut records = Vec::new();
+    for c in &cars {
+        let recs = run_cell(c, &ped, scenario, o.episodes, o.seed)?;
+        let st = stats(&c.label(), &ped.label(), &recs, scenario.dt);
+        eprintln!(
+            "mode2 {}: reward {:.2}, collisions {:.2}%",
+            st.car,
+            st.mean_reward,
+            100.0 * st.collision_rate
+        );
+        cells.push(st);
+        records.push((c.label(), recs));
+    }
+    // Level-0 type 1 vs the level-1 car, for Fig. 3a's reference line.
+    let t1 = run_cell(
+        &cars[1],
+        &PedSpec::Level0(PedestrianType::Type1),
+        scenario,
+        o.episodes,
+        o.seed,
+    )?;
+
+    std::fs::create_dir_all(&o.out)?;
+    let names: Vec<String> = cars.iter().map(CarSpec::label).collect();
+    plot_bars(
+        &o.out.join("mode2_bars.png"),
+        "mode 2",
+        &[ped.label()],
+        &names,
+        &cells,
+    )?;
+    let horizon = scenario.horizon as usize;
+    plot_speed(
+        &o.out.join("mode2_car_speed.png"),
+        &[(
+            ped.label(),
+            records
+                .iter()
+                .map(|r| (r.0.clone(), car_speed_profile(&r.1, horizon)))
+                .collect(),
+        )],
+        scenario.dt,
+    )?;
+    let mut lines: Vec<(String, &[EpisodeRecord])> = records
+        .iter()
+        .take(3)
+        .map(|r| (format!("level-1 pedestrian vs {}", r.0), r.1.as_slice()))
+        .collect();
+    lines.push(("level-0 type 1 vs level-1 car".into(), t1.as_slice()));
+    plot_ped_speed(
+        &o.out.join("mode2_pedestrian_speed.png"),
+        "pedestrian speed (Fig. 3a)",
+        &lines,
+        scenario.dt,
+        horizon,
+    )?;
+
+    let mut md = String::new();
+    let _ = writeln!(
+        md,
+        "# Mode 2: level-0/1/2 cars against the level-1 pedestrian\n"
+    );
+    let _ = writeln!(md, "Generated by `{}` ({} episodes per cell, seed {}, {:.0} s). Same episode seeds in every cell. The level-2 car is the level-1 car fine-tuned {} episodes at lr 1e-4 against the level-1 pedestrian.\n",
+        o.command, o.episodes, o.seed, t0.elapsed().as_secs_f64(),
+        meta2.training.get("episodes").map_or("?".into(), |v| v.to_string()));
+    let _ = writeln!(md, "{}", table(&cells));
+    let _ = writeln!(md, "![reward and collision bars](mode2_bars.png)\n");
+    let _ = writeln!(md, "![car step speed](mode2_car_speed.png)\n");
+    let _ = writeln!(md, "![pedestrian speed](mode2_pedestrian_speed.png)\n");
+    let _ = writeln!(
+        md,
+        "## The paper's claim: the level-2 car beats the level-1 car against level-1 pedestrians\n"
+    );
+    let _ = write!(
+        md,
+        "{}",
+        claim_lines(&cells[2], &cells[1], "vs level-1 pedestrian")
+    );
+    let _ = writeln!(md, "\nLevel-1 vs level-0 car, for reference:\n");
+    let _ = write!(
+        md,
+        "{}",
+        claim_lines(&cells[1], &cells[0], "vs level-1 pedestrian")
+    );
+    std::fs::write(o.out.join("mode2.md"), &md)?;
+    Ok(md)
+}

@@ -1,0 +1,367 @@
+//! The level-k pipeline (SPEC §3): each stage trains one model with A3C
+//! against fixed opponents and writes it in the agent crate's model format,
+//! with its training curve (CSV + PNG).
+
+use crate::a3c::{
+    write_curve_csv, A3cConfig, A3cRun, Checkpointing, CurveRow, Learner, Opponents, RunStats,
+    TrainState,
+};
+use crate::config::TrainConfig;
+use crate::net;
+use crate::plot::{self, Panel, Series};
+use anyhow::{Context, Result};
+use lkmrl_agent::{
+    load_model, save_model, ActionSelection, ModelMeta, PolicyAgent, PolicyNet, Role,
+};
+use lkmrl_sim::{derive_seed, Agent, Level0Car, Level0Pedestrian, PedestrianType, ScenarioConfig};
+use serde_json::{json, Map, Value};
+use std::path::{Path, PathBuf};
+
+/// Model names (file stems) of the hierarchy.
+pub const LEVEL1_PEDESTRIAN: &str = "level1_pedestrian";
+pub const LEVEL1_CAR: &str = "level1_car";
+pub const LEVEL2_CAR: &str = "level2_car";
+pub const COLA_BUFFER: &str = "cola_buffer";
+
+/// Stream indices for [`derive_seed`] so every stage has its own seed.
+pub mod stream {
+    pub const PEDESTRIAN: u64 = 1;
+    pub const CAR: u64 = 2;
+    pub const BUFFER: u64 = 3;
+    pub const LEVEL2: u64 = 4;
+}
+
+/// Options shared by every stage run from the command line.
+#[derive(Debug, Clone)]
+pub struct StageOptions {
+    pub out_dir: PathBuf,
+    pub progress: bool,
+    /// Continue from a checkpoint in `<out>/checkpoints/` if there is one.
+    pub resume: bool,
+}
+
+/// What a finished stage reports.
+#[derive(Debug, Clone)]
+pub struct StageReport {
+    pub name: String,
+    pub stats: RunStats,
+    pub final_row: Option<CurveRow>,
+    pub converged: bool,
+    pub lr: f64,
+}
+
+impl StageReport {
+    pub fn line(&self) -> String {
+        let r = self.final_row.as_ref();
+        format!(
+            "{}: {} episodes, {} steps, {} updates in {:.1} s ({:.0} steps/s); last block return {:.2}, collisions {:.1}%, lr {:e}{}",
+            self.name,
+            self.stats.episodes,
+            self.stats.env_steps,
+            self.stats.updates,
+            self.stats.wall_s,
+            self.stats.env_steps as f64 / self.stats.wall_s.max(1e-9),
+            r.map_or(f32::NAN, |r| r.mean_return),
+            r.map_or(f32::NAN, |r| 100.0 * r.collision_rate),
+            self.lr,
+            if self.converged { " (converged)" } else { "" }
+        )
+    }
+}
+
+/// The level-1 pedestrian as an opponent / hypothesis agent.
+pub fn load_policy_agent(path: &Path, name: &str) -> Result<PolicyAgent> {
+    let (net, _) = load_model(path).with_context(|| format!("loading model {}", path.display()))?;
+    Ok(PolicyAgent::new(net, name, ActionSelection::Sample))
+}
+
+pub fn load_net(path: &Path) -> Result<(PolicyNet, ModelMeta)> {
+    load_model(path).with_context(|| format!("loading model {}", path.display()))
+}
+
+/// The level-0 pedestrian types as boxed agents.
+pub fn level0_pedestrians(scenario: &ScenarioConfig) -> Vec<Box<dyn Agent + Send>> {
+    PedestrianType::ALL
+        .iter()
+        .map(|&t| Box::new(Level0Pedestrian::new(t, scenario)) as Box<dyn Agent + Send>)
+        .collect()
+}
+
+struct StageSpec<'a> {
+    name: &'a str,
+    role: Role,
+    level: u32,
+    learner: Learner,
+    opponent_names: Vec<String>,
+    seed: u64,
+    a3c: &'a A3cConfig,
+}
+
+fn run_stage(
+    spec: StageSpec<'_>,
+    scenario: &ScenarioConfig,
+    init: Option<&PolicyNet>,
+    opponents: &(dyn Fn(usize) -> Opponents + Sync),
+    opts: &StageOptions,
+    extra: Map<String, Value>,
+) -> Result<StageReport> {
+    std::fs::create_dir_all(&opts.out_dir)
+        .with_context(|| format!("creating {}", opts.out_dir.display()))?;
+    let ckpt_dir = opts.out_dir.join("checkpoints");
+    std::fs::create_dir_all(&ckpt_dir)?;
+    let ckpt_path = ckpt_dir.join(format!("{}.ckpt.json", spec.name));
+    if !opts.resume && ckpt_path.exists() {
+        std::fs::remove_file(&ckpt_path)?;
+    }
+    let norm = match init {
+        Some(n) => *n.normalization(),
+        None => net::scenario_normalization(scenario),
+    };
+    let state = match init {
+        Some(n) => TrainState::new(
+            n.actor_params().to_vec(),
+            n.critic_params().to_vec(),
+            spec.a3c.workers,
+        ),
+        None => {
+            let (a, c) =
+                net::init_actor_critic(derive_seed(spec.seed, 0), spec.a3c.actor_init_scale);
+            TrainState::new(a, c, spec.a3c.workers)
+        }
+    };
+    let run = A3cRun {
+        cfg: spec.a3c,
+        scenario,
+        norm,
+        learner: spec.learner,
+        seed: spec.seed,
+        label: spec.name.to_owned(),
+        show_progress: opts.progress,
+        checkpoint: Some(Checkpointing {
+            path: ckpt_path.clone(),
+        }),
+    };
+    let (state, stats) = run.train(state, opponents)?;
+
+    let csv_name = format!("{}.curve.csv", spec.name);
+    write_curve_csv(&opts.out_dir.join(&csv_name), &state.curve)?;
+    plot_curve(
+        &opts.out_dir.join(format!("{}.curve.png", spec.name)),
+        spec.name,
+        &state.curve,
+    )?;
+
+    let mut training = Map::new();
+    training.insert("algorithm".into(), json!("a3c"));
+    training.insert("a3c".into(), serde_json::to_value(spec.a3c)?);
+    training.insert("opponents".into(), json!(spec.opponent_names));
+    training.insert("episodes".into(), json!(state.episodes));
+    training.insert("env_steps".into(), json!(state.env_steps));
+    training.insert("updates".into(), json!(state.updates));
+    training.insert("wall_s".into(), json!(state.wall_s_before));
+    training.insert("final_lr".into(), json!(state.lr_index_value(spec.a3c)));
+    training.insert("converged".into(), json!(state.converged));
+    training.insert("scenario".into(), serde_json::to_value(scenario)?);
+    training.insert("trainer_version".into(), json!(env!("CARGO_PKG_VERSION")));
+    training.extend(extra);
+    let mut meta = ModelMeta::new(spec.name, spec.role, spec.level, spec.seed, training);
+    meta.curve = Some(csv_name);
+    let net = state.policy_net(norm);
+    save_model(opts.out_dir.join(spec.name), &net, &meta)
+        .with_context(|| format!("saving model {}", spec.name))?;
+    let _ = std::fs::remove_file(&ckpt_path);
+    Ok(StageReport {
+        name: spec.name.to_owned(),
+        stats,
+        final_row: state.curve.last().cloned(),
+        converged: state.converged,
+        lr: state.lr_index_value(spec.a3c),
+    })
+}
+
+impl TrainState {
+    /// The learning rate the run ended with.
+    pub fn lr_index_value(&self, cfg: &A3cConfig) -> f64 {
+        cfg.lr_schedule[self.lr_index.min(cfg.lr_schedule.len() - 1)]
+    }
+}
+
+/// Level-1 pedestrian vs the level-0 car (pedestrian reward).
+pub fn train_pedestrian(
+    cfg: &TrainConfig,
+    scenario: &ScenarioConfig,
+    opts: &StageOptions,
+) -> Result<StageReport> {
+    let spec = StageSpec {
+        name: LEVEL1_PEDESTRIAN,
+        role: Role::Pedestrian,
+        level: 1,
+        learner: Learner::Pedestrian,
+        opponent_names: vec!["level0_car".into()],
+        seed: derive_seed(cfg.seed, stream::PEDESTRIAN),
+        a3c: &cfg.pedestrian,
+    };
+    let factory = |_w: usize| {
+        Opponents::uniform(vec![
+            Box::new(Level0Car::new(scenario)) as Box<dyn Agent + Send>
+        ])
+    };
+    run_stage(spec, scenario, None, &factory, opts, Map::new())
+}
+
+/// Level-1 car (vanilla A3C) vs the mixture of level-0 types 1–3, one
+/// drawn uniformly per episode.
+pub fn train_car(
+    cfg: &TrainConfig,
+    scenario: &ScenarioConfig,
+    opts: &StageOptions,
+) -> Result<StageReport> {
+    let spec = StageSpec {
+        name: LEVEL1_CAR,
+        role: Role::Car,
+        level: 1,
+        learner: Learner::Car,
+        opponent_names: PedestrianType::ALL
+            .iter()
+            .map(|t| t.name().to_owned())
+            .collect(),
+        seed: derive_seed(cfg.seed, stream::CAR),
+        a3c: &cfg.car,
+    };
+    let factory = |_w: usize| Opponents::uniform(level0_pedestrians(scenario));
+    run_stage(spec, scenario, None, &factory, opts, Map::new())
+}
+
+/// Level-2 car: the level-1 car fine-tuned against level-1 pedestrians.
+pub fn train_level2(
+    cfg: &TrainConfig,
+    scenario: &ScenarioConfig,
+    base: &Path,
+    pedestrian: &Path,
+    opts: &StageOptions,
+) -> Result<StageReport> {
+    let (base_net, _) = load_net(base)?;
+    let ped = load_policy_agent(pedestrian, LEVEL1_PEDESTRIAN)?;
+    let spec = StageSpec {
+        name: LEVEL2_CAR,
+        role: Role::Car,
+        level: 2,
+        learner: Learner::Car,
+        opponent_names: vec![LEVEL1_PEDESTRIAN.into()],
+        seed: derive_seed(cfg.seed, stream::LEVEL2),
+        a3c: &cfg.level2,
+    };
+    let factory =
+        |_w: usize| Opponents::uniform(vec![Box::new(ped.clone()) as Box<dyn Agent + Send>]);
+    let mut extra = Map::new();
+    extra.insert("fine_tuned_from".into(), json!(base.display().to_string()));
+    run_stage(spec, scenario, Some(&base_net), &factory, opts, extra)
+}
+
+/// The training-curve PNG of one model.
+pub fn plot_curve(path: &Path, name: &str, curve: &[CurveRow]) -> Result<()> {
+    let x = |r: &CurveRow| r.episodes as f64;
+    let title_ret = format!("{name}: mean episode return (± std) per block");
+    let panels = [
+        Panel {
+            title: &title_ret,
+            x_label: "episodes",
+            y_label: "return",
+            series: vec![Series {
+                name: "mean return".into(),
+                points: curve.iter().map(|r| (x(r), r.mean_return as f64)).collect(),
+                band: Some(curve.iter().map(|r| r.std_return as f64).collect()),
+            }],
+        },
+        Panel {
+            title: "outcomes per block",
+            x_label: "episodes",
+            y_label: "rate",
+            series: vec![
+                Series {
+                    name: "collision".into(),
+                    points: curve
+                        .iter()
+                        .map(|r| (x(r), r.collision_rate as f64))
+                        .collect(),
+                    band: None,
+                },
+                Series {
+                    name: "arrival".into(),
+                    points: curve
+                        .iter()
+                        .map(|r| (x(r), r.arrival_rate as f64))
+                        .collect(),
+                    band: None,
+                },
+            ],
+        },
+        Panel {
+            title: "learning rate (log10)",
+            x_label: "episodes",
+            y_label: "log10 lr",
+            series: vec![Series {
+                name: String::new(),
+                points: curve.iter().map(|r| (x(r), r.lr.log10())).collect(),
+                band: None,
+            }],
+        },
+    ];
+    plot::line_panels(path, 900, &panels)
+}
+
+/// The hypotheses of the COLA buffer: the three level-0 types and, when its
+/// model is given, the level-1 pedestrian (names as the belief filter's).
+pub fn buffer_hypotheses(
+    scenario: &ScenarioConfig,
+    level1_pedestrian: Option<PolicyAgent>,
+) -> Vec<crate::buffer::BufferHypothesis> {
+    let mut out: Vec<crate::buffer::BufferHypothesis> = PedestrianType::ALL
+        .iter()
+        .map(|&t| {
+            let s = scenario.clone();
+            crate::buffer::BufferHypothesis {
+                name: t.name().to_owned(),
+                make: Box::new(move || {
+                    Box::new(Level0Pedestrian::new(t, &s)) as Box<dyn Agent + Send>
+                }),
+            }
+        })
+        .collect();
+    if let Some(p) = level1_pedestrian {
+        out.push(crate::buffer::BufferHypothesis {
+            name: lkmrl_agent::LEVEL1_HYPOTHESIS.to_owned(),
+            make: Box::new(move || Box::new(p.clone()) as Box<dyn Agent + Send>),
+        });
+    }
+    out
+}
+
+/// `buffer` stage: the level-1 car's gradients against every hypothesis,
+/// written to `<out>/cola_buffer.safetensors` (or `file`).
+pub fn build_buffer(
+    cfg: &TrainConfig,
+    scenario: &ScenarioConfig,
+    base: &Path,
+    pedestrian: Option<&Path>,
+    file: &Path,
+) -> Result<Vec<crate::buffer::BufferSummary>> {
+    let (net, meta) = load_net(base)?;
+    let ped = pedestrian
+        .map(|p| load_policy_agent(p, LEVEL1_PEDESTRIAN))
+        .transpose()?;
+    let hyps = buffer_hypotheses(scenario, ped);
+    if let Some(dir) = file.parent() {
+        std::fs::create_dir_all(dir)?;
+    }
+    crate::buffer::build_and_save(
+        &net,
+        &meta.name,
+        &hyps,
+        scenario,
+        &cfg.buffer,
+        &cfg.car,
+        derive_seed(cfg.seed, stream::BUFFER),
+        file,
+    )
+}
