@@ -71,3 +71,217 @@ def cargo_executable(package: str, *, example: str | None = None, bin: str | Non
         ):
             return Path(msg["executable"])
     raise RuntimeError(f"{' '.join(cmd)}: no executable {want!r} in cargo's output")
+
+
+# ---------------------------------------------------------------- node suite
+# Helpers of tests/test_nodes*.py (owned by the nodes/ work): the release
+# binaries, test models, per-test DDS domains, node processes and an rclpy
+# harness. Every participant is loopback-only (our nodes get --loopback-only,
+# rclpy ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST above); test.sh also runs the
+# suite inside a loopback-only network namespace.
+
+import itertools
+import re
+import signal
+import threading
+import time
+
+NODE_BINARIES = ("lkmrl-simulator", "lkmrl-inference", "lkmrl-policy")
+_domain_counter = itertools.count()
+# Fast DDS keeps a dead participant's endpoints ~50 s: every test gets a
+# domain of its own (ids 120..219; RTPS ports stay below 65535).
+_DOMAIN_BASE = 120 + os.getpid() % 50
+
+
+def next_domain_id() -> int:
+    return 120 + (_DOMAIN_BASE - 120 + next(_domain_counter)) % 100
+
+
+def release_binary(name: str) -> Path:
+    """A node binary from target/release (built by launch_scripts/test.sh)."""
+    path = REPO_ROOT / "target" / "release" / name
+    if not path.is_file():
+        pytest.fail(
+            f"{path} is missing: build the nodes first with "
+            "`cargo build --release -p lkmrl-nodes` (launch_scripts/test.sh does)",
+            pytrace=False,
+        )
+    return path
+
+
+@pytest.fixture(scope="session")
+def node_models(tmp_path_factory) -> Path:
+    """Seeded random (untrained) models + COLA buffer written by
+    nodes/examples/make_test_models.rs through the agent crate."""
+    out = tmp_path_factory.mktemp("lkmrl-test-models")
+    exe = cargo_executable("lkmrl-nodes", example="make_test_models")
+    subprocess.run([str(exe), str(out), "7"], check=True, capture_output=True, timeout=120)
+    return out
+
+
+def model_overrides(models: Path) -> list[str]:
+    """`-p` overrides pointing a node at the test models (per node kind)."""
+    return {
+        "lkmrl-simulator": [f"level1_pedestrian_model:={models}/level1_pedestrian"],
+        "lkmrl-inference": [f"level1_pedestrian_model:={models}/level1_pedestrian"],
+        "lkmrl-policy": [
+            f"base_policy_model:={models}/level1_car",
+            f"cola.gradient_buffer:={models}/cola_buffer.safetensors",
+        ],
+    }
+
+
+class NodeProcess:
+    """One of our node binaries, output captured to a log file."""
+
+    def __init__(self, binary: str, domain: int, log_dir: Path, *args: str, models: Path | None = None,
+                 name: str | None = None):
+        self.binary = binary
+        self.name = name or binary
+        self.log_path = log_dir / f"{self.name}-{next(_domain_counter)}.log"
+        overrides = []
+        if models is not None:
+            for p in model_overrides(models)[binary]:
+                overrides += ["-p", p]
+        self.cmd = [
+            str(release_binary(binary)),
+            "--params-file", str(REPO_ROOT / "config" / "nodes.yaml"),
+            "--domain-id", str(domain),
+            "--loopback-only",
+            *overrides,
+            *args,
+        ]
+        env = dict(os.environ, ROS_DOMAIN_ID=str(domain), RUST_LOG=os.environ.get("LKMRL_TEST_RUST_LOG", ""))
+        self._log = open(self.log_path, "w")
+        self.proc = subprocess.Popen(self.cmd, cwd=REPO_ROOT, stdout=self._log, stderr=subprocess.STDOUT, env=env)
+
+    def log(self) -> str:
+        self._log.flush()
+        return self.log_path.read_text(errors="replace")
+
+    def wait_log(self, pattern: str, timeout: float = 10.0) -> re.Match:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            m = re.search(pattern, self.log())
+            if m:
+                return m
+            if self.proc.poll() is not None:
+                break
+            time.sleep(0.05)
+        raise AssertionError(f"{self.name}: no log line matching {pattern!r} within {timeout} s:\n{self.log()[-3000:]}")
+
+    def alive(self) -> bool:
+        return self.proc.poll() is None
+
+    def wait(self, timeout: float) -> int:
+        return self.proc.wait(timeout=timeout)
+
+    def stop(self, sig: int = signal.SIGINT, timeout: float = 10.0) -> int:
+        if self.proc.poll() is None:
+            self.proc.send_signal(sig)
+            try:
+                self.proc.wait(timeout=timeout)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(timeout=5)
+        self._log.close()
+        return self.proc.returncode
+
+
+class Rclpy:
+    """An rclpy context + node on one domain, spun by a background thread;
+    subscriptions collect messages into lists."""
+
+    def __init__(self, domain: int, name: str = "lkmrl_harness"):
+        import rclpy
+        from rclpy.executors import SingleThreadedExecutor
+
+        self.rclpy = rclpy
+        self.context = rclpy.context.Context()
+        rclpy.init(context=self.context, domain_id=domain)
+        self.node = rclpy.create_node(name, context=self.context)
+        self.executor = SingleThreadedExecutor(context=self.context)
+        self.executor.add_node(self.node)
+        self.lock = threading.RLock()
+        self.received: dict[str, list] = {}
+        self._thread = threading.Thread(target=self._spin, daemon=True)
+        self._thread.start()
+
+    def _spin(self) -> None:
+        try:
+            while self.context.ok():
+                self.executor.spin_once(timeout_sec=0.05)
+        except Exception:  # shutdown races
+            pass
+
+    def subscribe(self, msg_type, topic: str, qos=10) -> list:
+        box: list = []
+        self.received[topic] = box
+
+        def cb(msg, box=box):
+            with self.lock:
+                box.append((time.monotonic(), msg))
+
+        self.node.create_subscription(msg_type, topic, cb, qos)
+        return box
+
+    def messages(self, topic: str) -> list:
+        with self.lock:
+            return [m for _, m in self.received[topic]]
+
+    def timed(self, topic: str) -> list:
+        with self.lock:
+            return list(self.received[topic])
+
+    def publisher(self, msg_type, topic: str, qos=10):
+        return self.node.create_publisher(msg_type, topic, qos)
+
+    def wait_for(self, predicate, timeout: float, what: str) -> None:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            with self.lock:
+                if predicate():
+                    return
+            time.sleep(0.02)
+        raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+
+    def wait_matched(self, publisher, count: int = 1, timeout: float = 15.0) -> None:
+        self.wait_for(lambda: publisher.get_subscription_count() >= count, timeout,
+                      f"{count} subscriber(s) of {publisher.topic_name}")
+
+    def close(self) -> None:
+        try:
+            self.executor.shutdown(timeout_sec=1.0)
+        except Exception:
+            pass
+        self.node.destroy_node()
+        self.rclpy.shutdown(context=self.context)
+        self._thread.join(timeout=2)
+
+
+@pytest.fixture
+def domain_id() -> int:
+    return next_domain_id()
+
+
+@pytest.fixture
+def node_procs(tmp_path):
+    """Starts node processes; stops (SIGINT, then kill) all at teardown and
+    prints their logs when the test failed."""
+    procs: list[NodeProcess] = []
+
+    def start(binary: str, domain: int, *args: str, models: Path | None = None, name: str | None = None):
+        p = NodeProcess(binary, domain, tmp_path, *args, models=models, name=name)
+        procs.append(p)
+        return p
+
+    yield start
+    for p in procs:
+        p.stop()
+
+
+@pytest.fixture
+def ros(domain_id):
+    h = Rclpy(domain_id)
+    yield h
+    h.close()

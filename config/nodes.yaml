@@ -1,0 +1,102 @@
+# Default parameters of the LK-MRL node suite, in the ROS 2 parameter-file
+# format (`--params-file config/nodes.yaml`, also usable with
+# `ros2 run ... --ros-args --params-file`). Every tunable of the three nodes
+# is listed with its default; override single values with `-p name:=value`
+# (nested names are dotted: `-p cola.alpha:=0.002`). Unknown names are an
+# error. `lkmrl-<node> --print-params` prints the effective set.
+#
+# Model paths are stems (or either file) of the `.safetensors` + `.json`
+# pairs the trainer writes; relative paths are relative to the working
+# directory (the launch scripts run from the repository root).
+
+# Shared by every node.
+/**:
+  ros__parameters:
+    # History depth (KEEP_LAST) of every topic; QoS is RELIABLE + VOLATILE.
+    qos_depth: 10
+    # Scenario YAML in the sim crate's format; empty = the SPEC defaults.
+    scenario_file: ""
+
+simulator:
+  ros__parameters:
+    # lockstep: publish step t, wait for the command of step t;
+    # realtime: step at rate_hz holding the latest command.
+    mode: lockstep
+    # Episodes to run (0 = until stopped).
+    episodes: 32
+    # level0_type1 | level0_type2 | level0_type3 | level1 | mix
+    pedestrian_model: mix
+    # What `mix` chooses from, and how: cycle (episode k -> k mod n) | random.
+    mix_models: [level0_type1, level0_type2, level0_type3, level1]
+    mix_order: cycle
+    # Episode k is seeded derive_seed(seed, k).
+    seed: 0
+    # Real-time step rate (dt = 0.05 s -> 20 Hz).
+    rate_hz: 20.0
+    # Lock-step: wait this long for the command of a step, then count a
+    # missed deadline and apply default_action.
+    step_timeout_ms: 200
+    # brake | cruise | accelerate
+    default_action: brake
+    # Loaded only when an episode uses the level-1 pedestrian.
+    level1_pedestrian_model: models/level1_pedestrian
+    # Before the first episode: wait for this many observation subscribers
+    # (inference + policy) and, in lock-step, a control_command publisher.
+    wait_for_subscribers: 2
+    wait_for_command_publisher: true
+    # Give up waiting after this long (0 = forever).
+    start_timeout_s: 60.0
+    # Settling pause after the peers matched.
+    start_delay_ms: 500
+    # Pause between episodes.
+    episode_gap_ms: 0
+    # A RUNNING episode_status every this many steps (0 = start/end only).
+    status_period_steps: 20
+    # Write the end-of-run summary as JSON (same as --summary-json); "" = no.
+    summary_json: ""
+    # After the last episode, keep reading late beliefs/commands this long.
+    final_drain_ms: 300
+    # Keep the writers alive this long before exiting, so reliable readers
+    # receive the final episode_status.
+    shutdown_linger_ms: 500
+
+inference:
+  ros__parameters:
+    # Hypotheses of the belief, in message order (level1 needs its model).
+    hypotheses: [level0_type1, level0_type2, level0_type3, level1]
+    level1_pedestrian_model: models/level1_pedestrian
+    # Switching prior epsilon: mix(b) = (1 - eps) b + eps / |H|.
+    switching_prior: 0.01
+    # Smallest probability any hypothesis keeps.
+    floor: 0.0001
+
+policy:
+  ros__parameters:
+    # Base car policy: models/level1_car (level-1) or models/level2_car.
+    base_policy_model: models/level1_car
+    # sample (as trained) | greedy
+    action_selection: sample
+    # Action sampling: episode k uses derive_seed(seed, k).
+    seed: 0
+    # Belief hypotheses COLA weighs (matched by name in the belief
+    # messages); the fallback prior is uniform over them.
+    hypotheses: [level0_type1, level0_type2, level0_type3, level1]
+    # A belief older than this, or more than max_belief_lag_steps behind the
+    # observation, or for another episode, is stale: the policy uses the
+    # uniform prior (warned once per episode) and keeps commanding.
+    belief_timeout_ms: 250
+    max_belief_lag_steps: 10
+    cola:
+      # COLA online adaptation on/off (off = the base policy as trained).
+      enabled: true
+      # theta <- theta - (alpha / D) * sum of D drawn gradients, every L steps.
+      alpha: 0.001
+      # L (must equal the gradient buffer's window length).
+      window_length: 10
+      # D
+      draws: 200
+      # belief (draw types from the belief) | argmax_votes (paper variant).
+      mix_rule: belief
+      # Gradient draws: episode k uses derive_seed(seed, k).
+      seed: 0
+      gradient_buffer: models/cola_buffer.safetensors

@@ -1,0 +1,152 @@
+#!/usr/bin/env bash
+# The main demo: builds the node suite (release), then runs inference +
+# policy + the lock-step simulator with the shipped models for a default set
+# of episodes covering every pedestrian type, printing one line per episode
+# and the summary table (collision rate, time to destination, belief
+# accuracy, COLA updates, decision latency p50/p99).
+#
+# DDS stays on this machine: loopback-only participants on a domain id of
+# the demo's own, and, when the user may create network namespaces (root),
+# additionally a fresh loopback-only network namespace.
+#
+# Usage: launch_scripts/run_demo.sh [options]
+#   --episodes-per-type N  episodes per pedestrian type (default 8; 4 types)
+#   --level 1|2            base car policy: models/level1_car or level2_car (default 1)
+#   --no-cola              the base policy without COLA adaptation
+#   --greedy               greedy actions instead of sampling
+#   --seed N               simulator seed (default 0)
+#   --domain-id N          DDS domain (default 87)
+#   --summary-json PATH    also write the summary as JSON (default target/demo/summary.json)
+#   --record-bag DIR       record all four topics into a rosbag2 MCAP bag DIR
+#   --test-models          use seeded random test models even if trained ones exist
+#   --no-build             skip `cargo build --release`
+set -euo pipefail
+source "$(dirname "${BASH_SOURCE[0]}")/common.sh"
+cd "$LKMRL_ROOT"
+
+per_type=8
+level=1
+cola=true
+selection=sample
+seed=0
+domain=87
+summary="target/demo/summary.json"
+record_bag=""
+force_test_models=0
+build=1
+orig_args=("$@")
+while [[ $# -gt 0 ]]; do
+    case "$1" in
+        --episodes-per-type) per_type="$2"; shift 2 ;;
+        --level) level="$2"; shift 2 ;;
+        --no-cola) cola=false; shift ;;
+        --greedy) selection=greedy; shift ;;
+        --seed) seed="$2"; shift 2 ;;
+        --domain-id) domain="$2"; shift 2 ;;
+        --summary-json) summary="$2"; shift 2 ;;
+        --record-bag) record_bag="$2"; shift 2 ;;
+        --test-models) force_test_models=1; shift ;;
+        --no-build) build=0; shift ;;
+        -h|--help) sed -n '2,24p' "$0" | sed 's/^# \{0,1\}//'; exit 0 ;;
+        *) echo "run_demo.sh: unknown option $1 (see --help)" >&2; exit 2 ;;
+    esac
+done
+[[ "$level" == 1 || "$level" == 2 ]] || { echo "run_demo.sh: --level must be 1 or 2" >&2; exit 2; }
+
+if [[ $build == 1 && -z "${LKMRL_DEMO_INNER:-}" ]]; then
+    log "building the node suite (cargo build --release)"
+    cargo build --release -q -p lkmrl-nodes --bins
+    if [[ -n "$record_bag" ]]; then
+        cargo build --release -q -p lkmrl-bags --bin lkmrl-bag
+    fi
+fi
+
+# Models: the trainer's in models/, else seeded random TEST models.
+models=models
+missing=()
+for f in "level${level}_car.safetensors" "level${level}_car.json" level1_pedestrian.safetensors \
+         level1_pedestrian.json cola_buffer.safetensors; do
+    [[ -f "models/$f" ]] || missing+=("models/$f")
+done
+if [[ $force_test_models == 1 || ${#missing[@]} -gt 0 ]]; then
+    models=target/lkmrl-test-models
+    if [[ -z "${LKMRL_DEMO_INNER:-}" ]]; then
+        if [[ ${#missing[@]} -gt 0 ]]; then
+            log "trained models not found (missing: ${missing[*]})"
+        fi
+        log "USING SEEDED RANDOM TEST MODELS ($models, nodes/examples/make_test_models.rs):"
+        log "the figures below exercise the node suite; they say nothing about LK-MRL driving quality"
+        cargo run --release -q -p lkmrl-nodes --example make_test_models -- "$models" >/dev/null
+    fi
+fi
+
+# Re-run inside a loopback-only network namespace when we may (after the
+# build, which may need the package registry).
+if [[ -z "${LKMRL_DEMO_INNER:-}" ]] && unshare -n true 2>/dev/null; then
+    export LKMRL_DEMO_INNER=1
+    in_loopback_netns "$0" "${orig_args[@]}"
+    exit $?
+fi
+
+out=target/demo
+mkdir -p "$out/logs" "$(dirname "$summary")"
+episodes=$((per_type * 4))
+overlay="$out/params.yaml"
+cat >"$overlay" <<YAML
+# Written by launch_scripts/run_demo.sh (applied after config/nodes.yaml).
+simulator:
+  ros__parameters:
+    mode: lockstep
+    episodes: $episodes
+    pedestrian_model: mix
+    mix_models: [level0_type1, level0_type2, level0_type3, level1]
+    mix_order: cycle
+    seed: $seed
+    level1_pedestrian_model: $models/level1_pedestrian
+inference:
+  ros__parameters:
+    level1_pedestrian_model: $models/level1_pedestrian
+policy:
+  ros__parameters:
+    base_policy_model: $models/level${level}_car
+    action_selection: $selection
+    cola:
+      enabled: $cola
+      gradient_buffer: $models/cola_buffer.safetensors
+YAML
+
+sim_args=(--summary-json "$summary")
+recorder_pid=""
+if [[ -n "$record_bag" ]]; then
+    # ---- HOOK (bags): record the run with the bags crate's recorder. ----
+    if [[ -x target/release/lkmrl-bag ]]; then
+        log "recording all four topics into $record_bag"
+        target/release/lkmrl-bag record --output "$record_bag" --domain-id "$domain" \
+            >"$out/logs/recorder.log" 2>&1 &
+        recorder_pid=$!
+        # The simulator starts once the recorder subscribed too.
+        sim_args+=(-p wait_for_subscribers:=3)
+    else
+        log "--record-bag: target/release/lkmrl-bag not found (bags crate not built); not recording"
+    fi
+    # ---- end of HOOK (bags) ----
+fi
+stop_recorder() {
+    if [[ -n "$recorder_pid" ]] && kill -0 "$recorder_pid" 2>/dev/null; then
+        kill -INT "$recorder_pid" 2>/dev/null || true
+        wait "$recorder_pid" 2>/dev/null || true
+        log "bag: $record_bag (recorder log $out/logs/recorder.log)"
+    fi
+    recorder_pid=""
+}
+trap stop_recorder EXIT
+
+log "lock-step run: $episodes episodes ($per_type per pedestrian type), level-$level car, COLA $cola, models $models, domain $domain"
+sim_arg_opts=()
+for a in "${sim_args[@]}"; do sim_arg_opts+=(--sim-arg "$a"); done
+rc=0
+"$LKMRL_ROOT/launch_scripts/run_nodes.sh" --params-file config/nodes.yaml --params-file "$overlay" \
+    --domain-id "$domain" --loopback-only --log-dir "$out/logs" --quiet-core "${sim_arg_opts[@]}" || rc=$?
+stop_recorder
+log "summary JSON: $summary; node logs: $out/logs/"
+exit $rc

@@ -1,0 +1,145 @@
+//! `lkmrl-inference`: observation → pedestrian-type belief, on every
+//! observation (the agent crate's Bayesian filter over the configured
+//! hypotheses; reset on each new episode id). A NaN/inf observation leaves
+//! the belief unchanged (published with a `note`, logged). See docs/nodes.md.
+
+use clap::Parser;
+use futures::{FutureExt, StreamExt};
+use lkmrl_agent::{BeliefConfig, Role};
+use lkmrl_msgs::{Observation, PedestrianBelief};
+use lkmrl_nodes::cli::{args_os, CommonArgs};
+use lkmrl_nodes::config::{InferenceParams, INFERENCE_NODE, LEVEL1};
+use lkmrl_nodes::inference_core::{build_filter, InferenceCore, InferenceEvent};
+use lkmrl_nodes::runtime::{self, Startup, EXIT_FAILURE, EXIT_USAGE};
+use lkmrl_nodes::{models, ros, LkTopic};
+use std::pin::pin;
+use std::process::ExitCode;
+
+const PROGRAM: &str = "lkmrl-inference";
+
+/// LK-MRL pedestrian-type inference node.
+///
+/// Subscribes `observation`, publishes `pedestrian_belief` (relative to
+/// --namespace). Parameters (see config/nodes.yaml, `--print-params`):
+/// hypotheses, level1_pedestrian_model, switching_prior, floor,
+/// scenario_file, qos_depth.
+#[derive(Debug, Parser)]
+#[command(name = PROGRAM, version)]
+struct Cli {
+    #[command(flatten)]
+    common: CommonArgs,
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse_from(args_os());
+    let startup = match runtime::start::<InferenceParams>(&cli.common, INFERENCE_NODE) {
+        Ok(Some(s)) => s,
+        Ok(None) => return ExitCode::SUCCESS,
+        Err(e) => {
+            runtime::report_error(PROGRAM, &e);
+            return ExitCode::from(EXIT_USAGE);
+        }
+    };
+    runtime::exit_with(PROGRAM, run(startup), EXIT_FAILURE)
+}
+
+fn build_core(p: &InferenceParams) -> anyhow::Result<InferenceCore> {
+    let scenario = models::load_scenario(&p.scenario_file)?;
+    let level1 = if p.hypotheses.iter().any(|h| h == LEVEL1) {
+        let (net, meta) = models::load_policy(
+            &p.level1_pedestrian_model,
+            "level-1 pedestrian",
+            Role::Pedestrian,
+        )?;
+        tracing::info!(
+            "level-1 pedestrian hypothesis: model {} from {}",
+            meta.name,
+            p.level1_pedestrian_model
+        );
+        Some(net)
+    } else {
+        None
+    };
+    let config = BeliefConfig {
+        switching_prior: p.switching_prior as f32,
+        floor: p.floor as f32,
+        prior: None,
+    };
+    let filter = build_filter(&p.hypotheses, level1, config, &scenario)?;
+    tracing::info!(
+        "belief over {:?} (switching prior {}, floor {})",
+        p.hypotheses,
+        p.switching_prior,
+        p.floor
+    );
+    Ok(InferenceCore::new(filter))
+}
+
+fn run(startup: Startup<InferenceParams>) -> anyhow::Result<()> {
+    let p = startup.params.clone();
+    let mut core = build_core(&p)?;
+    let executor = smol::LocalExecutor::new();
+    let (context, mut node) = startup.create_node()?;
+    let obs_sub =
+        ros::create_subscription::<Observation>(&mut node, LkTopic::Observation, p.qos_depth)?;
+    let belief_pub = ros::create_publisher::<PedestrianBelief>(
+        &mut node,
+        LkTopic::PedestrianBelief,
+        p.qos_depth,
+    )?;
+    let shutdown = startup.shutdown.clone();
+    let (core_ref, obs_sub_ref, belief_pub_ref) = (&mut core, &obs_sub, &belief_pub);
+
+    let result = runtime::run_node(&executor, &mut node, move |_node| async move {
+        let (core, obs_sub, belief_pub) = (core_ref, obs_sub_ref, belief_pub_ref);
+        let mut observations = pin!(obs_sub.async_stream());
+        let mut stop = pin!(shutdown.wait().fuse());
+        let mut count: u64 = 0;
+        let mut last_episode: Option<u32> = None;
+        loop {
+            futures::select_biased! {
+                _ = stop => break,
+                r = observations.select_next_some() => {
+                    let obs = match r {
+                        Ok((obs, _)) => obs,
+                        Err(e) => {
+                            tracing::warn!("cannot read an observation: {e:?}");
+                            continue;
+                        }
+                    };
+                    let (belief, events) = core.on_observation(&obs);
+                    ros::publish(belief_pub, LkTopic::PedestrianBelief, belief).await;
+                    count += 1;
+                    for event in events {
+                        match event {
+                            InferenceEvent::NewEpisode { episode } => {
+                                match last_episode {
+                                    Some(prev) if episode != prev.wrapping_add(1) => tracing::info!(
+                                        "episode id {episode} after {prev} (not the next one): \
+                                         new episode, belief reset to the prior"
+                                    ),
+                                    _ => tracing::debug!("episode {episode}: belief reset to the prior"),
+                                }
+                                last_episode = Some(episode);
+                            }
+                            InferenceEvent::NonFinite { episode, step, reason } => tracing::error!(
+                                "episode {episode} step {step}: {reason}; belief not updated"
+                            ),
+                        }
+                    }
+                }
+            }
+        }
+        tracing::info!("stopping after {count} beliefs");
+        Ok(())
+    });
+    startup.rosout.detach();
+    drop(belief_pub);
+    drop(obs_sub);
+    // Node first (its drop signals the still existing spinner), then the
+    // executor with the spinner's endpoints, then the participant.
+    drop(node);
+    drop(executor);
+    drop(context);
+    result
+}

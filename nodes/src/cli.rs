@@ -1,0 +1,183 @@
+//! Command-line options every node shares, and the translation of ROS 2's
+//! `--ros-args` syntax (what `ros2 run` / `ros2 launch` pass) into them.
+
+use crate::params::ParamSources;
+use crate::ros::{DdsOptions, DEFAULT_NAMESPACE};
+use clap::Args;
+use std::path::PathBuf;
+
+/// Options of every lkmrl node.
+#[derive(Debug, Clone, Args)]
+pub struct CommonArgs {
+    /// ROS 2 parameter file (`<node>: ros__parameters: {...}`); repeatable,
+    /// applied in order.
+    #[arg(long = "params-file", value_name = "PATH")]
+    pub params_files: Vec<PathBuf>,
+
+    /// Parameter override `NAME:=VALUE` (value parsed as YAML); repeatable,
+    /// applied after the files.
+    #[arg(short = 'p', long = "param", value_name = "NAME:=VALUE")]
+    pub params: Vec<String>,
+
+    /// Node namespace.
+    #[arg(long, default_value = DEFAULT_NAMESPACE, value_name = "NS")]
+    pub namespace: String,
+
+    /// Node name (default: the node's own, e.g. `policy`).
+    #[arg(long = "node-name", value_name = "NAME")]
+    pub node_name: Option<String>,
+
+    /// DDS domain (default: $ROS_DOMAIN_ID, else 0).
+    #[arg(long = "domain-id", value_name = "ID")]
+    pub domain_id: Option<u16>,
+
+    /// Use the loopback interface only (discovery and data stay on this
+    /// machine); also on when $LKMRL_LOOPBACK_ONLY=1.
+    #[arg(long = "loopback-only")]
+    pub loopback_only: bool,
+
+    /// Log filter for stdout (tracing EnvFilter syntax, e.g. `debug` or
+    /// `info,lkmrl_nodes=debug`); $RUST_LOG wins when set.
+    #[arg(long = "log-level", default_value = "info", value_name = "FILTER")]
+    pub log_level: String,
+
+    /// Do not publish log lines on /rosout.
+    #[arg(long = "no-rosout")]
+    pub no_rosout: bool,
+
+    /// Print the effective parameters as a parameter file and exit.
+    #[arg(long = "print-params")]
+    pub print_params: bool,
+}
+
+impl CommonArgs {
+    pub fn param_sources(&self) -> ParamSources {
+        ParamSources {
+            files: self.params_files.clone(),
+            overrides: self.params.clone(),
+        }
+    }
+
+    /// Namespace normalised to start with `/` and not end with one.
+    pub fn namespace(&self) -> String {
+        normalize_namespace(&self.namespace)
+    }
+
+    pub fn node_name<'a>(&'a self, default: &'a str) -> &'a str {
+        self.node_name.as_deref().unwrap_or(default)
+    }
+
+    /// Fully qualified node name, e.g. `/lkmrl/policy`.
+    pub fn fqn(&self, default_name: &str) -> String {
+        fully_qualified(&self.namespace(), self.node_name(default_name))
+    }
+
+    pub fn dds_options(&self) -> anyhow::Result<DdsOptions> {
+        let env_loopback = std::env::var("LKMRL_LOOPBACK_ONLY")
+            .map(|v| v == "1" || v.eq_ignore_ascii_case("true"))
+            .unwrap_or(false);
+        Ok(DdsOptions {
+            domain_id: crate::ros::resolve_domain_id(self.domain_id)?,
+            loopback_only: self.loopback_only || env_loopback,
+        })
+    }
+}
+
+/// `lkmrl` → `/lkmrl`, `/a/b/` → `/a/b`, `` → `/`.
+pub fn normalize_namespace(ns: &str) -> String {
+    let trimmed = ns.trim().trim_matches('/');
+    format!("/{trimmed}")
+}
+
+/// `/lkmrl` + `policy` → `/lkmrl/policy`; `/` + `policy` → `/policy`.
+pub fn fully_qualified(namespace: &str, name: &str) -> String {
+    let ns = normalize_namespace(namespace);
+    if ns == "/" {
+        format!("/{name}")
+    } else {
+        format!("{ns}/{name}")
+    }
+}
+
+/// Rewrites ROS 2 arguments into our options so the nodes can be started by
+/// `ros2 launch` / `ros2 run`:
+///
+/// | ROS 2 | ours |
+/// |---|---|
+/// | `--ros-args`, `--` (closing it) | dropped |
+/// | `-r __ns:=/x`, `--remap __ns:=/x` | `--namespace /x` |
+/// | `-r __node:=n`, `-r __name:=n` | `--node-name n` |
+/// | `--params-file f` | unchanged |
+/// | `-p a:=b`, `--param a:=b` | unchanged |
+/// | `--log-level l` | unchanged (`--log-level name:=l` takes `l`) |
+/// | `--enable-rosout-logs` / `--disable-rosout-logs` | dropped / `--no-rosout` |
+/// | `--disable-stdout-logs`, `--enable-stdout-logs` | dropped |
+///
+/// Other remappings (`-r from:=to`) are refused: topic names are fixed
+/// relative names (use `--namespace`).
+pub fn translate_ros_args<I: IntoIterator<Item = String>>(args: I) -> Result<Vec<String>, String> {
+    let mut out = Vec::new();
+    let mut it = args.into_iter().peekable();
+    let mut in_ros_args = false;
+    if let Some(program) = it.next() {
+        out.push(program);
+    }
+    while let Some(arg) = it.next() {
+        match arg.as_str() {
+            "--ros-args" => in_ros_args = true,
+            "--" if in_ros_args => in_ros_args = false,
+            "-r" | "--remap" => {
+                let value = it
+                    .next()
+                    .ok_or_else(|| format!("`{arg}` needs a value FROM:=TO"))?;
+                let (from, to) = value
+                    .split_once(":=")
+                    .ok_or_else(|| format!("bad remapping `{value}` (expected FROM:=TO)"))?;
+                // A node-specific remapping `node:__ns:=...` applies to us too.
+                let from = from.rsplit(':').next().unwrap_or(from);
+                match from {
+                    "__ns" => {
+                        out.push("--namespace".into());
+                        out.push(to.to_string());
+                    }
+                    "__node" | "__name" => {
+                        out.push("--node-name".into());
+                        out.push(to.to_string());
+                    }
+                    _ => {
+                        return Err(format!(
+                            "remapping `{value}` is not supported: topic names are fixed relative \
+                             names (observation, pedestrian_belief, control_command, episode_status); \
+                             use --namespace"
+                        ))
+                    }
+                }
+            }
+            "--log-level" => {
+                let value = it.next().ok_or("`--log-level` needs a value")?;
+                let level = value
+                    .split_once(":=")
+                    .map_or(value.as_str(), |(_, l)| l)
+                    .to_lowercase();
+                out.push("--log-level".into());
+                out.push(level);
+            }
+            "--disable-rosout-logs" => out.push("--no-rosout".into()),
+            "--enable-rosout-logs" | "--enable-stdout-logs" | "--disable-stdout-logs" => {}
+            _ => out.push(arg),
+        }
+    }
+    Ok(out)
+}
+
+/// `std::env::args()` through [`translate_ros_args`]; exits with a message
+/// (code 2, as clap does) when the ROS arguments are malformed.
+pub fn args_os() -> Vec<String> {
+    match translate_ros_args(std::env::args()) {
+        Ok(args) => args,
+        Err(e) => {
+            eprintln!("error: {e}");
+            std::process::exit(2);
+        }
+    }
+}

@@ -1,0 +1,385 @@
+//! The parameters of the three nodes (`config/nodes.yaml` documents every
+//! one). Names are ROS 2 parameter names; nested structs are dotted names
+//! (`cola.alpha`).
+
+use crate::params::Validate;
+use crate::ros::DEFAULT_QOS_DEPTH;
+use lkmrl_sim::PedestrianType;
+use serde::{Deserialize, Serialize};
+
+/// Default node names.
+pub const SIMULATOR_NODE: &str = "simulator";
+pub const INFERENCE_NODE: &str = "inference";
+pub const POLICY_NODE: &str = "policy";
+
+/// Default model locations (the trainer's shipped models; stems, the
+/// `.safetensors` + `.json` pair is found from them).
+pub const DEFAULT_LEVEL1_CAR: &str = "models/level1_car";
+pub const DEFAULT_LEVEL2_CAR: &str = "models/level2_car";
+pub const DEFAULT_LEVEL1_PEDESTRIAN: &str = "models/level1_pedestrian";
+pub const DEFAULT_COLA_BUFFER: &str = "models/cola_buffer.safetensors";
+
+/// Name of the level-1 pedestrian model everywhere.
+pub const LEVEL1: &str = "level1";
+
+/// The pedestrian model names a simulator or filter knows.
+pub fn known_pedestrian_models() -> Vec<&'static str> {
+    PedestrianType::ALL
+        .iter()
+        .map(|t| t.name())
+        .chain([LEVEL1])
+        .collect()
+}
+
+fn check_model_name(field: &str, name: &str) -> Result<(), String> {
+    if known_pedestrian_models().contains(&name) {
+        Ok(())
+    } else {
+        Err(format!(
+            "{field}: unknown pedestrian model `{name}` (known: {})",
+            known_pedestrian_models().join(", ")
+        ))
+    }
+}
+
+fn positive(field: &str, v: f64) -> Result<(), String> {
+    if v.is_finite() && v > 0.0 {
+        Ok(())
+    } else {
+        Err(format!("{field} must be a positive number, got {v}"))
+    }
+}
+
+/// How the simulator paces steps.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum SimMode {
+    /// Publishes step t, waits for the command of step t (or the timeout).
+    #[serde(alias = "lock_step", alias = "lock-step")]
+    Lockstep,
+    /// Steps at `rate_hz` from the wall clock, holding the latest command.
+    #[serde(alias = "real_time", alias = "real-time")]
+    Realtime,
+}
+
+impl SimMode {
+    pub fn name(self) -> &'static str {
+        match self {
+            SimMode::Lockstep => "lockstep",
+            SimMode::Realtime => "realtime",
+        }
+    }
+}
+
+/// Order of the models of `pedestrian_model: mix`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum MixOrder {
+    /// Episode k uses `mix_models[k % len]`.
+    Cycle,
+    /// Each episode draws a model uniformly (from `seed`).
+    Random,
+}
+
+/// The car action applied when no command is available in time.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum SafeAction {
+    Brake,
+    Cruise,
+    Accelerate,
+}
+
+impl SafeAction {
+    pub fn action(self) -> lkmrl_sim::Action {
+        match self {
+            SafeAction::Brake => lkmrl_sim::Action::Decelerate,
+            SafeAction::Cruise => lkmrl_sim::Action::Cruise,
+            SafeAction::Accelerate => lkmrl_sim::Action::Accelerate,
+        }
+    }
+}
+
+/// Parameters of `lkmrl-simulator`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct SimulatorParams {
+    /// `lockstep` or `realtime`.
+    pub mode: SimMode,
+    /// Episodes to run; 0 runs until stopped.
+    pub episodes: u32,
+    /// `level0_type1|2|3`, `level1` or `mix`.
+    pub pedestrian_model: String,
+    /// The models `mix` chooses from.
+    pub mix_models: Vec<String>,
+    /// `cycle` or `random`.
+    pub mix_order: MixOrder,
+    /// Base seed: episode k is seeded `derive_seed(seed, k)`.
+    pub seed: u64,
+    /// Step rate in real-time mode (the scenario's dt is 0.05 s = 20 Hz).
+    pub rate_hz: f64,
+    /// Lock-step: how long to wait for the command of a step.
+    pub step_timeout_ms: u64,
+    /// Action applied on a missed deadline (lock-step), or in real time
+    /// before the first command of an episode.
+    pub default_action: SafeAction,
+    /// Level-1 pedestrian model (stem or file); loaded only when used.
+    pub level1_pedestrian_model: String,
+    /// Scenario YAML (sim crate format); empty = the SPEC defaults.
+    pub scenario_file: String,
+    /// History depth of every topic.
+    pub qos_depth: usize,
+    /// Observation subscribers to wait for before the first episode
+    /// (2 = inference + policy); 0 starts at once.
+    pub wait_for_subscribers: usize,
+    /// Lock-step: also wait until a `control_command` publisher matched.
+    pub wait_for_command_publisher: bool,
+    /// Give up waiting for peers after this long (0 = wait forever).
+    pub start_timeout_s: f64,
+    /// Pause after peers matched, before the first observation (lets both
+    /// sides of every reader/writer pair finish matching).
+    pub start_delay_ms: u64,
+    /// Pause between episodes.
+    pub episode_gap_ms: u64,
+    /// A RUNNING `episode_status` every this many steps (0 = only start/end).
+    pub status_period_steps: u32,
+    /// Write the end-of-run summary as JSON here (also `--summary-json`).
+    pub summary_json: String,
+    /// After the last episode: keep collecting late beliefs/commands this long.
+    pub final_drain_ms: u64,
+    /// Before exiting: keep the writers alive this long so reliable
+    /// readers receive (and acknowledge) the final `episode_status`.
+    pub shutdown_linger_ms: u64,
+}
+
+impl Default for SimulatorParams {
+    fn default() -> Self {
+        Self {
+            mode: SimMode::Lockstep,
+            episodes: 32,
+            pedestrian_model: "mix".into(),
+            mix_models: known_pedestrian_models()
+                .into_iter()
+                .map(String::from)
+                .collect(),
+            mix_order: MixOrder::Cycle,
+            seed: 0,
+            rate_hz: 20.0,
+            step_timeout_ms: 200,
+            default_action: SafeAction::Brake,
+            level1_pedestrian_model: DEFAULT_LEVEL1_PEDESTRIAN.into(),
+            scenario_file: String::new(),
+            qos_depth: DEFAULT_QOS_DEPTH,
+            wait_for_subscribers: 2,
+            wait_for_command_publisher: true,
+            start_timeout_s: 60.0,
+            start_delay_ms: 500,
+            episode_gap_ms: 0,
+            status_period_steps: 20,
+            summary_json: String::new(),
+            final_drain_ms: 300,
+            shutdown_linger_ms: 500,
+        }
+    }
+}
+
+impl SimulatorParams {
+    /// Does any episode use the level-1 pedestrian?
+    pub fn uses_level1(&self) -> bool {
+        self.pedestrian_model == LEVEL1
+            || (self.pedestrian_model == "mix" && self.mix_models.iter().any(|m| m == LEVEL1))
+    }
+}
+
+impl Validate for SimulatorParams {
+    fn validate(&self) -> Result<(), String> {
+        if self.pedestrian_model != "mix" {
+            check_model_name("pedestrian_model", &self.pedestrian_model)?;
+        } else {
+            if self.mix_models.is_empty() {
+                return Err("mix_models must not be empty when pedestrian_model is mix".into());
+            }
+            for m in &self.mix_models {
+                check_model_name("mix_models", m)?;
+            }
+        }
+        positive("rate_hz", self.rate_hz)?;
+        if self.step_timeout_ms == 0 {
+            return Err("step_timeout_ms must be at least 1".into());
+        }
+        if self.qos_depth == 0 {
+            return Err("qos_depth must be at least 1".into());
+        }
+        if !(self.start_timeout_s.is_finite() && self.start_timeout_s >= 0.0) {
+            return Err(format!(
+                "start_timeout_s must be >= 0, got {}",
+                self.start_timeout_s
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// Parameters of `lkmrl-inference`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct InferenceParams {
+    /// Hypotheses of the filter, in message order.
+    pub hypotheses: Vec<String>,
+    /// Level-1 pedestrian model, needed when `level1` is a hypothesis.
+    pub level1_pedestrian_model: String,
+    /// ε of the switching prior `mix(b) = (1-ε) b + ε/|H|`.
+    pub switching_prior: f64,
+    /// Smallest probability a hypothesis keeps.
+    pub floor: f64,
+    /// Scenario YAML (level-0 type parameters); empty = the SPEC defaults.
+    pub scenario_file: String,
+    pub qos_depth: usize,
+}
+
+impl Default for InferenceParams {
+    fn default() -> Self {
+        Self {
+            hypotheses: known_pedestrian_models()
+                .into_iter()
+                .map(String::from)
+                .collect(),
+            level1_pedestrian_model: DEFAULT_LEVEL1_PEDESTRIAN.into(),
+            switching_prior: 0.01,
+            floor: 1e-4,
+            scenario_file: String::new(),
+            qos_depth: DEFAULT_QOS_DEPTH,
+        }
+    }
+}
+
+impl Validate for InferenceParams {
+    fn validate(&self) -> Result<(), String> {
+        if self.hypotheses.is_empty() {
+            return Err("hypotheses must not be empty".into());
+        }
+        for h in &self.hypotheses {
+            check_model_name("hypotheses", h)?;
+        }
+        if !(0.0..=1.0).contains(&self.switching_prior) {
+            return Err(format!(
+                "switching_prior must be in [0, 1], got {}",
+                self.switching_prior
+            ));
+        }
+        if !(self.floor >= 0.0 && self.floor * (self.hypotheses.len() as f64) < 1.0) {
+            return Err(format!(
+                "floor must be in [0, 1/{}), got {}",
+                self.hypotheses.len(),
+                self.floor
+            ));
+        }
+        if self.qos_depth == 0 {
+            return Err("qos_depth must be at least 1".into());
+        }
+        Ok(())
+    }
+}
+
+/// `cola.*` parameters of `lkmrl-policy`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ColaParams {
+    /// COLA on (adapted actor) or off (the base policy as trained).
+    pub enabled: bool,
+    /// Step size α.
+    pub alpha: f64,
+    /// Lookahead window L, steps (must equal the buffer's).
+    pub window_length: u32,
+    /// Gradients per update, D.
+    pub draws: usize,
+    /// `belief` (draw types from the belief) or `argmax_votes` (the paper's
+    /// fraction of most-likely votes over the window).
+    pub mix_rule: lkmrl_agent::MixRule,
+    /// Seed of the gradient draws (episode k uses `derive_seed(seed, k)`).
+    pub seed: u64,
+    /// COLA gradient buffer file.
+    pub gradient_buffer: String,
+}
+
+impl Default for ColaParams {
+    fn default() -> Self {
+        Self {
+            enabled: true,
+            alpha: 1e-3,
+            window_length: 10,
+            draws: 200,
+            mix_rule: lkmrl_agent::MixRule::Belief,
+            seed: 0,
+            gradient_buffer: DEFAULT_COLA_BUFFER.into(),
+        }
+    }
+}
+
+/// Parameters of `lkmrl-policy`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct PolicyParams {
+    /// Base car policy: `models/level1_car` or `models/level2_car`.
+    pub base_policy_model: String,
+    /// `sample` (as trained; A3C policies are stochastic) or `greedy`.
+    pub action_selection: lkmrl_agent::ActionSelection,
+    /// Seed of action sampling (episode k uses `derive_seed(seed, k)`).
+    pub seed: u64,
+    /// Belief hypotheses COLA weighs, by name (matched against the belief
+    /// messages; the fallback prior is uniform over them).
+    pub hypotheses: Vec<String>,
+    /// A belief received longer ago than this is stale → uniform prior.
+    pub belief_timeout_ms: u64,
+    /// A belief more than this many steps behind the observation (or for
+    /// another episode) is stale → uniform prior.
+    pub max_belief_lag_steps: u32,
+    /// Scenario YAML (observation ranges of the safety gate); empty = SPEC defaults.
+    pub scenario_file: String,
+    pub qos_depth: usize,
+    pub cola: ColaParams,
+}
+
+impl Default for PolicyParams {
+    fn default() -> Self {
+        Self {
+            base_policy_model: DEFAULT_LEVEL1_CAR.into(),
+            action_selection: lkmrl_agent::ActionSelection::Sample,
+            seed: 0,
+            hypotheses: known_pedestrian_models()
+                .into_iter()
+                .map(String::from)
+                .collect(),
+            belief_timeout_ms: 250,
+            max_belief_lag_steps: 10,
+            scenario_file: String::new(),
+            qos_depth: DEFAULT_QOS_DEPTH,
+            cola: ColaParams::default(),
+        }
+    }
+}
+
+impl Validate for PolicyParams {
+    fn validate(&self) -> Result<(), String> {
+        if self.hypotheses.is_empty() {
+            return Err("hypotheses must not be empty".into());
+        }
+        if self.belief_timeout_ms == 0 {
+            return Err("belief_timeout_ms must be at least 1".into());
+        }
+        if self.qos_depth == 0 {
+            return Err("qos_depth must be at least 1".into());
+        }
+        let c = &self.cola;
+        if !c.alpha.is_finite() {
+            return Err(format!("cola.alpha must be finite, got {}", c.alpha));
+        }
+        if c.window_length == 0 {
+            return Err("cola.window_length must be at least 1".into());
+        }
+        if c.draws == 0 {
+            return Err("cola.draws must be at least 1".into());
+        }
+        Ok(())
+    }
+}

@@ -1,0 +1,121 @@
+//! The inference node's logic without DDS: the agent crate's belief filter,
+//! reset on every new episode, one belief message per observation.
+
+use lkmrl_agent::{BeliefConfig, BeliefFilter, BeliefUpdate, Hypothesis, PolicyNet, SkipReason};
+use lkmrl_msgs::{Observation as ObservationMsg, PedestrianBelief};
+use lkmrl_sim::{PedestrianType, ScenarioConfig};
+
+use crate::config::LEVEL1;
+
+/// Builds the filter over `names` (level-0 type names and `level1`, which
+/// needs `level1_net`).
+pub fn build_filter(
+    names: &[String],
+    level1_net: Option<PolicyNet>,
+    config: BeliefConfig,
+    scenario: &ScenarioConfig,
+) -> anyhow::Result<BeliefFilter> {
+    let mut level1_net = level1_net;
+    let mut hypotheses = Vec::with_capacity(names.len());
+    for name in names {
+        if name == LEVEL1 {
+            let net = level1_net.take().ok_or_else(|| {
+                anyhow::anyhow!("hypothesis `level1` needs the level-1 pedestrian model")
+            })?;
+            hypotheses.push(Hypothesis::level1(net));
+        } else {
+            let kind = PedestrianType::from_name(name)
+                .ok_or_else(|| anyhow::anyhow!("unknown hypothesis `{name}`"))?;
+            hypotheses.push(Hypothesis::level0(kind, scenario));
+        }
+    }
+    BeliefFilter::new(hypotheses, config, scenario).map_err(|e| anyhow::anyhow!("{e}"))
+}
+
+/// What one observation did, for the node's log.
+#[derive(Debug, Clone, PartialEq)]
+pub enum InferenceEvent {
+    /// A new episode id: the filter was reset.
+    NewEpisode { episode: u32 },
+    /// The observation had NaN/inf values: belief unchanged.
+    NonFinite {
+        episode: u32,
+        step: u32,
+        reason: String,
+    },
+}
+
+/// Observation → belief message.
+pub struct InferenceCore {
+    filter: BeliefFilter,
+    names: Vec<String>,
+    episode: Option<u32>,
+    last_step: Option<u32>,
+}
+
+impl InferenceCore {
+    pub fn new(filter: BeliefFilter) -> Self {
+        let names = filter.names().map(str::to_owned).collect();
+        Self {
+            filter,
+            names,
+            episode: None,
+            last_step: None,
+        }
+    }
+
+    pub fn hypotheses(&self) -> &[String] {
+        &self.names
+    }
+
+    pub fn filter(&self) -> &BeliefFilter {
+        &self.filter
+    }
+
+    /// Updates on `obs` and returns the belief to publish (header copied from
+    /// the observation) and what to log.
+    pub fn on_observation(
+        &mut self,
+        obs: &ObservationMsg,
+    ) -> (PedestrianBelief, Vec<InferenceEvent>) {
+        let mut events = Vec::new();
+        let new_episode = self.episode != Some(obs.episode_id)
+            || (obs.step == 0 && self.last_step.is_some_and(|s| s > 0));
+        if new_episode {
+            self.filter.reset();
+            self.episode = Some(obs.episode_id);
+            events.push(InferenceEvent::NewEpisode {
+                episode: obs.episode_id,
+            });
+        }
+        self.last_step = Some(obs.step);
+        let update = self.filter.update(obs.step, &obs.values());
+        let note = match update {
+            BeliefUpdate::Updated => String::new(),
+            BeliefUpdate::Skipped(reason) => {
+                if let SkipReason::NonFinite(e) = reason {
+                    events.push(InferenceEvent::NonFinite {
+                        episode: obs.episode_id,
+                        step: obs.step,
+                        reason: e.to_string(),
+                    });
+                }
+                format!("update skipped: {reason}")
+            }
+        };
+        let (_, most_likely) = self.filter.most_likely();
+        let msg = PedestrianBelief {
+            header: obs.header.clone(),
+            episode_id: obs.episode_id,
+            step: obs.step,
+            hypotheses: self.names.clone(),
+            probabilities: self.filter.probabilities().to_vec(),
+            most_likely: most_likely.to_string(),
+            entropy: self.filter.entropy(),
+            updates: self.filter.update_count() as u32,
+            oracle: self.filter.is_oracle(),
+            note,
+        };
+        (msg, events)
+    }
+}

@@ -1,0 +1,30 @@
+//! The LK-MRL ROS 2 node suite on ros2-client/rustdds, and the plumbing its
+//! nodes (and the bags tools) share.
+//!
+//! - [`ros`]: DDS participant (`ROS_DOMAIN_ID`, loopback-only), nodes, the
+//!   four topics and their QoS, publishing;
+//! - [`params`]: ROS 2 parameter files (`--params-file`) and `-p` overrides
+//!   into serde structs; [`config`]: the nodes' parameter structs;
+//! - [`cli`]: the options every node takes (and `--ros-args` translation);
+//! - [`logging`]: tracing to stdout and `/rosout`; [`shutdown`]: SIGINT/SIGTERM;
+//! - [`runtime`]: start-up of a node binary;
+//! - [`sim_core`], [`inference_core`], [`policy_core`]: the node logic
+//!   without DDS; [`report`]: the simulator's episode lines and summary.
+//!
+//! The binaries `lkmrl-simulator`, `lkmrl-inference` and `lkmrl-policy` are
+//! thin async loops over these; see `docs/nodes.md`.
+
+pub mod cli;
+pub mod config;
+pub mod inference_core;
+pub mod logging;
+pub mod models;
+pub mod params;
+pub mod policy_core;
+pub mod report;
+pub mod ros;
+pub mod runtime;
+pub mod shutdown;
+pub mod sim_core;
+
+pub use ros::{LkTopic, DEFAULT_NAMESPACE};

@@ -1,0 +1,277 @@
+//! ROS 2 plumbing on ros2-client/rustdds shared by the nodes and the bags
+//! tools: the DDS participant (domain from `ROS_DOMAIN_ID`, optional
+//! loopback-only), node creation, the four topics with their QoS, and
+//! publishing helpers.
+//!
+//! Facts this relies on (see `docs/nodes.md`):
+//! - ros2-client's `Context::new()` ignores `ROS_DOMAIN_ID`: we build the
+//!   participant ourselves;
+//! - the node's spinner must run (spawn [`Spinner::spin`]) or discovery,
+//!   graph events and parameter services do nothing;
+//! - ros2-client's own defaults (publisher KEEP_LAST 1, subscription
+//!   BEST_EFFORT) are not rclpy's: every topic here uses [`topic_qos`]
+//!   (RELIABLE, VOLATILE, KEEP_LAST depth), the rclpy default profile.
+
+use lkmrl_msgs::RosMessage;
+use ros2_client::{
+    dds::rustdds::{DomainParticipant, DomainParticipantBuilder},
+    Context, MessageTypeName, Name, Node, NodeName, NodeOptions, Parameter, Publisher, QosProfile,
+    Subscription,
+};
+use serde::{de::DeserializeOwned, Serialize};
+use std::net::{IpAddr, Ipv4Addr};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::Duration;
+
+pub use ros2_client::qos::{Durability, History, Reliability, WhenFull};
+
+/// Namespace of the node suite.
+pub const DEFAULT_NAMESPACE: &str = "/lkmrl";
+/// Default history depth of every topic (rclpy's default profile: 10).
+pub const DEFAULT_QOS_DEPTH: usize = 10;
+/// Highest domain id with well-defined RTPS ports (ROS 2 allows 0..=232).
+pub const MAX_DOMAIN_ID: u16 = 232;
+
+/// The node suite's topics (names relative to the node namespace).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum LkTopic {
+    /// `lkmrl_msgs/msg/Observation`, simulator → inference, policy.
+    Observation,
+    /// `lkmrl_msgs/msg/PedestrianBelief`, inference → policy (and simulator).
+    PedestrianBelief,
+    /// `lkmrl_msgs/msg/ControlCommand`, policy → simulator.
+    ControlCommand,
+    /// `lkmrl_msgs/msg/EpisodeStatus`, simulator → anyone.
+    EpisodeStatus,
+}
+
+impl LkTopic {
+    pub const ALL: [LkTopic; 4] = [
+        LkTopic::Observation,
+        LkTopic::PedestrianBelief,
+        LkTopic::ControlCommand,
+        LkTopic::EpisodeStatus,
+    ];
+
+    /// Relative topic name.
+    pub fn name(self) -> &'static str {
+        match self {
+            LkTopic::Observation => "observation",
+            LkTopic::PedestrianBelief => "pedestrian_belief",
+            LkTopic::ControlCommand => "control_command",
+            LkTopic::EpisodeStatus => "episode_status",
+        }
+    }
+
+    /// ROS type name, e.g. `lkmrl_msgs/msg/Observation`.
+    pub fn ros_type(self) -> &'static str {
+        match self {
+            LkTopic::Observation => lkmrl_msgs::Observation::ROS_TYPE,
+            LkTopic::PedestrianBelief => lkmrl_msgs::PedestrianBelief::ROS_TYPE,
+            LkTopic::ControlCommand => lkmrl_msgs::ControlCommand::ROS_TYPE,
+            LkTopic::EpisodeStatus => lkmrl_msgs::EpisodeStatus::ROS_TYPE,
+        }
+    }
+
+    /// DDS type name, e.g. `lkmrl_msgs::msg::dds_::Observation_`.
+    pub fn dds_type(self) -> &'static str {
+        match self {
+            LkTopic::Observation => lkmrl_msgs::Observation::DDS_TYPE,
+            LkTopic::PedestrianBelief => lkmrl_msgs::PedestrianBelief::DDS_TYPE,
+            LkTopic::ControlCommand => lkmrl_msgs::ControlCommand::DDS_TYPE,
+            LkTopic::EpisodeStatus => lkmrl_msgs::EpisodeStatus::DDS_TYPE,
+        }
+    }
+
+    /// Fully qualified topic name in `namespace`, e.g. `/lkmrl/observation`.
+    pub fn full_name(self, namespace: &str) -> String {
+        crate::cli::fully_qualified(namespace, self.name())
+    }
+
+    /// DDS topic name in `namespace`, e.g. `rt/lkmrl/observation`.
+    pub fn dds_name(self, namespace: &str) -> String {
+        format!("rt{}", self.full_name(namespace))
+    }
+
+    pub fn from_name(name: &str) -> Option<LkTopic> {
+        Self::ALL.into_iter().find(|t| t.name() == name)
+    }
+}
+
+/// The QoS of every lkmrl topic, writers and readers alike: RELIABLE
+/// (blocking up to 100 ms when the send window is full), VOLATILE, KEEP_LAST
+/// `depth` — exactly rclpy's default profile (`qos_profile_default`, depth
+/// 10), so `ros2 topic echo`, rclpy nodes and `ros2 bag record` match in
+/// both directions.
+///
+/// - RELIABLE: the lock-step simulator waits for the command of each step
+///   and the final `episode_status` must arrive; a BEST_EFFORT writer would
+///   not match rclpy's default RELIABLE readers at all.
+/// - VOLATILE: a late joiner has no use for old observations or commands;
+///   a TRANSIENT_LOCAL reader does not match a VOLATILE writer, whereas a
+///   VOLATILE reader matches either.
+/// - KEEP_LAST 10: a consumer that stalls for half a second (10 steps at
+///   20 Hz) still gets every sample; beyond that the newest win.
+pub fn topic_qos(_topic: LkTopic, depth: usize) -> QosProfile {
+    QosProfile::publisher_default()
+        .reliability(Reliability::Reliable {
+            when_full: WhenFull::Wait(Duration::from_millis(100)),
+        })
+        .durability(Durability::Volatile)
+        .history(History::KeepLast {
+            depth: depth.max(1),
+        })
+}
+
+/// How to build the DDS participant.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct DdsOptions {
+    pub domain_id: u16,
+    /// Only the loopback interface is used for multicast and advertised as
+    /// a locator: nothing leaves this machine.
+    pub loopback_only: bool,
+}
+
+/// Domain id: the explicit one, else `$ROS_DOMAIN_ID`, else 0.
+pub fn resolve_domain_id(explicit: Option<u16>) -> anyhow::Result<u16> {
+    let id = match explicit {
+        Some(id) => id,
+        None => match std::env::var("ROS_DOMAIN_ID") {
+            Ok(v) if !v.trim().is_empty() => v.trim().parse::<u16>().map_err(|_| {
+                anyhow::anyhow!("ROS_DOMAIN_ID={v:?} is not a domain id (0..={MAX_DOMAIN_ID})")
+            })?,
+            _ => 0,
+        },
+    };
+    anyhow::ensure!(
+        id <= MAX_DOMAIN_ID,
+        "domain id {id} is out of range 0..={MAX_DOMAIN_ID}"
+    );
+    Ok(id)
+}
+
+/// The DDS participant for `opts`.
+pub fn domain_participant(opts: &DdsOptions) -> anyhow::Result<DomainParticipant> {
+    let mut builder = DomainParticipantBuilder::new(opts.domain_id);
+    if opts.loopback_only {
+        builder = builder.with_only_networks([IpAddr::V4(Ipv4Addr::LOCALHOST)]);
+    }
+    builder.build().map_err(|e| {
+        anyhow::anyhow!(
+            "cannot create the DDS participant (domain {}): {e:?}",
+            opts.domain_id
+        )
+    })
+}
+
+/// A ros2-client context on our own participant (domain and loopback
+/// option honoured). Sets `ROS_DISTRO=kilted` when unset, which silences
+/// ros2-client's start-up warning.
+pub fn create_context(opts: &DdsOptions) -> anyhow::Result<Context> {
+    if std::env::var_os("ROS_DISTRO").is_none() {
+        // Called at start-up, before any thread that reads the environment.
+        std::env::set_var("ROS_DISTRO", "kilted");
+    }
+    let participant = domain_participant(opts)?;
+    Context::from_domain_participant(participant)
+        .map_err(|e| anyhow::anyhow!("cannot create the ROS 2 context: {e:?}"))
+}
+
+/// A node `name` in `namespace` with rosout logging and read-only ROS 2
+/// parameters `params` (visible through the parameter services;
+/// `set_parameters` is refused: they are read at start-up).
+pub fn create_node(
+    context: &Context,
+    namespace: &str,
+    name: &str,
+    params: Vec<Parameter>,
+    rosout: bool,
+) -> anyhow::Result<Node> {
+    let ns = crate::cli::normalize_namespace(namespace);
+    let node_name = NodeName::new(&ns, name)
+        .map_err(|e| anyhow::anyhow!("bad node name {ns:?} / {name:?}: {e}"))?;
+    // The validator also sees the declared values at creation: accept
+    // those, refuse every later change.
+    let created = Arc::new(AtomicBool::new(false));
+    let gate = Arc::clone(&created);
+    let mut options = NodeOptions::new()
+        .enable_rosout(rosout)
+        .start_parameter_services(true)
+        .parameter_validator(Box::new(move |name, _| {
+            if gate.load(Ordering::SeqCst) {
+                Err(format!(
+                    "parameter `{name}` is read at start-up; restart the node with -p {name}:=VALUE"
+                ))
+            } else {
+                Ok(())
+            }
+        }));
+    for p in params {
+        options = options.declare_parameter(&p.name, p.value);
+    }
+    let node = context
+        .new_node(node_name, options)
+        .map_err(|e| anyhow::anyhow!("cannot create node {ns}/{name}: {e:?}"))?;
+    created.store(true, Ordering::SeqCst);
+    Ok(node)
+}
+
+fn topic_of<M: RosMessage>(
+    node: &mut Node,
+    topic: LkTopic,
+    depth: usize,
+) -> anyhow::Result<ros2_client::dds::rustdds::Topic> {
+    debug_assert_eq!(M::ROS_TYPE, topic.ros_type());
+    let name = Name::new("", topic.name()).expect("topic names are valid");
+    node.create_topic(
+        &name,
+        MessageTypeName::new(M::PACKAGE, M::NAME),
+        &topic_qos(topic, depth),
+    )
+    .map_err(|e| anyhow::anyhow!("cannot create topic {}: {e:?}", topic.name()))
+}
+
+/// A publisher of `M` on `topic` (relative to the node's namespace).
+pub fn create_publisher<M: RosMessage + Serialize>(
+    node: &mut Node,
+    topic: LkTopic,
+    depth: usize,
+) -> anyhow::Result<Publisher<M>> {
+    let t = topic_of::<M>(node, topic, depth)?;
+    node.create_publisher(&t, Some(topic_qos(topic, depth)))
+        .map_err(|e| anyhow::anyhow!("cannot create publisher on {}: {e:?}", topic.name()))
+}
+
+/// A subscription to `M` on `topic` (relative to the node's namespace).
+pub fn create_subscription<M: RosMessage + DeserializeOwned>(
+    node: &mut Node,
+    topic: LkTopic,
+    depth: usize,
+) -> anyhow::Result<Subscription<M>> {
+    let t = topic_of::<M>(node, topic, depth)?;
+    node.create_subscription(&t, Some(topic_qos(topic, depth)))
+        .map_err(|e| anyhow::anyhow!("cannot create subscription to {}: {e:?}", topic.name()))
+}
+
+/// Publishes without blocking the executor (RELIABLE writers may wait for
+/// send-window space). Errors are logged, never fatal.
+pub async fn publish<M: Serialize>(publisher: &Publisher<M>, topic: LkTopic, message: M) -> bool {
+    match publisher.async_publish(message).await {
+        Ok(()) => true,
+        Err(e) => {
+            tracing::warn!(topic = topic.name(), "publish failed: {e}");
+            false
+        }
+    }
+}
+
+/// A header stamped now.
+pub fn header_now(frame_id: &str) -> lkmrl_msgs::Header {
+    lkmrl_msgs::Header::new(lkmrl_msgs::Time::now(), frame_id)
+}
+
+/// rclpy-style logger name of a node: `/lkmrl/policy` → `lkmrl.policy`.
+pub fn logger_name(fqn: &str) -> String {
+    fqn.trim_start_matches('/').replace('/', ".")
+}
