@@ -1,0 +1,866 @@
+//! Bag playback evaluation (`lkmrl-bag eval`): the recorded observations
+//! go, offline and without DDS, through the same decision code the nodes
+//! run (lkmrl-agent's belief filter, policy network and COLA adapter), and
+//! the result is compared with what was recorded:
+//!
+//! - decisions (action counts) and agreement with the recorded commands
+//!   (same action; total-variation distance of the action probabilities);
+//! - the belief over time against the true pedestrian model reported in
+//!   `episode_status` (accuracy of the most likely hypothesis, probability
+//!   of the truth), for the replayed and for the recorded belief;
+//! - safety margins from the observation values and the scenario geometry:
+//!   minimum car–pedestrian clearance and minimum time to collision;
+//! - COLA updates applied (replayed, and recorded in the commands).
+//!
+//! Output: `report.md`, `summary.json` and PNG plots in the output folder.
+
+use crate::reader::BagReader;
+use crate::types::{TOPIC_BELIEF, TOPIC_COMMAND, TOPIC_OBSERVATION, TOPIC_STATUS};
+use anyhow::{bail, Context as _, Result};
+use lkmrl_agent::{
+    actor_probabilities, load_model, ActionSelection, BeliefConfig, BeliefFilter, ColaAdapter,
+    ColaConfig, GradientBuffer, ModelPaths, PolicyNet, Role,
+};
+use lkmrl_msgs::{ControlCommand, EpisodeStatus, Observation, PedestrianBelief, RosMessage};
+use lkmrl_sim::{derive_seed, Action, ScenarioConfig, SimRng};
+use rand::SeedableRng;
+use serde::Serialize;
+use std::collections::BTreeMap;
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+
+/// Decodes a known lkmrl_msgs payload into JSON (`None` for other types).
+pub fn decode_to_json(type_name: &str, data: &[u8]) -> Option<Result<serde_json::Value>> {
+    fn go<T: RosMessage>(data: &[u8]) -> Result<serde_json::Value> {
+        let m: T = lkmrl_msgs::from_cdr(data)?;
+        Ok(serde_json::to_value(&m)?)
+    }
+    match crate::types::normalize_type_name(type_name).as_str() {
+        t if t == Observation::ROS_TYPE => Some(go::<Observation>(data)),
+        t if t == PedestrianBelief::ROS_TYPE => Some(go::<PedestrianBelief>(data)),
+        t if t == ControlCommand::ROS_TYPE => Some(go::<ControlCommand>(data)),
+        t if t == EpisodeStatus::ROS_TYPE => Some(go::<EpisodeStatus>(data)),
+        _ => None,
+    }
+}
+
+/// Options of `lkmrl-bag eval`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct EvalCliOptions {
+    /// Car policy model (stem or file) to evaluate.
+    #[arg(long, default_value = "models/level1_car")]
+    pub policy: PathBuf,
+    /// Level-1 pedestrian model for the "level1" hypothesis; skipped (with a
+    /// warning) when the file does not exist.
+    #[arg(long, default_value = "models/level1_pedestrian")]
+    pub pedestrian_model: PathBuf,
+    /// COLA gradient buffer.
+    #[arg(long, default_value = "models/cola_buffer.safetensors")]
+    pub cola_buffer: PathBuf,
+    /// Evaluate the base policy without COLA adaptation.
+    #[arg(long)]
+    pub no_cola: bool,
+    /// COLA step size α.
+    #[arg(long, default_value_t = 1e-3)]
+    pub cola_alpha: f32,
+    /// COLA draws D per update.
+    #[arg(long, default_value_t = 200)]
+    pub cola_draws: usize,
+    /// Seed of the COLA draws (episode k uses derive_seed(seed, k), like the policy node).
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Feed COLA the true type from episode_status (oracle mode) instead of the inferred belief.
+    #[arg(long)]
+    pub oracle: bool,
+    /// Belief fed to COLA: `replayed` (this run's filter on the recorded
+    /// observations: evaluates inference + policy) or `recorded` (the latest
+    /// recorded pedestrian_belief the policy node could have seen when it
+    /// answered: isolates the policy).
+    #[arg(long, value_enum, default_value_t = BeliefSource::Replayed)]
+    pub belief_source: BeliefSource,
+    /// Scenario YAML of the recording (default: the SPEC scenario).
+    #[arg(long)]
+    pub scenario: Option<PathBuf>,
+    /// Output folder (default: <bag>_eval next to the bag).
+    #[arg(short, long)]
+    pub output: Option<PathBuf>,
+    /// Draw per-episode plots for at most this many episodes.
+    #[arg(long, default_value_t = 20)]
+    pub max_plots: usize,
+}
+
+/// Which belief drives COLA during the replay.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum BeliefSource {
+    Replayed,
+    Recorded,
+}
+
+/// Per-episode results.
+#[derive(Debug, Clone, Serialize)]
+pub struct EpisodeEval {
+    pub episode_id: u32,
+    pub steps: usize,
+    /// Recorded outcome (`running` when no final status was recorded).
+    pub outcome: String,
+    pub true_model: Option<String>,
+    /// Replayed decisions [brake, cruise, accelerate].
+    pub decisions: [u32; 3],
+    /// Recorded decisions [brake, cruise, accelerate].
+    pub recorded_decisions: [u32; 3],
+    pub commands_compared: u32,
+    /// Fraction of compared steps whose replayed action equals the recorded one.
+    pub agreement: Option<f64>,
+    /// Mean total-variation distance of the action probabilities.
+    pub mean_probability_tv: Option<f64>,
+    pub safety_overrides_recorded: u32,
+    /// Replayed belief: fraction of steps whose most likely hypothesis is the truth.
+    pub belief_accuracy: Option<f64>,
+    pub final_true_probability: Option<f64>,
+    /// The recorded belief's accuracy (from pedestrian_belief).
+    pub recorded_belief_accuracy: Option<f64>,
+    pub min_clearance_m: f64,
+    /// `min_distance` of the last recorded episode_status (includes the final step).
+    pub recorded_min_distance_m: Option<f64>,
+    pub min_ttc_s: Option<f64>,
+    pub cola_updates: u64,
+    pub recorded_cola_updates: Option<u32>,
+    pub duration_s: f64,
+}
+
+/// The whole evaluation.
+#[derive(Debug, Clone, Serialize)]
+pub struct EvalReport {
+    pub bag: PathBuf,
+    pub output: PathBuf,
+    pub policy: String,
+    pub cola: bool,
+    /// `replayed`, `recorded` or `oracle`.
+    pub belief_source: String,
+    pub hypotheses: Vec<String>,
+    pub episodes: Vec<EpisodeEval>,
+    pub observations: usize,
+    pub overall_agreement: Option<f64>,
+    pub overall_belief_accuracy: Option<f64>,
+    pub min_clearance_m: Option<f64>,
+    pub min_ttc_s: Option<f64>,
+    pub plots: Vec<PathBuf>,
+}
+
+impl std::fmt::Display for EvalReport {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let pct = |v: Option<f64>| v.map_or("n/a".to_string(), |v| format!("{:.1} %", 100.0 * v));
+        writeln!(
+            f,
+            "evaluated {} episodes ({} observations) of {} with {}{}",
+            self.episodes.len(),
+            self.observations,
+            self.bag.display(),
+            self.policy,
+            if self.cola { " + COLA" } else { "" }
+        )?;
+        writeln!(
+            f,
+            "  agreement with recorded commands: {}",
+            pct(self.overall_agreement)
+        )?;
+        writeln!(
+            f,
+            "  belief accuracy (replayed):       {}",
+            pct(self.overall_belief_accuracy)
+        )?;
+        writeln!(
+            f,
+            "  min clearance: {}   min TTC: {}",
+            self.min_clearance_m
+                .map_or("n/a".into(), |v| format!("{v:.2} m")),
+            self.min_ttc_s.map_or("n/a".into(), |v| format!("{v:.2} s"))
+        )?;
+        write!(f, "  report: {}", self.output.join("report.md").display())
+    }
+}
+
+/// Geometry needed for the safety margins.
+#[derive(Debug, Clone, Copy)]
+struct Geometry {
+    destination_x: f32,
+    goal_y: f32,
+    crossing_x: f32,
+    lane_center_y: f32,
+    half_length: f32,
+    half_width: f32,
+    radius: f32,
+}
+
+impl Geometry {
+    fn new(cfg: &ScenarioConfig) -> Self {
+        Geometry {
+            destination_x: cfg.car.destination_x,
+            goal_y: cfg.pedestrian.goal_y,
+            crossing_x: cfg.pedestrian.crossing_x,
+            lane_center_y: cfg.car.lane_center_y,
+            half_length: 0.5 * cfg.car.length,
+            half_width: 0.5 * cfg.car.width,
+            radius: cfg.pedestrian.radius,
+        }
+    }
+
+    /// Clearance (m) between the pedestrian disk and the car rectangle, as
+    /// the simulator computes it, from `d_c` and `d_p`.
+    fn clearance(&self, v: &[f32; 12]) -> f32 {
+        let car_x = self.destination_x - v[0];
+        let ped_y = self.goal_y - v[1];
+        let dx = ((self.crossing_x - car_x).abs() - self.half_length).max(0.0);
+        let dy = ((ped_y - self.lane_center_y).abs() - self.half_width).max(0.0);
+        (dx * dx + dy * dy).sqrt() - self.radius
+    }
+
+    /// Time to collision (s) at constant speeds: when the car's passage of
+    /// the crossing line overlaps the pedestrian's presence in the car's
+    /// corridor, the time until the conflict starts; `None` otherwise.
+    fn ttc(&self, v: &[f32; 12]) -> Option<f32> {
+        let car_x = self.destination_x - v[0];
+        let ped_y = self.goal_y - v[1];
+        let (vc, vp) = (v[2].max(0.0), v[3]);
+        // Car: front reaches the disk, back leaves it.
+        let front_gap = self.crossing_x - self.radius - (car_x + self.half_length);
+        let back_gap = self.crossing_x + self.radius - (car_x - self.half_length);
+        if back_gap < 0.0 {
+            return None; // already past
+        }
+        let (c_in, c_out) = if front_gap <= 0.0 {
+            (
+                0.0,
+                if vc > 0.0 {
+                    back_gap / vc
+                } else {
+                    f32::INFINITY
+                },
+            )
+        } else if vc > 0.0 {
+            (front_gap / vc, back_gap / vc)
+        } else {
+            return None;
+        };
+        // Pedestrian: inside the corridor [lo, hi].
+        let lo = self.lane_center_y - self.half_width - self.radius;
+        let hi = self.lane_center_y + self.half_width + self.radius;
+        let (p_in, p_out) = if ped_y >= lo && ped_y <= hi {
+            let out = if vp > 0.0 {
+                (hi - ped_y) / vp
+            } else if vp < 0.0 {
+                (ped_y - lo) / -vp
+            } else {
+                f32::INFINITY
+            };
+            (0.0, out)
+        } else if ped_y < lo && vp > 0.0 {
+            ((lo - ped_y) / vp, (hi - ped_y) / vp)
+        } else if ped_y > hi && vp < 0.0 {
+            ((ped_y - hi) / -vp, (ped_y - lo) / -vp)
+        } else {
+            return None;
+        };
+        let start = c_in.max(p_in);
+        (start <= c_out.min(p_out)).then_some(start)
+    }
+}
+
+/// One evaluated step (kept for the plots).
+#[derive(Debug, Clone)]
+pub(crate) struct StepTrace {
+    t: f64,
+    belief: Vec<f32>,
+    recorded_belief: Option<Vec<f32>>,
+    action: i8,
+    recorded_action: Option<i8>,
+    clearance: f32,
+    ttc: Option<f32>,
+    speed: f32,
+}
+
+struct Models {
+    net: PolicyNet,
+    name: String,
+    filter: BeliefFilter,
+    adapter: Option<ColaAdapter>,
+}
+
+fn load_models(o: &EvalCliOptions, scenario: &ScenarioConfig) -> Result<Models> {
+    let paths = ModelPaths::resolve(&o.policy);
+    for f in [&paths.weights, &paths.sidecar] {
+        if !f.is_file() {
+            bail!(
+                "policy model file {} does not exist (--policy {}; the trainer writes models/*)",
+                f.display(),
+                o.policy.display()
+            );
+        }
+    }
+    let (net, meta) = load_model(&o.policy)
+        .with_context(|| format!("cannot load policy {}", o.policy.display()))?;
+    if meta.role != Role::Car {
+        bail!(
+            "policy {} drives the {:?}, not the car",
+            paths.sidecar.display(),
+            meta.role
+        );
+    }
+    let ped_paths = ModelPaths::resolve(&o.pedestrian_model);
+    let level1 = if ped_paths.weights.is_file() && ped_paths.sidecar.is_file() {
+        let (ped, meta) = load_model(&o.pedestrian_model).with_context(|| {
+            format!(
+                "cannot load pedestrian model {}",
+                o.pedestrian_model.display()
+            )
+        })?;
+        if meta.role != Role::Pedestrian {
+            bail!(
+                "pedestrian model {} drives the {:?}",
+                ped_paths.sidecar.display(),
+                meta.role
+            );
+        }
+        Some(ped)
+    } else {
+        tracing::warn!(
+            "level-1 pedestrian model {} not found: the belief covers the level-0 types only",
+            o.pedestrian_model.display()
+        );
+        None
+    };
+    let filter = BeliefFilter::standard(scenario, level1, BeliefConfig::default())
+        .map_err(|e| anyhow::anyhow!("belief filter: {e}"))?;
+    let adapter = if o.no_cola {
+        None
+    } else {
+        if !o.cola_buffer.is_file() {
+            bail!(
+                "COLA gradient buffer {} does not exist (pass --cola-buffer, or --no-cola to evaluate the base policy)",
+                o.cola_buffer.display()
+            );
+        }
+        let buffer = GradientBuffer::load(&o.cola_buffer)
+            .with_context(|| format!("cannot load COLA buffer {}", o.cola_buffer.display()))?;
+        let names: Vec<String> = filter.names().map(str::to_string).collect();
+        let config = ColaConfig {
+            alpha: o.cola_alpha,
+            window_length: buffer.window_length(),
+            draws: o.cola_draws,
+            seed: o.seed,
+            ..ColaConfig::default()
+        };
+        Some(
+            ColaAdapter::new(net.actor_params(), buffer, &names, config)
+                .map_err(|e| anyhow::anyhow!("COLA: {e}"))?,
+        )
+    };
+    Ok(Models {
+        net,
+        name: meta.name,
+        filter,
+        adapter,
+    })
+}
+
+#[derive(Default)]
+struct EpisodeData {
+    first_seen: usize,
+    observations: BTreeMap<u32, (u64, [f32; 12])>,
+    commands: BTreeMap<u32, (u64, ControlCommand)>,
+    beliefs: BTreeMap<u32, PedestrianBelief>,
+    /// (log time, step, probabilities in our hypothesis order), arrival order.
+    belief_arrivals: Vec<(u64, u32, Vec<f32>)>,
+    last_status: Option<EpisodeStatus>,
+}
+
+/// Runs the evaluation and writes the report.
+pub fn run_cli(bag_path: &Path, o: &EvalCliOptions) -> Result<EvalReport> {
+    let scenario = match &o.scenario {
+        Some(p) => ScenarioConfig::from_file(p)?,
+        None => ScenarioConfig::default(),
+    };
+    let bag = BagReader::open(bag_path)?;
+    if bag.connection(TOPIC_OBSERVATION).is_none() {
+        bail!(
+            "{}: no {TOPIC_OBSERVATION} topic to evaluate (topics: {})",
+            bag_path.display(),
+            bag.connections()
+                .iter()
+                .map(|c| c.topic.as_str())
+                .collect::<Vec<_>>()
+                .join(", ")
+        );
+    }
+    let mut models = load_models(o, &scenario)?;
+    let geometry = Geometry::new(&scenario);
+    let hypotheses: Vec<String> = models.filter.names().map(str::to_string).collect();
+
+    // Gather the recorded streams by episode.
+    let mut episodes: BTreeMap<u32, EpisodeData> = BTreeMap::new();
+    let topics: Vec<String> = [TOPIC_OBSERVATION, TOPIC_COMMAND, TOPIC_BELIEF, TOPIC_STATUS]
+        .into_iter()
+        .filter(|t| bag.connection(t).is_some())
+        .map(str::to_string)
+        .collect();
+    let mut index = 0u64;
+    let mut order = 0usize;
+    bag.for_each_message::<anyhow::Error, _>(Some(&topics), |m| {
+        index += 1;
+        let topic = m.connection.topic.as_str();
+        if topic == TOPIC_OBSERVATION {
+            let obs: Observation = bag.decode(m.connection, m.data, index)?;
+            let e = episodes.entry(obs.episode_id).or_insert_with(|| {
+                order += 1;
+                EpisodeData {
+                    first_seen: order,
+                    ..Default::default()
+                }
+            });
+            e.observations.insert(obs.step, (m.log_time, obs.values()));
+        } else if topic == TOPIC_COMMAND {
+            let c: ControlCommand = bag.decode(m.connection, m.data, index)?;
+            episodes
+                .entry(c.episode_id)
+                .or_default()
+                .commands
+                .insert(c.step, (m.log_time, c));
+        } else if topic == TOPIC_BELIEF {
+            let b: PedestrianBelief = bag.decode(m.connection, m.data, index)?;
+            let e = episodes.entry(b.episode_id).or_default();
+            e.belief_arrivals
+                .push((m.log_time, b.step, reorder(&b, &hypotheses)));
+            e.beliefs.insert(b.step, b);
+        } else if topic == TOPIC_STATUS {
+            let s: EpisodeStatus = bag.decode(m.connection, m.data, index)?;
+            let e = episodes.entry(s.episode_id).or_default();
+            if e.last_status.as_ref().is_none_or(|p| p.step <= s.step) {
+                e.last_status = Some(s);
+            }
+        }
+        Ok(())
+    })?;
+    let mut ordered: Vec<(u32, EpisodeData)> = episodes
+        .into_iter()
+        .filter(|(_, e)| !e.observations.is_empty())
+        .collect();
+    ordered.sort_by_key(|(id, e)| (e.first_seen, *id));
+
+    let out_dir = match &o.output {
+        Some(p) => p.clone(),
+        None => {
+            let name = bag_path
+                .file_name()
+                .map(|n| n.to_string_lossy().into_owned())
+                .unwrap_or_else(|| "bag".into());
+            bag_path.with_file_name(format!("{name}_eval"))
+        }
+    };
+    std::fs::create_dir_all(&out_dir)
+        .with_context(|| format!("cannot create {}", out_dir.display()))?;
+
+    let pb = indicatif::ProgressBar::new(ordered.len() as u64);
+    let mut results = Vec::new();
+    let mut traces: Vec<(u32, Vec<StepTrace>, Option<usize>)> = Vec::new();
+    let mut observations = 0usize;
+    for (id, ep) in &ordered {
+        let true_model = ep.last_status.as_ref().map(|s| s.pedestrian_model.clone());
+        let truth = true_model
+            .as_ref()
+            .and_then(|m| hypotheses.iter().position(|h| h == m));
+        let (ev, trace) = evaluate_episode(*id, ep, &mut models, &geometry, truth, o, &hypotheses)?;
+        observations += ev.steps;
+        results.push(EpisodeEval { true_model, ..ev });
+        traces.push((*id, trace, truth));
+        pb.inc(1);
+    }
+    pb.finish_and_clear();
+
+    let mut plots = Vec::new();
+    for (id, trace, truth) in traces.iter().take(o.max_plots) {
+        let p = out_dir.join(format!("episode_{id:04}_belief.png"));
+        crate::eval::plots::belief_plot(&p, *id, trace, &hypotheses, *truth)?;
+        plots.push(p);
+        let p = out_dir.join(format!("episode_{id:04}_safety.png"));
+        crate::eval::plots::safety_plot(&p, *id, trace)?;
+        plots.push(p);
+    }
+    if !results.is_empty() {
+        let p = out_dir.join("agreement.png");
+        crate::eval::plots::summary_plot(&p, &results)?;
+        plots.push(p);
+    }
+
+    let weighted = |get: &dyn Fn(&EpisodeEval) -> Option<(f64, f64)>| -> Option<f64> {
+        let (num, den) = results
+            .iter()
+            .filter_map(get)
+            .fold((0.0, 0.0), |a, (v, w)| (a.0 + v * w, a.1 + w));
+        (den > 0.0).then(|| num / den)
+    };
+    let report = EvalReport {
+        bag: bag_path.to_path_buf(),
+        output: out_dir.clone(),
+        policy: models.name.clone(),
+        cola: models.adapter.is_some(),
+        belief_source: if o.oracle {
+            "oracle (true type from episode_status)".into()
+        } else {
+            match o.belief_source {
+                BeliefSource::Replayed => "replayed (this run's filter)".into(),
+                BeliefSource::Recorded => {
+                    "recorded (pedestrian_belief as the policy saw it)".into()
+                }
+            }
+        },
+        hypotheses: hypotheses.clone(),
+        observations,
+        overall_agreement: weighted(&|e| e.agreement.map(|a| (a, e.commands_compared as f64))),
+        overall_belief_accuracy: weighted(&|e| e.belief_accuracy.map(|a| (a, e.steps as f64))),
+        min_clearance_m: results.iter().map(|e| e.min_clearance_m).reduce(f64::min),
+        min_ttc_s: results.iter().filter_map(|e| e.min_ttc_s).reduce(f64::min),
+        episodes: results,
+        plots,
+    };
+    std::fs::write(out_dir.join("report.md"), markdown(&report))
+        .with_context(|| format!("cannot write {}", out_dir.join("report.md").display()))?;
+    std::fs::write(
+        out_dir.join("summary.json"),
+        serde_json::to_string_pretty(&report)? + "\n",
+    )?;
+    Ok(report)
+}
+
+/// A recorded belief's probabilities in `hypotheses` order (0 for missing ones).
+fn reorder(b: &PedestrianBelief, hypotheses: &[String]) -> Vec<f32> {
+    hypotheses
+        .iter()
+        .map(|h| {
+            b.hypotheses
+                .iter()
+                .position(|x| x == h)
+                .and_then(|i| b.probabilities.get(i).copied())
+                .unwrap_or(0.0)
+        })
+        .collect()
+}
+
+/// Steps a recorded belief may lag behind before the policy node falls
+/// back to the prior (its `max_belief_lag_steps` default).
+const MAX_BELIEF_LAG: u32 = 10;
+
+fn argmax(p: &[f32]) -> usize {
+    (1..p.len()).fold(0, |b, i| if p[i] > p[b] { i } else { b })
+}
+
+fn evaluate_episode(
+    id: u32,
+    ep: &EpisodeData,
+    m: &mut Models,
+    g: &Geometry,
+    truth: Option<usize>,
+    o: &EvalCliOptions,
+    hypotheses: &[String],
+) -> Result<(EpisodeEval, Vec<StepTrace>)> {
+    m.filter.reset();
+    if let Some(a) = m.adapter.as_mut() {
+        a.reset();
+    }
+    let mut draw_rng = SimRng::seed_from_u64(derive_seed(o.seed, id as u64));
+    let mut oracle = vec![0.0f32; hypotheses.len()];
+    if let Some(t) = truth {
+        oracle[t] = 1.0;
+    }
+    let mut trace = Vec::with_capacity(ep.observations.len());
+    let mut decisions = [0u32; 3];
+    let mut recorded = [0u32; 3];
+    let (mut compared, mut agree, mut tv_sum) = (0u32, 0u32, 0.0f64);
+    let (mut correct, mut rec_correct, mut rec_n) = (0usize, 0usize, 0usize);
+    let mut min_clear = f64::INFINITY;
+    let mut min_ttc: Option<f64> = None;
+    let t0 = ep
+        .observations
+        .values()
+        .next()
+        .map(|(t, _)| *t)
+        .unwrap_or(0);
+    let mut t_last = t0;
+    let mut overrides = 0u32;
+    let uniform = vec![1.0 / hypotheses.len() as f32; hypotheses.len()];
+    for (&step, (t, v)) in &ep.observations {
+        t_last = *t;
+        m.filter.update(step, v);
+        let belief = m.filter.probabilities().to_vec();
+        let rec = ep.commands.get(&step);
+        // What the policy node could have seen when it answered this step.
+        let seen = || {
+            let answered = rec.map_or(*t, |(tc, _)| *tc);
+            ep.belief_arrivals
+                .iter()
+                .filter(|(tb, sb, _)| *tb <= answered && *sb <= step)
+                .max_by_key(|(tb, _, _)| *tb)
+                .filter(|(_, sb, _)| sb + MAX_BELIEF_LAG >= step)
+                .map(|(_, _, p)| p.as_slice())
+                .unwrap_or(&uniform)
+        };
+        let probs = match m.adapter.as_mut() {
+            Some(a) => {
+                let b: &[f32] = if o.oracle && truth.is_some() {
+                    &oracle
+                } else if o.belief_source == BeliefSource::Recorded {
+                    seen()
+                } else {
+                    &belief
+                };
+                a.on_step(step, b, &mut draw_rng);
+                actor_probabilities(a.params(), m.net.normalization(), v)
+            }
+            None => m.net.probabilities(v),
+        };
+        let mut rng = SimRng::seed_from_u64(0);
+        let action = ActionSelection::Greedy.select(&probs, &mut rng);
+        decisions[action.index()] += 1;
+        if let Some((_, c)) = rec {
+            compared += 1;
+            if let Some(ra) = Action::from_code(c.action) {
+                recorded[ra.index()] += 1;
+                if ra == action {
+                    agree += 1;
+                }
+            }
+            if c.safety_override {
+                overrides += 1;
+            }
+            let tv: f32 = (0..3)
+                .map(|i| (probs[i] - c.action_probabilities[i]).abs())
+                .sum::<f32>()
+                * 0.5;
+            tv_sum += tv as f64;
+        }
+        if let Some(tr) = truth {
+            if argmax(&belief) == tr {
+                correct += 1;
+            }
+        }
+        let rec_belief = ep.beliefs.get(&step).map(|b| reorder(b, hypotheses));
+        if let (Some(tr), Some(b)) = (truth, ep.beliefs.get(&step)) {
+            rec_n += 1;
+            if b.most_likely == hypotheses[tr] {
+                rec_correct += 1;
+            }
+        }
+        let clearance = g.clearance(v);
+        let ttc = g.ttc(v);
+        min_clear = min_clear.min(clearance as f64);
+        if let Some(x) = ttc {
+            min_ttc = Some(min_ttc.map_or(x as f64, |m: f64| m.min(x as f64)));
+        }
+        trace.push(StepTrace {
+            t: (*t - t0) as f64 / 1e9,
+            belief,
+            recorded_belief: rec_belief,
+            action: action.code(),
+            recorded_action: rec.map(|(_, c)| c.action),
+            clearance,
+            ttc,
+            speed: v[2],
+        });
+    }
+    let steps = ep.observations.len();
+    let status = ep.last_status.as_ref();
+    let outcome = match status.map(|s| s.outcome) {
+        Some(EpisodeStatus::COLLISION) => "collision",
+        Some(EpisodeStatus::ARRIVED) => "arrived",
+        Some(EpisodeStatus::TIMEOUT) => "timeout",
+        Some(_) | None => "running",
+    };
+    let final_true = truth.and_then(|t| trace.last().map(|s| s.belief[t] as f64));
+    Ok((
+        EpisodeEval {
+            episode_id: id,
+            steps,
+            outcome: outcome.to_string(),
+            true_model: None,
+            decisions,
+            recorded_decisions: recorded,
+            commands_compared: compared,
+            agreement: (compared > 0).then(|| agree as f64 / compared as f64),
+            mean_probability_tv: (compared > 0).then(|| tv_sum / compared as f64),
+            safety_overrides_recorded: overrides,
+            belief_accuracy: truth.map(|_| correct as f64 / steps.max(1) as f64),
+            final_true_probability: final_true,
+            recorded_belief_accuracy: (rec_n > 0).then(|| rec_correct as f64 / rec_n as f64),
+            min_clearance_m: min_clear,
+            min_ttc_s: min_ttc,
+            cola_updates: m.adapter.as_ref().map_or(0, |a| a.stats().updates_applied),
+            recorded_cola_updates: ep.commands.values().last().map(|(_, c)| c.cola_updates),
+            recorded_min_distance_m: ep.last_status.as_ref().map(|s| s.min_distance as f64),
+            duration_s: (t_last - t0) as f64 / 1e9,
+        },
+        trace,
+    ))
+}
+
+fn markdown(r: &EvalReport) -> String {
+    let pct = |v: Option<f64>| v.map_or("n/a".to_string(), |v| format!("{:.1} %", 100.0 * v));
+    let num =
+        |v: Option<f64>, unit: &str| v.map_or("n/a".to_string(), |v| format!("{v:.2} {unit}"));
+    let mut s = String::new();
+    let _ = writeln!(s, "# Bag playback evaluation\n");
+    let _ = writeln!(s, "- bag: `{}`", r.bag.display());
+    let _ = writeln!(
+        s,
+        "- policy: `{}`{}",
+        r.policy,
+        if r.cola {
+            " with COLA"
+        } else {
+            " (base, no COLA)"
+        }
+    );
+    let _ = writeln!(s, "- hypotheses: {}", r.hypotheses.join(", "));
+    let _ = writeln!(s, "- belief fed to COLA: {}", r.belief_source);
+    let _ = writeln!(
+        s,
+        "- episodes: {}, observations: {}",
+        r.episodes.len(),
+        r.observations
+    );
+    let _ = writeln!(
+        s,
+        "- agreement with the recorded commands: **{}**",
+        pct(r.overall_agreement)
+    );
+    let _ = writeln!(
+        s,
+        "- belief accuracy (replayed filter, most likely = true model): {}",
+        pct(r.overall_belief_accuracy)
+    );
+    let _ = writeln!(
+        s,
+        "- minimum clearance: {}, minimum time to collision: {}\n",
+        num(r.min_clearance_m, "m"),
+        num(r.min_ttc_s, "s")
+    );
+    let _ = writeln!(s, "Decisions are the replayed policy's greedy actions (B/C/A = brake, cruise, accelerate). \
+        Agreement compares them with the recorded `control_command` of the same step; TV is the mean \
+        total-variation distance between the replayed and recorded action probabilities. Clearance and \
+        TTC come from the observation values and the scenario geometry (TTC: time until the car's passage \
+        of the crossing overlaps the pedestrian's presence in the car's corridor, constant speeds).\n");
+    let _ = writeln!(s, "| episode | steps | outcome | true model | decisions B/C/A | recorded B/C/A | agreement | TV | belief acc. | recorded belief acc. | P(true) at end | min clearance (m) | recorded min distance (m) | min TTC (s) | COLA updates (replay/recorded) |");
+    let _ = writeln!(
+        s,
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"
+    );
+    for e in &r.episodes {
+        let _ = writeln!(
+            s,
+            "| {} | {} | {} | {} | {}/{}/{} | {}/{}/{} | {} | {} | {} | {} | {} | {:.2} | {} | {} | {}/{} |",
+            e.episode_id,
+            e.steps,
+            e.outcome,
+            e.true_model.as_deref().unwrap_or("—"),
+            e.decisions[0],
+            e.decisions[1],
+            e.decisions[2],
+            e.recorded_decisions[0],
+            e.recorded_decisions[1],
+            e.recorded_decisions[2],
+            pct(e.agreement),
+            e.mean_probability_tv.map_or("n/a".into(), |v| format!("{v:.3}")),
+            pct(e.belief_accuracy),
+            pct(e.recorded_belief_accuracy),
+            e.final_true_probability.map_or("n/a".into(), |v| format!("{v:.2}")),
+            e.min_clearance_m,
+            e.recorded_min_distance_m.map_or("—".into(), |v| format!("{v:.2}")),
+            e.min_ttc_s.map_or("—".into(), |v| format!("{v:.2}")),
+            e.cola_updates,
+            e.recorded_cola_updates.map_or("—".into(), |v| v.to_string()),
+        );
+    }
+    if !r.plots.is_empty() {
+        let _ = writeln!(s, "\n## Plots\n");
+        for p in &r.plots {
+            let name = p
+                .file_name()
+                .map(|n| n.to_string_lossy().into_owned())
+                .unwrap_or_default();
+            let _ = writeln!(s, "![{name}]({name})");
+        }
+    }
+    s
+}
+
+/// Writes seeded, untrained test models (car policy, level-1 pedestrian,
+/// COLA buffer) into `dir`, through the agent crate's save functions. For
+/// tests and demos only.
+#[doc(hidden)]
+pub fn write_test_models(dir: &Path, seed: u64) -> Result<()> {
+    use lkmrl_agent::layout::{ACTOR_LAYOUT, ACTOR_PARAMS, CRITIC_LAYOUT, CRITIC_PARAMS};
+    use lkmrl_agent::{save_model, GradientBufferWriter, GradientDtype, ModelMeta, Normalization};
+    use rand::Rng;
+    std::fs::create_dir_all(dir)?;
+    let norm = || {
+        let m = [30.0, 5.0, 8.0, 0.5, 0.0, 0.0];
+        let s = [17.0, 3.0, 4.0, 1.0, 0.8, 0.8];
+        Normalization::new(
+            std::array::from_fn(|i| m[i % 6]),
+            std::array::from_fn(|i| s[i % 6]),
+        )
+        .expect("valid")
+    };
+    let init = |layout: &[lkmrl_agent::layout::ParamTensor], len: usize, rng: &mut SimRng| {
+        let mut p = vec![0.0f32; len];
+        for t in layout {
+            if t.shape().len() == 2 {
+                let b = (6.0 / (t.shape()[0] + t.shape()[1]) as f32).sqrt();
+                for v in t.of_mut(&mut p) {
+                    *v = rng.random_range(-b..b);
+                }
+            }
+        }
+        p
+    };
+    for (i, (name, role, level)) in [
+        ("level1_car", Role::Car, 1u32),
+        ("level1_pedestrian", Role::Pedestrian, 1),
+    ]
+    .into_iter()
+    .enumerate()
+    {
+        let s = derive_seed(seed, i as u64);
+        let mut rng = SimRng::seed_from_u64(s);
+        let actor = init(&ACTOR_LAYOUT, ACTOR_PARAMS, &mut rng);
+        let critic = init(&CRITIC_LAYOUT, CRITIC_PARAMS, &mut rng);
+        let net = PolicyNet::new(actor, critic, norm()).map_err(|e| anyhow::anyhow!("{e}"))?;
+        let mut training = serde_json::Map::new();
+        training.insert(
+            "note".into(),
+            serde_json::json!("untrained TEST model (lkmrl-bags)"),
+        );
+        save_model(
+            dir.join(name),
+            &net,
+            &ModelMeta::new(name, role, level, s, training),
+        )?;
+    }
+    let mut rng = SimRng::seed_from_u64(derive_seed(seed, 100));
+    let mut w = GradientBufferWriter::new(10, GradientDtype::F16, "level1_car")?;
+    for h in ["level0_type1", "level0_type2", "level0_type3", "level1"] {
+        for _ in 0..2 {
+            let windows: Vec<Vec<f32>> = (0..rng.random_range(4..10))
+                .map(|_| {
+                    (0..ACTOR_PARAMS)
+                        .map(|_| rng.random_range(-0.01f32..0.01))
+                        .collect()
+                })
+                .collect();
+            w.add_episode(h, &windows)?;
+        }
+    }
+    w.save(dir.join("cola_buffer.safetensors"))?;
+    Ok(())
+}
+
+pub(crate) mod plots;

@@ -1,0 +1,244 @@
+//! rosbag2's sqlite3 storage (`.db3`), read only, schema versions 1–4:
+//! `topics(id, name, type, serialization_format[, offered_qos_profiles
+//! [, type_description_hash]])`, `messages(id, topic_id, timestamp, data)`,
+//! and from version 4 `message_definitions(topic_type, encoding,
+//! encoded_message_definition, ...)`. Messages stream in timestamp order,
+//! as rosbag2 and rosbags read them.
+
+use crate::error::{BagError, Result};
+use crate::qos::qos_from_yaml_string;
+use crate::reader::{Connection, FileConnection, FileSummary, MessageRef, SchemaInfo};
+use rusqlite::{Connection as Db, OpenFlags};
+use std::path::{Path, PathBuf};
+
+pub(crate) struct SqliteStorage {
+    path: PathBuf,
+    db: Db,
+}
+
+impl SqliteStorage {
+    pub(crate) fn open(path: &Path) -> Result<Self> {
+        let db = Db::open_with_flags(
+            path,
+            OpenFlags::SQLITE_OPEN_READ_ONLY | OpenFlags::SQLITE_OPEN_NO_MUTEX,
+        )
+        .map_err(|source| BagError::Sqlite {
+            path: path.to_path_buf(),
+            what: "cannot open the database".into(),
+            source,
+        })?;
+        let s = SqliteStorage {
+            path: path.to_path_buf(),
+            db,
+        };
+        for table in ["topics", "messages"] {
+            if !s.has_table(table)? {
+                return Err(BagError::NotABag {
+                    path: path.to_path_buf(),
+                    reason: format!("the sqlite database has no `{table}` table (not a rosbag2 sqlite3 storage file)"),
+                });
+            }
+        }
+        Ok(s)
+    }
+
+    fn err(&self, what: &str) -> impl Fn(rusqlite::Error) -> BagError + '_ {
+        let what = what.to_string();
+        move |source| BagError::Sqlite {
+            path: self.path.clone(),
+            what: what.clone(),
+            source,
+        }
+    }
+
+    fn has_table(&self, name: &str) -> Result<bool> {
+        self.db
+            .query_row(
+                "SELECT count(*) FROM sqlite_master WHERE type = 'table' AND name = ?1",
+                [name],
+                |r| r.get::<_, i64>(0),
+            )
+            .map(|n| n > 0)
+            .map_err(self.err("reading the table list"))
+    }
+
+    fn columns(&self, table: &str) -> Result<Vec<String>> {
+        let mut stmt = self
+            .db
+            .prepare(&format!("PRAGMA table_info({table})"))
+            .map_err(self.err("reading the table layout"))?;
+        let cols = stmt
+            .query_map([], |r| r.get::<_, String>(1))
+            .map_err(self.err("reading the table layout"))?
+            .collect::<std::result::Result<Vec<_>, _>>()
+            .map_err(self.err("reading the table layout"))?;
+        Ok(cols)
+    }
+
+    pub(crate) fn summary(&self) -> Result<FileSummary> {
+        let cols = self.columns("topics")?;
+        let has = |c: &str| cols.iter().any(|x| x == c);
+        let qos_col = if has("offered_qos_profiles") {
+            "offered_qos_profiles"
+        } else {
+            "''"
+        };
+        let hash_col = if has("type_description_hash") {
+            "type_description_hash"
+        } else {
+            "''"
+        };
+        let sql = format!(
+            "SELECT id, name, type, serialization_format, {qos_col}, {hash_col} FROM topics ORDER BY id"
+        );
+        let mut stmt = self.db.prepare(&sql).map_err(self.err("reading topics"))?;
+        let rows = stmt
+            .query_map([], |r| {
+                Ok((
+                    r.get::<_, i64>(0)?,
+                    r.get::<_, String>(1)?,
+                    r.get::<_, String>(2)?,
+                    r.get::<_, String>(3)?,
+                    r.get::<_, Option<String>>(4)?.unwrap_or_default(),
+                    r.get::<_, Option<String>>(5)?.unwrap_or_default(),
+                ))
+            })
+            .map_err(self.err("reading topics"))?
+            .collect::<std::result::Result<Vec<_>, _>>()
+            .map_err(self.err("reading topics"))?;
+
+        let mut definitions = std::collections::BTreeMap::new();
+        if self.has_table("message_definitions")? {
+            let mut stmt = self
+                .db
+                .prepare("SELECT topic_type, encoding, encoded_message_definition FROM message_definitions")
+                .map_err(self.err("reading message_definitions"))?;
+            let defs = stmt
+                .query_map([], |r| {
+                    Ok((
+                        r.get::<_, String>(0)?,
+                        r.get::<_, String>(1)?,
+                        r.get::<_, String>(2)?,
+                    ))
+                })
+                .map_err(self.err("reading message_definitions"))?
+                .collect::<std::result::Result<Vec<_>, _>>()
+                .map_err(self.err("reading message_definitions"))?;
+            for (ty, enc, text) in defs {
+                definitions.insert(ty, (enc, text));
+            }
+        }
+
+        let mut stmt = self
+            .db
+            .prepare("SELECT topic_id, count(*), min(timestamp), max(timestamp) FROM messages GROUP BY topic_id")
+            .map_err(self.err("counting messages"))?;
+        let counts = stmt
+            .query_map([], |r| {
+                Ok((
+                    r.get::<_, i64>(0)?,
+                    r.get::<_, i64>(1)?,
+                    r.get::<_, i64>(2)?,
+                    r.get::<_, i64>(3)?,
+                ))
+            })
+            .map_err(self.err("counting messages"))?
+            .collect::<std::result::Result<Vec<_>, _>>()
+            .map_err(self.err("counting messages"))?;
+
+        let mut out = FileSummary::default();
+        for (id, name, ty, format, qos_text, hash) in rows {
+            if id < 0 {
+                return Err(BagError::other(
+                    &self.path,
+                    format!("topic {name} has a negative id {id}"),
+                ));
+            }
+            let qos = qos_from_yaml_string(&qos_text).map_err(|reason| BagError::Other {
+                path: self.path.clone(),
+                reason: format!("topic {name}: {reason}"),
+            })?;
+            let count = counts
+                .iter()
+                .find(|c| c.0 == id)
+                .map(|c| c.1 as u64)
+                .unwrap_or(0);
+            let schema = definitions.get(&ty).and_then(|(enc, text)| {
+                (!text.is_empty()).then(|| SchemaInfo {
+                    name: ty.clone(),
+                    encoding: enc.clone(),
+                    text: text.clone(),
+                })
+            });
+            out.connections.push(FileConnection {
+                storage_id: id as u64,
+                topic: name,
+                type_name: ty,
+                encoding: format,
+                qos,
+                type_description_hash: hash,
+                schema,
+                count,
+            });
+        }
+        for (id, _, min, max) in &counts {
+            if !out.connections.iter().any(|c| c.storage_id as i64 == *id) {
+                return Err(BagError::other(
+                    &self.path,
+                    format!("messages reference topic id {id}, which is not in the topics table"),
+                ));
+            }
+            let (min, max) = (*min.max(&0) as u64, *max.max(&0) as u64);
+            out.start = Some(out.start.map_or(min, |s| s.min(min)));
+            out.end = Some(out.end.map_or(max, |e| e.max(max)));
+        }
+        Ok(out)
+    }
+
+    pub(crate) fn stream<E, F>(
+        &self,
+        map: &[Option<usize>],
+        connections: &[Connection],
+        wanted: &[bool],
+        n: &mut u64,
+        f: &mut F,
+    ) -> Result<(), E>
+    where
+        E: From<BagError>,
+        F: FnMut(MessageRef<'_>) -> Result<(), E>,
+    {
+        let mut stmt = self
+            .db
+            .prepare("SELECT topic_id, timestamp, data FROM messages ORDER BY timestamp, id")
+            .map_err(self.err("reading messages"))?;
+        let mut rows = stmt.query([]).map_err(self.err("reading messages"))?;
+        while let Some(row) = rows.next().map_err(self.err("reading messages"))? {
+            let topic_id: i64 = row.get(0).map_err(self.err("reading messages"))?;
+            let ts: i64 = row.get(1).map_err(self.err("reading messages"))?;
+            let data = row
+                .get_ref(2)
+                .and_then(|v| v.as_blob().map_err(Into::into))
+                .map_err(self.err("reading message data"))?;
+            let Some(&Some(ci)) = usize::try_from(topic_id).ok().and_then(|i| map.get(i)) else {
+                return Err(BagError::other(
+                    &self.path,
+                    format!("a message references unknown topic id {topic_id}"),
+                )
+                .into());
+            };
+            if !wanted[ci] {
+                continue;
+            }
+            *n += 1;
+            let t = ts.max(0) as u64;
+            f(MessageRef {
+                connection: &connections[ci],
+                log_time: t,
+                publish_time: t,
+                sequence: 0,
+                data,
+            })?;
+        }
+        Ok(())
+    }
+}

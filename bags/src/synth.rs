@@ -1,0 +1,252 @@
+//! Synthetic bags: simulator episodes written as the node suite would
+//! publish them, without DDS. For tests, benchmarks and demos
+//! (`lkmrl-bag synth`).
+//!
+//! Each step k of an episode yields, at `t_k = start + (global step) · dt`:
+//! the observation (t_k), a belief (t_k + 0.2 ms) from a small Bayesian
+//! filter over the three level-0 types and a uniform "level1" hypothesis,
+//! the car's command (t_k + 0.5 ms) from the level-0 car, and the episode
+//! status after the step (t_k + 1 ms).
+
+use crate::error::Result;
+use crate::types::{default_topics, TOPIC_BELIEF, TOPIC_COMMAND, TOPIC_OBSERVATION, TOPIC_STATUS};
+use crate::writer::{BagWriter, TopicId, WriterOptions};
+use lkmrl_msgs::{ControlCommand, EpisodeStatus, Header, Observation, PedestrianBelief, Time};
+use lkmrl_sim::{
+    derive_seed, obs, Action, Agent, Env, Level0Car, Level0Pedestrian, Outcome, PedestrianType,
+    ScenarioConfig, SimRng,
+};
+use rand::SeedableRng;
+use std::path::Path;
+
+/// What to synthesise.
+#[derive(Debug, Clone)]
+pub struct SynthOptions {
+    pub episodes: u32,
+    pub seed: u64,
+    /// Log time of the first message, ns since the epoch.
+    pub start_ns: u64,
+    /// Pedestrian types, cycled over the episodes.
+    pub pedestrians: Vec<PedestrianType>,
+    pub scenario: ScenarioConfig,
+}
+
+impl Default for SynthOptions {
+    fn default() -> Self {
+        SynthOptions {
+            episodes: 3,
+            seed: 1,
+            start_ns: 1_700_000_000_000_000_000,
+            pedestrians: PedestrianType::ALL.to_vec(),
+            scenario: ScenarioConfig::default(),
+        }
+    }
+}
+
+/// Figures of a synthesised bag.
+#[derive(Debug, Clone, Default)]
+pub struct SynthReport {
+    pub episodes: u32,
+    pub steps: u64,
+    pub messages: u64,
+    pub outcomes: Vec<(u32, String, String)>,
+}
+
+const HYPOTHESES: [&str; 4] = ["level0_type1", "level0_type2", "level0_type3", "level1"];
+
+/// A minimal belief filter for synthetic data (the real one is in lkmrl-agent).
+struct MiniBelief {
+    models: Vec<Level0Pedestrian>,
+    p: [f32; 4],
+    updates: u32,
+}
+
+impl MiniBelief {
+    fn new(cfg: &ScenarioConfig) -> Self {
+        MiniBelief {
+            models: PedestrianType::ALL
+                .iter()
+                .map(|t| Level0Pedestrian::new(*t, cfg))
+                .collect(),
+            p: [0.25; 4],
+            updates: 0,
+        }
+    }
+
+    fn update(&mut self, prev: &lkmrl_sim::Observation, now: &lkmrl_sim::Observation) {
+        let Some(a) = Action::from_code_f32(now[obs::PED_ACTION]) else {
+            return;
+        };
+        let mut post = [0f32; 4];
+        for (i, m) in self.models.iter().enumerate() {
+            post[i] = m.probabilities(prev)[a.index()].max(0.02);
+        }
+        post[3] = 1.0 / 3.0;
+        let mut sum = 0.0;
+        for (post, p) in post.iter_mut().zip(&self.p) {
+            // switching prior: 2 % of the mass spread uniformly
+            *post *= 0.98 * p + 0.02 / 4.0;
+            sum += *post;
+        }
+        for (p, post) in self.p.iter_mut().zip(&post) {
+            *p = (post / sum).max(1e-4);
+        }
+        let s: f32 = self.p.iter().sum();
+        self.p.iter_mut().for_each(|x| *x /= s);
+        self.updates += 1;
+    }
+}
+
+fn time(ns: u64) -> Time {
+    Time::from_nanos(ns as i64)
+}
+
+/// Writes `opts.episodes` simulator episodes to a new bag at `dir`.
+pub fn synthesize(
+    dir: &Path,
+    opts: &SynthOptions,
+    wopts: &WriterOptions,
+    mut progress: impl FnMut(u32),
+) -> Result<SynthReport> {
+    let mut w = BagWriter::create(dir, wopts)?;
+    let topics = default_topics();
+    let ids: Vec<TopicId> = topics
+        .iter()
+        .map(|t| w.add_known_topic(&t.name, t.ty, std::slice::from_ref(&t.qos)))
+        .collect::<Result<_>>()?;
+    let id_of = |name: &str| ids[topics.iter().position(|t| t.name == name).expect("topic")];
+    let (t_obs, t_bel, t_cmd, t_sta) = (
+        id_of(TOPIC_OBSERVATION),
+        id_of(TOPIC_BELIEF),
+        id_of(TOPIC_COMMAND),
+        id_of(TOPIC_STATUS),
+    );
+    let cfg = &opts.scenario;
+    // Microsecond resolution: f32 0.05 is not exactly 50 ms.
+    let dt_ns = (cfg.dt as f64 * 1e6).round() as u64 * 1000;
+    let mut env = Env::new(cfg);
+    let mut car = Level0Car::new(cfg);
+    let mut report = SynthReport::default();
+    let mut global_step = 0u64;
+    let kinds = if opts.pedestrians.is_empty() {
+        PedestrianType::ALL.to_vec()
+    } else {
+        opts.pedestrians.clone()
+    };
+    for ep in 0..opts.episodes {
+        let kind = kinds[ep as usize % kinds.len()];
+        let mut ped = Level0Pedestrian::new(kind, cfg);
+        let seed = derive_seed(opts.seed, ep as u64);
+        let mut rng = SimRng::seed_from_u64(derive_seed(seed, u64::MAX));
+        let mut belief = MiniBelief::new(cfg);
+        let mut o = env.reset(seed);
+        let mut prev = o;
+        let mut step = 0u32;
+        let mut min_distance = env.clearance();
+        loop {
+            let t = opts.start_ns + global_step * dt_ns;
+            let header = Header::new(time(t), "road");
+            w.write_msg(
+                t_obs,
+                t,
+                &Observation::from_values(header.clone(), ep, step, &o),
+            )?;
+            if step > 0 {
+                belief.update(&prev, &o);
+            }
+            let (best, _) = belief
+                .p
+                .iter()
+                .enumerate()
+                .fold(
+                    (0, f32::MIN),
+                    |acc, (i, &p)| if p > acc.1 { (i, p) } else { acc },
+                );
+            let entropy: f32 = belief.p.iter().map(|&p| -p * p.ln()).sum();
+            w.write_msg(
+                t_bel,
+                t + 200_000,
+                &PedestrianBelief {
+                    header: header.clone(),
+                    episode_id: ep,
+                    step,
+                    hypotheses: HYPOTHESES.iter().map(|s| s.to_string()).collect(),
+                    probabilities: belief.p.to_vec(),
+                    most_likely: HYPOTHESES[best].to_string(),
+                    entropy,
+                    updates: belief.updates,
+                    oracle: false,
+                    note: String::new(),
+                },
+            )?;
+            let d = car.act(&o, &mut rng);
+            let pd = ped.act(&o, &mut rng);
+            let code = d.action.code();
+            w.write_msg(
+                t_cmd,
+                t + 500_000,
+                &ControlCommand {
+                    header: header.clone(),
+                    episode_id: ep,
+                    step,
+                    action: code,
+                    throttle: if code == 1 { 1.0 } else { 0.0 },
+                    brake: if code == -1 { 1.0 } else { 0.0 },
+                    action_probabilities: d.probs,
+                    cola_updates: 0,
+                    safety_override: false,
+                    override_reason: String::new(),
+                    decision_latency_us: 40.0,
+                },
+            )?;
+            let r = env.step(d.action, pd.action);
+            prev = o;
+            o = env.observation();
+            min_distance = min_distance.min(env.clearance().max(0.0));
+            step += 1;
+            global_step += 1;
+            report.steps += 1;
+            let outcome = match r.outcome {
+                None => EpisodeStatus::RUNNING,
+                Some(Outcome::Collision) => EpisodeStatus::COLLISION,
+                Some(Outcome::Arrived) => EpisodeStatus::ARRIVED,
+                Some(Outcome::Timeout) => EpisodeStatus::TIMEOUT,
+            };
+            let ts = t + 1_000_000;
+            w.write_msg(
+                t_sta,
+                ts,
+                &EpisodeStatus {
+                    header: Header::new(time(ts), "road"),
+                    episode_id: ep,
+                    step,
+                    outcome,
+                    car_return: env.car_return(),
+                    ped_return: env.pedestrian_return(),
+                    time_to_destination: if outcome == EpisodeStatus::ARRIVED {
+                        step as f32 * cfg.dt
+                    } else {
+                        f32::NAN
+                    },
+                    mean_car_speed: env.mean_car_speed(),
+                    min_distance,
+                    pedestrian_model: kind.name().to_string(),
+                    missed_deadlines: 0,
+                },
+            )?;
+            if let Some(out) = r.outcome {
+                report.outcomes.push((
+                    ep,
+                    kind.name().to_string(),
+                    format!("{out:?}").to_lowercase(),
+                ));
+                break;
+            }
+        }
+        report.episodes += 1;
+        progress(ep + 1);
+    }
+    report.messages = w.message_count();
+    w.finish()?;
+    Ok(report)
+}

@@ -1,0 +1,253 @@
+//! Writing and reading back: bag directories, bare .mcap files, sqlite3
+//! storage, compression variants, topic filters, recovery of a truncated
+//! recording.
+
+mod common;
+
+use common::*;
+use lkmrl_bags::qos::QosProfile;
+use lkmrl_bags::types::{TOPIC_COMMAND, TOPIC_OBSERVATION};
+use lkmrl_bags::{BagReader, BagWriter, ChunkCompression, StorageKind, WriterOptions};
+use lkmrl_msgs::{Header, Observation, RosMessage, Time};
+
+fn obs(i: u32) -> Observation {
+    let v: [f32; 12] = std::array::from_fn(|k| i as f32 * 0.5 + k as f32);
+    Observation::from_values(
+        Header::new(Time::from_nanos(i as i64 * 50_000_000), "road"),
+        1,
+        i,
+        &v,
+    )
+}
+
+#[test]
+fn typed_messages_roundtrip_every_compression() {
+    let dir = tmp("roundtrip");
+    for (i, c) in [
+        ChunkCompression::None,
+        ChunkCompression::Zstd,
+        ChunkCompression::Lz4,
+    ]
+    .into_iter()
+    .enumerate()
+    {
+        let bag = dir.join(format!("bag{i}"));
+        let opts = WriterOptions {
+            compression: c,
+            chunk_size: 4096, // many chunks
+            ..Default::default()
+        };
+        let mut w = BagWriter::create(&bag, &opts).unwrap();
+        let t = w
+            .add_typed_topic::<Observation>(TOPIC_OBSERVATION, &[QosProfile::reliable(10)])
+            .unwrap();
+        for k in 0..1000 {
+            w.write_msg(t, 1_000 + k as u64 * 10, &obs(k)).unwrap();
+        }
+        let meta = w.finish().unwrap();
+        assert_eq!(meta.message_count, 1000);
+        assert_eq!(meta.duration.nanoseconds, 9990);
+
+        for path in [bag.clone(), mcap_file(&bag)] {
+            let r = BagReader::open(&path).unwrap();
+            assert_eq!(r.storage(), StorageKind::Mcap);
+            assert_eq!(r.message_count(), 1000);
+            assert_eq!(r.time_range(), Some((1000, 10_990)));
+            let c = r.connection(TOPIC_OBSERVATION).unwrap();
+            assert_eq!(c.type_name, Observation::ROS_TYPE);
+            assert_eq!(c.offered_qos_profiles, vec![QosProfile::reliable(10)]);
+            assert_eq!(c.schema.as_ref().unwrap().text, Observation::SCHEMA);
+            let msgs = r.read_all(None).unwrap();
+            for (k, m) in msgs.iter().enumerate() {
+                let o: Observation = r.decode(c, &m.data, k as u64).unwrap();
+                assert_eq!(o, obs(k as u32));
+                assert_eq!(m.log_time, 1_000 + k as u64 * 10);
+                assert_eq!(m.sequence, k as u32);
+            }
+        }
+    }
+}
+
+#[test]
+fn synthetic_episodes_and_topic_filter() {
+    let dir = tmp("synth");
+    let bag = synth_bag(&dir, "b", 3, &WriterOptions::default());
+    let r = BagReader::open(&bag).unwrap();
+    assert_eq!(r.connections().len(), 4);
+    let per_topic: Vec<u64> = r.connections().iter().map(|c| c.message_count).collect();
+    assert!(per_topic.iter().all(|&n| n == per_topic[0] && n > 0));
+    let only = vec![TOPIC_COMMAND.to_string()];
+    let n = r
+        .for_each_message::<lkmrl_bags::BagError, _>(Some(&only), |m| {
+            assert_eq!(m.connection.topic, TOPIC_COMMAND);
+            Ok(())
+        })
+        .unwrap();
+    assert_eq!(n, per_topic[2]);
+    let sorted = r.read_all_sorted(None).unwrap();
+    assert!(sorted.windows(2).all(|w| w[0].log_time <= w[1].log_time));
+    // Asking for a topic that is not there names it.
+    let e = err_text(r.read_all(Some(&["/nope".to_string()])));
+    assert!(e.contains("/nope") && e.contains("not in the bag"), "{e}");
+    assert!(lkmrl_bags::info::info_text(&r, true).contains("Count: "));
+}
+
+/// rosbag2 sqlite3 storage, schema version 4 as rosbag2 (and rosbags) write it.
+#[test]
+fn sqlite3_storage_reads_like_mcap() {
+    let dir = tmp("sqlite");
+    let src = synth_bag(&dir, "src", 2, &WriterOptions::default());
+    let r = BagReader::open(&src).unwrap();
+    let msgs = r.read_all_sorted(None).unwrap();
+
+    let bag = dir.join("db");
+    std::fs::create_dir(&bag).unwrap();
+    let db_path = bag.join("db_0.db3");
+    let db = rusqlite::Connection::open(&db_path).unwrap();
+    db.execute_batch(
+        "CREATE TABLE schema(schema_version INTEGER PRIMARY KEY, ros_distro TEXT NOT NULL);
+         INSERT INTO schema VALUES (4, 'rosbags');
+         CREATE TABLE metadata(id INTEGER PRIMARY KEY, metadata_version INTEGER NOT NULL, metadata TEXT NOT NULL);
+         CREATE TABLE topics(id INTEGER PRIMARY KEY, name TEXT NOT NULL, type TEXT NOT NULL,
+           serialization_format TEXT NOT NULL, offered_qos_profiles TEXT NOT NULL, type_description_hash TEXT NOT NULL);
+         CREATE TABLE message_definitions(id INTEGER PRIMARY KEY, topic_type TEXT NOT NULL, encoding TEXT NOT NULL,
+           encoded_message_definition TEXT NOT NULL, type_description_hash TEXT NOT NULL);
+         CREATE TABLE messages(id INTEGER PRIMARY KEY, topic_id INTEGER NOT NULL, timestamp INTEGER NOT NULL, data BLOB NOT NULL);",
+    )
+    .unwrap();
+    for (i, c) in r.connections().iter().enumerate() {
+        db.execute(
+            "INSERT INTO topics VALUES (?1, ?2, ?3, 'cdr', ?4, '')",
+            rusqlite::params![
+                i as i64 + 1,
+                c.topic,
+                c.type_name,
+                lkmrl_bags::qos::qos_to_yaml_string(&c.offered_qos_profiles)
+            ],
+        )
+        .unwrap();
+        db.execute(
+            "INSERT INTO message_definitions VALUES (?1, ?2, 'ros2msg', ?3, '')",
+            rusqlite::params![i as i64 + 1, c.type_name, c.schema.as_ref().unwrap().text],
+        )
+        .unwrap();
+    }
+    db.execute_batch("BEGIN").unwrap();
+    for m in &msgs {
+        db.execute(
+            "INSERT INTO messages(topic_id, timestamp, data) VALUES (?1, ?2, ?3)",
+            rusqlite::params![m.connection as i64 + 1, m.log_time as i64, m.data],
+        )
+        .unwrap();
+    }
+    db.execute_batch("COMMIT").unwrap();
+    drop(db);
+
+    // Bare file.
+    let d = BagReader::open(&db_path).unwrap();
+    assert_eq!(d.storage(), StorageKind::Sqlite3);
+    let back = d.read_all(None).unwrap();
+    assert_eq!(back.len(), msgs.len());
+    for (a, b) in back.iter().zip(&msgs) {
+        assert_eq!(
+            d.connections()[a.connection].topic,
+            r.connections()[b.connection].topic
+        );
+        assert_eq!((a.log_time, &a.data), (b.log_time, &b.data));
+    }
+    assert_eq!(
+        d.connections()[0].offered_qos_profiles,
+        r.connections()[0].offered_qos_profiles
+    );
+    assert!(d.connections()[0].schema.is_some());
+
+    // Directory with metadata.yaml.
+    let mut meta = lkmrl_bags::BagMetadata::for_mcap(
+        "db_0.db3",
+        &d.connections()
+            .iter()
+            .map(|c| lkmrl_bags::metadata::TopicStats {
+                name: c.topic.clone(),
+                type_name: c.type_name.clone(),
+                offered_qos_profiles: c.offered_qos_profiles.clone(),
+                type_description_hash: String::new(),
+                message_count: c.message_count,
+            })
+            .collect::<Vec<_>>(),
+        d.time_range().map(|t| t.0),
+        d.time_range().map(|t| t.1),
+    );
+    meta.storage_identifier = "sqlite3".into();
+    meta.write(&bag).unwrap();
+    let dd = BagReader::open(&bag).unwrap();
+    assert_eq!(dd.read_all(None).unwrap(), back);
+}
+
+/// A recording cut off mid-file (what SIGKILL leaves: no summary, no
+/// footer, no metadata.yaml) is refused with a pointer to `recover`, and
+/// `recover` salvages everything up to the last flushed chunk.
+#[test]
+fn truncated_recording_is_recovered() {
+    let dir = tmp("recover");
+    let bag = dir.join("rec");
+    let opts = WriterOptions::default();
+    let mut w = BagWriter::create(&bag, &opts).unwrap();
+    let t = w
+        .add_typed_topic::<Observation>(TOPIC_OBSERVATION, &[QosProfile::reliable(10)])
+        .unwrap();
+    for k in 0..500 {
+        w.write_msg(t, 10 + k as u64, &obs(k)).unwrap();
+        if k % 100 == 99 {
+            w.flush().unwrap();
+        }
+    }
+    let mcap = w.mcap_path().to_path_buf();
+    let flushed_len = std::fs::metadata(&mcap).unwrap().len();
+    // Simulate the kill: keep only the bytes on disk after the 5th flush
+    // plus a partial record, drop the writer's finish.
+    let bytes = std::fs::read(&mcap).unwrap();
+    std::mem::forget(w);
+    let cut = (flushed_len as usize + 10).min(bytes.len());
+    std::fs::write(&mcap, &bytes[..cut]).unwrap();
+    let _ = std::fs::remove_file(bag.join("metadata.yaml"));
+
+    let e = err_text(BagReader::open(&bag));
+    assert!(
+        e.contains("metadata.yaml is missing") && e.contains("recover"),
+        "{e}"
+    );
+    let e = err_text(BagReader::open(&mcap));
+    assert!(
+        e.contains("truncated") && e.contains(&*mcap.to_string_lossy()),
+        "{e}"
+    );
+
+    let report = lkmrl_bags::recover::recover(&bag, None, true, &opts, |_| {}).unwrap();
+    assert_eq!(report.messages, 500);
+    assert_eq!(report.backups.len(), 1);
+    let r = BagReader::open(&bag).unwrap();
+    assert_eq!(r.message_count(), 500);
+    let c = r.connection(TOPIC_OBSERVATION).unwrap().clone();
+    for (k, m) in r.read_all(None).unwrap().iter().enumerate() {
+        assert_eq!(
+            r.decode::<Observation>(&c, &m.data, 0).unwrap(),
+            obs(k as u32)
+        );
+    }
+
+    // Cut inside the data: only complete chunks survive, nothing panics.
+    for frac in [0.3, 0.55, 0.8] {
+        let b2 = dir.join(format!("cut{}", (frac * 100.0) as u32));
+        std::fs::create_dir(&b2).unwrap();
+        let cut = (flushed_len as f64 * frac) as usize;
+        std::fs::write(b2.join("cut_0.mcap"), &bytes[..cut]).unwrap();
+        let out = dir.join(format!("out{}", (frac * 100.0) as u32));
+        let rep = lkmrl_bags::recover::recover(&b2, Some(&out), true, &opts, |_| {}).unwrap();
+        assert!(
+            rep.messages > 0 && rep.messages < 500,
+            "{frac}: {}",
+            rep.messages
+        );
+        assert_eq!(BagReader::open(&out).unwrap().message_count(), rep.messages);
+    }
+}
