@@ -2,10 +2,11 @@
 //! agents, and `BatchEnv::step` for N = 1, 64, 1024. Throughput is reported
 //! in environment steps.
 
-use criterion::{black_box, criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
+use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
 use lkmrl_sim::{
     run_episode, Action, BatchEnv, Env, Level0Car, Level0Pedestrian, PedestrianType, ScenarioConfig,
 };
+use std::hint::black_box;
 
 /// A fixed action cycle so the benchmark measures the step, not a generator.
 const CYCLE: [(Action, Action); 4] = [

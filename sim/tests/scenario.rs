@@ -233,8 +233,10 @@ fn pedestrian_rewards_match_hand_computation() {
 
 #[test]
 fn horizon_ends_the_episode() {
-    let mut cfg = ScenarioConfig::default();
-    cfg.horizon = 3;
+    let cfg = ScenarioConfig {
+        horizon: 3,
+        ..ScenarioConfig::default()
+    };
     let mut env = env_at(&cfg, state(0.0, 0.0, -5.0, 0.0, 1000));
     assert_eq!(env.step(Action::Cruise, Action::Cruise).outcome, None);
     assert_eq!(env.step(Action::Cruise, Action::Cruise).outcome, None);
