@@ -9,7 +9,7 @@
 2. times rosbags 0.11.9 writing the same payloads (rosbag2 MCAP, no
    compression and zstd chunks = CompressionMode.STORAGE) and reading them
    back raw (`Reader.messages()`, no deserialization), best of R runs;
-3. prints a markdown table with the ratios (docs/performance-bags.md).
+3. prints a markdown table with the ratios (docs/performance.md).
 """
 
 from __future__ import annotations

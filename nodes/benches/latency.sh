@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Node-suite benchmark (figures for docs/performance-nodes.md):
+# Node-suite benchmark (figures for docs/performance.md):
 #  1. end-to-end decision latency through DDS — observation published →
 #     command received, p50/p99 — measured by the same Rust client
 #     (nodes/examples/latency_probe.rs) against

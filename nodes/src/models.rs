@@ -32,6 +32,12 @@ pub fn load_policy(path: &str, what: &str, role: Role) -> anyhow::Result<(Policy
     Ok((net, meta))
 }
 
+/// Loads the level-1 pedestrian model at `path` (the `level1_pedestrian_model`
+/// parameter of the simulator and the inference node).
+pub fn load_level1_pedestrian(path: &str) -> anyhow::Result<(PolicyNet, ModelMeta)> {
+    load_policy(path, "level-1 pedestrian", Role::Pedestrian)
+}
+
 /// Loads the COLA gradient buffer.
 pub fn load_buffer(path: &str) -> anyhow::Result<GradientBuffer> {
     anyhow::ensure!(

@@ -313,29 +313,10 @@ impl PolicyCore {
         }
         self.last_step = Some(obs.step);
         let values = obs.values();
-        let cola_updates = |core: &Self| {
-            core.cola
-                .as_ref()
-                .map_or(0, |c| c.stats().updates_applied as u32)
-        };
 
         // Safety gate: never feed a bad observation to the network.
         if let Err(e) = self.bounds.validate(&values) {
-            let reason = e.to_string();
-            self.events.push(PolicyEvent::SafetyOverride {
-                episode: obs.episode_id,
-                step: obs.step,
-                reason: reason.clone(),
-            });
-            return PolicyDecision {
-                action: Action::Decelerate,
-                probs: [1.0, 0.0, 0.0],
-                safety_override: true,
-                override_reason: reason,
-                cola_updates: cola_updates(self),
-                belief: BeliefUse::Prior,
-                new_episode,
-            };
+            return self.safety_override(obs, e.to_string(), BeliefUse::Prior, new_episode);
         }
 
         // Belief: fresh, or the uniform prior (said once per episode).
@@ -388,20 +369,7 @@ impl PolicyCore {
         };
         if !probs.iter().all(|p| p.is_finite()) {
             let reason = "policy produced non-finite action probabilities".to_string();
-            self.events.push(PolicyEvent::SafetyOverride {
-                episode: obs.episode_id,
-                step: obs.step,
-                reason: reason.clone(),
-            });
-            return PolicyDecision {
-                action: Action::Decelerate,
-                probs: [1.0, 0.0, 0.0],
-                safety_override: true,
-                override_reason: reason,
-                cola_updates: cola_updates(self),
-                belief: belief_use,
-                new_episode,
-            };
+            return self.safety_override(obs, reason, belief_use, new_episode);
         }
         let action = self.cfg.selection.select(&probs, &mut self.rng);
         let override_reason = match &belief_use {
@@ -413,9 +381,39 @@ impl PolicyCore {
             probs,
             safety_override: false,
             override_reason,
-            cola_updates: cola_updates(self),
+            cola_updates: self.cola_updates(),
             belief: belief_use,
             new_episode,
         }
+    }
+
+    /// BRAKE with `safety_override` for `reason` (also queued as an event).
+    fn safety_override(
+        &mut self,
+        obs: &ObservationMsg,
+        reason: String,
+        belief: BeliefUse,
+        new_episode: bool,
+    ) -> PolicyDecision {
+        self.events.push(PolicyEvent::SafetyOverride {
+            episode: obs.episode_id,
+            step: obs.step,
+            reason: reason.clone(),
+        });
+        PolicyDecision {
+            action: Action::Decelerate,
+            probs: [1.0, 0.0, 0.0],
+            safety_override: true,
+            override_reason: reason,
+            cola_updates: self.cola_updates(),
+            belief,
+            new_episode,
+        }
+    }
+
+    fn cola_updates(&self) -> u32 {
+        self.cola
+            .as_ref()
+            .map_or(0, |c| c.stats().updates_applied as u32)
     }
 }

@@ -111,6 +111,28 @@ pub fn report_error(program: &str, e: &anyhow::Error) {
     eprintln!("{program}: error: {e:#}");
 }
 
+/// A node binary's `main` after argument parsing: [`start`], then `run`.
+/// Exits with success after `--print-params`, [`EXIT_USAGE`] when start-up
+/// fails and [`EXIT_FAILURE`] when `run` does (errors reported on stderr).
+pub fn main<P>(
+    program: &str,
+    common: &CommonArgs,
+    default_name: &str,
+    run: impl FnOnce(Startup<P>) -> anyhow::Result<()>,
+) -> ExitCode
+where
+    P: Serialize + DeserializeOwned + Default + Validate,
+{
+    match start::<P>(common, default_name) {
+        Ok(Some(startup)) => exit_with(program, run(startup), EXIT_FAILURE),
+        Ok(None) => ExitCode::SUCCESS,
+        Err(e) => {
+            report_error(program, &e);
+            ExitCode::from(EXIT_USAGE)
+        }
+    }
+}
+
 /// Runs a node's body, mapping errors to exit codes.
 pub fn exit_with(program: &str, result: anyhow::Result<()>, code_on_error: u8) -> ExitCode {
     match result {

@@ -211,26 +211,24 @@ pub(crate) fn summary_plot(path: &Path, episodes: &[EpisodeEval]) -> Result<()> 
         .disable_x_mesh()
         .draw()
         .map_err(err(path))?;
-    chart
-        .draw_series(episodes.iter().enumerate().filter_map(|(i, e)| {
-            e.agreement.map(|a| {
-                Rectangle::new(
-                    [(i as f32 + 0.1, 0.0), (i as f32 + 0.48, a as f32)],
-                    COLORS[0].filled(),
-                )
-            })
-        }))
-        .map_err(err(path))?;
-    chart
-        .draw_series(episodes.iter().enumerate().filter_map(|(i, e)| {
-            e.belief_accuracy.map(|a| {
-                Rectangle::new(
-                    [(i as f32 + 0.52, 0.0), (i as f32 + 0.9, a as f32)],
-                    COLORS[1].filled(),
-                )
-            })
-        }))
-        .map_err(err(path))?;
+    // One bar per value and episode: (value, bar's left and right edge, colour).
+    type Value = fn(&EpisodeEval) -> Option<f64>;
+    let bars: [(Value, f32, f32, RGBColor); 2] = [
+        (|e| e.agreement, 0.1, 0.48, COLORS[0]),
+        (|e| e.belief_accuracy, 0.52, 0.9, COLORS[1]),
+    ];
+    for (value, left, right, color) in bars {
+        chart
+            .draw_series(episodes.iter().enumerate().filter_map(|(i, e)| {
+                value(e).map(|a| {
+                    Rectangle::new(
+                        [(i as f32 + left, 0.0), (i as f32 + right, a as f32)],
+                        color.filled(),
+                    )
+                })
+            }))
+            .map_err(err(path))?;
+    }
     root.present().map_err(err(path))?;
     Ok(())
 }

@@ -5,12 +5,12 @@
 
 use clap::Parser;
 use futures::{FutureExt, StreamExt};
-use lkmrl_agent::{BeliefConfig, Role};
+use lkmrl_agent::BeliefConfig;
 use lkmrl_msgs::{Observation, PedestrianBelief};
 use lkmrl_nodes::cli::{args_os, CommonArgs};
 use lkmrl_nodes::config::{InferenceParams, INFERENCE_NODE, LEVEL1};
 use lkmrl_nodes::inference_core::{build_filter, InferenceCore, InferenceEvent};
-use lkmrl_nodes::runtime::{self, Startup, EXIT_FAILURE, EXIT_USAGE};
+use lkmrl_nodes::runtime::{self, Startup};
 use lkmrl_nodes::{models, ros, LkTopic};
 use std::pin::pin;
 use std::process::ExitCode;
@@ -32,25 +32,13 @@ struct Cli {
 
 fn main() -> ExitCode {
     let cli = Cli::parse_from(args_os());
-    let startup = match runtime::start::<InferenceParams>(&cli.common, INFERENCE_NODE) {
-        Ok(Some(s)) => s,
-        Ok(None) => return ExitCode::SUCCESS,
-        Err(e) => {
-            runtime::report_error(PROGRAM, &e);
-            return ExitCode::from(EXIT_USAGE);
-        }
-    };
-    runtime::exit_with(PROGRAM, run(startup), EXIT_FAILURE)
+    runtime::main::<InferenceParams>(PROGRAM, &cli.common, INFERENCE_NODE, run)
 }
 
 fn build_core(p: &InferenceParams) -> anyhow::Result<InferenceCore> {
     let scenario = models::load_scenario(&p.scenario_file)?;
     let level1 = if p.hypotheses.iter().any(|h| h == LEVEL1) {
-        let (net, meta) = models::load_policy(
-            &p.level1_pedestrian_model,
-            "level-1 pedestrian",
-            Role::Pedestrian,
-        )?;
+        let (net, meta) = models::load_level1_pedestrian(&p.level1_pedestrian_model)?;
         tracing::info!(
             "level-1 pedestrian hypothesis: model {} from {}",
             meta.name,

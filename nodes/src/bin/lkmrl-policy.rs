@@ -13,7 +13,7 @@ use lkmrl_msgs::{ControlCommand, Observation, PedestrianBelief};
 use lkmrl_nodes::cli::{args_os, CommonArgs};
 use lkmrl_nodes::config::{PolicyParams, POLICY_NODE};
 use lkmrl_nodes::policy_core::{PolicyCore, PolicyCoreConfig, PolicyEvent};
-use lkmrl_nodes::runtime::{self, Startup, EXIT_FAILURE, EXIT_USAGE};
+use lkmrl_nodes::runtime::{self, Startup};
 use lkmrl_nodes::{models, ros, LkTopic};
 use std::pin::pin;
 use std::process::ExitCode;
@@ -38,15 +38,7 @@ struct Cli {
 
 fn main() -> ExitCode {
     let cli = Cli::parse_from(args_os());
-    let startup = match runtime::start::<PolicyParams>(&cli.common, POLICY_NODE) {
-        Ok(Some(s)) => s,
-        Ok(None) => return ExitCode::SUCCESS,
-        Err(e) => {
-            runtime::report_error(PROGRAM, &e);
-            return ExitCode::from(EXIT_USAGE);
-        }
-    };
-    runtime::exit_with(PROGRAM, run(startup), EXIT_FAILURE)
+    runtime::main::<PolicyParams>(PROGRAM, &cli.common, POLICY_NODE, run)
 }
 
 fn build_core(p: &PolicyParams) -> anyhow::Result<PolicyCore> {

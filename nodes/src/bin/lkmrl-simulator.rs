@@ -15,12 +15,12 @@
 use clap::Parser;
 use futures::stream::FusedStream;
 use futures::{FutureExt, StreamExt};
-use lkmrl_agent::{PolicyNet, Role};
+use lkmrl_agent::PolicyNet;
 use lkmrl_msgs::{ControlCommand, EpisodeStatus, Observation, PedestrianBelief};
 use lkmrl_nodes::cli::{args_os, CommonArgs};
 use lkmrl_nodes::config::{SimMode, SimulatorParams, SIMULATOR_NODE};
 use lkmrl_nodes::report::{EpisodeRecord, Summary};
-use lkmrl_nodes::runtime::{self, Startup, EXIT_FAILURE, EXIT_USAGE};
+use lkmrl_nodes::runtime::{self, Startup};
 use lkmrl_nodes::sim_core::{
     classify_command, command_action, pedestrian_agent, BeliefTally, CommandMatch, HeldCommand,
     ModelSchedule, SimCore,
@@ -60,18 +60,12 @@ struct Cli {
 
 fn main() -> ExitCode {
     let cli = Cli::parse_from(args_os());
-    let mut startup = match runtime::start::<SimulatorParams>(&cli.common, SIMULATOR_NODE) {
-        Ok(Some(s)) => s,
-        Ok(None) => return ExitCode::SUCCESS,
-        Err(e) => {
-            runtime::report_error(PROGRAM, &e);
-            return ExitCode::from(EXIT_USAGE);
+    runtime::main::<SimulatorParams>(PROGRAM, &cli.common, SIMULATOR_NODE, |mut startup| {
+        if let Some(path) = cli.summary_json {
+            startup.params.summary_json = path.display().to_string();
         }
-    };
-    if let Some(path) = cli.summary_json {
-        startup.params.summary_json = path.display().to_string();
-    }
-    runtime::exit_with(PROGRAM, run(startup), EXIT_FAILURE)
+        run(startup)
+    })
 }
 
 type CmdItem = ReadResult<(ControlCommand, MessageInfo)>;
@@ -103,6 +97,39 @@ struct Io<'a, C, B, S> {
     tallies: BTreeMap<u32, BeliefTally>,
     /// Commands for another episode than the current one.
     stray_commands: u64,
+}
+
+struct EpisodeSettings {
+    mode: SimMode,
+    timeout: Duration,
+    period: Duration,
+    default_action: Action,
+    status_period: u32,
+}
+
+/// Counts a command that is not the one waited for.
+fn stray(sim: &mut SimCore, cmd: &ControlCommand, m: CommandMatch, strays: &mut u64) {
+    match m {
+        CommandMatch::OtherEpisode => {
+            *strays += 1;
+            tracing::debug!(
+                "ignoring command for episode {} step {} (current episode {})",
+                cmd.episode_id,
+                cmd.step,
+                sim.episode_id
+            );
+        }
+        CommandMatch::Late | CommandMatch::Early => {
+            sim.note_command(cmd, None);
+            tracing::debug!(
+                "ignoring command for step {} of episode {} (current step {})",
+                cmd.step,
+                cmd.episode_id,
+                sim.step_index()
+            );
+        }
+        CommandMatch::Current => {}
+    }
 }
 
 impl<C, B, S> Io<'_, C, B, S>
@@ -172,221 +199,168 @@ where
     async fn publish_status(&self, sim: &SimCore) {
         ros::publish(self.status_pub, LkTopic::EpisodeStatus, sim.status_msg()).await;
     }
-}
 
-struct EpisodeSettings {
-    mode: SimMode,
-    timeout: Duration,
-    period: Duration,
-    default_action: Action,
-    status_period: u32,
-}
-
-/// Counts a command that is not the one waited for.
-fn stray(sim: &mut SimCore, cmd: &ControlCommand, m: CommandMatch, strays: &mut u64) {
-    match m {
-        CommandMatch::OtherEpisode => {
-            *strays += 1;
-            tracing::debug!(
-                "ignoring command for episode {} step {} (current episode {})",
-                cmd.episode_id,
-                cmd.step,
-                sim.episode_id
-            );
-        }
-        CommandMatch::Late | CommandMatch::Early => {
-            sim.note_command(cmd, None);
-            tracing::debug!(
-                "ignoring command for step {} of episode {} (current step {})",
-                cmd.step,
-                cmd.episode_id,
-                sim.step_index()
-            );
-        }
-        CommandMatch::Current => {}
-    }
-}
-
-async fn lockstep_episode<C, B, S>(
-    io: &mut Io<'_, C, B, S>,
-    sim: &mut SimCore,
-    s: &EpisodeSettings,
-) -> EpisodeEnd
-where
-    C: FusedStream<Item = CmdItem>,
-    B: FusedStream<Item = BeliefItem>,
-    S: Future<Output = ()> + futures::future::FusedFuture,
-{
-    loop {
-        let step = sim.step_index();
-        let sent = io.publish_observation(sim).await;
-        let deadline = sent + s.timeout;
-        let action = loop {
-            match io.next(deadline).await {
-                Event::Command(cmd, at) => {
-                    let m = classify_command(&cmd, sim.episode_id, step);
-                    if m != CommandMatch::Current {
-                        stray(sim, &cmd, m, &mut io.stray_commands);
-                        continue;
+    async fn lockstep_episode(&mut self, sim: &mut SimCore, s: &EpisodeSettings) -> EpisodeEnd {
+        loop {
+            let step = sim.step_index();
+            let sent = self.publish_observation(sim).await;
+            let deadline = sent + s.timeout;
+            let action = loop {
+                match self.next(deadline).await {
+                    Event::Command(cmd, at) => {
+                        let m = classify_command(&cmd, sim.episode_id, step);
+                        if m != CommandMatch::Current {
+                            stray(sim, &cmd, m, &mut self.stray_commands);
+                            continue;
+                        }
+                        let rtt = at.duration_since(sent).as_secs_f64() * 1e6;
+                        sim.note_command(&cmd, Some(rtt));
+                        match command_action(&cmd) {
+                            Some(a) => break Some(a),
+                            None => {
+                                tracing::warn!(
+                                    "episode {} step {step}: command has unknown action code {}; \
+                                     applying {:?}",
+                                    sim.episode_id,
+                                    cmd.action,
+                                    s.default_action
+                                );
+                                break None;
+                            }
+                        }
                     }
-                    let rtt = at.duration_since(sent).as_secs_f64() * 1e6;
-                    sim.note_command(&cmd, Some(rtt));
-                    match command_action(&cmd) {
-                        Some(a) => break Some(a),
-                        None => {
+                    Event::Deadline => {
+                        if sim.missed_deadlines == 0 {
                             tracing::warn!(
-                                "episode {} step {step}: command has unknown action code {}; \
-                                 applying {:?}",
+                                "episode {} step {step}: no command within {} ms; applying {:?} \
+                                 (missed deadline; further ones this episode at debug level)",
                                 sim.episode_id,
-                                cmd.action,
+                                s.timeout.as_millis(),
                                 s.default_action
                             );
-                            break None;
+                        } else {
+                            tracing::debug!(
+                                "episode {} step {step}: missed deadline",
+                                sim.episode_id
+                            );
                         }
+                        break None;
+                    }
+                    Event::Stop => return EpisodeEnd::Interrupted,
+                }
+            };
+            if action.is_none() {
+                sim.missed_deadlines += 1;
+            }
+            if sim.step(action.unwrap_or(s.default_action)).is_some() {
+                return EpisodeEnd::Finished;
+            }
+            if s.status_period > 0 && sim.step_index().is_multiple_of(s.status_period) {
+                self.publish_status(sim).await;
+            }
+        }
+    }
+
+    async fn realtime_episode(&mut self, sim: &mut SimCore, s: &EpisodeSettings) -> EpisodeEnd {
+        let mut held = HeldCommand::default();
+        let mut sent = self.publish_observation(sim).await;
+        let mut next_tick = sent + s.period;
+        loop {
+            match self.next(next_tick).await {
+                Event::Command(cmd, at) => {
+                    let step = sim.step_index();
+                    let m = classify_command(&cmd, sim.episode_id, step);
+                    if m == CommandMatch::Current {
+                        let rtt = at.duration_since(sent).as_secs_f64() * 1e6;
+                        sim.note_command(&cmd, Some(rtt));
+                    } else {
+                        stray(sim, &cmd, m, &mut self.stray_commands);
+                    }
+                    if m != CommandMatch::OtherEpisode && !held.offer(&cmd, sim.episode_id) {
+                        tracing::debug!("command with action code {} not held", cmd.action);
                     }
                 }
                 Event::Deadline => {
-                    if sim.missed_deadlines == 0 {
-                        tracing::warn!(
-                            "episode {} step {step}: no command within {} ms; applying {:?} \
-                             (missed deadline; further ones this episode at debug level)",
-                            sim.episode_id,
-                            s.timeout.as_millis(),
-                            s.default_action
+                    let step = sim.step_index();
+                    let (action, on_time) = held.at_tick(sim.episode_id, step, s.default_action);
+                    if !on_time {
+                        sim.missed_deadlines += 1;
+                        tracing::debug!(
+                            "episode {} step {step}: no command for this step by the tick; \
+                             applying {action:?}",
+                            sim.episode_id
                         );
-                    } else {
-                        tracing::debug!("episode {} step {step}: missed deadline", sim.episode_id);
                     }
-                    break None;
+                    if sim.step(action).is_some() {
+                        return EpisodeEnd::Finished;
+                    }
+                    let now = Instant::now();
+                    next_tick += s.period;
+                    if next_tick + s.period < now {
+                        tracing::warn!(
+                            "real-time loop is {} ms behind; skipping ahead",
+                            (now - next_tick).as_millis()
+                        );
+                        next_tick = now + s.period;
+                    }
+                    sent = self.publish_observation(sim).await;
+                    if s.status_period > 0 && sim.step_index().is_multiple_of(s.status_period) {
+                        self.publish_status(sim).await;
+                    }
                 }
                 Event::Stop => return EpisodeEnd::Interrupted,
             }
-        };
-        if action.is_none() {
-            sim.missed_deadlines += 1;
-        }
-        if sim.step(action.unwrap_or(s.default_action)).is_some() {
-            return EpisodeEnd::Finished;
-        }
-        if s.status_period > 0 && sim.step_index().is_multiple_of(s.status_period) {
-            io.publish_status(sim).await;
         }
     }
-}
 
-async fn realtime_episode<C, B, S>(
-    io: &mut Io<'_, C, B, S>,
-    sim: &mut SimCore,
-    s: &EpisodeSettings,
-) -> EpisodeEnd
-where
-    C: FusedStream<Item = CmdItem>,
-    B: FusedStream<Item = BeliefItem>,
-    S: Future<Output = ()> + futures::future::FusedFuture,
-{
-    let mut held = HeldCommand::default();
-    let mut sent = io.publish_observation(sim).await;
-    let mut next_tick = sent + s.period;
-    loop {
-        match io.next(next_tick).await {
-            Event::Command(cmd, at) => {
-                let step = sim.step_index();
-                let m = classify_command(&cmd, sim.episode_id, step);
-                if m == CommandMatch::Current {
-                    let rtt = at.duration_since(sent).as_secs_f64() * 1e6;
-                    sim.note_command(&cmd, Some(rtt));
-                } else {
-                    stray(sim, &cmd, m, &mut io.stray_commands);
-                }
-                if m != CommandMatch::OtherEpisode && !held.offer(&cmd, sim.episode_id) {
-                    tracing::debug!("command with action code {} not held", cmd.action);
-                }
+    /// Waits until `want_readers` observation subscribers and (lock-step) a
+    /// command publisher matched. `Ok(false)` when stopped meanwhile.
+    async fn wait_for_peers(
+        &mut self,
+        node: &Node,
+        namespace: &str,
+        p: &SimulatorParams,
+    ) -> anyhow::Result<bool> {
+        let want_cmd = p.mode == SimMode::Lockstep && p.wait_for_command_publisher;
+        let obs_topic = LkTopic::Observation.full_name(namespace);
+        let cmd_topic = LkTopic::ControlCommand.full_name(namespace);
+        let started = Instant::now();
+        let mut last_report = started;
+        loop {
+            // Discovered endpoints on the DDS topics (this node has no reader of
+            // its own observations nor writer of commands, so all are remote).
+            let readers = node.subscription_count(&obs_topic);
+            let writers = node.publisher_count(&cmd_topic);
+            if readers >= p.wait_for_subscribers && (!want_cmd || writers >= 1) {
+                tracing::info!(
+                    "peers matched after {:.2} s: {readers} observation subscriber(s), {writers} \
+                     command publisher(s)",
+                    started.elapsed().as_secs_f64()
+                );
+                return Ok(true);
             }
-            Event::Deadline => {
-                let step = sim.step_index();
-                let (action, on_time) = held.at_tick(sim.episode_id, step, s.default_action);
-                if !on_time {
-                    sim.missed_deadlines += 1;
-                    tracing::debug!(
-                        "episode {} step {step}: no command for this step by the tick; \
-                         applying {action:?}",
-                        sim.episode_id
-                    );
-                }
-                if sim.step(action).is_some() {
-                    return EpisodeEnd::Finished;
-                }
-                let now = Instant::now();
-                next_tick += s.period;
-                if next_tick + s.period < now {
-                    tracing::warn!(
-                        "real-time loop is {} ms behind; skipping ahead",
-                        (now - next_tick).as_millis()
-                    );
-                    next_tick = now + s.period;
-                }
-                sent = io.publish_observation(sim).await;
-                if s.status_period > 0 && sim.step_index().is_multiple_of(s.status_period) {
-                    io.publish_status(sim).await;
-                }
+            if p.start_timeout_s > 0.0 && started.elapsed().as_secs_f64() > p.start_timeout_s {
+                anyhow::bail!(
+                    "gave up after {} s waiting for peers: {readers}/{} observation subscribers, \
+                     {writers} command publisher(s){} — start the inference and policy nodes \
+                     (launch_scripts/run_nodes.sh) in the same domain and namespace, or set \
+                     wait_for_subscribers:=0 / wait_for_command_publisher:=false",
+                    p.start_timeout_s,
+                    p.wait_for_subscribers,
+                    if want_cmd { " (need 1)" } else { "" }
+                );
             }
-            Event::Stop => return EpisodeEnd::Interrupted,
-        }
-    }
-}
-
-/// Waits until `want_readers` observation subscribers and (lock-step) a
-/// command publisher matched. `Ok(false)` when stopped meanwhile.
-async fn wait_for_peers<C, B, S>(
-    io: &mut Io<'_, C, B, S>,
-    node: &Node,
-    namespace: &str,
-    p: &SimulatorParams,
-) -> anyhow::Result<bool>
-where
-    C: FusedStream<Item = CmdItem>,
-    B: FusedStream<Item = BeliefItem>,
-    S: Future<Output = ()> + futures::future::FusedFuture,
-{
-    let want_cmd = p.mode == SimMode::Lockstep && p.wait_for_command_publisher;
-    let obs_topic = LkTopic::Observation.full_name(namespace);
-    let cmd_topic = LkTopic::ControlCommand.full_name(namespace);
-    let started = Instant::now();
-    let mut last_report = started;
-    loop {
-        // Discovered endpoints on the DDS topics (this node has no reader of
-        // its own observations nor writer of commands, so all are remote).
-        let readers = node.subscription_count(&obs_topic);
-        let writers = node.publisher_count(&cmd_topic);
-        if readers >= p.wait_for_subscribers && (!want_cmd || writers >= 1) {
-            tracing::info!(
-                "peers matched after {:.2} s: {readers} observation subscriber(s), {writers} \
-                 command publisher(s)",
-                started.elapsed().as_secs_f64()
-            );
-            return Ok(true);
-        }
-        if p.start_timeout_s > 0.0 && started.elapsed().as_secs_f64() > p.start_timeout_s {
-            anyhow::bail!(
-                "gave up after {} s waiting for peers: {readers}/{} observation subscribers, \
-                 {writers} command publisher(s){} — start the inference and policy nodes \
-                 (launch_scripts/run_nodes.sh) in the same domain and namespace, or set \
-                 wait_for_subscribers:=0 / wait_for_command_publisher:=false",
-                p.start_timeout_s,
-                p.wait_for_subscribers,
-                if want_cmd { " (need 1)" } else { "" }
-            );
-        }
-        if last_report.elapsed() > Duration::from_secs(5) {
-            last_report = Instant::now();
-            tracing::info!(
-                "waiting for peers: {readers}/{} observation subscribers, {writers} command \
-                 publisher(s)",
-                p.wait_for_subscribers
-            );
-        }
-        if !io.pause(Instant::now() + Duration::from_millis(50)).await {
-            return Ok(false);
+            if last_report.elapsed() > Duration::from_secs(5) {
+                last_report = Instant::now();
+                tracing::info!(
+                    "waiting for peers: {readers}/{} observation subscribers, {writers} command \
+                     publisher(s)",
+                    p.wait_for_subscribers
+                );
+            }
+            if !self.pause(Instant::now() + Duration::from_millis(50)).await {
+                return Ok(false);
+            }
         }
     }
 }
@@ -400,11 +374,7 @@ struct Prepared {
 fn prepare(p: &SimulatorParams) -> anyhow::Result<Prepared> {
     let scenario = models::load_scenario(&p.scenario_file)?;
     let level1 = if p.uses_level1() {
-        let (net, meta) = models::load_policy(
-            &p.level1_pedestrian_model,
-            "level-1 pedestrian",
-            Role::Pedestrian,
-        )?;
+        let (net, meta) = models::load_level1_pedestrian(&p.level1_pedestrian_model)?;
         tracing::info!(
             "level-1 pedestrian {} from {}",
             meta.name,
@@ -474,7 +444,7 @@ fn run(startup: Startup<SimulatorParams>) -> anyhow::Result<()> {
         };
         if p.wait_for_subscribers > 0 || p.mode == SimMode::Lockstep && p.wait_for_command_publisher
         {
-            if !wait_for_peers(&mut io, node, namespace, p).await? {
+            if !io.wait_for_peers(node, namespace, p).await? {
                 tracing::info!("stopped before the first episode");
                 return Ok(());
             }
@@ -519,8 +489,8 @@ fn run(startup: Startup<SimulatorParams>) -> anyhow::Result<()> {
             io.truth.insert(episode, model);
             io.publish_status(&sim).await;
             let end = match settings.mode {
-                SimMode::Lockstep => lockstep_episode(&mut io, &mut sim, &settings).await,
-                SimMode::Realtime => realtime_episode(&mut io, &mut sim, &settings).await,
+                SimMode::Lockstep => io.lockstep_episode(&mut sim, &settings).await,
+                SimMode::Realtime => io.realtime_episode(&mut sim, &settings).await,
             };
             // The final status (the outcome; RUNNING when interrupted).
             io.publish_status(&sim).await;
