@@ -84,6 +84,11 @@ pub struct A3cConfig {
     pub log_every: u64,
     /// Episodes between checkpoints (0 = none).
     pub checkpoint_every: u64,
+    /// Fine-tuning only (level 2): start from the base model's final Adam
+    /// moments and step count (`<base>.optim.json`, written by every stage)
+    /// instead of fresh ones. Fresh moments make the first updates move every
+    /// parameter by ≈ lr (Adam's bias-corrected first steps are ≈ lr·sign g).
+    pub carry_optimizer_state: bool,
 }
 
 /// The plateau rule: the episodes are cut into consecutive blocks of
@@ -139,6 +144,7 @@ impl Default for A3cConfig {
             plateau: PlateauConfig::default(),
             log_every: 500,
             checkpoint_every: 5000,
+            carry_optimizer_state: false,
         }
     }
 }
@@ -227,6 +233,14 @@ impl FlatAdam {
             params[i] -= step * self.m[i] / (self.v[i].sqrt() + eps);
         }
     }
+}
+
+/// The optimiser state a stage ends with (`<name>.optim.json`), so a
+/// fine-tune can continue it.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct OptimizerState {
+    pub actor_adam: FlatAdam,
+    pub critic_adam: FlatAdam,
 }
 
 /// Everything the workers share; also what a checkpoint stores.

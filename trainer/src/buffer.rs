@@ -5,12 +5,25 @@
 //! stored at (episode, window), in the agent crate's buffer format
 //! ([`GradientBufferWriter`]).
 //!
-//! The window's loss is exactly the training loss's actor part
-//! ([`crate::a3c::segment_gradients`]): n-step returns over the window
-//! (n = L), bootstrapped from the base critic at the window's end unless the
-//! episode terminated there, advantage `R - V`, entropy bonus. Each stored
-//! gradient is clipped to the training run's `max_grad_norm` (as the
-//! training updates were), so COLA's `α` means the same as a learning step.
+//! Convention of the stored gradient (the paper's `∇J` of Algorithm 1, in
+//! the units of its reward): the gradient of the window's policy-gradient
+//! loss
+//!
+//! `ℓ_w = Σ_{t in window} [ −log π(a_t|s_t) · Â_t − β H(π(·|s_t)) ]`,
+//!
+//! **summed** (not averaged) over the L steps, on **unscaled** rewards:
+//! `Â_t = R_t − V(s_t)/reward_scale`, with `R_t` the n-step return over the
+//! window (n = L, γ as in training) bootstrapped from the base critic at the
+//! window's end unless the episode terminated there. The critic was trained
+//! on rewards × `reward_scale`, so its values are divided by it. β is
+//! `BufferConfig::entropy_coef` (default 0: `J` has no entropy term). No
+//! clipping unless `BufferConfig::clip_norm > 0`.
+//!
+//! Why: COLA's step `θ ← θ − (α/D) Σ g` then means "α times the sample mean
+//! of the window's return gradient", independent of the trainer's
+//! numerical conveniences (the A3C loss divides by n and scales rewards by
+//! 0.1 for the car, which shrank the stored gradients 100× and made the
+//! paper's α = 1e-3 a no-op).
 
 use crate::a3c::{actor_loss_gradient, clip_global_norm, A3cConfig, Batch};
 use crate::config::BufferConfig;
@@ -43,7 +56,9 @@ pub struct BufferSummary {
     pub windows: usize,
     pub mean_return: f32,
     pub collision_rate: f32,
+    /// Mean and maximum L2 norm of the stored gradients (before clipping).
     pub mean_gradient_norm: f32,
+    pub max_gradient_norm: f32,
 }
 
 /// The windows of one episode of `base` against `ped`.
@@ -64,8 +79,15 @@ fn episode_gradients(
     let mut windows = Vec::new();
     let mut norms = Vec::new();
     let mut batch = Batch::with_capacity(cfg.window);
+    // n_steps = 1: the A3C loss is divided by n_steps, so this makes it the
+    // sum over the window. The batch holds scaled rewards (to match the
+    // critic); the gradient is divided by reward_scale afterwards, so the
+    // entropy weight is multiplied by it here to stay β in unscaled units.
+    let scale = a3c.reward_scale;
+    anyhow::ensure!(scale > 0.0, "reward_scale must be positive");
     let step_cfg = A3cConfig {
-        n_steps: cfg.window,
+        n_steps: 1,
+        entropy_coef: cfg.entropy_coef * scale,
         ..a3c.clone()
     };
     let outcome = loop {
@@ -101,7 +123,8 @@ fn episode_gradients(
                 &step_cfg,
                 &mut g,
             )?;
-            norms.push(clip_global_norm(&mut g, a3c.max_grad_norm));
+            g.iter_mut().for_each(|x| *x /= scale);
+            norms.push(clip_global_norm(&mut g, cfg.clip_norm));
             windows.push(g);
         }
         if let Some(o) = ended {
@@ -189,6 +212,7 @@ pub fn collect(
                 .count() as f32
                 / n,
             mean_gradient_norm: norms.iter().sum::<f32>() / norms.len().max(1) as f32,
+            max_gradient_norm: norms.iter().copied().fold(0.0, f32::max),
         });
     }
     Ok((writer.finish()?, summaries))
@@ -216,10 +240,11 @@ pub fn build_and_save(
         "seed": seed,
         "config": cfg,
         "loss": {
+            "convention": "sum over the window's L steps of -log pi(a|s) * A - beta * H, unscaled rewards (A = R - V / reward_scale, R the L-step return bootstrapped from the base critic)",
             "gamma": a3c.gamma,
-            "entropy_coef": a3c.entropy_coef,
-            "reward_scale": a3c.reward_scale,
-            "clip_norm": a3c.max_grad_norm,
+            "entropy_coef": cfg.entropy_coef,
+            "critic_reward_scale": a3c.reward_scale,
+            "clip_norm": cfg.clip_norm,
         },
         "hypotheses": summaries,
     });

@@ -62,6 +62,13 @@ pub struct BufferConfig {
     pub max_windows: usize,
     /// Store gradients as f16 (half the size) rather than f32.
     pub f16: bool,
+    /// Entropy bonus weight β in the stored loss, in unscaled reward units
+    /// (0 = the pure policy gradient of the objective J, which has no
+    /// entropy term).
+    pub entropy_coef: f32,
+    /// Clip each stored gradient to this global L2 norm (0 = no clipping:
+    /// the stored gradient is the window's policy-gradient estimate).
+    pub clip_norm: f32,
 }
 
 impl Default for BufferConfig {
@@ -71,6 +78,8 @@ impl Default for BufferConfig {
             window: 10,
             max_windows: 60,
             f16: true,
+            entropy_coef: 0.0,
+            clip_norm: 0.0,
         }
     }
 }

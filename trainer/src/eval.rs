@@ -114,7 +114,12 @@ pub struct EpisodeRecord {
     pub outcome: Outcome,
     pub steps: u32,
     pub mean_speed: f32,
+    /// Steps whose most likely hypothesis of the belief the COLA draws
+    /// follow (oracle: the true type) is the truth.
     pub belief_correct: u32,
+    /// Steps whose most likely hypothesis of the Bayesian filter (run in
+    /// both modes) is the truth.
+    pub filter_correct: u32,
     pub belief_steps: u32,
     pub car_speed: Vec<f32>,
     pub ped_speed: Vec<f32>,
@@ -155,6 +160,7 @@ fn run_one(
         steps: 0,
         mean_speed: 0.0,
         belief_correct: 0,
+        filter_correct: 0,
         belief_steps: 0,
         car_speed: Vec::new(),
         ped_speed: Vec::new(),
@@ -165,13 +171,15 @@ fn run_one(
             CarAgent::Cola(c) => {
                 let d = c.act(&obs, &mut rng);
                 let b = c.belief();
-                let inferred = b.inferred_probabilities();
-                let best =
-                    (0..inferred.len())
-                        .fold(0, |m, i| if inferred[i] > inferred[m] { i } else { m });
+                let argmax =
+                    |p: &[f32]| (0..p.len()).fold(0, |m, i| if p[i] > p[m] { i } else { m });
+                let truth_index = b.index_of(truth);
                 rec.belief_steps += 1;
-                if b.index_of(truth) == Some(best) {
+                if truth_index == Some(argmax(b.probabilities())) {
                     rec.belief_correct += 1;
+                }
+                if truth_index == Some(argmax(b.inferred_probabilities())) {
+                    rec.filter_correct += 1;
                 }
                 d
             }
@@ -293,8 +301,11 @@ pub struct CellStats {
     /// Mean time to destination over arrived episodes, s.
     pub time_to_destination: Option<f64>,
     pub time_to_destination_ci: Option<f64>,
-    /// Fraction of steps whose most likely inferred hypothesis is the truth.
+    /// Fraction of steps whose most likely hypothesis of the belief the
+    /// COLA draws follow is the truth (oracle: 1 by construction).
     pub belief_accuracy: Option<f64>,
+    /// The same for the Bayesian filter (run alongside in oracle mode).
+    pub filter_accuracy: Option<f64>,
 }
 
 pub fn stats(car: &str, ped: &str, recs: &[EpisodeRecord], dt: f32) -> CellStats {
@@ -324,6 +335,7 @@ pub fn stats(car: &str, ped: &str, recs: &[EpisodeRecord], dt: f32) -> CellStats
     };
     let bsteps: u64 = recs.iter().map(|r| r.belief_steps as u64).sum();
     let bcorrect: u64 = recs.iter().map(|r| r.belief_correct as u64).sum();
+    let fcorrect: u64 = recs.iter().map(|r| r.filter_correct as u64).sum();
     CellStats {
         car: car.into(),
         pedestrian: ped.into(),
@@ -339,6 +351,7 @@ pub fn stats(car: &str, ped: &str, recs: &[EpisodeRecord], dt: f32) -> CellStats
         time_to_destination: tt,
         time_to_destination_ci: tt_ci,
         belief_accuracy: (bsteps > 0).then(|| bcorrect as f64 / bsteps as f64),
+        filter_accuracy: (bsteps > 0).then(|| fcorrect as f64 / bsteps as f64),
     }
 }
 
@@ -381,15 +394,19 @@ pub fn fmt_opt(v: Option<f64>, digits: usize) -> String {
     v.map_or("—".into(), |x| format!("{x:.digits$}"))
 }
 
+fn pct(v: Option<f64>) -> String {
+    v.map_or("—".into(), |x| format!("{:.1}%", 100.0 * x))
+}
+
 /// Markdown table of cells.
 pub fn table(cells: &[CellStats]) -> String {
     let mut s = String::from(
-        "| car | pedestrian | episodes | mean reward (±95%) | std reward | collision rate [95% Wilson] | arrival rate | mean step speed m/s | time to destination s (±95%) | belief accuracy |\n| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |\n",
+        "| car | pedestrian | episodes | mean reward (±95%) | std reward | collision rate [95% Wilson] | arrival rate | mean step speed m/s | time to destination s (±95%) | accuracy of the belief COLA uses | accuracy of the inferred filter |\n| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |\n",
     );
     for c in cells {
         let _ = writeln!(
             s,
-            "| {} | {} | {} | {:.2} ± {:.2} | {:.2} | {:.2}% [{:.2}, {:.2}] | {:.1}% | {:.2} | {} | {} |",
+            "| {} | {} | {} | {:.2} ± {:.2} | {:.2} | {:.2}% [{:.2}, {:.2}] | {:.1}% | {:.2} | {} | {} | {} |",
             c.car,
             c.pedestrian,
             c.episodes,
@@ -405,7 +422,8 @@ pub fn table(cells: &[CellStats]) -> String {
                 (Some(t), Some(ci)) => format!("{t:.2} ± {ci:.2}"),
                 _ => "—".into(),
             },
-            fmt_opt(c.belief_accuracy.map(|b| 100.0 * b), 1) + if c.belief_accuracy.is_some() { "%" } else { "" },
+            pct(c.belief_accuracy),
+            pct(c.filter_accuracy),
         );
     }
     s

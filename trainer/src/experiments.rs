@@ -5,7 +5,7 @@ use crate::eval::{
     car_speed_profile, plot_bars, plot_ped_speed, plot_speed, run_cell, stats, table, CarSpec,
     CellStats, EpisodeRecord, PedSpec, SpeedLines,
 };
-use crate::pipeline::{load_net, LEVEL1_CAR, LEVEL1_PEDESTRIAN, LEVEL2_CAR};
+use crate::pipeline::{load_net, LEVEL1_CAR, LEVEL1_PEDESTRIAN, LEVEL2_CAR, LEVEL2_CONTROL_CAR};
 use anyhow::{Context, Result};
 use lkmrl_agent::{ColaConfig, GradientBuffer};
 use lkmrl_sim::{PedestrianType, ScenarioConfig};
@@ -18,16 +18,21 @@ pub struct EvalOptions {
     pub buffer: PathBuf,
     pub out: PathBuf,
     pub episodes: usize,
+    /// Held-out evaluation seed (fixed episode seeds of every reported cell).
     pub seed: u64,
-    /// Extra COLA step sizes to try (investigation), besides the default α.
+    /// Validation seed: the α sweep runs on these episodes only, never on
+    /// the evaluation ones.
+    pub validation_seed: u64,
+    /// COLA step sizes to try on the validation seeds, besides the default α.
     pub alpha_sweep: Vec<f32>,
+    /// A second (e.g. larger, uncommitted) buffer to compare on the held-out
+    /// seeds at the default and the validated α.
+    pub extra_buffer: Option<PathBuf>,
     /// The command line, for the report.
     pub command: String,
 }
 
 pub const A3C: &str = "A3C (level-1 car)";
-pub const COLA_ORACLE: &str = "COLA oracle belief";
-pub const COLA_INFERRED: &str = "COLA inferred belief";
 
 /// Difference `a - b` of two means with its 95 % half-width.
 fn mean_diff(a: &CellStats, b: &CellStats) -> (f64, f64) {
@@ -134,14 +139,28 @@ fn rel(out: &Path, file: &str) -> String {
     file.to_owned()
 }
 
+/// COLA car label.
+fn cola_label(oracle: bool, alpha: f32, validated: bool, tag: &str) -> String {
+    format!(
+        "COLA {} belief ({}α = {alpha:e}{tag})",
+        if oracle { "oracle" } else { "inferred" },
+        if validated { "validated " } else { "" }
+    )
+}
+
 /// Mode 1: level-1 car, A3C vs COLA, against each level-0 type and their mixture.
 pub fn mode1(o: &EvalOptions, scenario: &ScenarioConfig) -> Result<String> {
     let t0 = Instant::now();
+    anyhow::ensure!(
+        o.validation_seed != o.seed,
+        "the validation seed must differ from the evaluation seed"
+    );
     let (car, car_meta) = load_net(&o.models.join(LEVEL1_CAR))?;
     let (ped1, _) = load_net(&o.models.join(LEVEL1_PEDESTRIAN))?;
-    let buffer = GradientBuffer::load(&o.buffer)
-        .with_context(|| format!("loading {}", o.buffer.display()))?;
-    let cola = |name: &str, oracle: bool, alpha: f32| CarSpec::Cola {
+    let load_buffer =
+        |p: &Path| GradientBuffer::load(p).with_context(|| format!("loading {}", p.display()));
+    let buffer = load_buffer(&o.buffer)?;
+    let cola = |name: &str, oracle: bool, alpha: f32, buffer: &GradientBuffer| CarSpec::Cola {
         name: name.into(),
         net: Box::new(car.clone()),
         level1: Some(Box::new(ped1.clone())),
@@ -153,15 +172,86 @@ pub fn mode1(o: &EvalOptions, scenario: &ScenarioConfig) -> Result<String> {
         },
         oracle,
     };
+    let a3c = CarSpec::Policy {
+        name: A3C.into(),
+        net: Box::new(car.clone()),
+    };
     let alpha0 = ColaConfig::default().alpha;
-    let cars = vec![
-        CarSpec::Policy {
-            name: A3C.into(),
-            net: Box::new(car.clone()),
-        },
-        cola(COLA_ORACLE, true, alpha0),
-        cola(COLA_INFERRED, false, alpha0),
+    let run = |c: &CarSpec,
+               p: &PedSpec,
+               seed: u64,
+               what: &str|
+     -> Result<(CellStats, Vec<EpisodeRecord>)> {
+        let recs = run_cell(c, p, scenario, o.episodes, seed)?;
+        let st = stats(&c.label(), &p.label(), &recs, scenario.dt);
+        eprintln!(
+            "mode1 {what} {} vs {}: reward {:.2}, collisions {:.2}%",
+            st.car,
+            st.pedestrian,
+            st.mean_reward,
+            100.0 * st.collision_rate
+        );
+        Ok((st, recs))
+    };
+
+    // 1. α on the validation seeds (mixture), chosen by COLA-oracle mean reward.
+    let mut alphas: Vec<f32> = o.alpha_sweep.clone();
+    alphas.push(alpha0);
+    alphas.sort_by(f32::total_cmp);
+    alphas.dedup();
+    let mut validation = Vec::new();
+    let mut selected = alpha0;
+    if !o.alpha_sweep.is_empty() {
+        validation.push(run(&a3c, &PedSpec::Mixture, o.validation_seed, "validation")?.0);
+        let mut best = f64::NEG_INFINITY;
+        for &alpha in &alphas {
+            for oracle in [true, false] {
+                let c = cola(
+                    &cola_label(oracle, alpha, false, ""),
+                    oracle,
+                    alpha,
+                    &buffer,
+                );
+                let st = run(&c, &PedSpec::Mixture, o.validation_seed, "validation")?.0;
+                if oracle && st.mean_reward > best {
+                    best = st.mean_reward;
+                    selected = alpha;
+                }
+                validation.push(st);
+            }
+        }
+    }
+
+    // 2. The held-out evaluation.
+    let mut cars = vec![
+        a3c.clone(),
+        cola(
+            &cola_label(true, alpha0, false, ", paper"),
+            true,
+            alpha0,
+            &buffer,
+        ),
+        cola(
+            &cola_label(false, alpha0, false, ", paper"),
+            false,
+            alpha0,
+            &buffer,
+        ),
     ];
+    if selected != alpha0 {
+        cars.push(cola(
+            &cola_label(true, selected, true, ""),
+            true,
+            selected,
+            &buffer,
+        ));
+        cars.push(cola(
+            &cola_label(false, selected, true, ""),
+            false,
+            selected,
+            &buffer,
+        ));
+    }
     let peds: Vec<PedSpec> = PedestrianType::ALL
         .iter()
         .map(|&t| PedSpec::Level0(t))
@@ -171,39 +261,41 @@ pub fn mode1(o: &EvalOptions, scenario: &ScenarioConfig) -> Result<String> {
     let mut records: Vec<(String, String, Vec<EpisodeRecord>)> = Vec::new();
     for c in &cars {
         for p in &peds {
-            let recs = run_cell(c, p, scenario, o.episodes, o.seed)?;
-            let st = stats(&c.label(), &p.label(), &recs, scenario.dt);
-            eprintln!(
-                "mode1 {} vs {}: reward {:.2}, collisions {:.2}%",
-                st.car,
-                st.pedestrian,
-                st.mean_reward,
-                100.0 * st.collision_rate
-            );
+            let (st, recs) = run(c, p, o.seed, "held-out")?;
             cells.push(st);
             records.push((c.label(), p.label(), recs));
         }
     }
-    // Investigation: COLA step size.
-    let mut sweep = Vec::new();
-    for &alpha in &o.alpha_sweep {
-        for (oracle, label) in [(true, "oracle"), (false, "inferred")] {
-            let name = format!("COLA {label} α={alpha:e}");
-            let recs = run_cell(
-                &cola(&name, oracle, alpha),
-                &PedSpec::Mixture,
-                scenario,
-                o.episodes,
-                o.seed,
-            )?;
-            let st = stats(&name, "mixture", &recs, scenario.dt);
-            eprintln!(
-                "mode1 sweep {}: reward {:.2}, collisions {:.2}%",
-                st.car,
-                st.mean_reward,
-                100.0 * st.collision_rate
-            );
-            sweep.push(st);
+
+    // 3. Buffer size: a second buffer on the held-out mixture.
+    let mut extra = Vec::new();
+    let mut extra_desc = String::new();
+    if let Some(path) = &o.extra_buffer {
+        let big = load_buffer(path)?;
+        extra_desc = format!(
+            "`{}` ({})",
+            path.display(),
+            big.hypotheses()
+                .iter()
+                .map(|h| format!("{} {} episodes", h.name(), h.episodes()))
+                .collect::<Vec<_>>()
+                .join(", ")
+        );
+        let mut alphas = vec![alpha0];
+        if selected != alpha0 {
+            alphas.push(selected);
+        }
+        for alpha in alphas {
+            for oracle in [true, false] {
+                let tag = format!(", {} episodes/hypothesis", big.hypotheses()[0].episodes());
+                let c = cola(
+                    &cola_label(oracle, alpha, alpha != alpha0, &tag),
+                    oracle,
+                    alpha,
+                    &big,
+                );
+                extra.push(run(&c, &PedSpec::Mixture, o.seed, "buffer size")?.0);
+            }
         }
     }
 
@@ -254,14 +346,16 @@ pub fn mode1(o: &EvalOptions, scenario: &ScenarioConfig) -> Result<String> {
         md,
         "# Mode 1: level-1 car, A3C vs COLA, against level-0 pedestrians\n"
     );
-    let _ = writeln!(md, "Generated by `{}` ({} episodes per cell, seed {}, {:.0} s). Same episode seeds in every cell.", o.command, o.episodes, o.seed, t0.elapsed().as_secs_f64());
-    let _ = writeln!(md, "Models: `{}` (trained {} episodes), buffer `{}` ({} hypotheses: {}). COLA: α = {alpha0:e}, L = 10, D = 200, draws follow the belief (oracle: the true type, one-hot; inferred: the agent crate's Bayesian filter over level-0 types 1–3 and the level-1 pedestrian). Actions are sampled from the policy (stochastic, as trained).\n",
+    let _ = writeln!(md, "Generated by `{}` ({} episodes per cell, held-out evaluation seed {}, validation seed {}, {:.0} s). Same episode seeds in every cell of a table.", o.command, o.episodes, o.seed, o.validation_seed, t0.elapsed().as_secs_f64());
+    let _ = writeln!(md, "Models: `{}` (trained {} episodes), buffer `{}` ({} hypotheses: {}). COLA: L = 10, D = 200, draws follow the belief (oracle: the true type, one-hot; inferred: the agent crate's Bayesian filter over level-0 types 1–3 and the level-1 pedestrian). Stored gradients: the window's policy-gradient loss summed over its L steps on unscaled rewards (`trainer/src/buffer.rs`). α: the paper's {alpha0:e}{}. Actions are sampled from the policy (stochastic, as trained).\n",
         o.models.join(LEVEL1_CAR).display(),
         car_meta.training.get("episodes").map_or("?".into(), |v| v.to_string()),
         o.buffer.display(),
         buffer.hypotheses().len(),
-        buffer.hypotheses().iter().map(|h| format!("{} ({} episodes)", h.name(), h.episodes())).collect::<Vec<_>>().join(", "));
-    let _ = writeln!(md, "Mean step speed = the car's mean speed over an episode's steps; time to destination = over arrived episodes; collision interval = 95% Wilson; reward interval = 95% normal.\n");
+        buffer.hypotheses().iter().map(|h| format!("{} ({} episodes)", h.name(), h.episodes())).collect::<Vec<_>>().join(", "),
+        if selected != alpha0 { format!(", and α = {selected:e} chosen on the validation seeds (below)") } else if o.alpha_sweep.is_empty() { String::new() } else { " (also the best on the validation seeds)".into() });
+    let _ = writeln!(md, "Mean step speed = the car's mean speed over an episode's steps; time to destination = over arrived episodes; collision interval = 95% Wilson; reward interval = 95% normal. Belief accuracy = fraction of steps whose most likely hypothesis is the true type: of the belief the COLA draws follow (oracle: 100% by construction), and of the Bayesian filter, which also runs (unused) alongside the oracle.\n");
+    let _ = writeln!(md, "## Held-out evaluation (seed {})\n", o.seed);
     let _ = writeln!(md, "{}", table(&cells));
     let _ = writeln!(
         md,
@@ -278,20 +372,18 @@ pub fn mode1(o: &EvalOptions, scenario: &ScenarioConfig) -> Result<String> {
         "![pedestrian speed per type]({})\n",
         rel(&o.out, "mode1_pedestrian_speed.png")
     );
-    let _ = writeln!(md, "## The paper's claim: COLA beats vanilla A3C\n");
-    for (cola_name, title) in [
-        (
-            COLA_ORACLE,
-            "COLA with the oracle belief (the paper's setting)",
-        ),
-        (COLA_INFERRED, "COLA with the inferred belief"),
-    ] {
-        let _ = writeln!(md, "### {title}, mixture of types\n");
+    let _ = writeln!(
+        md,
+        "## The paper's claim: COLA beats vanilla A3C (held-out seeds)\n"
+    );
+    for c in cars.iter().skip(1) {
+        let name = c.label();
+        let _ = writeln!(md, "### {name}, mixture of types\n");
         let _ = write!(
             md,
             "{}",
             claim_lines(
-                find(&cells, cola_name, "mixture"),
+                find(&cells, &name, "mixture"),
                 find(&cells, A3C, "mixture"),
                 "mixture"
             )
@@ -299,10 +391,10 @@ pub fn mode1(o: &EvalOptions, scenario: &ScenarioConfig) -> Result<String> {
         let _ = writeln!(md);
         let _ = writeln!(
             md,
-            "Per type (collision rate difference COLA − A3C, points; reward difference):\n"
+            "Per type (difference COLA − A3C: reward; collision rate, points):\n"
         );
         for g in groups.iter().filter(|g| *g != "mixture") {
-            let (a, b) = (find(&cells, cola_name, g), find(&cells, A3C, g));
+            let (a, b) = (find(&cells, &name, g), find(&cells, A3C, g));
             let (dr, hr) = mean_diff(a, b);
             let (dc, hc) = rate_diff(a, b);
             let _ = writeln!(
@@ -314,10 +406,20 @@ pub fn mode1(o: &EvalOptions, scenario: &ScenarioConfig) -> Result<String> {
         }
         let _ = writeln!(md);
     }
-    if !sweep.is_empty() {
-        let _ = writeln!(md, "## Investigation: COLA step size α (mixture)\n");
-        let _ = writeln!(md, "The paper's α = 1e-3 with gradients of the size our buffer holds (see its provenance file: mean clipped norm ≈ 0.01–0.02 per window) moves the actor by ~1e-5 per update, so COLA at the default α is expected to act like the base policy. Larger α, same buffer and seeds:\n");
-        let _ = writeln!(md, "{}", table(&sweep));
+    if !validation.is_empty() {
+        let _ = writeln!(
+            md,
+            "## Choosing α on the validation seeds (seed {}, mixture)\n",
+            o.validation_seed
+        );
+        let _ = writeln!(md, "Candidates {}; chosen: the α with the highest mean reward of COLA with the oracle belief (the paper's setting) → **α = {selected:e}**, used for both beliefs in the held-out table above. None of these episodes is an evaluation episode.\n",
+            alphas.iter().map(|a| format!("{a:e}")).collect::<Vec<_>>().join(", "));
+        let _ = writeln!(md, "{}", table(&validation));
+    }
+    if !extra.is_empty() {
+        let _ = writeln!(md, "## Buffer size (held-out seeds, mixture)\n");
+        let _ = writeln!(md, "The same evaluation with the buffer {extra_desc} instead of the shipped one (compare with the mixture rows above).\n");
+        let _ = writeln!(md, "{}", table(&extra));
     }
     std::fs::write(o.out.join("mode1.md"), &md)?;
     Ok(md)
@@ -331,7 +433,7 @@ pub fn mode2(o: &EvalOptions, scenario: &ScenarioConfig) -> Result<String> {
     let (ped1, _) = load_net(&o.models.join(LEVEL1_PEDESTRIAN))?;
     let buffer = GradientBuffer::load(&o.buffer)
         .with_context(|| format!("loading {}", o.buffer.display()))?;
-    let cars = vec![
+    let mut cars = vec![
         CarSpec::Level0,
         CarSpec::Policy {
             name: "level-1 car (A3C)".into(),
@@ -342,7 +444,7 @@ pub fn mode2(o: &EvalOptions, scenario: &ScenarioConfig) -> Result<String> {
             net: Box::new(car2),
         },
         CarSpec::Cola {
-            name: "level-1 car + COLA (inferred)".into(),
+            name: "level-1 car + COLA (inferred, α = 1e-3)".into(),
             net: Box::new(car1.clone()),
             level1: Some(Box::new(ped1.clone())),
             buffer: Box::new(buffer),
@@ -353,6 +455,14 @@ pub fn mode2(o: &EvalOptions, scenario: &ScenarioConfig) -> Result<String> {
             oracle: false,
         },
     ];
+    let control = o.models.join(LEVEL2_CONTROL_CAR);
+    if control.with_extension("json").exists() {
+        let (net, _) = load_net(&control)?;
+        cars.push(CarSpec::Policy {
+            name: "control: level-1 car fine-tuned vs level-0 mixture".into(),
+            net: Box::new(net),
+        });
+    }
     let ped = PedSpec::Level1(ped1);
     let mut cells = Vec::new();
     let mut records = Vec::new();
@@ -417,9 +527,10 @@ pub fn mode2(o: &EvalOptions, scenario: &ScenarioConfig) -> Result<String> {
         md,
         "# Mode 2: level-0/1/2 cars against the level-1 pedestrian\n"
     );
-    let _ = writeln!(md, "Generated by `{}` ({} episodes per cell, seed {}, {:.0} s). Same episode seeds in every cell. The level-2 car is the level-1 car fine-tuned {} episodes at lr 1e-4 against the level-1 pedestrian.\n",
+    let _ = writeln!(md, "Generated by `{}` ({} episodes per cell, seed {}, {:.0} s). Same episode seeds in every cell. The level-2 car is the level-1 car fine-tuned {} episodes at lr 1e-4 against the level-1 pedestrian (entropy coefficient {}, see `models/level2_car.json`).\n",
         o.command, o.episodes, o.seed, t0.elapsed().as_secs_f64(),
-        meta2.training.get("episodes").map_or("?".into(), |v| v.to_string()));
+        meta2.training.get("episodes").map_or("?".into(), |v| v.to_string()),
+        meta2.training.get("a3c").and_then(|a| a.get("entropy_coef")).map_or("?".into(), |v| v.to_string()));
     let _ = writeln!(md, "{}", table(&cells));
     let _ = writeln!(md, "![reward and collision bars](mode2_bars.png)\n");
     let _ = writeln!(md, "![car step speed](mode2_car_speed.png)\n");
@@ -433,6 +544,23 @@ pub fn mode2(o: &EvalOptions, scenario: &ScenarioConfig) -> Result<String> {
         "{}",
         claim_lines(&cells[2], &cells[1], "vs level-1 pedestrian")
     );
+    if cells.len() > 4 {
+        let _ = writeln!(md, "\nLevel-2 car vs the control (the same fine-tune — settings, seed, 1000 episodes — against the level-0 mixture instead of the level-1 pedestrian): what training against the level-1 pedestrian adds beyond the fine-tune itself:\n");
+        let _ = write!(
+            md,
+            "{}",
+            claim_lines(&cells[2], &cells[4], "vs level-1 pedestrian")
+        );
+        let _ = writeln!(
+            md,
+            "\nControl vs level-1 car: what the fine-tune's settings alone do:\n"
+        );
+        let _ = write!(
+            md,
+            "{}",
+            claim_lines(&cells[4], &cells[1], "vs level-1 pedestrian")
+        );
+    }
     let _ = writeln!(md, "\nLevel-1 vs level-0 car, for reference:\n");
     let _ = write!(
         md,

@@ -5,7 +5,7 @@ use clap::{Parser, Subcommand};
 use lkmrl_trainer::buffer::BufferSummary;
 use lkmrl_trainer::config::TrainConfig;
 use lkmrl_trainer::pipeline::{
-    self, StageOptions, COLA_BUFFER, LEVEL1_CAR, LEVEL1_PEDESTRIAN, LEVEL2_CAR,
+    self, StageOptions, COLA_BUFFER, LEVEL1_CAR, LEVEL1_PEDESTRIAN, LEVEL2_CAR, LEVEL2_CONTROL_CAR,
 };
 use std::path::Path;
 use std::path::PathBuf;
@@ -44,7 +44,12 @@ enum Command {
     /// Level-1 car (vanilla A3C baseline) vs the mixture of level-0 types 1–3.
     Car,
     /// Level-2 car: the level-1 car fine-tuned vs level-1 pedestrians.
-    Level2,
+    Level2 {
+        /// The control instead (`level2_control_car`): the same fine-tune
+        /// against the level-0 mixture (the level-1 car's own opponents).
+        #[arg(long)]
+        control_level0: bool,
+    },
     /// COLA gradient buffer of the level-1 car per hypothesis (level-0 types 1-3, level-1 pedestrian).
     Buffer {
         /// Stored episodes per hypothesis (overrides the config).
@@ -71,9 +76,16 @@ enum Command {
         /// COLA gradient buffer (default: <models>/cola_buffer.safetensors).
         #[arg(long)]
         buffer: Option<PathBuf>,
-        /// Extra COLA step sizes to try in mode 1 (investigation), comma separated.
+        /// Validation seed of the α sweep (must differ from --eval-seed).
+        #[arg(long, default_value_t = 1013)]
+        validation_seed: u64,
+        /// COLA step sizes to try in mode 1 on the validation seeds (comma
+        /// separated); the best is then reported on the evaluation seeds.
         #[arg(long, value_delimiter = ',')]
         alpha_sweep: Vec<f32>,
+        /// A second COLA buffer (e.g. larger) to compare in mode 1.
+        #[arg(long)]
+        extra_buffer: Option<PathBuf>,
         /// Output directory of the reports and plots.
         #[arg(long, default_value = "docs/results")]
         out: PathBuf,
@@ -87,7 +99,7 @@ enum Command {
         #[arg(long, value_delimiter = ',', default_value = "1")]
         envs: Vec<usize>,
     },
-    /// The whole hierarchy: pedestrian, car, buffer, level2 (existing models are kept unless --fresh).
+    /// The whole hierarchy: pedestrian, car, buffer, level2, level2 control (existing models are kept unless --fresh).
     All,
 }
 
@@ -119,14 +131,15 @@ fn main() -> Result<()> {
             pipeline::train_pedestrian(&cfg, &scenario, &opts)?.line()
         ),
         Command::Car => println!("{}", pipeline::train_car(&cfg, &scenario, &opts)?.line()),
-        Command::Level2 => println!(
+        Command::Level2 { control_level0 } => println!(
             "{}",
             pipeline::train_level2(
                 &cfg,
                 &scenario,
                 &model(LEVEL1_CAR),
                 &model(LEVEL1_PEDESTRIAN),
-                &opts
+                &opts,
+                control_level0
             )?
             .line()
         ),
@@ -160,7 +173,9 @@ fn main() -> Result<()> {
             episodes,
             eval_seed,
             buffer,
+            validation_seed,
             alpha_sweep,
+            extra_buffer,
             out,
         } => {
             let o = lkmrl_trainer::experiments::EvalOptions {
@@ -169,7 +184,9 @@ fn main() -> Result<()> {
                 out,
                 episodes,
                 seed: eval_seed,
+                validation_seed,
                 alpha_sweep,
+                extra_buffer,
                 command: std::env::args().collect::<Vec<_>>().join(" "),
             };
             if mode.is_none_or(|m| m == 1) {
@@ -212,6 +229,7 @@ fn main() -> Result<()> {
                 (LEVEL1_CAR, 1),
                 (COLA_BUFFER, 2),
                 (LEVEL2_CAR, 3),
+                (LEVEL2_CONTROL_CAR, 4),
             ] {
                 let t = Instant::now();
                 if stage == 2 {
@@ -247,6 +265,7 @@ fn main() -> Result<()> {
                         &model(LEVEL1_CAR),
                         &model(LEVEL1_PEDESTRIAN),
                         &opts,
+                        stage == 4,
                     )?,
                 };
                 println!("{}", report.line());
@@ -262,13 +281,14 @@ fn print_buffer(summaries: &[BufferSummary], file: &Path) {
     println!("{}: {:.2} MB", file.display(), size as f64 / 1e6);
     for s in summaries {
         println!(
-            "  {}: {} episodes, {} windows, mean return {:.2}, collisions {:.0}%, mean |g| {:.3}",
+            "  {}: {} episodes, {} windows, mean return {:.2}, collisions {:.0}%, |g| mean {:.3} max {:.3}",
             s.hypothesis,
             s.episodes,
             s.windows,
             s.mean_return,
             100.0 * s.collision_rate,
-            s.mean_gradient_norm
+            s.mean_gradient_norm,
+            s.max_gradient_norm
         );
     }
 }

@@ -3,8 +3,8 @@
 //! with its training curve (CSV + PNG).
 
 use crate::a3c::{
-    write_curve_csv, A3cConfig, A3cRun, Checkpointing, CurveRow, Learner, Opponents, RunStats,
-    TrainState,
+    write_curve_csv, A3cConfig, A3cRun, Checkpointing, CurveRow, Learner, Opponents,
+    OptimizerState, RunStats, TrainState,
 };
 use crate::config::TrainConfig;
 use crate::net;
@@ -21,6 +21,9 @@ use std::path::{Path, PathBuf};
 pub const LEVEL1_PEDESTRIAN: &str = "level1_pedestrian";
 pub const LEVEL1_CAR: &str = "level1_car";
 pub const LEVEL2_CAR: &str = "level2_car";
+/// Control of the level-2 fine-tune: the same fine-tune (settings, seed,
+/// episodes) against the level-0 mixture instead of the level-1 pedestrian.
+pub const LEVEL2_CONTROL_CAR: &str = "level2_control_car";
 pub const COLA_BUFFER: &str = "cola_buffer";
 
 /// Stream indices for [`derive_seed`] so every stage has its own seed.
@@ -97,10 +100,16 @@ struct StageSpec<'a> {
     a3c: &'a A3cConfig,
 }
 
+/// `<stem>.optim.json` of a model (its final Adam state).
+pub fn optim_path(model: &Path) -> PathBuf {
+    model.with_extension("optim.json")
+}
+
 fn run_stage(
     spec: StageSpec<'_>,
     scenario: &ScenarioConfig,
     init: Option<&PolicyNet>,
+    init_optim: Option<OptimizerState>,
     opponents: &(dyn Fn(usize) -> Opponents + Sync),
     opts: &StageOptions,
     extra: Map<String, Value>,
@@ -117,7 +126,7 @@ fn run_stage(
         Some(n) => *n.normalization(),
         None => net::scenario_normalization(scenario),
     };
-    let state = match init {
+    let mut state = match init {
         Some(n) => TrainState::new(
             n.actor_params().to_vec(),
             n.critic_params().to_vec(),
@@ -129,6 +138,10 @@ fn run_stage(
             TrainState::new(a, c, spec.a3c.workers)
         }
     };
+    if let Some(o) = init_optim {
+        state.actor_adam = o.actor_adam;
+        state.critic_adam = o.critic_adam;
+    }
     let run = A3cRun {
         cfg: spec.a3c,
         scenario,
@@ -169,6 +182,13 @@ fn run_stage(
     let net = state.policy_net(norm);
     save_model(opts.out_dir.join(spec.name), &net, &meta)
         .with_context(|| format!("saving model {}", spec.name))?;
+    let optim = OptimizerState {
+        actor_adam: state.actor_adam.clone(),
+        critic_adam: state.critic_adam.clone(),
+    };
+    let optim_file = optim_path(&opts.out_dir.join(spec.name));
+    std::fs::write(&optim_file, serde_json::to_vec(&optim)?)
+        .with_context(|| format!("writing {}", optim_file.display()))?;
     let _ = std::fs::remove_file(&ckpt_path);
     Ok(StageReport {
         name: spec.name.to_owned(),
@@ -206,7 +226,7 @@ pub fn train_pedestrian(
             Box::new(Level0Car::new(scenario)) as Box<dyn Agent + Send>
         ])
     };
-    run_stage(spec, scenario, None, &factory, opts, Map::new())
+    run_stage(spec, scenario, None, None, &factory, opts, Map::new())
 }
 
 /// Level-1 car (vanilla A3C) vs the mixture of level-0 types 1–3, one
@@ -229,33 +249,81 @@ pub fn train_car(
         a3c: &cfg.car,
     };
     let factory = |_w: usize| Opponents::uniform(level0_pedestrians(scenario));
-    run_stage(spec, scenario, None, &factory, opts, Map::new())
+    run_stage(spec, scenario, None, None, &factory, opts, Map::new())
 }
 
 /// Level-2 car: the level-1 car fine-tuned against level-1 pedestrians.
+/// `control_level0`: the same fine-tune (same settings and seed) against the
+/// level-1 car's own opponents, the level-0 mixture, written as
+/// [`LEVEL2_CONTROL_CAR`]: it separates the effect of the fine-tune's
+/// settings from that of training against the level-1 pedestrian.
 pub fn train_level2(
     cfg: &TrainConfig,
     scenario: &ScenarioConfig,
     base: &Path,
     pedestrian: &Path,
     opts: &StageOptions,
+    control_level0: bool,
 ) -> Result<StageReport> {
     let (base_net, _) = load_net(base)?;
     let ped = load_policy_agent(pedestrian, LEVEL1_PEDESTRIAN)?;
+    let opponent_names = if control_level0 {
+        PedestrianType::ALL
+            .iter()
+            .map(|t| t.name().to_owned())
+            .collect()
+    } else {
+        vec![LEVEL1_PEDESTRIAN.into()]
+    };
     let spec = StageSpec {
-        name: LEVEL2_CAR,
+        name: if control_level0 {
+            LEVEL2_CONTROL_CAR
+        } else {
+            LEVEL2_CAR
+        },
         role: Role::Car,
-        level: 2,
+        level: if control_level0 { 1 } else { 2 },
         learner: Learner::Car,
-        opponent_names: vec![LEVEL1_PEDESTRIAN.into()],
+        opponent_names,
         seed: derive_seed(cfg.seed, stream::LEVEL2),
         a3c: &cfg.level2,
     };
-    let factory =
-        |_w: usize| Opponents::uniform(vec![Box::new(ped.clone()) as Box<dyn Agent + Send>]);
+    let factory = |_w: usize| {
+        if control_level0 {
+            Opponents::uniform(level0_pedestrians(scenario))
+        } else {
+            Opponents::uniform(vec![Box::new(ped.clone()) as Box<dyn Agent + Send>])
+        }
+    };
     let mut extra = Map::new();
     extra.insert("fine_tuned_from".into(), json!(base.display().to_string()));
-    run_stage(spec, scenario, Some(&base_net), &factory, opts, extra)
+    let init_optim = if cfg.level2.carry_optimizer_state {
+        let f = optim_path(base);
+        let text = std::fs::read_to_string(&f).with_context(|| {
+            format!(
+                "reading {} (carry_optimizer_state needs the base stage's optimiser state)",
+                f.display()
+            )
+        })?;
+        let o: OptimizerState =
+            serde_json::from_str(&text).with_context(|| format!("parsing {}", f.display()))?;
+        extra.insert(
+            "optimizer_state_from".into(),
+            json!(f.display().to_string()),
+        );
+        Some(o)
+    } else {
+        None
+    };
+    run_stage(
+        spec,
+        scenario,
+        Some(&base_net),
+        init_optim,
+        &factory,
+        opts,
+        extra,
+    )
 }
 
 /// The training-curve PNG of one model.

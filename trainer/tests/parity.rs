@@ -121,7 +121,10 @@ fn short_training_beats_the_initial_policy() {
     let a3c = A3cConfig {
         workers: 1, // one worker: the run is a pure function of the seed
         envs_per_worker: 4,
-        max_episodes: 600,
+        // A light profile (seconds in a debug build): lr 1e-3 instead of the
+        // pipeline's 1e-4 so 150 episodes show a clear improvement.
+        lr_schedule: vec![1e-3],
+        max_episodes: 150,
         checkpoint_every: 0,
         log_every: 100,
         plateau: PlateauConfig {
@@ -147,15 +150,17 @@ fn short_training_beats_the_initial_policy() {
             Box::new(Level0Pedestrian::new(PedestrianType::Type2, &cfg)) as Box<dyn Agent + Send>,
         ])
     };
+    let t0 = std::time::Instant::now();
     let (state, stats) = run
         .train(TrainState::new(actor, critic, 1), &factory)
         .unwrap();
+    let train_s = t0.elapsed().as_secs_f64();
     let trained = state.policy_net(norm);
-    let before = mean_return(&initial, &cfg, 100);
-    let after = mean_return(&trained, &cfg, 100);
+    let before = mean_return(&initial, &cfg, 40);
+    let after = mean_return(&trained, &cfg, 40);
     eprintln!(
-        "smoke: {} steps, {} updates; mean return {before:.2} -> {after:.2}",
+        "smoke: {} steps, {} updates in {train_s:.1} s; mean return {before:.2} -> {after:.2}",
         stats.env_steps, stats.updates
     );
-    assert!(after > before + 2.0, "no learning: {before} -> {after}");
+    assert!(after > before + 5.0, "no learning: {before} -> {after}");
 }
