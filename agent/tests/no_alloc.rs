@@ -7,43 +7,12 @@ use lkmrl_agent::{
     ActionSelection, BeliefConfig, BeliefFilter, ColaAdapter, ColaConfig, ColaPolicy,
     GradientDtype, MixRule, PolicyAgent,
 };
+use lkmrl_sim::alloc_count::{allocations_in, CountingAllocator};
 use lkmrl_sim::{Agent, Env, Level0Car, Level0Pedestrian, PedestrianType, ScenarioConfig, SimRng};
 use rand::SeedableRng;
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::sync::atomic::{AtomicUsize, Ordering};
-
-struct Counting;
-static ALLOCATIONS: AtomicUsize = AtomicUsize::new(0);
-
-thread_local! {
-    // Only the measured section of this test's thread is counted.
-    static COUNTING: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
-}
-
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        if COUNTING.with(|c| c.get()) {
-            ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
-        }
-        unsafe { System.alloc(layout) }
-    }
-    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
-        unsafe { System.dealloc(ptr, layout) }
-    }
-}
 
 #[global_allocator]
-static GLOBAL: Counting = Counting;
-
-/// Allocations made by `f` on this thread.
-fn allocations_in(f: impl FnOnce()) -> usize {
-    COUNTING.with(|c| c.set(true));
-    let before = ALLOCATIONS.load(Ordering::Relaxed);
-    f();
-    let after = ALLOCATIONS.load(Ordering::Relaxed);
-    COUNTING.with(|c| c.set(false));
-    after - before
-}
+static GLOBAL: CountingAllocator = CountingAllocator;
 
 #[test]
 fn decisions_beliefs_and_cola_updates_allocate_nothing() {

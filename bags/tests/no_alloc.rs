@@ -10,28 +10,10 @@ use common::*;
 use lkmrl_bags::types::TOPIC_OBSERVATION;
 use lkmrl_bags::{BagReader, BagWriter, ChunkCompression, WriterOptions};
 use lkmrl_msgs::{Header, Observation, Time};
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::sync::atomic::{AtomicU64, Ordering};
-
-struct Counting;
-static ALLOCS: AtomicU64 = AtomicU64::new(0);
-
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, l: Layout) -> *mut u8 {
-        ALLOCS.fetch_add(1, Ordering::Relaxed);
-        System.alloc(l)
-    }
-    unsafe fn dealloc(&self, p: *mut u8, l: Layout) {
-        System.dealloc(p, l)
-    }
-    unsafe fn realloc(&self, p: *mut u8, l: Layout, n: usize) -> *mut u8 {
-        ALLOCS.fetch_add(1, Ordering::Relaxed);
-        System.realloc(p, l, n)
-    }
-}
+use lkmrl_sim::alloc_count::{allocations_in, CountingAllocator};
 
 #[global_allocator]
-static A: Counting = Counting;
+static GLOBAL: CountingAllocator = CountingAllocator;
 
 const N: u64 = 100_000;
 
@@ -54,25 +36,26 @@ fn write_and_read_allocate_per_chunk_not_per_message() {
         let mut o =
             Observation::from_values(Header::new(Time::from_nanos(0), "road"), 0, 0, &[1.0; 12]);
         w.write_msg(t, 0, &o).unwrap();
-        let before = ALLOCS.load(Ordering::Relaxed);
-        for i in 1..N {
-            o.step = i as u32;
-            o.car_speed = i as f32;
-            w.write_msg(t, i * 1000, &o).unwrap();
-        }
-        let write_allocs = ALLOCS.load(Ordering::Relaxed) - before;
+        let write_allocs = allocations_in(|| {
+            for i in 1..N {
+                o.step = i as u32;
+                o.car_speed = i as f32;
+                w.write_msg(t, i * 1000, &o).unwrap();
+            }
+        });
         w.finish().unwrap();
 
         let r = BagReader::open(&bag).unwrap();
-        let before = ALLOCS.load(Ordering::Relaxed);
         let mut sum = 0u64;
-        let n = r
-            .for_each_message::<lkmrl_bags::BagError, _>(None, |m| {
-                sum += m.data.len() as u64;
-                Ok(())
-            })
-            .unwrap();
-        let read_allocs = ALLOCS.load(Ordering::Relaxed) - before;
+        let mut n = 0;
+        let read_allocs = allocations_in(|| {
+            n = r
+                .for_each_message::<lkmrl_bags::BagError, _>(None, |m| {
+                    sum += m.data.len() as u64;
+                    Ok(())
+                })
+                .unwrap();
+        });
         assert_eq!(n, N);
         assert!(sum > 0);
         println!("{c:?}: {write_allocs} allocations writing, {read_allocs} reading {N} messages");

@@ -18,6 +18,7 @@
 
 mod action;
 mod agents;
+pub mod alloc_count;
 mod batch;
 mod config;
 mod env;
