@@ -366,7 +366,9 @@ fn load_models(o: &EvalCliOptions, scenario: &ScenarioConfig) -> Result<Models> 
 
 #[derive(Default)]
 struct EpisodeData {
-    first_seen: usize,
+    /// Log time of the episode's first observation: reports list episodes
+    /// in recording order whatever the file's chunk order.
+    first_seen: Option<u64>,
     observations: BTreeMap<u32, (u64, [f32; 12])>,
     commands: BTreeMap<u32, (u64, ControlCommand)>,
     beliefs: BTreeMap<u32, PedestrianBelief>,
@@ -405,19 +407,13 @@ pub fn run_cli(bag_path: &Path, o: &EvalCliOptions) -> Result<EvalReport> {
         .map(str::to_string)
         .collect();
     let mut index = 0u64;
-    let mut order = 0usize;
     bag.for_each_message::<anyhow::Error, _>(Some(&topics), |m| {
         index += 1;
         let topic = m.connection.topic.as_str();
         if topic == TOPIC_OBSERVATION {
             let obs: Observation = bag.decode(m.connection, m.data, index)?;
-            let e = episodes.entry(obs.episode_id).or_insert_with(|| {
-                order += 1;
-                EpisodeData {
-                    first_seen: order,
-                    ..Default::default()
-                }
-            });
+            let e = episodes.entry(obs.episode_id).or_default();
+            e.first_seen = Some(e.first_seen.map_or(m.log_time, |t| t.min(m.log_time)));
             e.observations.insert(obs.step, (m.log_time, obs.values()));
         } else if topic == TOPIC_COMMAND {
             let c: ControlCommand = bag.decode(m.connection, m.data, index)?;
