@@ -35,11 +35,6 @@ impl Action {
         (self as i8 + 1) as usize
     }
 
-    /// Inverse of [`Action::index`]; `None` for an index ≥ 3.
-    pub fn from_index(index: usize) -> Option<Action> {
-        Action::ALL.get(index).copied()
-    }
-
     /// Inverse of [`Action::code`]; `None` for any other value.
     pub fn from_code(code: i8) -> Option<Action> {
         match code {

@@ -178,11 +178,6 @@ impl Env {
         self.min_clearance
     }
 
-    /// True while the pedestrian stands at the curb before leaving.
-    pub fn pedestrian_waiting(&self) -> bool {
-        self.s.ped_wait_steps > 0
-    }
-
     fn current_six(&self) -> [f32; 6] {
         [
             self.cfg.car.destination_x - self.s.car_x,
