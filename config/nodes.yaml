@@ -72,7 +72,10 @@ inference:
 
 policy:
   ros__parameters:
-    # Base car policy: models/level1_car (level-1) or models/level2_car.
+    # network: the learned base_policy_model (with COLA if cola.enabled);
+    # rule: the rule car (rule.target_speed within the braking envelope).
+    base_policy: network
+    # Base car policy model: models/level1_car (level-1) or models/level2_car.
     base_policy_model: models/level1_car
     # sample (as trained) | greedy
     action_selection: sample
@@ -100,3 +103,22 @@ policy:
       # Gradient draws: episode k uses derive_seed(seed, k).
       seed: 0
       gradient_buffer: models/cola_buffer.safetensors
+    # The runtime safety shield (docs/safety.md): every command passes it.
+    safety:
+      # Off only for comparisons: nothing then stops the policy from
+      # driving into a pedestrian (a warning says so at start-up).
+      enabled: true
+      # Steps until a command is surely applied (1 = the next step, as in
+      # lock-step); 2 covers a vehicle that may apply a command one step late.
+      latency_steps: 1
+      # Extra clearance around the crossing zone and the lane band, m.
+      margin_m: 0.05
+      # Slack of the pedestrian-bounds check (m/s for speeds, m for positions);
+      # raise it for noisy perception.
+      tolerance: 0.001
+    # The rule car (base_policy: rule).
+    rule:
+      # Speed it drives at when the envelope lets it, m/s.
+      target_speed: 13.9
+      # Margin of its own braking envelope, m.
+      margin_m: 0.05

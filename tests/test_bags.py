@@ -245,7 +245,7 @@ def write_rosbags_bag(path: Path, plugin: StoragePlugin, version: int, compressi
             v = [float(k) + i * 0.25 for i in range(12)]
             o = Observation(header, 3, k, *v)
             msgs = [("/lkmrl/observation", t, store.serialize_cdr(o, o.__msgtype__))]
-            c = Command(header, 3, k, 1 if k % 3 == 0 else -1, 1.0, 0.0, np.array([0.1, 0.2, 0.7], dtype=np.float32), k // 10, k == 7, "stale belief" if k == 7 else "", 12.5)
+            c = Command(header, 3, k, 1 if k % 3 == 0 else -1, 1.0, 0.0, np.array([0.1, 0.2, 0.7], dtype=np.float32), k // 10, k == 7, "stale belief" if k == 7 else "", 3 if k == 7 else 0, 1, k == 9, 12.5)
             msgs.append(("/lkmrl/control_command", t + 1000, store.serialize_cdr(c, c.__msgtype__)))
             if k % 2 == 0:
                 b = Belief(header, 3, k, ["level0_type1", "level1"], np.array([0.25, 0.75], dtype=np.float32), "level1", 0.56, k, False, "")
@@ -298,6 +298,7 @@ def test_rosbags_written_bag_reads_back_identically(bag_exe: Path, tmp_path: Pat
     decoded = [m for m in dump(bag_exe, bag, "--decode", "--sorted") if m["topic"] == "/lkmrl/control_command"]
     assert decoded[7]["decoded"]["safety_override"] is True
     assert decoded[7]["decoded"]["override_reason"] == "stale belief"
+    assert decoded[7]["decoded"]["override_kind"] == 3 and decoded[9]["decoded"]["belief_fallback"] is True
     assert decoded[3]["decoded"]["action_probabilities"] == pytest.approx([0.1, 0.2, 0.7])
     human = run(bag_exe, "info", bag).stdout
     assert "Topic: /chatter | Type: std_msgs/msg/String | Count: 30 | Serialization Format: cdr" in human

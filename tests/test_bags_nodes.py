@@ -76,8 +76,9 @@ def test_node_suite_recording_is_complete(bag_exe: Path, suite_bag) -> None:
 
 def test_eval_on_node_suite_bag_reproduces_the_policy(bag_exe: Path, node_models: Path, suite_bag, tmp_path: Path) -> None:
     bag, _ = suite_bag
+    # The replay runs the policy node's core with the node's parameters.
     models = ["--policy", node_models / "level1_car", "--pedestrian-model", node_models / "level1_pedestrian",
-              "--cola-buffer", node_models / "cola_buffer.safetensors"]
+              "--cola-buffer", node_models / "cola_buffer.safetensors", "-p", "action_selection:=greedy"]
     report_dir = tmp_path / "eval"
     proc = run(bag_exe, "eval", bag, *models, "--belief-source", "recorded", "-o", report_dir)
     assert "agreement with recorded commands: 100.0 %" in proc.stdout, proc.stdout
@@ -86,6 +87,7 @@ def test_eval_on_node_suite_bag_reproduces_the_policy(bag_exe: Path, node_models
     for e in report["episodes"]:
         assert e["agreement"] == 1.0 and e["mean_probability_tv"] < 1e-5, e
         assert e["cola_updates"] == e["recorded_cola_updates"], e
+        assert e["safety_overrides"] == e["safety_overrides_recorded"], e
         # Our filter on the recorded observations = the inference node.
         assert e["belief_accuracy"] == pytest.approx(e["recorded_belief_accuracy"]), e
         assert e["min_clearance_m"] == pytest.approx(e["recorded_min_distance_m"], abs=0.3) or e["outcome"] == "collision"

@@ -144,7 +144,10 @@ SAMPLES: dict[str, dict] = {
         "action_probabilities": [0.8, 0.15, 0.05],
         "cola_updates": 12,
         "safety_override": True,
-        "override_reason": "stale belief (0.6 s)",
+        "override_reason": "shield: CRUISE would leave no way to stop before the crossing",
+        "override_kind": 3,
+        "proposed_action": 0,
+        "belief_fallback": True,
         "decision_latency_us": 187.5,
     },
     "lkmrl_msgs/msg/EpisodeStatus": {
@@ -159,6 +162,10 @@ SAMPLES: dict[str, dict] = {
         "min_distance": 1.72,
         "pedestrian_model": "level1",
         "missed_deadlines": 3,
+        "safety_overrides": 40,
+        "shield_overrides": 38,
+        "assumption_violations": 2,
+        "belief_fallback_steps": 5,
     },
 }
 

@@ -14,6 +14,9 @@ checked here, not driving quality. Covered:
   converge to that type;
 - NaN / out-of-range observations: BRAKE with safety_override, a log line
   on stdout and /rosout, and the node keeps running;
+- the safety shield: a car on a collision course gets BRAKE with the
+  shield's override and reason, a pedestrian beyond the assumed bounds is an
+  assumption violation; the rule car as base policy;
 - killing and restarting the inference node: the policy keeps commanding on
   the fallback prior and recovers;
 - a lock-step run with an rclpy echo on all four topics (contents checked
@@ -323,6 +326,75 @@ def test_nan_and_out_of_range_observation_brake_and_keep_running(node_procs, ros
     # Still deciding normally afterwards.
     publish_stream(ros, pub, [(1, 14, vals[13])])
     ros.wait_for(lambda: any(c.step == 14 for c in ros.messages(T_CMD)), 5, "a command after the bad inputs")
+
+
+def approach_stream(episode: int, x0: float, v: float, steps: int, ped_y: float, ped_v: float) -> list:
+    """A car at constant speed v from x0 and a pedestrian at ped_y walking at
+    ped_v (consistent t / t-1 halves; the stream does not react to commands)."""
+    dt = 0.05
+    items = []
+    for k in range(steps):
+        x, y = x0 + v * dt * k, ped_y + ped_v * dt * k
+        px, py = (x - v * dt, y - ped_v * dt) if k > 0 else (x, y)
+        items.append((episode, k, [60.0 - x, 5.0 - y, v, ped_v, 0.0, 0.0,
+                                   60.0 - px, 5.0 - py, v, ped_v, 0.0, 0.0]))
+    return items
+
+
+def test_shield_brakes_on_a_collision_course(node_procs, ros, domain_id, node_models):
+    """rclpy drives a car at 10 m/s towards a pedestrian standing in its lane:
+    whatever the (random test) policy proposes, every command from the last
+    point where braking still stops before the crossing on is BRAKE, the
+    shield's overrides say so, and far from the crossing nothing is overridden."""
+    inference, policy = start_core(node_procs, domain_id, node_models, "-p", "action_selection:=greedy")
+    pub, subs = connect(ros)
+    wait_ready(ros, pub)
+    items = approach_stream(3, 5.0, 10.0, 40, -1.75, 0.0)  # x from 5 m to 24.5 m
+    publish_stream(ros, pub, items, period=0.01)
+    ros.wait_for(lambda: len(subs[T_CMD]) >= len(items), 10, "every command")
+    cmds = {c.step: c for c in ros.messages(T_CMD)}
+    x = {k: 5.0 + 0.5 * k for k in range(len(items))}
+    # Braking now stops at x + 9.75 m; the zone starts at 27.4 m (margin 0.05).
+    for k, c in cmds.items():
+        if x[k] >= 17.7:
+            assert c.action == ControlCommand.BRAKE, (x[k], c)
+        if x[k] <= 12.0:
+            assert not c.safety_override, (x[k], c)
+    shield = [c for c in cmds.values() if c.override_kind == ControlCommand.OVERRIDE_SHIELD]
+    assert shield, "the shield never overrode"
+    for c in shield:
+        assert c.safety_override and c.action == ControlCommand.BRAKE and c.brake == 1.0
+        assert c.override_reason.startswith("shield: ") and "braking" in c.override_reason, c.override_reason
+        assert c.proposed_action != ControlCommand.BRAKE, c
+    policy.wait_log(r"INFO.*episode 3 step \d+: BRAKE \(safety override\): shield: ")
+    # A pedestrian faster than the assumed 2.5 m/s is an assumption violation.
+    fast = approach_stream(4, 0.0, 8.0, 5, -4.0, 3.0)
+    publish_stream(ros, pub, fast, period=0.01)
+    ros.wait_for(lambda: sum(c.episode_id == 4 for c in ros.messages(T_CMD)) >= 5, 10, "commands of episode 4")
+    violations = [c for c in ros.messages(T_CMD) if c.episode_id == 4]
+    for c in violations:
+        assert c.override_kind == ControlCommand.OVERRIDE_ASSUMPTION_VIOLATION, c
+        assert c.action == ControlCommand.BRAKE and "assumption violated" in c.override_reason, c
+    policy.wait_log(r"WARN.*episode 4 step 0: BRAKE \(safety override\): shield: assumption violated")
+    assert policy.alive()
+
+
+def test_rule_car_base_policy(node_procs, ros, domain_id, node_models):
+    """`base_policy: rule`: speeds up to its target on a free road, brakes for
+    a pedestrian in the lane; every action one-hot (no sampling)."""
+    inference, policy = start_core(node_procs, domain_id, node_models, "-p", "base_policy:=rule")
+    pub, subs = connect(ros)
+    wait_ready(ros, pub)
+    free = approach_stream(5, 0.0, 8.0, 10, -5.0, 0.0)
+    free = [(e, k, v[:1] + [0.0] + v[2:7] + [0.0] + v[8:]) for e, k, v in free]  # pedestrian crossed
+    blocked = approach_stream(6, 17.5, 10.0, 10, -1.75, 0.0)
+    publish_stream(ros, pub, free + blocked, period=0.01)
+    ros.wait_for(lambda: len(subs[T_CMD]) >= 20, 10, "every command")
+    for c in ros.messages(T_CMD):
+        assert sorted(c.action_probabilities) == [0.0, 0.0, 1.0], c
+        expected = ControlCommand.ACCELERATE if c.episode_id == 5 else ControlCommand.BRAKE
+        assert c.action == expected, c
+    policy.wait_log(r"base policy: rule car")
 
 
 def test_inference_restart_policy_falls_back_and_recovers(node_procs, ros, domain_id, node_models, streams):

@@ -37,8 +37,6 @@ pub struct ColaConfig {
     /// Gradients drawn per update, D.
     pub draws: usize,
     pub mix_rule: MixRule,
-    /// Seed of the generator drawing gradients (see `ColaPolicy`).
-    pub seed: u64,
 }
 
 impl Default for ColaConfig {
@@ -48,7 +46,6 @@ impl Default for ColaConfig {
             window_length: 10,
             draws: 200,
             mix_rule: MixRule::Belief,
-            seed: 0,
         }
     }
 }
@@ -240,6 +237,11 @@ impl ColaAdapter {
 
     pub fn buffer(&self) -> &GradientBuffer {
         &self.buffer
+    }
+
+    /// Number of belief hypotheses `on_step` expects.
+    pub fn hypothesis_count(&self) -> usize {
+        self.buffer_index.len()
     }
 
     pub fn stats(&self) -> &ColaStats {

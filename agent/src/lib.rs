@@ -7,19 +7,26 @@
 //! - [`BeliefFilter`]: Bayesian pedestrian-type inference (SPEC §4);
 //! - [`ColaAdapter`] / [`GradientBuffer`]: COLA online adaptation (paper
 //!   Algorithm 2);
-//! - [`PolicyAgent`], [`ColaPolicy`]: the above as simulator agents.
+//! - [`Shield`]: the runtime safety shield (braking envelope);
+//! - [`CarController`]: the car's one decision function (input gate →
+//!   network with COLA, or the rule car → action selection → shield), used
+//!   by the policy node and every evaluator; [`OnlineCar`] adds a belief
+//!   filter for in-process evaluation;
+//! - [`PolicyAgent`]: a plain network as a simulator agent (pedestrians).
 //!
 //! File formats: `agent/MODEL_FORMAT.md`.
 
 mod belief;
 mod cola;
-mod cola_policy;
+mod controller;
 mod gradient_buffer;
 pub mod layout;
 mod model_file;
 mod network;
 mod observation;
+mod online_car;
 mod policy;
+pub mod shield;
 mod tensor_file;
 
 pub use belief::{
@@ -27,7 +34,7 @@ pub use belief::{
     LEVEL1_HYPOTHESIS,
 };
 pub use cola::{ColaAdapter, ColaConfig, ColaError, ColaStats, MixRule};
-pub use cola_policy::ColaPolicy;
+pub use controller::{CarController, CarDecision, CarPolicy, ControllerConfig, Override};
 pub use gradient_buffer::{
     GradientBuffer, GradientBufferError, GradientBufferWriter, GradientDtype, HypothesisGradients,
     GRADIENT_BUFFER_FORMAT, GRADIENT_BUFFER_VERSION,
@@ -42,5 +49,9 @@ pub use network::{
 pub use observation::{
     validate_observation, ObservationBounds, ObservationError, OBSERVATION_NAMES,
 };
+pub use online_car::OnlineCar;
 pub use policy::{ActionSelection, PolicyAgent};
+pub use shield::{
+    AssumptionViolation, Shield, ShieldConfig, ShieldError, ShieldReason, ShieldVerdict,
+};
 pub use tensor_file::TensorFileError;

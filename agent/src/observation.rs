@@ -55,9 +55,10 @@ pub struct ObservationBounds {
 
 impl ObservationBounds {
     /// Ranges implied by the scenario: distances between the start and the
-    /// goal (the car may overshoot its destination by one step), speeds in
-    /// their clip ranges, action codes in [-1, 1]. A small tolerance absorbs
-    /// float round-off in the publisher.
+    /// goal (the car may overshoot its destination by one step), the car's
+    /// speed in its clip range (the pedestrian's is the shield's to judge),
+    /// action codes in [-1, 1]. A small tolerance absorbs float round-off in
+    /// the publisher.
     pub fn from_scenario(cfg: &ScenarioConfig) -> Self {
         const TOLERANCE: f32 = 1e-3;
         let car_overshoot = cfg.car.max_speed * cfg.dt;
@@ -71,8 +72,11 @@ impl ObservationBounds {
         six_max[obs::PED_DISTANCE] = ped_dist;
         six_min[obs::CAR_SPEED] = cfg.car.min_speed;
         six_max[obs::CAR_SPEED] = cfg.car.max_speed;
-        six_min[obs::PED_SPEED] = cfg.pedestrian.min_speed;
-        six_max[obs::PED_SPEED] = cfg.pedestrian.max_speed;
+        // A pedestrian faster than the scenario allows is not a broken
+        // observation but a broken assumption: the safety shield reports it
+        // as an assumption violation (and brakes), so the gate lets it through.
+        six_min[obs::PED_SPEED] = f32::NEG_INFINITY;
+        six_max[obs::PED_SPEED] = f32::INFINITY;
         for action in [obs::CAR_ACTION, obs::PED_ACTION] {
             six_min[action] = -1.0;
             six_max[action] = 1.0;

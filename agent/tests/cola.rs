@@ -5,10 +5,13 @@ mod common;
 
 use lkmrl_agent::layout::ACTOR_PARAMS;
 use lkmrl_agent::{
-    ActionSelection, BeliefConfig, BeliefFilter, ColaAdapter, ColaConfig, ColaError, ColaPolicy,
-    GradientBuffer, GradientBufferError, GradientBufferWriter, GradientDtype, MixRule, PolicyAgent,
+    BeliefConfig, BeliefFilter, CarController, CarPolicy, ColaAdapter, ColaConfig, ColaError,
+    ControllerConfig, GradientBuffer, GradientBufferError, GradientBufferWriter, GradientDtype,
+    MixRule, OnlineCar,
 };
-use lkmrl_sim::{run_episode, Env, Level0Pedestrian, PedestrianType, ScenarioConfig, SimRng};
+use lkmrl_sim::{
+    Action, Agent, Env, Level0Pedestrian, Outcome, PedestrianType, ScenarioConfig, SimRng,
+};
 use rand::SeedableRng;
 use safetensors::Dtype;
 
@@ -405,57 +408,92 @@ fn bad_buffer_files_are_refused() {
     assert!(msg.contains("not a valid safetensors file"), "{msg}");
 }
 
+/// One episode of `car` (with its belief filter) against `ped`; returns
+/// the summary and the decisions.
+fn drive(
+    car: &mut OnlineCar,
+    ped: &mut dyn Agent,
+    cfg: &ScenarioConfig,
+    seed: u64,
+) -> (Outcome, u32, f32, Vec<Action>) {
+    let mut env = Env::new(cfg);
+    let mut rng = lkmrl_sim::SimRng::seed_from_u64(seed);
+    car.begin_episode(seed);
+    ped.reset();
+    let mut o = env.reset(seed);
+    let mut actions = Vec::new();
+    let mut step = 0;
+    loop {
+        let a = car.decide(step, &o).action;
+        actions.push(a);
+        let r = env.step(a, ped.act(&o, &mut rng).action);
+        step += 1;
+        o = env.observation();
+        if let Some(out) = r.outcome {
+            return (out, env.steps(), env.car_return(), actions);
+        }
+    }
+}
+
 /// With α = 0 the COLA car is the base policy: same decisions, same
-/// episode (its gradient draws use their own generator, so the simulator's
-/// random stream is not shifted). With α > 0 it adapts every L steps.
+/// episode (its gradient draws use their own generator, so the action
+/// sampling is not shifted). With α > 0 it adapts every L steps.
 #[test]
-fn cola_policy_runs_in_the_simulator() {
+fn cola_car_runs_in_the_simulator() {
     let cfg = ScenarioConfig::default();
     let net = common::random_net(11);
     let names = ["level0_type1", "level0_type2", "level0_type3"];
     let buffer = common::random_buffer(&names, 4, 20, GradientDtype::F16, 2);
+    let controller = |cola: Option<ColaAdapter>| {
+        CarController::new(
+            CarPolicy::Network {
+                net: net.clone(),
+                cola,
+            },
+            &cfg,
+            ControllerConfig::default(),
+        )
+        .unwrap()
+    };
     let make = |alpha: f32| {
         let belief = BeliefFilter::standard(&cfg, None, BeliefConfig::default()).unwrap();
         let config = ColaConfig {
             alpha,
             ..ColaConfig::default()
         };
-        ColaPolicy::new(
-            net.clone(),
-            "cola_car",
-            ActionSelection::Sample,
-            belief,
-            buffer.clone(),
-            config,
-        )
-        .unwrap()
+        let adapter = ColaAdapter::new(net.actor_params(), buffer.clone(), &names, config).unwrap();
+        OnlineCar::new(controller(Some(adapter)), Some(belief))
     };
-    let mut env = Env::new(&cfg);
     let mut ped = Level0Pedestrian::new(PedestrianType::Type2, &cfg);
-    let mut base = PolicyAgent::new(net.clone(), "base", ActionSelection::Sample);
+    let mut base = OnlineCar::new(controller(None), None);
     let mut frozen = make(0.0);
     for seed in 0..5 {
-        let a = run_episode(&mut env, &mut base, &mut ped, seed);
-        let b = run_episode(&mut env, &mut frozen, &mut ped, seed);
+        let a = drive(&mut base, &mut ped, &cfg, seed);
+        let b = drive(&mut frozen, &mut ped, &cfg, seed);
         assert_eq!(a, b);
     }
     let mut adapting = make(1.0);
     adapting
-        .belief_mut()
+        .filter_mut()
+        .unwrap()
         .set_oracle(Some("level0_type2"))
         .unwrap();
-    let summary = run_episode(&mut env, &mut adapting, &mut ped, 0);
-    let stats = adapting.adapter().stats();
+    let (_, steps, _, _) = drive(&mut adapting, &mut ped, &cfg, 0);
+    let adapter = adapting.controller().cola().unwrap();
+    let stats = adapter.stats();
     // An update at every t = 10k < steps, as long as window k exists (the
     // buffer's episodes have 20 windows); later draws are all skipped.
-    let expected = ((summary.steps - 1) / 10).min(19);
-    assert!(summary.steps > 30);
+    let expected = ((steps - 1) / 10).min(19);
+    assert!(steps > 30);
     assert_eq!(stats.updates_applied as u32, expected);
     assert_eq!(
         stats.draws_per_hypothesis[0], 0,
         "oracle: only type 2 drawn"
     );
-    assert_ne!(adapting.adapter().params(), net.actor_params());
-    lkmrl_sim::Agent::reset(&mut adapting);
-    assert_eq!(adapting.adapter().params(), net.actor_params());
+    assert_ne!(adapter.params(), net.actor_params());
+    adapting.begin_episode(1);
+    assert_eq!(
+        adapting.controller().cola().unwrap().params(),
+        net.actor_params()
+    );
 }

@@ -1,11 +1,12 @@
-//! The decision path, the belief update and the COLA update allocate
-//! nothing (a counting global allocator in this test binary proves it).
+//! The decision path (input gate, COLA, action selection, safety shield),
+//! the belief update and the COLA update allocate nothing (a counting
+//! global allocator in this test binary proves it).
 
 mod common;
 
 use lkmrl_agent::{
-    ActionSelection, BeliefConfig, BeliefFilter, ColaAdapter, ColaConfig, ColaPolicy,
-    GradientDtype, MixRule, PolicyAgent,
+    ActionSelection, BeliefConfig, BeliefFilter, CarController, CarPolicy, ColaAdapter, ColaConfig,
+    ControllerConfig, GradientDtype, MixRule, OnlineCar, PolicyAgent,
 };
 use lkmrl_sim::alloc_count::{allocations_in, CountingAllocator};
 use lkmrl_sim::{Agent, Env, Level0Car, Level0Pedestrian, PedestrianType, ScenarioConfig, SimRng};
@@ -41,15 +42,20 @@ fn decisions_beliefs_and_cola_updates_allocate_nothing() {
         .unwrap(),
         ColaAdapter::new(net.actor_params(), f32_buffer, &names, votes).unwrap(),
     ];
-    let mut cola_car = ColaPolicy::new(
-        net.clone(),
-        "cola_car",
-        ActionSelection::Sample,
-        new_belief(),
-        buffer,
-        ColaConfig::default(),
-    )
-    .unwrap();
+    let cola = ColaAdapter::new(net.actor_params(), buffer, &names, ColaConfig::default()).unwrap();
+    let controller =
+        |policy: CarPolicy| CarController::new(policy, &cfg, ControllerConfig::default()).unwrap();
+    let mut cola_car = OnlineCar::new(
+        controller(CarPolicy::Network {
+            net: net.clone(),
+            cola: Some(cola),
+        }),
+        Some(new_belief()),
+    );
+    let mut rule_car = controller(CarPolicy::Scripted(Box::new(lkmrl_sim::RuleCar::new(
+        &cfg,
+        &lkmrl_sim::RuleCarConfig::default(),
+    ))));
     let mut env = Env::new(&cfg);
     let mut car = Level0Car::new(&cfg);
     let mut ped = Level0Pedestrian::new(PedestrianType::Type1, &cfg);
@@ -68,7 +74,8 @@ fn decisions_beliefs_and_cola_updates_allocate_nothing() {
             for adapter in &mut adapters {
                 updates += usize::from(adapter.on_step(step, belief.probabilities(), &mut rng));
             }
-            std::hint::black_box(cola_car.act(&o, &mut rng));
+            std::hint::black_box(cola_car.decide(step, &o));
+            std::hint::black_box(rule_car.decide(step, &o, &[]));
             let a = car.act(&o, &mut rng).action;
             let b = ped.act(&o, &mut rng).action;
             step += 1;
@@ -78,7 +85,8 @@ fn decisions_beliefs_and_cola_updates_allocate_nothing() {
                 step = 0;
                 belief.reset();
                 adapters.iter_mut().for_each(ColaAdapter::reset);
-                cola_car.reset();
+                cola_car.begin_episode(episode);
+                rule_car.begin_episode(episode);
             } else {
                 o = env.observation();
             }

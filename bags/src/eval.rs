@@ -17,17 +17,21 @@
 use crate::reader::BagReader;
 use crate::types::{TOPIC_BELIEF, TOPIC_COMMAND, TOPIC_OBSERVATION, TOPIC_STATUS};
 use anyhow::{bail, Context as _, Result};
-use lkmrl_agent::{
-    actor_probabilities, load_model, ActionSelection, BeliefConfig, BeliefFilter, ColaAdapter,
-    ColaConfig, GradientBuffer, ModelPaths, PolicyNet, Role,
-};
+use lkmrl_agent::{load_model, ModelPaths, PolicyNet, Role};
 use lkmrl_msgs::{ControlCommand, EpisodeStatus, Observation, PedestrianBelief, RosMessage};
+use lkmrl_nodes::config::{
+    known_pedestrian_models, BasePolicy, InferenceParams, PolicyParams, LEVEL1, POLICY_NODE,
+};
+use lkmrl_nodes::inference_core::{self, InferenceCore};
+use lkmrl_nodes::params::{self, ParamSources};
+use lkmrl_nodes::policy_core::{self, PolicyCore};
 use lkmrl_sim::{derive_seed, Action, ScenarioConfig, SimRng};
 use rand::SeedableRng;
 use serde::Serialize;
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
+use std::time::Duration;
 
 /// Decodes a known lkmrl_msgs payload into JSON (`None` for other types).
 pub fn decode_to_json(type_name: &str, data: &[u8]) -> Option<Result<serde_json::Value>> {
@@ -44,38 +48,52 @@ pub fn decode_to_json(type_name: &str, data: &[u8]) -> Option<Result<serde_json:
     }
 }
 
-/// Options of `lkmrl-bag eval`.
-#[derive(Debug, Clone, clap::Args)]
+/// Options of `lkmrl-bag eval`. The replay runs the policy node's own core
+/// built from the policy node's parameters: the defaults, then
+/// `--params-file`, then the shortcuts below, then `-p`.
+#[derive(Debug, Clone, Default, clap::Args)]
 pub struct EvalCliOptions {
-    /// Car policy model (stem or file) to evaluate.
-    #[arg(long, default_value = "models/level1_car")]
-    pub policy: PathBuf,
-    /// Level-1 pedestrian model for the "level1" hypothesis; skipped (with a
-    /// warning) when the file does not exist.
+    /// Policy node parameter file(s) (`policy: ros__parameters: ...`, e.g.
+    /// config/nodes.yaml); repeatable.
+    #[arg(long = "params-file", value_name = "PATH")]
+    pub params_files: Vec<PathBuf>,
+    /// Policy node parameter override `NAME:=VALUE`; repeatable, applied last.
+    #[arg(short = 'p', long = "param", value_name = "NAME:=VALUE")]
+    pub params: Vec<String>,
+    /// Car policy model (stem or file) to evaluate, or `rule` for the rule
+    /// car (`base_policy_model` / `base_policy`; default models/level1_car).
+    #[arg(long)]
+    pub policy: Option<String>,
+    /// Level-1 pedestrian model for the "level1" hypothesis; when the file
+    /// does not exist the belief covers the level-0 types only (warned).
     #[arg(long, default_value = "models/level1_pedestrian")]
     pub pedestrian_model: PathBuf,
-    /// COLA gradient buffer.
-    #[arg(long, default_value = "models/cola_buffer.safetensors")]
-    pub cola_buffer: PathBuf,
-    /// Evaluate the base policy without COLA adaptation.
+    /// COLA gradient buffer (`cola.gradient_buffer`).
+    #[arg(long)]
+    pub cola_buffer: Option<PathBuf>,
+    /// Evaluate the base policy without COLA adaptation (`cola.enabled:=false`).
     #[arg(long)]
     pub no_cola: bool,
-    /// COLA step size α.
-    #[arg(long, default_value_t = 1e-3)]
-    pub cola_alpha: f32,
-    /// COLA draws D per update.
-    #[arg(long, default_value_t = 200)]
-    pub cola_draws: usize,
-    /// Seed of the COLA draws (episode k uses derive_seed(seed, k), like the policy node).
-    #[arg(long, default_value_t = 0)]
-    pub seed: u64,
+    /// COLA step size α (`cola.alpha`).
+    #[arg(long)]
+    pub cola_alpha: Option<f64>,
+    /// COLA draws D per update (`cola.draws`).
+    #[arg(long)]
+    pub cola_draws: Option<usize>,
+    /// Seed of the action sampling and the COLA draws (`seed`, `cola.seed`).
+    #[arg(long)]
+    pub seed: Option<u64>,
+    /// Replay without the safety shield (`safety.enabled:=false`; for
+    /// comparisons only).
+    #[arg(long)]
+    pub no_shield: bool,
     /// Feed COLA the true type from episode_status (oracle mode) instead of the inferred belief.
     #[arg(long)]
     pub oracle: bool,
-    /// Belief fed to COLA: `replayed` (this run's filter on the recorded
-    /// observations: evaluates inference + policy) or `recorded` (the latest
-    /// recorded pedestrian_belief the policy node could have seen when it
-    /// answered: isolates the policy).
+    /// Belief fed to the policy: `replayed` (the inference node's core on
+    /// the recorded observations: evaluates inference + policy) or
+    /// `recorded` (the recorded pedestrian_belief messages, in the order the
+    /// policy node received them: reproduces the recorded commands).
     #[arg(long, value_enum, default_value_t = BeliefSource::Replayed)]
     pub belief_source: BeliefSource,
     /// Scenario YAML of the recording (default: the SPEC scenario).
@@ -89,10 +107,11 @@ pub struct EvalCliOptions {
     pub max_plots: usize,
 }
 
-/// Which belief drives COLA during the replay.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, Serialize)]
+/// Which belief drives the policy during the replay.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, clap::ValueEnum, Serialize)]
 #[serde(rename_all = "snake_case")]
 pub enum BeliefSource {
+    #[default]
     Replayed,
     Recorded,
 }
@@ -115,6 +134,10 @@ pub struct EpisodeEval {
     /// Mean total-variation distance of the action probabilities.
     pub mean_probability_tv: Option<f64>,
     pub safety_overrides_recorded: u32,
+    /// Replayed decisions the safety shield overrode.
+    pub shield_overrides: u32,
+    /// Replayed decisions overridden by the shield or the input gate.
+    pub safety_overrides: u32,
     /// Replayed belief: fraction of steps whose most likely hypothesis is the truth.
     pub belief_accuracy: Option<f64>,
     pub final_true_probability: Option<f64>,
@@ -136,6 +159,8 @@ pub struct EvalReport {
     pub output: PathBuf,
     pub policy: String,
     pub cola: bool,
+    /// The replay ran with the safety shield (the node's default).
+    pub shield: bool,
     /// `replayed`, `recorded` or `oracle`.
     pub belief_source: String,
     pub hypotheses: Vec<String>,
@@ -182,8 +207,9 @@ impl std::fmt::Display for EvalReport {
 }
 
 /// Geometry needed for the safety margins.
-#[derive(Debug, Clone, Copy)]
+#[derive(Debug, Clone)]
 struct Geometry {
+    scenario: ScenarioConfig,
     destination_x: f32,
     goal_y: f32,
     crossing_x: f32,
@@ -196,6 +222,7 @@ struct Geometry {
 impl Geometry {
     fn new(cfg: &ScenarioConfig) -> Self {
         Geometry {
+            scenario: cfg.clone(),
             destination_x: cfg.car.destination_x,
             goal_y: cfg.pedestrian.goal_y,
             crossing_x: cfg.pedestrian.crossing_x,
@@ -209,11 +236,11 @@ impl Geometry {
     /// Clearance (m) between the pedestrian disk and the car rectangle, as
     /// the simulator computes it, from `d_c` and `d_p`.
     fn clearance(&self, v: &[f32; 12]) -> f32 {
-        let car_x = self.destination_x - v[0];
-        let ped_y = self.goal_y - v[1];
-        let dx = ((self.crossing_x - car_x).abs() - self.half_length).max(0.0);
-        let dy = ((ped_y - self.lane_center_y).abs() - self.half_width).max(0.0);
-        (dx * dx + dy * dy).sqrt() - self.radius
+        lkmrl_sim::clearance(
+            &self.scenario,
+            self.destination_x - v[0],
+            self.goal_y - v[1],
+        )
     }
 
     /// Time to collision (s) at constant speeds: when the car's passage of
@@ -280,87 +307,113 @@ pub(crate) struct StepTrace {
     speed: f32,
 }
 
-struct Models {
-    net: PolicyNet,
+/// The node cores the replay runs.
+struct Replay {
+    policy: PolicyCore,
+    inference: InferenceCore,
+    /// The policy model's name (`rule_car` for the rule car).
     name: String,
-    filter: BeliefFilter,
-    adapter: Option<ColaAdapter>,
+    shield: bool,
 }
 
-fn load_models(o: &EvalCliOptions, scenario: &ScenarioConfig) -> Result<Models> {
-    let paths = ModelPaths::resolve(&o.policy);
-    for f in [&paths.weights, &paths.sidecar] {
-        if !f.is_file() {
-            bail!(
-                "policy model file {} does not exist (--policy {}; the trainer writes models/*)",
-                f.display(),
-                o.policy.display()
-            );
-        }
+/// The parameters of the replayed policy and inference nodes.
+fn node_params(o: &EvalCliOptions) -> Result<(PolicyParams, InferenceParams)> {
+    let mut overrides = Vec::new();
+    let mut set = |name: &str, value: String| overrides.push(format!("{name}:={value}"));
+    match o.policy.as_deref() {
+        Some("rule") => set("base_policy", "rule".into()),
+        Some(model) => set("base_policy_model", yaml_string(model)),
+        None => {}
     }
-    let (net, meta) = load_model(&o.policy)
-        .with_context(|| format!("cannot load policy {}", o.policy.display()))?;
-    if meta.role != Role::Car {
-        bail!(
-            "policy {} drives the {:?}, not the car",
-            paths.sidecar.display(),
-            meta.role
+    if let Some(b) = &o.cola_buffer {
+        set(
+            "cola.gradient_buffer",
+            yaml_string(&b.display().to_string()),
         );
     }
-    let ped_paths = ModelPaths::resolve(&o.pedestrian_model);
-    let level1 = if ped_paths.weights.is_file() && ped_paths.sidecar.is_file() {
-        let (ped, meta) = load_model(&o.pedestrian_model).with_context(|| {
-            format!(
-                "cannot load pedestrian model {}",
-                o.pedestrian_model.display()
-            )
-        })?;
-        if meta.role != Role::Pedestrian {
-            bail!(
-                "pedestrian model {} drives the {:?}",
-                ped_paths.sidecar.display(),
-                meta.role
-            );
-        }
-        Some(ped)
-    } else {
+    if o.no_cola {
+        set("cola.enabled", "false".into());
+    }
+    if let Some(a) = o.cola_alpha {
+        set("cola.alpha", a.to_string());
+    }
+    if let Some(d) = o.cola_draws {
+        set("cola.draws", d.to_string());
+    }
+    if let Some(seed) = o.seed {
+        set("seed", seed.to_string());
+        set("cola.seed", seed.to_string());
+    }
+    if o.no_shield {
+        set("safety.enabled", "false".into());
+    }
+    let scenario_file = o
+        .scenario
+        .as_ref()
+        .map(|p| p.display().to_string())
+        .unwrap_or_default();
+    set("scenario_file", yaml_string(&scenario_file));
+    // Without the level-1 pedestrian model, both nodes drop that hypothesis.
+    let ped = o.pedestrian_model.display().to_string();
+    let level1 = ModelPaths::resolve(&o.pedestrian_model).weights.is_file()
+        && ModelPaths::resolve(&o.pedestrian_model).sidecar.is_file();
+    let hypotheses: Vec<String> = known_pedestrian_models()
+        .into_iter()
+        .filter(|h| level1 || *h != LEVEL1)
+        .map(String::from)
+        .collect();
+    if !level1 {
         tracing::warn!(
-            "level-1 pedestrian model {} not found: the belief covers the level-0 types only",
-            o.pedestrian_model.display()
+            "level-1 pedestrian model {ped} not found: the belief covers the level-0 types only"
         );
-        None
+        set("hypotheses", format!("[{}]", hypotheses.join(", ")));
+    }
+    overrides.extend(o.params.iter().cloned());
+    let sources = ParamSources {
+        files: o.params_files.clone(),
+        overrides,
     };
-    let filter = BeliefFilter::standard(scenario, level1, BeliefConfig::default())
-        .map_err(|e| anyhow::anyhow!("belief filter: {e}"))?;
-    let adapter = if o.no_cola {
-        None
-    } else {
-        if !o.cola_buffer.is_file() {
-            bail!(
-                "COLA gradient buffer {} does not exist (pass --cola-buffer, or --no-cola to evaluate the base policy)",
-                o.cola_buffer.display()
-            );
+    let policy = params::load::<PolicyParams>(&format!("/lkmrl/{POLICY_NODE}"), &sources)?.params;
+    let inference = InferenceParams {
+        hypotheses: policy.hypotheses.clone(),
+        level1_pedestrian_model: ped,
+        scenario_file: policy.scenario_file.clone(),
+        ..InferenceParams::default()
+    };
+    Ok((policy, inference))
+}
+
+/// A string as a YAML scalar for a `-p` override.
+fn yaml_string(s: &str) -> String {
+    serde_json::to_string(s).expect("strings serialise")
+}
+
+fn build_replay(o: &EvalCliOptions) -> Result<Replay> {
+    let (p, i) = node_params(o)?;
+    let name = match p.base_policy {
+        BasePolicy::Rule => "rule_car".to_string(),
+        BasePolicy::Network => {
+            let paths = ModelPaths::resolve(&p.base_policy_model);
+            for f in [&paths.weights, &paths.sidecar] {
+                if !f.is_file() {
+                    bail!(
+                        "policy model file {} does not exist (--policy {}; the trainer writes models/*)",
+                        f.display(),
+                        p.base_policy_model
+                    );
+                }
+            }
+            load_model(&p.base_policy_model)
+                .with_context(|| format!("cannot load policy {}", p.base_policy_model))?
+                .1
+                .name
         }
-        let buffer = GradientBuffer::load(&o.cola_buffer)
-            .with_context(|| format!("cannot load COLA buffer {}", o.cola_buffer.display()))?;
-        let names: Vec<String> = filter.names().map(str::to_string).collect();
-        let config = ColaConfig {
-            alpha: o.cola_alpha,
-            window_length: buffer.window_length(),
-            draws: o.cola_draws,
-            seed: o.seed,
-            ..ColaConfig::default()
-        };
-        Some(
-            ColaAdapter::new(net.actor_params(), buffer, &names, config)
-                .map_err(|e| anyhow::anyhow!("COLA: {e}"))?,
-        )
     };
-    Ok(Models {
-        net,
-        name: meta.name,
-        filter,
-        adapter,
+    Ok(Replay {
+        policy: policy_core::build(&p)?,
+        inference: inference_core::build(&i)?,
+        name,
+        shield: p.safety.enabled,
     })
 }
 
@@ -369,20 +422,22 @@ struct EpisodeData {
     /// Log time of the episode's first observation: reports list episodes
     /// in recording order whatever the file's chunk order.
     first_seen: Option<u64>,
-    observations: BTreeMap<u32, (u64, [f32; 12])>,
+    observations: BTreeMap<u32, (u64, Observation)>,
     commands: BTreeMap<u32, (u64, ControlCommand)>,
     beliefs: BTreeMap<u32, PedestrianBelief>,
-    /// (log time, step, probabilities in our hypothesis order), arrival order.
-    belief_arrivals: Vec<(u64, u32, Vec<f32>)>,
     last_status: Option<EpisodeStatus>,
 }
 
-/// Runs the evaluation and writes the report.
-pub fn run_cli(bag_path: &Path, o: &EvalCliOptions) -> Result<EvalReport> {
-    let scenario = match &o.scenario {
-        Some(p) => ScenarioConfig::from_file(p)?,
-        None => ScenarioConfig::default(),
-    };
+/// The recorded streams, by episode in recording order, and every recorded
+/// belief in arrival order.
+struct Recording {
+    episodes: Vec<(u32, EpisodeData)>,
+    beliefs: Vec<(u64, PedestrianBelief)>,
+    /// Log time the replay's clock starts at (the first message).
+    origin: u64,
+}
+
+fn read_recording(bag_path: &Path) -> Result<Recording> {
     let bag = BagReader::open(bag_path)?;
     if bag.connection(TOPIC_OBSERVATION).is_none() {
         bail!(
@@ -395,12 +450,9 @@ pub fn run_cli(bag_path: &Path, o: &EvalCliOptions) -> Result<EvalReport> {
                 .join(", ")
         );
     }
-    let mut models = load_models(o, &scenario)?;
-    let geometry = Geometry::new(&scenario);
-    let hypotheses: Vec<String> = models.filter.names().map(str::to_string).collect();
-
-    // Gather the recorded streams by episode.
     let mut episodes: BTreeMap<u32, EpisodeData> = BTreeMap::new();
+    let mut beliefs = Vec::new();
+    let mut origin = u64::MAX;
     let topics: Vec<String> = [TOPIC_OBSERVATION, TOPIC_COMMAND, TOPIC_BELIEF, TOPIC_STATUS]
         .into_iter()
         .filter(|t| bag.connection(t).is_some())
@@ -409,12 +461,13 @@ pub fn run_cli(bag_path: &Path, o: &EvalCliOptions) -> Result<EvalReport> {
     let mut index = 0u64;
     bag.for_each_message::<anyhow::Error, _>(Some(&topics), |m| {
         index += 1;
+        origin = origin.min(m.log_time);
         let topic = m.connection.topic.as_str();
         if topic == TOPIC_OBSERVATION {
             let obs: Observation = bag.decode(m.connection, m.data, index)?;
             let e = episodes.entry(obs.episode_id).or_default();
             e.first_seen = Some(e.first_seen.map_or(m.log_time, |t| t.min(m.log_time)));
-            e.observations.insert(obs.step, (m.log_time, obs.values()));
+            e.observations.insert(obs.step, (m.log_time, obs));
         } else if topic == TOPIC_COMMAND {
             let c: ControlCommand = bag.decode(m.connection, m.data, index)?;
             episodes
@@ -424,10 +477,12 @@ pub fn run_cli(bag_path: &Path, o: &EvalCliOptions) -> Result<EvalReport> {
                 .insert(c.step, (m.log_time, c));
         } else if topic == TOPIC_BELIEF {
             let b: PedestrianBelief = bag.decode(m.connection, m.data, index)?;
-            let e = episodes.entry(b.episode_id).or_default();
-            e.belief_arrivals
-                .push((m.log_time, b.step, reorder(&b, &hypotheses)));
-            e.beliefs.insert(b.step, b);
+            beliefs.push((m.log_time, b.clone()));
+            episodes
+                .entry(b.episode_id)
+                .or_default()
+                .beliefs
+                .insert(b.step, b);
         } else if topic == TOPIC_STATUS {
             let s: EpisodeStatus = bag.decode(m.connection, m.data, index)?;
             let e = episodes.entry(s.episode_id).or_default();
@@ -442,6 +497,47 @@ pub fn run_cli(bag_path: &Path, o: &EvalCliOptions) -> Result<EvalReport> {
         .filter(|(_, e)| !e.observations.is_empty())
         .collect();
     ordered.sort_by_key(|(id, e)| (e.first_seen, *id));
+    // Files may store chunks out of order; arrival order is log-time order.
+    beliefs.sort_by_key(|(t, _)| *t);
+    Ok(Recording {
+        episodes: ordered,
+        beliefs,
+        origin: if origin == u64::MAX { 0 } else { origin },
+    })
+}
+
+/// The commands the policy node would have published for the bag's
+/// observations with these options, in replay order (`decision_latency_us`
+/// is 0: a replay has no wall-clock latency). This is what `eval` compares
+/// with the recorded commands.
+pub fn replay_commands(bag_path: &Path, o: &EvalCliOptions) -> Result<Vec<ControlCommand>> {
+    let rec = read_recording(bag_path)?;
+    let mut replay = build_replay(o)?;
+    let geometry = Geometry::new(&load_scenario(o)?);
+    let mut feed = BeliefFeed::default();
+    let mut out = Vec::new();
+    for (id, ep) in &rec.episodes {
+        let (_, _, commands) =
+            evaluate_episode(*id, ep, &rec, &mut feed, &mut replay, &geometry, o)?;
+        out.extend(commands);
+    }
+    Ok(out)
+}
+
+fn load_scenario(o: &EvalCliOptions) -> Result<ScenarioConfig> {
+    Ok(match &o.scenario {
+        Some(p) => ScenarioConfig::from_file(p)?,
+        None => ScenarioConfig::default(),
+    })
+}
+
+/// Runs the evaluation and writes the report.
+pub fn run_cli(bag_path: &Path, o: &EvalCliOptions) -> Result<EvalReport> {
+    let scenario = load_scenario(o)?;
+    let rec = read_recording(bag_path)?;
+    let mut replay = build_replay(o)?;
+    let geometry = Geometry::new(&scenario);
+    let hypotheses = replay.policy.hypotheses().to_vec();
 
     let out_dir = match &o.output {
         Some(p) => p.clone(),
@@ -456,18 +552,19 @@ pub fn run_cli(bag_path: &Path, o: &EvalCliOptions) -> Result<EvalReport> {
     std::fs::create_dir_all(&out_dir)
         .with_context(|| format!("cannot create {}", out_dir.display()))?;
 
-    let pb = indicatif::ProgressBar::new(ordered.len() as u64);
+    let pb = indicatif::ProgressBar::new(rec.episodes.len() as u64);
     let mut results = Vec::new();
     let mut traces: Vec<(u32, Vec<StepTrace>, Option<usize>)> = Vec::new();
     let mut observations = 0usize;
-    for (id, ep) in &ordered {
-        let true_model = ep.last_status.as_ref().map(|s| s.pedestrian_model.clone());
-        let truth = true_model
+    let mut feed = BeliefFeed::default();
+    for (id, ep) in &rec.episodes {
+        let (ev, trace, _) = evaluate_episode(*id, ep, &rec, &mut feed, &mut replay, &geometry, o)?;
+        let truth = ev
+            .true_model
             .as_ref()
             .and_then(|m| hypotheses.iter().position(|h| h == m));
-        let (ev, trace) = evaluate_episode(*id, ep, &mut models, &geometry, truth, o, &hypotheses)?;
         observations += ev.steps;
-        results.push(EpisodeEval { true_model, ..ev });
+        results.push(ev);
         traces.push((*id, trace, truth));
         pb.inc(1);
     }
@@ -498,15 +595,16 @@ pub fn run_cli(bag_path: &Path, o: &EvalCliOptions) -> Result<EvalReport> {
     let report = EvalReport {
         bag: bag_path.to_path_buf(),
         output: out_dir.clone(),
-        policy: models.name.clone(),
-        cola: models.adapter.is_some(),
+        policy: replay.name.clone(),
+        cola: replay.policy.cola_enabled(),
+        shield: replay.shield,
         belief_source: if o.oracle {
             "oracle (true type from episode_status)".into()
         } else {
             match o.belief_source {
-                BeliefSource::Replayed => "replayed (this run's filter)".into(),
+                BeliefSource::Replayed => "replayed (the inference node's core)".into(),
                 BeliefSource::Recorded => {
-                    "recorded (pedestrian_belief as the policy saw it)".into()
+                    "recorded (pedestrian_belief as the policy node received it)".into()
                 }
             }
         },
@@ -542,37 +640,54 @@ fn reorder(b: &PedestrianBelief, hypotheses: &[String]) -> Vec<f32> {
         .collect()
 }
 
-/// Steps a recorded belief may lag behind before the policy node falls
-/// back to the prior (its `max_belief_lag_steps` default).
-const MAX_BELIEF_LAG: u32 = 10;
-
 fn argmax(p: &[f32]) -> usize {
     (1..p.len()).fold(0, |b, i| if p[i] > p[b] { i } else { b })
+}
+
+/// Position in the recording's belief list up to which beliefs were fed.
+#[derive(Default)]
+struct BeliefFeed {
+    next: usize,
+}
+
+/// The belief message of the oracle: the true model, one-hot.
+fn oracle_belief(obs: &Observation, hypotheses: &[String], truth: usize) -> PedestrianBelief {
+    let mut probabilities = vec![0.0; hypotheses.len()];
+    probabilities[truth] = 1.0;
+    PedestrianBelief {
+        header: obs.header.clone(),
+        episode_id: obs.episode_id,
+        step: obs.step,
+        hypotheses: hypotheses.to_vec(),
+        probabilities,
+        most_likely: hypotheses[truth].clone(),
+        oracle: true,
+        ..PedestrianBelief::default()
+    }
 }
 
 fn evaluate_episode(
     id: u32,
     ep: &EpisodeData,
-    m: &mut Models,
+    rec: &Recording,
+    feed: &mut BeliefFeed,
+    r: &mut Replay,
     g: &Geometry,
-    truth: Option<usize>,
     o: &EvalCliOptions,
-    hypotheses: &[String],
-) -> Result<(EpisodeEval, Vec<StepTrace>)> {
-    m.filter.reset();
-    if let Some(a) = m.adapter.as_mut() {
-        a.reset();
-    }
-    let mut draw_rng = SimRng::seed_from_u64(derive_seed(o.seed, id as u64));
-    let mut oracle = vec![0.0f32; hypotheses.len()];
-    if let Some(t) = truth {
-        oracle[t] = 1.0;
-    }
+) -> Result<(EpisodeEval, Vec<StepTrace>, Vec<ControlCommand>)> {
+    let hypotheses = r.policy.hypotheses().to_vec();
+    let true_model = ep.last_status.as_ref().map(|s| s.pedestrian_model.clone());
+    let truth = true_model
+        .as_ref()
+        .and_then(|m| hypotheses.iter().position(|h| h == m));
+    let clock = |t: u64| Duration::from_nanos(t.saturating_sub(rec.origin));
     let mut trace = Vec::with_capacity(ep.observations.len());
+    let mut commands = Vec::with_capacity(ep.observations.len());
     let mut decisions = [0u32; 3];
     let mut recorded = [0u32; 3];
     let (mut compared, mut agree, mut tv_sum) = (0u32, 0u32, 0.0f64);
     let (mut correct, mut rec_correct, mut rec_n) = (0usize, 0usize, 0usize);
+    let (mut overrides, mut shield_overrides, mut recorded_overrides) = (0u32, 0u32, 0u32);
     let mut min_clear = f64::INFINITY;
     let mut min_ttc: Option<f64> = None;
     let t0 = ep
@@ -582,42 +697,46 @@ fn evaluate_episode(
         .map(|(t, _)| *t)
         .unwrap_or(0);
     let mut t_last = t0;
-    let mut overrides = 0u32;
-    let uniform = vec![1.0 / hypotheses.len() as f32; hypotheses.len()];
-    for (&step, (t, v)) in &ep.observations {
+    for (&step, (t, obs)) in &ep.observations {
         t_last = *t;
-        m.filter.update(step, v);
-        let belief = m.filter.probabilities().to_vec();
-        let rec = ep.commands.get(&step);
-        // What the policy node could have seen when it answered this step.
-        let seen = || {
-            let answered = rec.map_or(*t, |(tc, _)| *tc);
-            ep.belief_arrivals
-                .iter()
-                .filter(|(tb, sb, _)| *tb <= answered && *sb <= step)
-                .max_by_key(|(tb, _, _)| *tb)
-                .filter(|(_, sb, _)| sb + MAX_BELIEF_LAG >= step)
-                .map(|(_, _, p)| p.as_slice())
-                .unwrap_or(&uniform)
-        };
-        let probs = match m.adapter.as_mut() {
-            Some(a) => {
-                let b: &[f32] = if o.oracle && truth.is_some() {
-                    &oracle
-                } else if o.belief_source == BeliefSource::Recorded {
-                    seen()
-                } else {
-                    &belief
-                };
-                a.on_step(step, b, &mut draw_rng);
-                actor_probabilities(a.params(), m.net.normalization(), v)
+        let v = obs.values();
+        let rec_cmd = ep.commands.get(&step);
+        // The inference node's belief on this observation (for accuracy,
+        // and as the policy's belief when replayed).
+        let (belief, _) = r.inference.on_observation(obs);
+        let replayed_belief = reorder(&belief, &hypotheses);
+        if o.oracle && truth.is_some() {
+            let b = oracle_belief(obs, &hypotheses, truth.unwrap_or(0));
+            r.policy.on_belief(&b, clock(*t))?;
+        } else {
+            match o.belief_source {
+                BeliefSource::Replayed => r.policy.on_belief(&belief, clock(*t))?,
+                BeliefSource::Recorded => {
+                    // Everything the policy node had received when it
+                    // answered (its command's log time), in arrival order.
+                    let answered = rec_cmd.map_or(*t, |(tc, _)| *tc);
+                    while let Some((tb, b)) = rec.beliefs.get(feed.next) {
+                        if *tb > answered {
+                            break;
+                        }
+                        // A malformed recorded belief is refused as the node did.
+                        let _ = r.policy.on_belief(b, clock(*tb));
+                        feed.next += 1;
+                    }
+                }
             }
-            None => m.net.probabilities(v),
-        };
-        let mut rng = SimRng::seed_from_u64(0);
-        let action = ActionSelection::Greedy.select(&probs, &mut rng);
+        }
+        let d = r.policy.decide(obs, clock(*t));
+        let cmd = d.to_command(obs);
+        let action = d.action();
         decisions[action.index()] += 1;
-        if let Some((_, c)) = rec {
+        if d.safety_override() {
+            overrides += 1;
+        }
+        if d.decision.override_reason.is_some_and(|r| r.is_shield()) {
+            shield_overrides += 1;
+        }
+        if let Some((_, c)) = rec_cmd {
             compared += 1;
             if let Some(ra) = Action::from_code(c.action) {
                 recorded[ra.index()] += 1;
@@ -626,42 +745,43 @@ fn evaluate_episode(
                 }
             }
             if c.safety_override {
-                overrides += 1;
+                recorded_overrides += 1;
             }
             let tv: f32 = (0..3)
-                .map(|i| (probs[i] - c.action_probabilities[i]).abs())
+                .map(|i| (cmd.action_probabilities[i] - c.action_probabilities[i]).abs())
                 .sum::<f32>()
                 * 0.5;
             tv_sum += tv as f64;
         }
         if let Some(tr) = truth {
-            if argmax(&belief) == tr {
+            if argmax(&replayed_belief) == tr {
                 correct += 1;
             }
         }
-        let rec_belief = ep.beliefs.get(&step).map(|b| reorder(b, hypotheses));
+        let rec_belief = ep.beliefs.get(&step).map(|b| reorder(b, &hypotheses));
         if let (Some(tr), Some(b)) = (truth, ep.beliefs.get(&step)) {
             rec_n += 1;
             if b.most_likely == hypotheses[tr] {
                 rec_correct += 1;
             }
         }
-        let clearance = g.clearance(v);
-        let ttc = g.ttc(v);
+        let clearance = g.clearance(&v);
+        let ttc = g.ttc(&v);
         min_clear = min_clear.min(clearance as f64);
         if let Some(x) = ttc {
             min_ttc = Some(min_ttc.map_or(x as f64, |m: f64| m.min(x as f64)));
         }
         trace.push(StepTrace {
             t: (*t - t0) as f64 / 1e9,
-            belief,
+            belief: replayed_belief,
             recorded_belief: rec_belief,
             action: action.code(),
-            recorded_action: rec.map(|(_, c)| c.action),
+            recorded_action: rec_cmd.map(|(_, c)| c.action),
             clearance,
             ttc,
             speed: v[2],
         });
+        commands.push(cmd);
     }
     let steps = ep.observations.len();
     let status = ep.last_status.as_ref();
@@ -677,24 +797,27 @@ fn evaluate_episode(
             episode_id: id,
             steps,
             outcome: outcome.to_string(),
-            true_model: None,
+            true_model,
             decisions,
             recorded_decisions: recorded,
             commands_compared: compared,
             agreement: (compared > 0).then(|| agree as f64 / compared as f64),
             mean_probability_tv: (compared > 0).then(|| tv_sum / compared as f64),
-            safety_overrides_recorded: overrides,
+            safety_overrides_recorded: recorded_overrides,
+            shield_overrides,
+            safety_overrides: overrides,
             belief_accuracy: truth.map(|_| correct as f64 / steps.max(1) as f64),
             final_true_probability: final_true,
             recorded_belief_accuracy: (rec_n > 0).then(|| rec_correct as f64 / rec_n as f64),
             min_clearance_m: min_clear,
             min_ttc_s: min_ttc,
-            cola_updates: m.adapter.as_ref().map_or(0, |a| a.stats().updates_applied),
+            cola_updates: commands.last().map_or(0, |c| c.cola_updates as u64),
             recorded_cola_updates: ep.commands.values().last().map(|(_, c)| c.cola_updates),
             recorded_min_distance_m: ep.last_status.as_ref().map(|s| s.min_distance as f64),
             duration_s: (t_last - t0) as f64 / 1e9,
         },
         trace,
+        commands,
     ))
 }
 

@@ -196,6 +196,9 @@ pub fn synthesize(
                     cola_updates: 0,
                     safety_override: false,
                     override_reason: String::new(),
+                    override_kind: ControlCommand::OVERRIDE_NONE,
+                    proposed_action: code,
+                    belief_fallback: false,
                     decision_latency_us: 40.0,
                 },
             )?;
@@ -231,7 +234,7 @@ pub fn synthesize(
                     mean_car_speed: env.mean_car_speed(),
                     min_distance,
                     pedestrian_model: kind.name().to_string(),
-                    missed_deadlines: 0,
+                    ..EpisodeStatus::default()
                 },
             )?;
             if let Some(out) = r.outcome {

@@ -277,18 +277,13 @@ fn undecodable_payload_and_writer_misuse() {
     let models = dir.join("models");
     lkmrl_bags::eval::write_test_models(&models, 3).unwrap();
     let mut opts = lkmrl_bags::eval::EvalCliOptions {
-        policy: models.join("level1_car"),
+        policy: Some(models.join("level1_car").display().to_string()),
         pedestrian_model: models.join("level1_pedestrian"),
-        cola_buffer: models.join("cola_buffer.safetensors"),
-        no_cola: false,
-        cola_alpha: 1e-3,
-        cola_draws: 10,
-        seed: 0,
-        oracle: false,
-        belief_source: lkmrl_bags::eval::BeliefSource::Replayed,
-        scenario: None,
+        cola_buffer: Some(models.join("cola_buffer.safetensors")),
+        cola_draws: Some(10),
         output: Some(dir.join("eval")),
         max_plots: 1,
+        ..Default::default()
     };
     let e = format!("{:#}", lkmrl_bags::eval::run_cli(&bag, &opts).unwrap_err());
     assert!(e.contains("does not decode"), "{e}");
@@ -304,7 +299,7 @@ fn undecodable_payload_and_writer_misuse() {
     assert!(e.contains("no /lkmrl/observation topic"), "{e}");
     let good = synth_bag(&dir, "good", 1, &WriterOptions::default());
     lkmrl_bags::eval::run_cli(&good, &opts).unwrap();
-    opts.policy = dir.join("missing_model");
+    opts.policy = Some(dir.join("missing_model").display().to_string());
     let e = format!("{:#}", lkmrl_bags::eval::run_cli(&good, &opts).unwrap_err());
     assert!(
         e.contains("missing_model") && e.contains("does not exist"),

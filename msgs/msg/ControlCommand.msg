@@ -21,9 +21,29 @@ float32 brake
 float32[3] action_probabilities
 # COLA adaptation steps applied to the policy so far this episode.
 uint32 cola_updates
-# True when a safety rule replaced the policy's action (then action = BRAKE).
+# True when a safety rule replaced the policy's action: the input gate
+# (action = BRAKE) or the safety shield (BRAKE, or ACCELERATE when the car is
+# committed to clearing the crossing before a pedestrian can reach the lane).
 bool safety_override
-# Why the override happened (e.g. "non-finite observation", "stale belief"); empty otherwise.
+# Why the override happened, e.g. "shield: ACCELERATE would leave no way to stop
+# before the crossing ...; braking"; a note on a stale belief otherwise; empty when none.
 string override_reason
+
+# What overrode the policy (override_kind).
+uint8 OVERRIDE_NONE=0
+uint8 OVERRIDE_INVALID_OBSERVATION=1
+uint8 OVERRIDE_NON_FINITE_POLICY=2
+uint8 OVERRIDE_SHIELD=3
+uint8 OVERRIDE_ASSUMPTION_VIOLATION=4
+uint8 OVERRIDE_NO_SAFE_ACTION=5
+# OVERRIDE_NONE unless safety_override; SHIELD: the braking envelope refused the
+# proposal; ASSUMPTION_VIOLATION: the pedestrian was seen outside the assumed
+# dynamics bounds; NO_SAFE_ACTION: no action keeps the guarantee any more.
+uint8 override_kind
+# The policy's own action before the shield (ACCELERATE, CRUISE or BRAKE; BRAKE when
+# the input gate refused the observation).
+int8 proposed_action
+# True when the policy decided on the uniform prior because the belief was stale or missing.
+bool belief_fallback
 # Time from receiving the observation to publishing this command (microseconds).
 float32 decision_latency_us

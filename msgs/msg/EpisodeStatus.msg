@@ -28,3 +28,11 @@ float32 min_distance
 string pedestrian_model
 # Steps whose control command did not arrive in time (lock-step timeout or real-time deadline).
 uint32 missed_deadlines
+# Commands of this episode with safety_override set (input gate or shield).
+uint32 safety_overrides
+# Of those, the safety shield's (override_kind SHIELD, ASSUMPTION_VIOLATION or NO_SAFE_ACTION).
+uint32 shield_overrides
+# Of those, the ones for a pedestrian observed outside the assumed bounds.
+uint32 assumption_violations
+# Commands of this episode decided on the uniform prior (stale or missing belief).
+uint32 belief_fallback_steps

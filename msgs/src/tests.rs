@@ -16,6 +16,9 @@ fn sample_command() -> ControlCommand {
         cola_updates: 7,
         safety_override: true,
         override_reason: "x".into(),
+        override_kind: ControlCommand::OVERRIDE_SHIELD,
+        proposed_action: ControlCommand::ACCELERATE,
+        belief_fallback: true,
         decision_latency_us: 1.5,
     }
 }
@@ -66,6 +69,10 @@ fn round_trip_all_messages() {
         min_distance: 0.8,
         pedestrian_model: "level0_type2".into(),
         missed_deadlines: 2,
+        safety_overrides: 9,
+        shield_overrides: 8,
+        assumption_violations: 1,
+        belief_fallback_steps: 3,
     });
     round_trip(&Observation::default());
     round_trip(&PedestrianBelief::default());
@@ -109,8 +116,11 @@ fn control_command_cdr_is_byte_exact() {
         "000000",   // pad to 4                                   53
         "02000000", // override_reason length 2                   56
         "7800",     // "x\0"                                      60
-        "0000",     // pad to 4                                   62
-        "0000c03f", // decision_latency_us = 1.5                  64
+        "03",       // override_kind = OVERRIDE_SHIELD            62
+        "01",       // proposed_action = +1 (ACCELERATE)          63
+        "01",       // belief_fallback = true                     64
+        "000000",   // pad to 4                                   65
+        "0000c03f", // decision_latency_us = 1.5                  68
     );
     assert_eq!(hex(&to_cdr(&sample_command()).unwrap()), expected);
 }
@@ -209,7 +219,22 @@ fn constants() {
     assert_eq!(EpisodeStatus::ARRIVED, 2u8);
     assert_eq!(EpisodeStatus::TIMEOUT, 3u8);
     let names: Vec<_> = ControlCommand::CONSTANTS.iter().map(|c| c.name).collect();
-    assert_eq!(names, ["ACCELERATE", "CRUISE", "BRAKE"]);
+    assert_eq!(
+        names,
+        [
+            "ACCELERATE",
+            "CRUISE",
+            "BRAKE",
+            "OVERRIDE_NONE",
+            "OVERRIDE_INVALID_OBSERVATION",
+            "OVERRIDE_NON_FINITE_POLICY",
+            "OVERRIDE_SHIELD",
+            "OVERRIDE_ASSUMPTION_VIOLATION",
+            "OVERRIDE_NO_SAFE_ACTION",
+        ]
+    );
+    assert_eq!(ControlCommand::OVERRIDE_NONE, 0u8);
+    assert_eq!(ControlCommand::OVERRIDE_SHIELD, 3u8);
     assert_eq!(
         ControlCommand::probability_index(ControlCommand::BRAKE),
         Some(0)

@@ -316,11 +316,90 @@ impl Default for ColaParams {
     }
 }
 
+/// What proposes the car's actions.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum BasePolicy {
+    /// The learned network `base_policy_model` (with COLA if enabled).
+    Network,
+    /// The rule car: `rule.target_speed` within the braking envelope.
+    Rule,
+}
+
+/// `safety.*` parameters of `lkmrl-policy`: the runtime safety shield.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct SafetyParams {
+    /// The shield on (default) or off. Off is for comparisons only: nothing
+    /// then stops the policy from driving into a pedestrian.
+    pub enabled: bool,
+    /// Steps until a command is surely applied (1 = the next step).
+    pub latency_steps: u32,
+    /// Extra clearance around the crossing zone and the lane band, m.
+    pub margin_m: f32,
+    /// Slack of the pedestrian bounds check (m/s, m).
+    pub tolerance: f32,
+}
+
+impl Default for SafetyParams {
+    fn default() -> Self {
+        let d = lkmrl_agent::ShieldConfig::default();
+        Self {
+            enabled: true,
+            latency_steps: d.latency_steps,
+            margin_m: d.margin_m,
+            tolerance: d.tolerance,
+        }
+    }
+}
+
+impl SafetyParams {
+    /// The shield's settings, `None` when disabled.
+    pub fn shield(&self) -> Option<lkmrl_agent::ShieldConfig> {
+        self.enabled.then_some(lkmrl_agent::ShieldConfig {
+            latency_steps: self.latency_steps,
+            margin_m: self.margin_m,
+            tolerance: self.tolerance,
+        })
+    }
+}
+
+/// `rule.*` parameters of `lkmrl-policy` (used with `base_policy: rule`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct RuleParams {
+    /// Target speed, m/s.
+    pub target_speed: f32,
+    /// Margin of the rule's own braking envelope, m.
+    pub margin_m: f32,
+}
+
+impl Default for RuleParams {
+    fn default() -> Self {
+        let d = lkmrl_sim::RuleCarConfig::default();
+        Self {
+            target_speed: d.target_speed,
+            margin_m: d.margin,
+        }
+    }
+}
+
+impl RuleParams {
+    pub fn config(&self) -> lkmrl_sim::RuleCarConfig {
+        lkmrl_sim::RuleCarConfig {
+            target_speed: self.target_speed,
+            margin: self.margin_m,
+        }
+    }
+}
+
 /// Parameters of `lkmrl-policy`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct PolicyParams {
-    /// Base car policy: `models/level1_car` or `models/level2_car`.
+    /// `network` (the model below, with COLA if enabled) or `rule`.
+    pub base_policy: BasePolicy,
+    /// Base car policy model: `models/level1_car` or `models/level2_car`.
     pub base_policy_model: String,
     /// `sample` (as trained; A3C policies are stochastic) or `greedy`.
     pub action_selection: lkmrl_agent::ActionSelection,
@@ -338,11 +417,14 @@ pub struct PolicyParams {
     pub scenario_file: String,
     pub qos_depth: usize,
     pub cola: ColaParams,
+    pub safety: SafetyParams,
+    pub rule: RuleParams,
 }
 
 impl Default for PolicyParams {
     fn default() -> Self {
         Self {
+            base_policy: BasePolicy::Network,
             base_policy_model: DEFAULT_LEVEL1_CAR.into(),
             action_selection: lkmrl_agent::ActionSelection::Sample,
             seed: 0,
@@ -355,6 +437,8 @@ impl Default for PolicyParams {
             scenario_file: String::new(),
             qos_depth: DEFAULT_QOS_DEPTH,
             cola: ColaParams::default(),
+            safety: SafetyParams::default(),
+            rule: RuleParams::default(),
         }
     }
 }
@@ -379,6 +463,17 @@ impl Validate for PolicyParams {
         }
         if c.draws == 0 {
             return Err("cola.draws must be at least 1".into());
+        }
+        if let Some(shield) = self.safety.shield() {
+            let scenario = lkmrl_sim::ScenarioConfig::default();
+            lkmrl_agent::Shield::new(&scenario, shield).map_err(|e| e.to_string())?;
+        }
+        positive("rule.target_speed", self.rule.target_speed as f64)?;
+        if !(self.rule.margin_m.is_finite() && self.rule.margin_m >= 0.0) {
+            return Err(format!(
+                "rule.margin_m must be >= 0, got {}",
+                self.rule.margin_m
+            ));
         }
         Ok(())
     }

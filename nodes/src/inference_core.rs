@@ -5,7 +5,8 @@ use lkmrl_agent::{BeliefConfig, BeliefFilter, BeliefUpdate, Hypothesis, PolicyNe
 use lkmrl_msgs::{Observation as ObservationMsg, PedestrianBelief};
 use lkmrl_sim::{PedestrianType, ScenarioConfig};
 
-use crate::config::LEVEL1;
+use crate::config::{InferenceParams, LEVEL1};
+use crate::models;
 
 /// Builds the filter over `names` (level-0 type names and `level1`, which
 /// needs `level1_net`).
@@ -118,4 +119,35 @@ impl InferenceCore {
         };
         (msg, events)
     }
+}
+
+/// The inference node's core from its parameters (loads the level-1
+/// pedestrian model when `level1` is a hypothesis). Bag playback builds its
+/// replayed belief with this too.
+pub fn build(p: &InferenceParams) -> anyhow::Result<InferenceCore> {
+    let scenario = models::load_scenario(&p.scenario_file)?;
+    let level1 = if p.hypotheses.iter().any(|h| h == LEVEL1) {
+        let (net, meta) = models::load_level1_pedestrian(&p.level1_pedestrian_model)?;
+        tracing::info!(
+            "level-1 pedestrian hypothesis: model {} from {}",
+            meta.name,
+            p.level1_pedestrian_model
+        );
+        Some(net)
+    } else {
+        None
+    };
+    let config = BeliefConfig {
+        switching_prior: p.switching_prior as f32,
+        floor: p.floor as f32,
+        prior: None,
+    };
+    let filter = build_filter(&p.hypotheses, level1, config, &scenario)?;
+    tracing::info!(
+        "belief over {:?} (switching prior {}, floor {})",
+        p.hypotheses,
+        p.switching_prior,
+        p.floor
+    );
+    Ok(InferenceCore::new(filter))
 }

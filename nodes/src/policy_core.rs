@@ -1,27 +1,32 @@
-//! The policy node's decision logic, free of DDS so it is tested directly:
-//! safety gate, belief freshness (fallback to the uniform prior), COLA
-//! stepping and per-episode reset.
+//! The policy node's logic without DDS, so it is tested directly and bag
+//! playback replays exactly what the node would have commanded: the
+//! messages around the agent crate's [`CarController`] (the one decision
+//! function: input gate, COLA, action selection, safety shield), belief
+//! freshness (fallback to the uniform prior), per-episode reset and the
+//! counts the node reports.
+//!
+//! Time is a [`Duration`] since any fixed origin (the node uses its start,
+//! bag playback the log times), so replays see the same freshness.
 
+use crate::config::{BasePolicy, PolicyParams};
+use crate::models;
 use lkmrl_agent::{
-    actor_probabilities, ActionSelection, ColaAdapter, ObservationBounds, PolicyNet,
+    CarController, CarDecision, CarPolicy, ColaAdapter, ColaConfig, ControllerConfig, Override,
+    PolicyNet, Role, ShieldReason,
 };
 use lkmrl_msgs::{ControlCommand, Observation as ObservationMsg, PedestrianBelief};
-use lkmrl_sim::{derive_seed, Action, ActionProbs, SimRng};
-use rand::SeedableRng;
-use std::time::{Duration, Instant};
+use lkmrl_sim::{Action, RuleCar};
+use std::time::Duration;
 
-/// Settings of [`PolicyCore`] besides the networks.
+/// Settings of [`PolicyCore`] besides the controller.
 #[derive(Debug, Clone)]
 pub struct PolicyCoreConfig {
-    pub selection: ActionSelection,
-    pub seed: u64,
-    pub cola_seed: u64,
     pub belief_timeout: Duration,
     pub max_belief_lag_steps: u32,
 }
 
 /// Why the belief was not used for a decision.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Staleness {
     /// No belief for this episode yet.
     Missing,
@@ -52,7 +57,7 @@ impl std::fmt::Display for Staleness {
 }
 
 /// Which belief a decision used.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq)]
 pub enum BeliefUse {
     /// A fresh belief (step it was computed at).
     Fresh { step: u32 },
@@ -63,8 +68,29 @@ pub enum BeliefUse {
     Fallback(Staleness),
 }
 
+/// Why a belief message was refused.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum BeliefError {
+    #[error("belief (episode {episode}, step {step}) has {hypotheses} hypotheses but {probabilities} probabilities")]
+    Lengths {
+        episode: u32,
+        step: u32,
+        hypotheses: usize,
+        probabilities: usize,
+    },
+    #[error("belief (episode {episode}, step {step}) has probability {value}")]
+    BadProbability { episode: u32, step: u32, value: f32 },
+    #[error("belief (episode {episode}, step {step}) gives no weight to any hypothesis of this node ({ours:?}; it has {theirs:?})")]
+    NoKnownHypothesis {
+        episode: u32,
+        step: u32,
+        ours: Vec<String>,
+        theirs: Vec<String>,
+    },
+}
+
 /// Something the node should log about a decision.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq)]
 pub enum PolicyEvent {
     /// First fallback of the episode (log as a warning once).
     FallbackStarted {
@@ -75,54 +101,98 @@ pub enum PolicyEvent {
     /// Fresh beliefs again after the first fallback of the episode (info,
     /// once per episode).
     BeliefRecovered { episode: u32, step: u32 },
-    /// The safety gate replaced the action by BRAKE (error).
-    SafetyOverride {
+    /// The first override of each kind in an episode (later ones are
+    /// counted, not logged).
+    FirstOverride {
         episode: u32,
         step: u32,
-        reason: String,
+        /// The action applied instead of the proposal.
+        action: Action,
+        reason: Override,
     },
-    /// A belief message was refused (warn).
-    BadBelief { reason: String },
 }
 
-/// One decision.
-#[derive(Debug, Clone, PartialEq)]
+/// One decision with what the node reports about it.
+#[derive(Debug, Clone, Copy, PartialEq)]
 pub struct PolicyDecision {
-    pub action: Action,
-    pub probs: ActionProbs,
-    pub safety_override: bool,
-    pub override_reason: String,
-    pub cola_updates: u32,
+    pub decision: CarDecision,
     pub belief: BeliefUse,
     /// True when this observation started a new episode (adapter reset).
     pub new_episode: bool,
 }
 
+/// `override_kind` of a command.
+pub fn override_kind(reason: Option<&Override>) -> u8 {
+    match reason {
+        None => ControlCommand::OVERRIDE_NONE,
+        Some(Override::InvalidObservation(_)) => ControlCommand::OVERRIDE_INVALID_OBSERVATION,
+        Some(Override::NonFiniteProbabilities) => ControlCommand::OVERRIDE_NON_FINITE_POLICY,
+        Some(Override::Shield(ShieldReason::Envelope { .. })) => ControlCommand::OVERRIDE_SHIELD,
+        Some(Override::Shield(ShieldReason::AssumptionViolation(_))) => {
+            ControlCommand::OVERRIDE_ASSUMPTION_VIOLATION
+        }
+        Some(Override::Shield(ShieldReason::NoSafeAction { .. })) => {
+            ControlCommand::OVERRIDE_NO_SAFE_ACTION
+        }
+    }
+}
+
 impl PolicyDecision {
-    /// The command message (header and latency filled by the caller).
+    pub fn action(&self) -> Action {
+        self.decision.action
+    }
+
+    pub fn safety_override(&self) -> bool {
+        self.decision.override_reason.is_some()
+    }
+
+    /// The command message (the caller fills `decision_latency_us`).
     pub fn to_command(&self, obs: &ObservationMsg) -> ControlCommand {
+        let d = &self.decision;
+        let override_reason = match (&d.override_reason, &self.belief) {
+            (Some(r), _) => r.to_string(),
+            (None, BeliefUse::Fallback(why)) => format!("stale belief ({why}): uniform prior used"),
+            (None, _) => String::new(),
+        };
         ControlCommand {
             header: obs.header.clone(),
             episode_id: obs.episode_id,
             step: obs.step,
-            action: self.action.code(),
-            throttle: if self.action == Action::Accelerate {
+            action: d.action.code(),
+            throttle: if d.action == Action::Accelerate {
                 1.0
             } else {
                 0.0
             },
-            brake: if self.action == Action::Decelerate {
+            brake: if d.action == Action::Decelerate {
                 1.0
             } else {
                 0.0
             },
-            action_probabilities: self.probs,
-            cola_updates: self.cola_updates,
-            safety_override: self.safety_override,
-            override_reason: self.override_reason.clone(),
+            action_probabilities: d.probs,
+            cola_updates: d.cola_updates,
+            safety_override: d.override_reason.is_some(),
+            override_reason,
+            override_kind: override_kind(d.override_reason.as_ref()),
+            proposed_action: d.proposed.unwrap_or(Action::Decelerate).code(),
+            belief_fallback: matches!(self.belief, BeliefUse::Fallback(_)),
             decision_latency_us: 0.0,
         }
     }
+}
+
+/// Counts since start.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct PolicyCounts {
+    pub decisions: u64,
+    /// Decisions on the fallback prior.
+    pub fallback_steps: u64,
+    /// Decisions whose action is not the proposal (gate or shield).
+    pub safety_overrides: u64,
+    /// Of those, the shield's.
+    pub shield_overrides: u64,
+    /// Of those, for a pedestrian outside the assumed bounds.
+    pub assumption_violations: u64,
 }
 
 #[derive(Debug, Clone)]
@@ -130,47 +200,38 @@ struct StoredBelief {
     episode: u32,
     step: u32,
     probs: Vec<f32>,
-    received: Instant,
+    received: Duration,
 }
 
-/// Observation + latest belief → action.
+/// Observation + latest belief → command.
 pub struct PolicyCore {
-    base: PolicyNet,
-    cola: Option<ColaAdapter>,
+    controller: CarController,
     hypotheses: Vec<String>,
     prior: Vec<f32>,
-    bounds: ObservationBounds,
     cfg: PolicyCoreConfig,
     episode: Option<u32>,
     last_step: Option<u32>,
-    rng: SimRng,
-    cola_rng: SimRng,
     belief: Option<StoredBelief>,
+    /// Scratch for mapping a belief message (kept to reuse its capacity).
+    mapped: Vec<f32>,
     in_fallback: bool,
     fallback_warned: bool,
     recovery_reported: bool,
-    fallback_steps: u64,
+    /// Override kinds already logged this episode (bit per `override_kind`).
+    overrides_logged: u8,
+    counts: PolicyCounts,
     events: Vec<PolicyEvent>,
 }
 
 impl PolicyCore {
     /// `hypotheses`: belief names in the order COLA was built with.
-    pub fn new(
-        base: PolicyNet,
-        cola: Option<ColaAdapter>,
-        hypotheses: Vec<String>,
-        bounds: ObservationBounds,
-        cfg: PolicyCoreConfig,
-    ) -> Self {
+    pub fn new(controller: CarController, hypotheses: Vec<String>, cfg: PolicyCoreConfig) -> Self {
         let n = hypotheses.len().max(1);
         Self {
-            base,
-            cola,
+            controller,
             prior: vec![1.0 / n as f32; hypotheses.len()],
+            mapped: Vec::with_capacity(hypotheses.len()),
             hypotheses,
-            bounds,
-            rng: SimRng::seed_from_u64(cfg.seed),
-            cola_rng: SimRng::seed_from_u64(cfg.cola_seed),
             cfg,
             episode: None,
             last_step: None,
@@ -178,8 +239,9 @@ impl PolicyCore {
             in_fallback: false,
             fallback_warned: false,
             recovery_reported: false,
-            fallback_steps: 0,
-            events: Vec::new(),
+            overrides_logged: 0,
+            counts: PolicyCounts::default(),
+            events: Vec::with_capacity(8),
         }
     }
 
@@ -187,78 +249,87 @@ impl PolicyCore {
         &self.hypotheses
     }
 
-    pub fn cola_enabled(&self) -> bool {
-        self.cola.is_some()
+    pub fn controller(&self) -> &CarController {
+        &self.controller
     }
 
-    /// Steps decided on the fallback prior since start.
-    pub fn fallback_steps(&self) -> u64 {
-        self.fallback_steps
+    pub fn cola_enabled(&self) -> bool {
+        self.controller.cola().is_some()
+    }
+
+    pub fn counts(&self) -> &PolicyCounts {
+        &self.counts
     }
 
     /// Events since the last call (to be logged by the node).
-    pub fn take_events(&mut self) -> Vec<PolicyEvent> {
-        std::mem::take(&mut self.events)
+    pub fn drain_events(&mut self) -> std::vec::Drain<'_, PolicyEvent> {
+        self.events.drain(..)
     }
 
     /// Stores a belief message (probabilities mapped to our hypothesis order
-    /// by name). Malformed messages are refused with a reason.
-    pub fn on_belief(&mut self, msg: &PedestrianBelief, now: Instant) -> Result<(), String> {
-        let result = self.map_belief(msg);
-        match result {
-            Ok(probs) => {
+    /// by name). A malformed message is refused with the reason and the
+    /// previous belief kept.
+    pub fn on_belief(&mut self, msg: &PedestrianBelief, now: Duration) -> Result<(), BeliefError> {
+        self.map_belief(msg)?;
+        match self.belief.as_mut() {
+            Some(b) => {
+                b.episode = msg.episode_id;
+                b.step = msg.step;
+                b.received = now;
+                b.probs.clear();
+                b.probs.extend_from_slice(&self.mapped);
+            }
+            None => {
                 self.belief = Some(StoredBelief {
                     episode: msg.episode_id,
                     step: msg.step,
-                    probs,
+                    probs: self.mapped.clone(),
                     received: now,
-                });
-                Ok(())
-            }
-            Err(reason) => {
-                self.events.push(PolicyEvent::BadBelief {
-                    reason: reason.clone(),
-                });
-                Err(reason)
+                })
             }
         }
+        Ok(())
     }
 
-    fn map_belief(&self, msg: &PedestrianBelief) -> Result<Vec<f32>, String> {
+    fn map_belief(&mut self, msg: &PedestrianBelief) -> Result<(), BeliefError> {
+        let (episode, step) = (msg.episode_id, msg.step);
         if msg.hypotheses.len() != msg.probabilities.len() {
-            return Err(format!(
-                "belief (episode {}, step {}) has {} hypotheses but {} probabilities",
-                msg.episode_id,
-                msg.step,
-                msg.hypotheses.len(),
-                msg.probabilities.len()
-            ));
+            return Err(BeliefError::Lengths {
+                episode,
+                step,
+                hypotheses: msg.hypotheses.len(),
+                probabilities: msg.probabilities.len(),
+            });
         }
-        if let Some(p) = msg
+        if let Some(&value) = msg
             .probabilities
             .iter()
             .find(|p| !(p.is_finite() && **p >= 0.0))
         {
-            return Err(format!(
-                "belief (episode {}, step {}) has probability {p}",
-                msg.episode_id, msg.step
-            ));
+            return Err(BeliefError::BadProbability {
+                episode,
+                step,
+                value,
+            });
         }
-        let mut probs = vec![0.0f32; self.hypotheses.len()];
+        self.mapped.clear();
+        self.mapped.resize(self.hypotheses.len(), 0.0);
         for (name, p) in msg.hypotheses.iter().zip(&msg.probabilities) {
             if let Some(i) = self.hypotheses.iter().position(|h| h == name) {
-                probs[i] = *p;
+                self.mapped[i] = *p;
             }
         }
-        let sum: f32 = probs.iter().sum();
-        if sum.is_nan() || sum <= 0.0 {
-            return Err(format!(
-                "belief (episode {}, step {}) gives no weight to any of {:?} (it has {:?})",
-                msg.episode_id, msg.step, self.hypotheses, msg.hypotheses
-            ));
+        let sum: f32 = self.mapped.iter().sum();
+        if !(sum.is_finite() && sum > 0.0) {
+            return Err(BeliefError::NoKnownHypothesis {
+                episode,
+                step,
+                ours: self.hypotheses.clone(),
+                theirs: msg.hypotheses.clone(),
+            });
         }
-        probs.iter_mut().for_each(|p| *p /= sum);
-        Ok(probs)
+        self.mapped.iter_mut().for_each(|p| *p /= sum);
+        Ok(())
     }
 
     fn start_episode(&mut self, episode: u32) {
@@ -267,20 +338,12 @@ impl PolicyCore {
         self.in_fallback = false;
         self.fallback_warned = false;
         self.recovery_reported = false;
-        self.rng = SimRng::seed_from_u64(derive_seed(self.cfg.seed, episode as u64));
-        self.cola_rng = SimRng::seed_from_u64(derive_seed(self.cfg.cola_seed, episode as u64));
-        if let Some(c) = self.cola.as_mut() {
-            c.reset();
-        }
+        self.overrides_logged = 0;
+        self.controller.begin_episode(episode as u64);
     }
 
     /// The belief for this step, or why not.
-    fn belief_for(
-        &self,
-        episode: u32,
-        step: u32,
-        now: Instant,
-    ) -> Result<(u32, &[f32]), Staleness> {
+    fn belief_for(&self, episode: u32, step: u32, now: Duration) -> Result<u32, Staleness> {
         let Some(b) = self.belief.as_ref() else {
             return Err(Staleness::Missing);
         };
@@ -289,7 +352,7 @@ impl PolicyCore {
                 belief_episode: b.episode,
             });
         }
-        let age = now.saturating_duration_since(b.received);
+        let age = now.saturating_sub(b.received);
         if age > self.cfg.belief_timeout {
             return Err(Staleness::TooOld {
                 age_ms: age.as_millis() as u64,
@@ -301,11 +364,11 @@ impl PolicyCore {
                 step,
             });
         }
-        Ok((b.step, &b.probs))
+        Ok(b.step)
     }
 
-    /// Decides on one observation.
-    pub fn decide(&mut self, obs: &ObservationMsg, now: Instant) -> PolicyDecision {
+    /// Decides on one observation received at `now`.
+    pub fn decide(&mut self, obs: &ObservationMsg, now: Duration) -> PolicyDecision {
         let new_episode = self.episode != Some(obs.episode_id)
             || (obs.step == 0 && self.last_step.is_some_and(|s| s > 0));
         if new_episode {
@@ -314,33 +377,42 @@ impl PolicyCore {
         self.last_step = Some(obs.step);
         let values = obs.values();
 
-        // Safety gate: never feed a bad observation to the network.
-        if let Err(e) = self.bounds.validate(&values) {
-            return self.safety_override(obs, e.to_string(), BeliefUse::Prior, new_episode);
-        }
-
         // Belief: fresh, or the uniform prior (said once per episode).
-        let (belief_use, belief): (BeliefUse, Vec<f32>) =
-            match self.belief_for(obs.episode_id, obs.step, now) {
-                Ok((step, probs)) => (BeliefUse::Fresh { step }, probs.to_vec()),
-                Err(why) => {
-                    let early = obs.step < self.cfg.max_belief_lag_steps
-                        && matches!(why, Staleness::Missing | Staleness::OtherEpisode { .. });
-                    if early {
-                        (BeliefUse::Prior, self.prior.clone())
-                    } else {
-                        (BeliefUse::Fallback(why), self.prior.clone())
-                    }
+        let belief_use = match self.belief_for(obs.episode_id, obs.step, now) {
+            Ok(step) => BeliefUse::Fresh { step },
+            Err(why) => {
+                let early = obs.step < self.cfg.max_belief_lag_steps
+                    && matches!(why, Staleness::Missing | Staleness::OtherEpisode { .. });
+                if early {
+                    BeliefUse::Prior
+                } else {
+                    BeliefUse::Fallback(why)
                 }
-            };
-        match &belief_use {
+            }
+        };
+        self.note_belief_use(obs, &belief_use);
+        let belief: &[f32] = match (&belief_use, &self.belief) {
+            (BeliefUse::Fresh { .. }, Some(b)) => &b.probs,
+            _ => &self.prior,
+        };
+        let decision = self.controller.decide(obs.step, &values, belief);
+        self.count(obs, &decision);
+        PolicyDecision {
+            decision,
+            belief: belief_use,
+            new_episode,
+        }
+    }
+
+    fn note_belief_use(&mut self, obs: &ObservationMsg, belief: &BeliefUse) {
+        match belief {
             BeliefUse::Fallback(why) => {
-                self.fallback_steps += 1;
+                self.counts.fallback_steps += 1;
                 if !self.in_fallback && !self.fallback_warned {
                     self.events.push(PolicyEvent::FallbackStarted {
                         episode: obs.episode_id,
                         step: obs.step,
-                        why: why.clone(),
+                        why: *why,
                     });
                     self.fallback_warned = true;
                 }
@@ -358,62 +430,122 @@ impl PolicyCore {
             }
             _ => {}
         }
+    }
 
-        // COLA (every L steps), then the (adapted) actor.
-        let probs = match self.cola.as_mut() {
-            Some(c) => {
-                c.on_step(obs.step, &belief, &mut self.cola_rng);
-                actor_probabilities(c.params(), self.base.normalization(), &values)
+    fn count(&mut self, obs: &ObservationMsg, d: &CarDecision) {
+        self.counts.decisions += 1;
+        let Some(reason) = d.override_reason else {
+            return;
+        };
+        self.counts.safety_overrides += 1;
+        if reason.is_shield() {
+            self.counts.shield_overrides += 1;
+        }
+        if reason.is_assumption_violation() {
+            self.counts.assumption_violations += 1;
+        }
+        let bit = 1u8 << override_kind(Some(&reason));
+        if self.overrides_logged & bit == 0 {
+            self.overrides_logged |= bit;
+            self.events.push(PolicyEvent::FirstOverride {
+                episode: obs.episode_id,
+                step: obs.step,
+                action: d.action,
+                reason,
+            });
+        }
+    }
+}
+
+/// The policy node's core from its parameters: loads and checks the model
+/// and the COLA buffer (every failure names the file), builds the shield.
+/// Bag playback builds its replay with this too.
+pub fn build(p: &PolicyParams) -> anyhow::Result<PolicyCore> {
+    let scenario = models::load_scenario(&p.scenario_file)?;
+    let policy = match p.base_policy {
+        BasePolicy::Rule => {
+            tracing::info!("base policy: rule car, target {} m/s", p.rule.target_speed);
+            if p.cola.enabled {
+                tracing::info!("COLA does not apply to the rule car; ignored");
             }
-            None => self.base.probabilities(&values),
-        };
-        if !probs.iter().all(|p| p.is_finite()) {
-            let reason = "policy produced non-finite action probabilities".to_string();
-            return self.safety_override(obs, reason, belief_use, new_episode);
+            CarPolicy::Scripted(Box::new(RuleCar::new(&scenario, &p.rule.config())))
         }
-        let action = self.cfg.selection.select(&probs, &mut self.rng);
-        let override_reason = match &belief_use {
-            BeliefUse::Fallback(why) => format!("stale belief ({why}): uniform prior used"),
-            _ => String::new(),
-        };
-        PolicyDecision {
-            action,
-            probs,
-            safety_override: false,
-            override_reason,
-            cola_updates: self.cola_updates(),
-            belief: belief_use,
-            new_episode,
+        BasePolicy::Network => {
+            let (net, meta) = models::load_policy(&p.base_policy_model, "base policy", Role::Car)?;
+            tracing::info!(
+                "base policy {} (level {}, seed {}) from {}",
+                meta.name,
+                meta.level,
+                meta.seed,
+                p.base_policy_model
+            );
+            let cola = if p.cola.enabled {
+                Some(build_cola(p, &net, &meta.name)?)
+            } else {
+                tracing::info!("COLA off: base policy as trained");
+                None
+            };
+            CarPolicy::Network { net, cola }
         }
+    };
+    let shield = p.safety.shield();
+    match &shield {
+        Some(s) => tracing::info!(
+            "safety shield on: latency {} step(s), margin {} m, tolerance {}",
+            s.latency_steps,
+            s.margin_m,
+            s.tolerance
+        ),
+        None => tracing::warn!(
+            "safety shield OFF (safety.enabled:=false): nothing stops the policy from \
+             driving into a pedestrian; for comparisons only"
+        ),
     }
+    let controller = CarController::new(
+        policy,
+        &scenario,
+        ControllerConfig {
+            selection: p.action_selection,
+            seed: p.seed,
+            cola_seed: p.cola.seed,
+            shield,
+        },
+    )?;
+    Ok(PolicyCore::new(
+        controller,
+        p.hypotheses.clone(),
+        PolicyCoreConfig {
+            belief_timeout: Duration::from_millis(p.belief_timeout_ms),
+            max_belief_lag_steps: p.max_belief_lag_steps,
+        },
+    ))
+}
 
-    /// BRAKE with `safety_override` for `reason` (also queued as an event).
-    fn safety_override(
-        &mut self,
-        obs: &ObservationMsg,
-        reason: String,
-        belief: BeliefUse,
-        new_episode: bool,
-    ) -> PolicyDecision {
-        self.events.push(PolicyEvent::SafetyOverride {
-            episode: obs.episode_id,
-            step: obs.step,
-            reason: reason.clone(),
-        });
-        PolicyDecision {
-            action: Action::Decelerate,
-            probs: [1.0, 0.0, 0.0],
-            safety_override: true,
-            override_reason: reason,
-            cola_updates: self.cola_updates(),
-            belief,
-            new_episode,
-        }
+fn build_cola(p: &PolicyParams, net: &PolicyNet, model: &str) -> anyhow::Result<ColaAdapter> {
+    let buffer = models::load_buffer(&p.cola.gradient_buffer)?;
+    let config = ColaConfig {
+        alpha: p.cola.alpha as f32,
+        window_length: p.cola.window_length,
+        draws: p.cola.draws,
+        mix_rule: p.cola.mix_rule,
+    };
+    let adapter = ColaAdapter::new(net.actor_params(), buffer, &p.hypotheses, config)
+        .map_err(|e| anyhow::anyhow!("cannot use COLA buffer {}: {e}", p.cola.gradient_buffer))?;
+    if adapter.buffer().source_model() != model {
+        tracing::warn!(
+            "COLA buffer {} was made for model `{}`, base policy is `{model}`",
+            p.cola.gradient_buffer,
+            adapter.buffer().source_model(),
+        );
     }
-
-    fn cola_updates(&self) -> u32 {
-        self.cola
-            .as_ref()
-            .map_or(0, |c| c.stats().updates_applied as u32)
-    }
+    tracing::info!(
+        "COLA on: alpha {}, L {}, D {}, mix {:?}, buffer {} ({} hypotheses)",
+        p.cola.alpha,
+        p.cola.window_length,
+        p.cola.draws,
+        p.cola.mix_rule,
+        p.cola.gradient_buffer,
+        adapter.buffer().hypotheses().len()
+    );
+    Ok(adapter)
 }

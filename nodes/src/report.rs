@@ -57,8 +57,17 @@ pub struct EpisodeRecord {
     pub commands: u32,
     /// Highest `cola_updates` reported by the commands of this episode.
     pub cola_updates: u32,
-    /// Commands with `safety_override` set.
+    /// Commands with `safety_override` set (input gate or shield).
     pub safety_overrides: u32,
+    /// Of those, the safety shield's.
+    #[serde(default)]
+    pub shield_overrides: u32,
+    /// Of those, for a pedestrian observed outside the assumed bounds.
+    #[serde(default)]
+    pub assumption_violations: u32,
+    /// Commands decided on the uniform prior (stale or missing belief).
+    #[serde(default)]
+    pub belief_fallback_steps: u32,
     /// `decision_latency_us` of every command (policy-side).
     #[serde(skip_serializing_if = "Vec::is_empty", default)]
     pub decision_latency_us: Vec<f64>,
@@ -97,9 +106,12 @@ impl EpisodeRecord {
         }
         let _ = write!(
             s,
-            "  cola {}  missed {}",
-            self.cola_updates, self.missed_deadlines
+            "  cola {}  missed {}  shield {}",
+            self.cola_updates, self.missed_deadlines, self.shield_overrides
         );
+        if self.assumption_violations > 0 {
+            let _ = write!(s, " (violations {})", self.assumption_violations);
+        }
         if let Some(p50) = percentile(&self.decision_latency_us, 0.5) {
             let _ = write!(s, "  decision p50 {p50:.0} us");
         }
@@ -127,7 +139,16 @@ pub struct SummaryRow {
     pub final_belief_accuracy: Option<f64>,
     pub mean_cola_updates: Option<f64>,
     pub missed_deadlines: u64,
+    /// Commands with `safety_override` (input gate or shield).
     pub safety_overrides: u64,
+    /// Of those, the safety shield's.
+    pub shield_overrides: u64,
+    /// Of those, for a pedestrian outside the assumed bounds.
+    pub assumption_violations: u64,
+    /// Commands decided on the uniform prior.
+    pub belief_fallback_steps: u64,
+    /// Commands received.
+    pub commands: u64,
     pub decision_latency_p50_us: Option<f64>,
     pub decision_latency_p99_us: Option<f64>,
     pub round_trip_p50_us: Option<f64>,
@@ -180,6 +201,10 @@ impl SummaryRow {
             mean_cola_updates: mean(eps.iter().map(|e| e.cola_updates as f64)),
             missed_deadlines: eps.iter().map(|e| e.missed_deadlines as u64).sum(),
             safety_overrides: eps.iter().map(|e| e.safety_overrides as u64).sum(),
+            shield_overrides: eps.iter().map(|e| e.shield_overrides as u64).sum(),
+            assumption_violations: eps.iter().map(|e| e.assumption_violations as u64).sum(),
+            belief_fallback_steps: eps.iter().map(|e| e.belief_fallback_steps as u64).sum(),
+            commands: eps.iter().map(|e| e.commands as u64).sum(),
             decision_latency_p50_us: percentile(&lat, 0.5),
             decision_latency_p99_us: percentile(&lat, 0.99),
             round_trip_p50_us: percentile(&rtt, 0.5),
@@ -236,7 +261,7 @@ impl Summary {
         let mut s = String::new();
         let _ = writeln!(
             s,
-            "{:<13} {:>4} {:>9} {:>6} {:>6} {:>8} {:>8} {:>8} {:>8} {:>6} {:>6} {:>9} {:>9}",
+            "{:<13} {:>4} {:>9} {:>6} {:>6} {:>8} {:>8} {:>8} {:>8} {:>6} {:>6} {:>4} {:>6} {:>9} {:>9}",
             "pedestrian",
             "eps",
             "collision",
@@ -247,17 +272,19 @@ impl Summary {
             "final_b",
             "cola_upd",
             "missed",
-            "safety",
+            "shield",
+            "viol",
+            "fallbk",
             "dec_p50us",
             "dec_p99us"
         );
         for r in self.rows.iter().chain(std::iter::once(&self.total)) {
             if std::ptr::eq(r, &self.total) {
-                let _ = writeln!(s, "{}", "-".repeat(112));
+                let _ = writeln!(s, "{}", "-".repeat(124));
             }
             let _ = writeln!(
                 s,
-                "{:<13} {:>4} {:>8.1}% {:>6} {:>6} {:>8} {:>7}% {:>7}% {:>8} {:>6} {:>6} {:>9} {:>9}",
+                "{:<13} {:>4} {:>8.1}% {:>6} {:>6} {:>8} {:>7}% {:>7}% {:>8} {:>6} {:>6} {:>4} {:>6} {:>9} {:>9}",
                 r.pedestrian_model,
                 r.episodes,
                 100.0 * r.collision_rate,
@@ -268,7 +295,9 @@ impl Summary {
                 opt(r.final_belief_accuracy, 100.0, 1),
                 opt(r.mean_cola_updates, 1.0, 1),
                 r.missed_deadlines,
-                r.safety_overrides,
+                r.shield_overrides,
+                r.assumption_violations,
+                r.belief_fallback_steps,
                 opt(r.decision_latency_p50_us, 1.0, 0),
                 opt(r.decision_latency_p99_us, 1.0, 0),
             );
@@ -294,6 +323,26 @@ impl Summary {
             opt(t.mean_cola_updates, 1.0, 1),
             opt(t.decision_latency_p50_us, 1.0, 0),
             opt(t.decision_latency_p99_us, 1.0, 0)
+        );
+        let share = |n: u64| {
+            if t.commands > 0 {
+                format!(
+                    "{:.1}% of {} commands",
+                    100.0 * n as f64 / t.commands as f64,
+                    t.commands
+                )
+            } else {
+                "no commands".into()
+            }
+        };
+        let _ = write!(
+            s,
+            "\nsafety shield overrides {} ({}), of which assumption violations {}; other safety overrides {}; decisions on the fallback belief {}",
+            t.shield_overrides,
+            share(t.shield_overrides),
+            t.assumption_violations,
+            t.safety_overrides - t.shield_overrides.min(t.safety_overrides),
+            t.belief_fallback_steps
         );
         s
     }

@@ -276,6 +276,10 @@ impl SimCore {
             min_distance,
             pedestrian_model: self.model.clone(),
             missed_deadlines: self.missed_deadlines,
+            safety_overrides: self.record.safety_overrides,
+            shield_overrides: self.record.shield_overrides,
+            assumption_violations: self.record.assumption_violations,
+            belief_fallback_steps: self.record.belief_fallback_steps,
         }
     }
 
@@ -286,6 +290,20 @@ impl SimCore {
         r.cola_updates = r.cola_updates.max(cmd.cola_updates);
         if cmd.safety_override {
             r.safety_overrides += 1;
+        }
+        if matches!(
+            cmd.override_kind,
+            ControlCommand::OVERRIDE_SHIELD
+                | ControlCommand::OVERRIDE_ASSUMPTION_VIOLATION
+                | ControlCommand::OVERRIDE_NO_SAFE_ACTION
+        ) {
+            r.shield_overrides += 1;
+        }
+        if cmd.override_kind == ControlCommand::OVERRIDE_ASSUMPTION_VIOLATION {
+            r.assumption_violations += 1;
+        }
+        if cmd.belief_fallback {
+            r.belief_fallback_steps += 1;
         }
         if cmd.decision_latency_us.is_finite() && cmd.decision_latency_us >= 0.0 {
             r.decision_latency_us.push(cmd.decision_latency_us as f64);

@@ -4,19 +4,22 @@
 
 use lkmrl_agent::layout::{slot, ACTOR_LAYOUT, ACTOR_PARAMS, CRITIC_PARAMS};
 use lkmrl_agent::{
-    ActionSelection, BeliefConfig, ColaAdapter, ColaConfig, GradientBufferWriter, GradientDtype,
-    Normalization, ObservationBounds, PolicyNet,
+    ActionSelection, BeliefConfig, CarController, CarPolicy, ColaAdapter, ColaConfig,
+    ControllerConfig, GradientBufferWriter, GradientDtype, Normalization, Override, PolicyNet,
+    ShieldReason,
 };
 use lkmrl_msgs::{ControlCommand, Header, Observation as ObsMsg, PedestrianBelief, Time};
 use lkmrl_nodes::config::MixOrder;
 use lkmrl_nodes::inference_core::{build_filter, InferenceCore, InferenceEvent};
-use lkmrl_nodes::policy_core::{BeliefUse, PolicyCore, PolicyCoreConfig, PolicyEvent, Staleness};
+use lkmrl_nodes::policy_core::{
+    BeliefError, BeliefUse, PolicyCore, PolicyCoreConfig, PolicyEvent, Staleness,
+};
 use lkmrl_nodes::report::{percentile, Summary};
 use lkmrl_nodes::sim_core::{
     classify_command, pedestrian_agent, CommandMatch, HeldCommand, ModelSchedule, SimCore,
 };
 use lkmrl_sim::{Action, Env, ScenarioConfig};
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 const HYPS: [&str; 4] = ["level0_type1", "level0_type2", "level0_type3", "level1"];
 
@@ -34,19 +37,32 @@ fn hyps() -> Vec<String> {
 }
 
 fn core(cola: Option<ColaAdapter>) -> PolicyCore {
-    PolicyCore::new(
-        net([0.0, 0.0, 3.0]),
-        cola,
-        hyps(),
-        ObservationBounds::from_scenario(&ScenarioConfig::default()),
-        PolicyCoreConfig {
+    let controller = CarController::new(
+        CarPolicy::Network {
+            net: net([0.0, 0.0, 3.0]),
+            cola,
+        },
+        &ScenarioConfig::default(),
+        ControllerConfig {
             selection: ActionSelection::Greedy,
             seed: 1,
             cola_seed: 2,
+            ..ControllerConfig::default()
+        },
+    )
+    .unwrap();
+    PolicyCore::new(
+        controller,
+        hyps(),
+        PolicyCoreConfig {
             belief_timeout: Duration::from_millis(100),
             max_belief_lag_steps: 3,
         },
     )
+}
+
+fn reason(d: &lkmrl_nodes::policy_core::PolicyDecision, o: &ObsMsg) -> String {
+    d.to_command(o).override_reason
 }
 
 fn obs(episode: u32, step: u32) -> ObsMsg {
@@ -75,57 +91,131 @@ fn belief(episode: u32, step: u32, probs: [f32; 4]) -> PedestrianBelief {
 #[test]
 fn nan_and_out_of_range_observations_brake_with_a_reason() {
     let mut c = core(None);
-    let t = Instant::now();
+    let t = Duration::ZERO;
     let mut o = obs(0, 0);
     o.car_speed = f32::NAN;
     let d = c.decide(&o, t);
-    assert_eq!(d.action, Action::Decelerate);
-    assert!(d.safety_override);
-    assert!(
-        d.override_reason.contains("car_speed"),
-        "{}",
-        d.override_reason
-    );
-    assert_eq!(d.probs, [1.0, 0.0, 0.0]);
+    assert_eq!(d.action(), Action::Decelerate);
+    assert!(d.safety_override());
+    assert!(reason(&d, &o).contains("car_speed"), "{}", reason(&d, &o));
+    assert_eq!(d.decision.probs, [1.0, 0.0, 0.0]);
     let cmd = d.to_command(&o);
     assert_eq!(
         (cmd.action, cmd.brake, cmd.throttle),
         (ControlCommand::BRAKE, 1.0, 0.0)
     );
+    assert_eq!(
+        cmd.override_kind,
+        ControlCommand::OVERRIDE_INVALID_OBSERVATION
+    );
     assert!(matches!(
-        c.take_events().as_slice(),
-        [PolicyEvent::SafetyOverride { step: 0, .. }]
+        c.drain_events().collect::<Vec<_>>().as_slice(),
+        [PolicyEvent::FirstOverride {
+            step: 0,
+            reason: Override::InvalidObservation(_),
+            ..
+        }]
     ));
 
     let mut o = obs(0, 1);
-    o.prev_ped_speed = 7.0; // beyond the pedestrian's 2.5 m/s
+    o.car_speed = 17.0; // beyond the car's 15 m/s
     let d = c.decide(&o, t);
-    assert!(d.safety_override && d.override_reason.contains("outside"));
+    assert!(d.safety_override() && reason(&d, &o).contains("outside"));
     let mut o = obs(0, 2);
     o.ped_action = 0.5; // not an action code... but within [-1, 1]: allowed
-    assert!(!c.decide(&o, t).safety_override);
+    assert!(!c.decide(&o, t).safety_override());
     let mut o = obs(0, 3);
     o.car_action = f32::INFINITY;
-    assert!(c.decide(&o, t).safety_override);
+    assert!(c.decide(&o, t).safety_override());
+    // A pedestrian beyond its bounds is the shield's: an assumption violation.
+    let mut o = obs(0, 3);
+    o.prev_ped_speed = 7.0;
+    let d = c.decide(&o, t);
+    assert_eq!(d.action(), Action::Decelerate);
+    assert!(matches!(
+        d.decision.override_reason,
+        Some(Override::Shield(ShieldReason::AssumptionViolation(_)))
+    ));
+    assert_eq!(
+        d.to_command(&o).override_kind,
+        ControlCommand::OVERRIDE_ASSUMPTION_VIOLATION
+    );
+    assert!(matches!(
+        c.drain_events().next_back(),
+        Some(PolicyEvent::FirstOverride {
+            reason: Override::Shield(ShieldReason::AssumptionViolation(_)),
+            ..
+        })
+    ));
+    assert_eq!(c.counts().assumption_violations, 1);
+    // Counted, logged once per kind and episode.
+    let events: Vec<PolicyEvent> = c.drain_events().collect();
+    assert!(
+        !events
+            .iter()
+            .any(|e| matches!(e, PolicyEvent::FirstOverride { .. })),
+        "{events:?}"
+    );
+    assert_eq!(c.counts().safety_overrides, 4);
+    assert_eq!(c.counts().shield_overrides, 1);
 
     // A good observation afterwards is decided normally.
     let d = c.decide(&obs(0, 4), t);
-    assert!(!d.safety_override);
-    assert_eq!(d.action, Action::Accelerate);
+    assert!(!d.safety_override());
+    assert_eq!(d.action(), Action::Accelerate);
     let cmd = d.to_command(&obs(0, 4));
     assert_eq!((cmd.throttle, cmd.brake), (1.0, 0.0));
+    assert_eq!(cmd.override_kind, ControlCommand::OVERRIDE_NONE);
+    assert_eq!(cmd.proposed_action, ControlCommand::ACCELERATE);
     assert!((cmd.action_probabilities.iter().sum::<f32>() - 1.0).abs() < 1e-6);
+}
+
+/// The policy wants to accelerate; on a collision course the shield brakes
+/// and the command says so.
+#[test]
+fn the_shield_overrides_on_a_collision_course() {
+    let mut c = core(None);
+    let cfg = ScenarioConfig::default();
+    let mut env = Env::new(&cfg);
+    env.set_state(lkmrl_sim::WorldState {
+        step: 0,
+        car_x: 17.4,
+        car_speed: 10.0,
+        car_action: Action::Cruise,
+        ped_y: cfg.car.lane_center_y,
+        ped_speed: 0.0,
+        ped_action: Action::Cruise,
+        ped_wait_steps: 0,
+        ped_crossed: false,
+    });
+    let o = ObsMsg::from_values(Header::default(), 0, 40, &env.observation());
+    let d = c.decide(&o, Duration::ZERO);
+    assert_eq!(d.action(), Action::Decelerate);
+    assert!(matches!(
+        d.decision.override_reason,
+        Some(Override::Shield(ShieldReason::Envelope { .. }))
+    ));
+    let cmd = d.to_command(&o);
+    assert!(cmd.safety_override);
+    assert_eq!(cmd.override_kind, ControlCommand::OVERRIDE_SHIELD);
+    assert_eq!(cmd.proposed_action, ControlCommand::ACCELERATE);
+    assert!(
+        cmd.override_reason.starts_with("shield: "),
+        "{}",
+        cmd.override_reason
+    );
+    assert_eq!(c.counts().shield_overrides, 1);
 }
 
 #[test]
 fn stale_belief_falls_back_to_the_prior_once_per_episode_and_recovers() {
     let mut c = core(None);
-    let t0 = Instant::now();
+    let t0 = Duration::from_secs(5);
     // Early steps without a belief: the prior, silently.
     for step in 0..3 {
         assert_eq!(c.decide(&obs(0, step), t0).belief, BeliefUse::Prior);
     }
-    assert!(c.take_events().is_empty());
+    assert!(c.drain_events().next().is_none());
     // Fresh.
     c.on_belief(&belief(0, 3, [0.1, 0.7, 0.1, 0.1]), t0)
         .unwrap();
@@ -140,7 +230,8 @@ fn stale_belief_falls_back_to_the_prior_once_per_episode_and_recovers() {
         d.belief,
         BeliefUse::Fallback(Staleness::TooOld { .. })
     ));
-    assert!(!d.safety_override && d.override_reason.contains("stale belief"));
+    assert!(!d.safety_override() && reason(&d, &obs(0, 5)).contains("stale belief"));
+    assert!(d.to_command(&obs(0, 5)).belief_fallback);
     // Behind by more than 3 steps (but recent).
     c.on_belief(&belief(0, 5, [0.1, 0.7, 0.1, 0.1]), later)
         .unwrap();
@@ -151,7 +242,7 @@ fn stale_belief_falls_back_to_the_prior_once_per_episode_and_recovers() {
             step: 9
         })
     ));
-    let events = c.take_events();
+    let events: Vec<PolicyEvent> = c.drain_events().collect();
     assert_eq!(
         events
             .iter()
@@ -168,7 +259,7 @@ fn stale_belief_falls_back_to_the_prior_once_per_episode_and_recovers() {
         BeliefUse::Fresh { .. }
     ));
     assert!(matches!(
-        c.take_events().as_slice(),
+        c.drain_events().collect::<Vec<_>>().as_slice(),
         [PolicyEvent::BeliefRecovered { step: 10, .. }]
     ));
     // A belief of another episode is stale for this one (past the early steps).
@@ -178,25 +269,29 @@ fn stale_belief_falls_back_to_the_prior_once_per_episode_and_recovers() {
         BeliefUse::Fallback(Staleness::OtherEpisode { belief_episode: 0 })
     ));
     assert!(d.new_episode);
-    assert_eq!(c.fallback_steps(), 3);
+    assert_eq!(c.counts().fallback_steps, 3);
 }
 
 #[test]
 fn malformed_beliefs_are_refused() {
     let mut c = core(None);
-    let t = Instant::now();
+    let t = Duration::ZERO;
     let mut b = belief(0, 0, [0.25; 4]);
     b.probabilities.pop();
-    assert!(c.on_belief(&b, t).is_err());
+    assert!(matches!(
+        c.on_belief(&b, t),
+        Err(BeliefError::Lengths { .. })
+    ));
     let mut b = belief(0, 0, [0.25; 4]);
     b.probabilities[1] = f32::NAN;
-    assert!(c.on_belief(&b, t).is_err());
+    assert!(matches!(
+        c.on_belief(&b, t),
+        Err(BeliefError::BadProbability { .. })
+    ));
     let mut b = belief(0, 0, [0.25; 4]);
     b.hypotheses = vec!["a".into(), "b".into(), "c".into(), "d".into()];
-    assert!(c
-        .on_belief(&b, t)
-        .unwrap_err()
-        .contains("no weight to any of"));
+    let e = c.on_belief(&b, t).unwrap_err();
+    assert!(e.to_string().contains("no weight to any hypothesis"), "{e}");
     // Other order and extra names: mapped by name.
     let b = PedestrianBelief {
         hypotheses: vec!["level1".into(), "other".into(), "level0_type2".into()],
@@ -229,18 +324,18 @@ fn tiny_cola() -> ColaAdapter {
 #[test]
 fn cola_updates_every_window_and_resets_per_episode() {
     let mut c = core(Some(tiny_cola()));
-    let t = Instant::now();
+    let t = Duration::ZERO;
     let mut updates = vec![];
     for step in 0..7 {
-        updates.push(c.decide(&obs(0, step), t).cola_updates);
+        updates.push(c.decide(&obs(0, step), t).decision.cola_updates);
     }
     assert_eq!(updates, vec![0, 0, 1, 1, 2, 2, 3]);
     // The adapted actor moved (theta - alpha * 0.5 on every weight).
-    let before = c.decide(&obs(0, 7), t).probs;
+    let before = c.decide(&obs(0, 7), t).decision.probs;
     let d = c.decide(&obs(1, 0), t);
     assert!(d.new_episode);
-    assert_eq!(d.cola_updates, 0, "reset at the new episode");
-    assert_ne!(before, d.probs);
+    assert_eq!(d.decision.cola_updates, 0, "reset at the new episode");
+    assert_ne!(before, d.decision.probs);
     // A restarted simulator (same id, back to step 0) is a new episode too.
     c.decide(&obs(1, 1), t);
     c.decide(&obs(1, 2), t);

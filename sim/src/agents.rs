@@ -2,7 +2,9 @@
 //! observation, and the paper's scripted level-0 agents. Learned policies
 //! (in `lkmrl-agent`) implement the same trait.
 
-use crate::{obs, sample_action, Action, ActionProbs, Observation, ScenarioConfig, SimRng};
+use crate::{
+    obs, sample_action, Action, ActionProbs, Envelope, Observation, ScenarioConfig, SimRng,
+};
 use serde::{Deserialize, Serialize};
 
 /// An action together with the distribution it was drawn from, so a belief
@@ -88,14 +90,14 @@ impl PedestrianType {
 /// while more than half a decrement above, otherwise cruise. The held speed
 /// is within half an increment of the target.
 #[derive(Debug, Clone, Copy, PartialEq)]
-struct HoldSpeed {
+pub(crate) struct HoldSpeed {
     target: f32,
     up_margin: f32,
     down_margin: f32,
 }
 
 impl HoldSpeed {
-    fn new(target: f32, acceleration: f32, deceleration: f32, dt: f32) -> Self {
+    pub(crate) fn new(target: f32, acceleration: f32, deceleration: f32, dt: f32) -> Self {
         Self {
             target,
             up_margin: 0.5 * acceleration * dt,
@@ -104,7 +106,7 @@ impl HoldSpeed {
     }
 
     #[inline]
-    fn action(&self, speed: f32) -> Action {
+    pub(crate) fn action(&self, speed: f32) -> Action {
         if speed < self.target - self.up_margin {
             Action::Accelerate
         } else if speed > self.target + self.down_margin {
@@ -115,7 +117,8 @@ impl HoldSpeed {
     }
 }
 
-fn one_hot(action: Action) -> ActionProbs {
+/// The distribution that always picks `action`.
+pub fn one_hot(action: Action) -> ActionProbs {
     let mut p = [0.0; 3];
     p[action.index()] = 1.0;
     p
@@ -191,5 +194,70 @@ impl Agent for Level0Car {
     #[inline]
     fn probabilities(&self, observation: &Observation) -> ActionProbs {
         one_hot(self.hold.action(observation[obs::CAR_SPEED]))
+    }
+}
+
+/// Settings of [`RuleCar`].
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct RuleCarConfig {
+    /// Speed the car drives at when the envelope lets it, m/s.
+    pub target_speed: f32,
+    /// Margin of its braking envelope, m (see [`Envelope::new`]).
+    pub margin: f32,
+}
+
+impl Default for RuleCarConfig {
+    /// The values picked on validation seeds (`docs/results/rule_car.md`).
+    fn default() -> Self {
+        Self {
+            target_speed: 13.9,
+            margin: 0.05,
+        }
+    }
+}
+
+/// The rule car: drive at a target speed, and whenever the braking envelope
+/// refuses that (some pedestrian motion within the bounds could reach the
+/// lane while the car is in the crossing zone), take the envelope's
+/// fallback — BRAKE, or ACCELERATE once committed to clearing the crossing.
+/// Uses the 12 observation values only; deterministic.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RuleCar {
+    hold: HoldSpeed,
+    envelope: Envelope,
+}
+
+impl RuleCar {
+    pub fn new(cfg: &ScenarioConfig, rule: &RuleCarConfig) -> Self {
+        let c = &cfg.car;
+        Self {
+            hold: HoldSpeed::new(rule.target_speed, c.acceleration, c.braking, cfg.dt),
+            envelope: Envelope::new(cfg, rule.margin),
+        }
+    }
+
+    /// The rule's action in `observation`.
+    #[inline]
+    pub fn action(&self, observation: &Observation) -> Action {
+        let state = self.envelope.state(observation);
+        let wanted = self.hold.action(state.car_speed);
+        if self.envelope.admits(&state, wanted, &[]).is_some() {
+            return wanted;
+        }
+        self.envelope
+            .fallback(&state, &[])
+            .map_or(Action::Decelerate, |(action, _)| action)
+    }
+}
+
+impl Agent for RuleCar {
+    fn name(&self) -> &str {
+        "rule_car"
+    }
+
+    #[inline]
+    fn probabilities(&self, observation: &Observation) -> ActionProbs {
+        one_hot(self.action(observation))
     }
 }

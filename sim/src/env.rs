@@ -201,11 +201,7 @@ impl Env {
     /// Gap between the pedestrian disk and the car rectangle, m (negative
     /// inside). Collision is `clearance <= 0`: touching counts.
     pub fn clearance(&self) -> f32 {
-        let c = &self.cfg.car;
-        let p = &self.cfg.pedestrian;
-        let dx = ((p.crossing_x - self.s.car_x).abs() - 0.5 * c.length).max(0.0);
-        let dy = ((self.s.ped_y - c.lane_center_y).abs() - 0.5 * c.width).max(0.0);
-        (dx * dx + dy * dy).sqrt() - p.radius
+        clearance(&self.cfg, self.s.car_x, self.s.ped_y)
     }
 
     /// Applies both actions for one time step. After the episode has ended
@@ -222,39 +218,20 @@ impl Env {
         let dt = self.cfg.dt;
         self.prev = self.current_six();
 
-        // Car: semi-implicit Euler with the speed clipped to its range.
-        let c = &self.cfg.car;
-        let accel = match car {
-            Action::Accelerate => c.acceleration,
-            Action::Cruise => 0.0,
-            Action::Decelerate => -c.braking,
-        };
-        self.s.car_speed = (self.s.car_speed + accel * dt).clamp(c.min_speed, c.max_speed);
+        (self.s.car_x, self.s.car_speed) = car_step(&self.cfg, self.s.car_x, self.s.car_speed, car);
         let progressed = self.s.car_speed * dt;
-        self.s.car_x += progressed;
         self.s.car_action = car;
 
         // Pedestrian: waits at the curb, then moves along y; stops at either curb.
-        let p = &self.cfg.pedestrian;
         let y_before = self.s.ped_y;
         let mut ped_arrived = false;
         if self.s.ped_wait_steps > 0 || self.s.ped_crossed {
             self.s.ped_wait_steps = self.s.ped_wait_steps.saturating_sub(1);
             self.s.ped_action = Action::Cruise;
         } else {
-            let accel = match pedestrian {
-                Action::Accelerate => p.acceleration,
-                Action::Cruise => 0.0,
-                Action::Decelerate => -p.deceleration,
-            };
-            self.s.ped_speed = (self.s.ped_speed + accel * dt).clamp(p.min_speed, p.max_speed);
-            self.s.ped_y += self.s.ped_speed * dt;
-            if self.s.ped_y <= p.start_y {
-                self.s.ped_y = p.start_y;
-                self.s.ped_speed = 0.0;
-            } else if self.s.ped_y >= p.goal_y {
-                self.s.ped_y = p.goal_y;
-                self.s.ped_speed = 0.0;
+            let (y, v) = pedestrian_step(&self.cfg, y_before, self.s.ped_speed, pedestrian);
+            (self.s.ped_y, self.s.ped_speed) = (y, v);
+            if y >= self.cfg.pedestrian.goal_y {
                 self.s.ped_crossed = true;
                 ped_arrived = true;
             }
@@ -267,7 +244,7 @@ impl Env {
         self.min_clearance = self.min_clearance.min(clearance);
         let outcome = if clearance <= 0.0 {
             Some(Outcome::Collision)
-        } else if self.s.car_x >= c.destination_x {
+        } else if self.s.car_x >= self.cfg.car.destination_x {
             Some(Outcome::Arrived)
         } else if self.s.step >= self.cfg.horizon {
             Some(Outcome::Timeout)
@@ -304,4 +281,51 @@ impl Env {
             outcome,
         }
     }
+}
+
+/// The car's kinematics: semi-implicit Euler with the speed clipped to its
+/// range (the speed changes first, the position moves with the new speed).
+/// Returns `(x, speed)` after one step.
+#[inline]
+pub fn car_step(cfg: &ScenarioConfig, x: f32, speed: f32, action: Action) -> (f32, f32) {
+    let c = &cfg.car;
+    let accel = match action {
+        Action::Accelerate => c.acceleration,
+        Action::Cruise => 0.0,
+        Action::Decelerate => -c.braking,
+    };
+    let speed = (speed + accel * cfg.dt).clamp(c.min_speed, c.max_speed);
+    (x + speed * cfg.dt, speed)
+}
+
+/// The pedestrian's kinematics once it is walking: like the car's, then
+/// either curb stops it (position on the curb, speed 0). Returns `(y, speed)`.
+#[inline]
+pub fn pedestrian_step(cfg: &ScenarioConfig, y: f32, speed: f32, action: Action) -> (f32, f32) {
+    let p = &cfg.pedestrian;
+    let accel = match action {
+        Action::Accelerate => p.acceleration,
+        Action::Cruise => 0.0,
+        Action::Decelerate => -p.deceleration,
+    };
+    let speed = (speed + accel * cfg.dt).clamp(p.min_speed, p.max_speed);
+    let y = y + speed * cfg.dt;
+    if y <= p.start_y {
+        (p.start_y, 0.0)
+    } else if y >= p.goal_y {
+        (p.goal_y, 0.0)
+    } else {
+        (y, speed)
+    }
+}
+
+/// Gap between the pedestrian disk at `ped_y` and the car rectangle centred
+/// at `car_x`, m (negative inside). Collision is `clearance <= 0`.
+#[inline]
+pub fn clearance(cfg: &ScenarioConfig, car_x: f32, ped_y: f32) -> f32 {
+    let c = &cfg.car;
+    let p = &cfg.pedestrian;
+    let dx = ((p.crossing_x - car_x).abs() - 0.5 * c.length).max(0.0);
+    let dy = ((ped_y - c.lane_center_y).abs() - 0.5 * c.width).max(0.0);
+    (dx * dx + dy * dy).sqrt() - p.radius
 }

@@ -17,21 +17,30 @@
 //! ```
 
 mod action;
+mod adversary;
 mod agents;
 pub mod alloc_count;
 mod batch;
 mod config;
 mod env;
+mod envelope;
 mod runner;
 mod seed;
 
 pub use action::{sample_action, Action, ActionProbs, ACTION_COUNT};
-pub use agents::{Agent, Decision, Level0Car, Level0Pedestrian, PedestrianType};
+pub use adversary::{GreedyAdversary, Script, ScriptedPedestrian, UniformPedestrian};
+pub use agents::{
+    one_hot, Agent, Decision, Level0Car, Level0Pedestrian, PedestrianType, RuleCar, RuleCarConfig,
+};
 pub use batch::{BatchEnv, BatchStep};
 pub use config::{
     CarConfig, CarReward, ConfigError, Level0Config, PedestrianConfig, PedestrianReward,
     RoadConfig, ScenarioConfig, Type1Probabilities,
 };
-pub use env::{obs, Env, Observation, Outcome, StepResult, WorldState, OBS_DIM};
+pub use env::{
+    car_step, clearance, obs, pedestrian_step, Env, Observation, Outcome, StepResult, WorldState,
+    OBS_DIM,
+};
+pub use envelope::{Envelope, EnvelopeState, Plan, MAX_LATENCY_STEPS};
 pub use runner::{run_episode, run_episode_with, EpisodeSummary, StepRecord};
 pub use seed::{derive_seed, SimRng};

@@ -1,51 +1,133 @@
-//! The paper's experiments (`lkmrl-train eval`), run through the agent
-//! crate — `PolicyAgent`, `BeliefFilter`, `ColaPolicy`: the code the nodes
-//! run — never through tch.
+//! Evaluation cells through the agent crate's [`CarController`] — the
+//! decision function the policy node runs, safety shield included — never
+//! through tch.
 //!
 //! Every cell plays the same episode seeds (`derive_seed(seed, e)`, common
-//! random numbers across cars), split over two threads; results do not
-//! depend on the split.
+//! random numbers across cars: the car's and the pedestrian's random
+//! streams are separate and fixed by the episode seed), split over two
+//! threads; results do not depend on the split.
 
 use crate::plot::{self, Bar, BarPanel, Panel, Series};
 use anyhow::{Context, Result};
 use lkmrl_agent::{
-    ActionSelection, BeliefConfig, BeliefFilter, ColaConfig, ColaPolicy, GradientBuffer,
-    PolicyAgent, PolicyNet, LEVEL1_HYPOTHESIS,
+    ActionSelection, BeliefConfig, BeliefFilter, CarController, CarPolicy, ColaAdapter, ColaConfig,
+    ControllerConfig, GradientBuffer, OnlineCar, PolicyAgent, PolicyNet, ShieldConfig,
+    LEVEL1_HYPOTHESIS,
 };
 use lkmrl_sim::{
-    derive_seed, Agent, Decision, Env, Level0Car, Level0Pedestrian, Observation, Outcome,
-    PedestrianType, ScenarioConfig, SimRng,
+    derive_seed, Agent, Env, GreedyAdversary, Level0Car, Level0Pedestrian, Observation, Outcome,
+    PedestrianType, RuleCar, RuleCarConfig, ScenarioConfig, Script, ScriptedPedestrian, SimRng,
+    UniformPedestrian,
 };
 use rand::{Rng, SeedableRng};
 use serde::Serialize;
 use std::fmt::Write as _;
 use std::path::Path;
+use std::sync::Arc;
 
-/// How the car of a cell decides.
+/// What proposes the car's actions in a cell.
 #[derive(Clone)]
 pub enum CarSpec {
+    /// The paper's level-0 car (10 m/s, blind to the pedestrian).
     Level0,
-    Policy {
-        name: String,
-        net: Box<PolicyNet>,
-    },
+    /// The rule car.
+    Rule(RuleCarConfig),
+    /// A learned network as trained.
+    Network(Box<PolicyNet>),
+    /// A learned network adapted by COLA from a belief.
     Cola {
-        name: String,
         net: Box<PolicyNet>,
+        /// The level-1 pedestrian hypothesis of the belief filter.
         level1: Option<Box<PolicyNet>>,
-        buffer: Box<GradientBuffer>,
+        buffer: Arc<GradientBuffer>,
         config: ColaConfig,
+        /// COLA draws follow the true type (the paper's setting) instead of
+        /// the inferred belief.
         oracle: bool,
     },
 }
 
-impl CarSpec {
-    pub fn label(&self) -> String {
-        match self {
-            CarSpec::Level0 => "level-0 car".into(),
-            CarSpec::Policy { name, .. } => name.clone(),
-            CarSpec::Cola { name, .. } => name.clone(),
+/// A car of a cell: what proposes, how actions are picked, and the shield.
+#[derive(Clone)]
+pub struct CarCell {
+    pub label: String,
+    pub spec: CarSpec,
+    pub selection: ActionSelection,
+    /// `None` drives unshielded (the comparison rows).
+    pub shield: Option<ShieldConfig>,
+}
+
+impl CarCell {
+    /// Shielded with the default settings, sampling (as trained).
+    pub fn new(label: impl Into<String>, spec: CarSpec) -> Self {
+        Self {
+            label: label.into(),
+            spec,
+            selection: ActionSelection::Sample,
+            shield: Some(ShieldConfig::default()),
         }
+    }
+
+    pub fn unshielded(mut self) -> Self {
+        self.shield = None;
+        self
+    }
+
+    pub fn with_selection(mut self, selection: ActionSelection) -> Self {
+        self.selection = selection;
+        self
+    }
+
+    fn oracle(&self) -> bool {
+        matches!(self.spec, CarSpec::Cola { oracle: true, .. })
+    }
+
+    fn build(&self, scenario: &ScenarioConfig) -> Result<OnlineCar> {
+        let mut filter = None;
+        let policy = match &self.spec {
+            CarSpec::Level0 => CarPolicy::Scripted(Box::new(Level0Car::new(scenario))),
+            CarSpec::Rule(rule) => CarPolicy::Scripted(Box::new(RuleCar::new(scenario, rule))),
+            CarSpec::Network(net) => CarPolicy::Network {
+                net: (**net).clone(),
+                cola: None,
+            },
+            CarSpec::Cola {
+                net,
+                level1,
+                buffer,
+                config,
+                ..
+            } => {
+                let f = BeliefFilter::standard(
+                    scenario,
+                    level1.as_deref().cloned(),
+                    BeliefConfig::default(),
+                )?;
+                let names: Vec<&str> = f.names().collect();
+                let adapter = ColaAdapter::new(
+                    net.actor_params(),
+                    (**buffer).clone(),
+                    &names,
+                    config.clone(),
+                )?;
+                filter = Some(f);
+                CarPolicy::Network {
+                    net: (**net).clone(),
+                    cola: Some(adapter),
+                }
+            }
+        };
+        let controller = CarController::new(
+            policy,
+            scenario,
+            ControllerConfig {
+                selection: self.selection,
+                seed: 0,
+                cola_seed: 1,
+                shield: self.shield.clone(),
+            },
+        )?;
+        Ok(OnlineCar::new(controller, filter))
     }
 }
 
@@ -56,6 +138,11 @@ pub enum PedSpec {
     /// One level-0 type drawn uniformly per episode.
     Mixture,
     Level1(PolicyNet),
+    /// [`GreedyAdversary`].
+    Greedy,
+    /// [`UniformPedestrian`].
+    Uniform,
+    Scripted(Script),
 }
 
 impl PedSpec {
@@ -64,46 +151,40 @@ impl PedSpec {
             PedSpec::Level0(t) => t.name().into(),
             PedSpec::Mixture => "mixture".into(),
             PedSpec::Level1(_) => "level1_pedestrian".into(),
+            PedSpec::Greedy => "adversary_greedy".into(),
+            PedSpec::Uniform => "random_uniform".into(),
+            PedSpec::Scripted(s) => s.name().into(),
         }
     }
-}
 
-enum CarAgent {
-    Plain(Box<dyn Agent + Send>),
-    Cola(Box<ColaPolicy>),
-}
-
-fn build_car(spec: &CarSpec, scenario: &ScenarioConfig) -> Result<CarAgent> {
-    Ok(match spec {
-        CarSpec::Level0 => CarAgent::Plain(Box::new(Level0Car::new(scenario))),
-        CarSpec::Policy { name, net } => CarAgent::Plain(Box::new(PolicyAgent::new(
-            (**net).clone(),
-            name.clone(),
-            ActionSelection::Sample,
-        ))),
-        CarSpec::Cola {
-            name,
-            net,
-            level1,
-            buffer,
-            config,
-            ..
-        } => {
-            let belief = BeliefFilter::standard(
-                scenario,
-                level1.as_deref().cloned(),
-                BeliefConfig::default(),
-            )?;
-            CarAgent::Cola(Box::new(ColaPolicy::new(
-                (**net).clone(),
-                name.clone(),
-                ActionSelection::Sample,
-                belief,
-                (**buffer).clone(),
-                config.clone(),
-            )?))
+    /// The candidates an episode draws from, with the name of the belief
+    /// hypothesis each is (the truth for belief accuracy and the oracle).
+    fn agents(&self, scenario: &ScenarioConfig) -> Vec<(String, Box<dyn Agent + Send>)> {
+        let level0 = |k: PedestrianType| -> (String, Box<dyn Agent + Send>) {
+            (
+                k.name().into(),
+                Box::new(Level0Pedestrian::new(k, scenario)),
+            )
+        };
+        match self {
+            PedSpec::Level0(k) => vec![level0(*k)],
+            PedSpec::Mixture => PedestrianType::ALL.into_iter().map(level0).collect(),
+            PedSpec::Level1(net) => vec![(
+                LEVEL1_HYPOTHESIS.into(),
+                Box::new(PolicyAgent::new(
+                    net.clone(),
+                    "level1_pedestrian",
+                    ActionSelection::Sample,
+                )),
+            )],
+            PedSpec::Greedy => vec![(self.label(), Box::new(GreedyAdversary::new(scenario)))],
+            PedSpec::Uniform => vec![(self.label(), Box::new(UniformPedestrian))],
+            PedSpec::Scripted(s) => vec![(
+                self.label(),
+                Box::new(ScriptedPedestrian::new(*s, scenario)),
+            )],
         }
-    })
+    }
 }
 
 /// One episode's figures.
@@ -114,6 +195,10 @@ pub struct EpisodeRecord {
     pub outcome: Outcome,
     pub steps: u32,
     pub mean_speed: f32,
+    /// Steps whose action is not the policy's proposal (gate or shield).
+    pub overrides: u32,
+    /// Of those, for a pedestrian outside the assumed bounds.
+    pub violations: u32,
     /// Steps whose most likely hypothesis of the belief the COLA draws
     /// follow (oracle: the true type) is the truth.
     pub belief_correct: u32,
@@ -121,36 +206,37 @@ pub struct EpisodeRecord {
     /// both modes) is the truth.
     pub filter_correct: u32,
     pub belief_steps: u32,
+    pub min_clearance: f32,
+    /// Per-step speeds, when the run keeps profiles.
     pub car_speed: Vec<f32>,
     pub ped_speed: Vec<f32>,
 }
 
+fn argmax(p: &[f32]) -> usize {
+    (0..p.len()).fold(0, |m, i| if p[i] > p[m] { i } else { m })
+}
+
 fn run_one(
-    car: &mut CarAgent,
-    cola_oracle: bool,
+    car: &mut OnlineCar,
+    oracle: bool,
     peds: &mut [(String, Box<dyn Agent + Send>)],
-    spec: &PedSpec,
     env: &mut Env,
     seed: u64,
+    profiles: bool,
 ) -> Result<EpisodeRecord> {
-    let which = match spec {
-        PedSpec::Mixture => {
-            let mut r = SimRng::seed_from_u64(derive_seed(seed, 7));
-            r.random_range(0..peds.len())
-        }
-        _ => 0,
+    let which = if peds.len() > 1 {
+        SimRng::seed_from_u64(derive_seed(seed, 7)).random_range(0..peds.len())
+    } else {
+        0
     };
     let (truth, ped) = &mut peds[which];
-    let mut rng = SimRng::seed_from_u64(derive_seed(seed, u64::MAX));
-    match car {
-        CarAgent::Plain(a) => a.reset(),
-        CarAgent::Cola(c) => {
-            c.belief_mut()
-                .set_oracle(cola_oracle.then_some(truth.as_str()))
-                .context("oracle type")?;
-            c.reset();
-        }
+    let mut ped_rng = SimRng::seed_from_u64(derive_seed(seed, u64::MAX));
+    if let Some(f) = car.filter_mut() {
+        let name = f.index_of(truth).is_some().then_some(truth.as_str());
+        f.set_oracle(if oracle { name } else { None })
+            .context("oracle type")?;
     }
+    car.begin_episode(seed);
     ped.reset();
     let mut obs: Observation = env.reset(seed);
     let mut rec = EpisodeRecord {
@@ -159,35 +245,35 @@ fn run_one(
         outcome: Outcome::Timeout,
         steps: 0,
         mean_speed: 0.0,
+        overrides: 0,
+        violations: 0,
         belief_correct: 0,
         filter_correct: 0,
         belief_steps: 0,
+        min_clearance: f32::INFINITY,
         car_speed: Vec::new(),
         ped_speed: Vec::new(),
     };
+    let mut step = 0u32;
     loop {
-        let cd: Decision = match car {
-            CarAgent::Plain(a) => a.act(&obs, &mut rng),
-            CarAgent::Cola(c) => {
-                let d = c.act(&obs, &mut rng);
-                let b = c.belief();
-                let argmax =
-                    |p: &[f32]| (0..p.len()).fold(0, |m, i| if p[i] > p[m] { i } else { m });
-                let truth_index = b.index_of(truth);
-                rec.belief_steps += 1;
-                if truth_index == Some(argmax(b.probabilities())) {
-                    rec.belief_correct += 1;
-                }
-                if truth_index == Some(argmax(b.inferred_probabilities())) {
-                    rec.filter_correct += 1;
-                }
-                d
-            }
-        };
-        let pd = ped.act(&obs, &mut rng);
-        let r = env.step(cd.action, pd.action);
-        rec.car_speed.push(env.state().car_speed);
-        rec.ped_speed.push(env.state().ped_speed);
+        let d = car.decide(step, &obs);
+        if let Some(reason) = d.override_reason {
+            rec.overrides += 1;
+            rec.violations += u32::from(reason.is_assumption_violation());
+        }
+        if let Some(f) = car.filter() {
+            let t = f.index_of(truth);
+            rec.belief_steps += 1;
+            rec.belief_correct += u32::from(t == Some(argmax(f.probabilities())));
+            rec.filter_correct += u32::from(t == Some(argmax(f.inferred_probabilities())));
+        }
+        let pd = ped.act(&obs, &mut ped_rng);
+        let r = env.step(d.action, pd.action);
+        step += 1;
+        if profiles {
+            rec.car_speed.push(env.state().car_speed);
+            rec.ped_speed.push(env.state().ped_speed);
+        }
         obs = env.observation();
         if let Some(o) = r.outcome {
             rec.outcome = o;
@@ -197,59 +283,33 @@ fn run_one(
     rec.ret = env.car_return();
     rec.steps = env.steps();
     rec.mean_speed = env.mean_car_speed();
+    rec.min_clearance = env.min_clearance();
     Ok(rec)
 }
 
-/// Runs `episodes` episodes of one cell on two threads.
+/// Runs `episodes` episodes of one cell on two threads; `profiles` keeps
+/// the per-step speeds (for the speed plots).
 pub fn run_cell(
-    car: &CarSpec,
+    car: &CarCell,
     ped: &PedSpec,
     scenario: &ScenarioConfig,
     episodes: usize,
     seed: u64,
+    profiles: bool,
 ) -> Result<Vec<EpisodeRecord>> {
     let threads = 2;
-    let oracle = matches!(car, CarSpec::Cola { oracle: true, .. });
+    let oracle = car.oracle();
     let parts: Vec<Result<Vec<(usize, EpisodeRecord)>>> = std::thread::scope(|scope| {
         let handles: Vec<_> = (0..threads)
             .map(|t| {
                 scope.spawn(move || -> Result<Vec<(usize, EpisodeRecord)>> {
-                    let mut agent = build_car(car, scenario)?;
-                    let mut peds: Vec<(String, Box<dyn Agent + Send>)> = match ped {
-                        PedSpec::Level0(k) => vec![(
-                            k.name().into(),
-                            Box::new(Level0Pedestrian::new(*k, scenario)),
-                        )],
-                        PedSpec::Mixture => PedestrianType::ALL
-                            .iter()
-                            .map(|&k| {
-                                (
-                                    k.name().to_owned(),
-                                    Box::new(Level0Pedestrian::new(k, scenario))
-                                        as Box<dyn Agent + Send>,
-                                )
-                            })
-                            .collect(),
-                        PedSpec::Level1(net) => vec![(
-                            LEVEL1_HYPOTHESIS.into(),
-                            Box::new(PolicyAgent::new(
-                                net.clone(),
-                                "level1_pedestrian",
-                                ActionSelection::Sample,
-                            )),
-                        )],
-                    };
+                    let mut agent = car.build(scenario)?;
+                    let mut peds = ped.agents(scenario);
                     let mut env = Env::new(scenario);
                     let mut out = Vec::new();
                     for e in (t..episodes).step_by(threads) {
-                        let rec = run_one(
-                            &mut agent,
-                            oracle,
-                            &mut peds,
-                            ped,
-                            &mut env,
-                            derive_seed(seed, e as u64),
-                        )?;
+                        let s = derive_seed(seed, e as u64);
+                        let rec = run_one(&mut agent, oracle, &mut peds, &mut env, s, profiles)?;
                         out.push((e, rec));
                     }
                     Ok(out)
@@ -258,7 +318,10 @@ pub fn run_cell(
             .collect();
         handles
             .into_iter()
-            .map(|h| h.join().expect("eval thread"))
+            .map(|h| {
+                h.join()
+                    .unwrap_or_else(|_| Err(anyhow::anyhow!("an evaluation thread panicked")))
+            })
             .collect()
     });
     let mut all = Vec::with_capacity(episodes);
@@ -301,6 +364,12 @@ pub struct CellStats {
     /// Mean time to destination over arrived episodes, s.
     pub time_to_destination: Option<f64>,
     pub time_to_destination_ci: Option<f64>,
+    /// Fraction of decisions the gate or the shield overrode.
+    pub override_rate: f64,
+    /// Decisions with the pedestrian outside the assumed bounds.
+    pub violations: u64,
+    /// Smallest car–pedestrian clearance of any episode, m.
+    pub min_clearance: f64,
     /// Fraction of steps whose most likely hypothesis of the belief the
     /// COLA draws follow is the truth (oracle: 1 by construction).
     pub belief_accuracy: Option<f64>,
@@ -333,6 +402,8 @@ pub fn stats(car: &str, ped: &str, recs: &[EpisodeRecord], dt: f32) -> CellStats
             / (arrived.len() as f64 - 1.0).max(1.0);
         (Some(m), Some(1.96 * (v / arrived.len() as f64).sqrt()))
     };
+    let steps: u64 = recs.iter().map(|r| r.steps as u64).sum();
+    let overrides: u64 = recs.iter().map(|r| r.overrides as u64).sum();
     let bsteps: u64 = recs.iter().map(|r| r.belief_steps as u64).sum();
     let bcorrect: u64 = recs.iter().map(|r| r.belief_correct as u64).sum();
     let fcorrect: u64 = recs.iter().map(|r| r.filter_correct as u64).sum();
@@ -350,6 +421,12 @@ pub fn stats(car: &str, ped: &str, recs: &[EpisodeRecord], dt: f32) -> CellStats
         mean_step_speed: recs.iter().map(|r| r.mean_speed as f64).sum::<f64>() / n,
         time_to_destination: tt,
         time_to_destination_ci: tt_ci,
+        override_rate: overrides as f64 / steps.max(1) as f64,
+        violations: recs.iter().map(|r| r.violations as u64).sum(),
+        min_clearance: recs
+            .iter()
+            .map(|r| r.min_clearance as f64)
+            .fold(f64::INFINITY, f64::min),
         belief_accuracy: (bsteps > 0).then(|| bcorrect as f64 / bsteps as f64),
         filter_accuracy: (bsteps > 0).then(|| fcorrect as f64 / bsteps as f64),
     }
@@ -401,12 +478,12 @@ fn pct(v: Option<f64>) -> String {
 /// Markdown table of cells.
 pub fn table(cells: &[CellStats]) -> String {
     let mut s = String::from(
-        "| car | pedestrian | episodes | mean reward (±95%) | std reward | collision rate [95% Wilson] | arrival rate | mean step speed m/s | time to destination s (±95%) | accuracy of the belief COLA uses | accuracy of the inferred filter |\n| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |\n",
+        "| car | pedestrian | episodes | mean reward (±95%) | std reward | collision rate [95% Wilson] | arrival rate | mean step speed m/s | time to destination s (±95%) | overrides | accuracy of the belief COLA uses | accuracy of the inferred filter |\n| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |\n",
     );
     for c in cells {
         let _ = writeln!(
             s,
-            "| {} | {} | {} | {:.2} ± {:.2} | {:.2} | {:.2}% [{:.2}, {:.2}] | {:.1}% | {:.2} | {} | {} | {} |",
+            "| {} | {} | {} | {:.2} ± {:.2} | {:.2} | {:.2}% [{:.2}, {:.2}] | {:.1}% | {:.2} | {} | {:.1}% | {} | {} |",
             c.car,
             c.pedestrian,
             c.episodes,
@@ -422,6 +499,7 @@ pub fn table(cells: &[CellStats]) -> String {
                 (Some(t), Some(ci)) => format!("{t:.2} ± {ci:.2}"),
                 _ => "—".into(),
             },
+            100.0 * c.override_rate,
             pct(c.belief_accuracy),
             pct(c.filter_accuracy),
         );

@@ -2,8 +2,8 @@
 //! `docs/results/mode{1,2}.md` with PNG plots.
 
 use crate::eval::{
-    car_speed_profile, plot_bars, plot_ped_speed, plot_speed, run_cell, stats, table, CarSpec,
-    CellStats, EpisodeRecord, PedSpec, SpeedLines,
+    car_speed_profile, plot_bars, plot_ped_speed, plot_speed, run_cell, stats, table, CarCell,
+    CarSpec, CellStats, EpisodeRecord, PedSpec, SpeedLines,
 };
 use crate::pipeline::{load_net, LEVEL1_CAR, LEVEL1_PEDESTRIAN, LEVEL2_CAR, LEVEL2_CONTROL_CAR};
 use anyhow::{Context, Result};
@@ -11,6 +11,7 @@ use lkmrl_agent::{ColaConfig, GradientBuffer};
 use lkmrl_sim::{PedestrianType, ScenarioConfig};
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 use std::time::Instant;
 
 pub struct EvalOptions {
@@ -159,31 +160,31 @@ pub fn mode1(o: &EvalOptions, scenario: &ScenarioConfig) -> Result<String> {
     let (ped1, _) = load_net(&o.models.join(LEVEL1_PEDESTRIAN))?;
     let load_buffer =
         |p: &Path| GradientBuffer::load(p).with_context(|| format!("loading {}", p.display()));
-    let buffer = load_buffer(&o.buffer)?;
-    let cola = |name: &str, oracle: bool, alpha: f32, buffer: &GradientBuffer| CarSpec::Cola {
-        name: name.into(),
-        net: Box::new(car.clone()),
-        level1: Some(Box::new(ped1.clone())),
-        buffer: Box::new(buffer.clone()),
-        config: ColaConfig {
-            alpha,
-            seed: o.seed,
-            ..ColaConfig::default()
-        },
-        oracle,
+    let buffer = Arc::new(load_buffer(&o.buffer)?);
+    let cola = |name: &str, oracle: bool, alpha: f32, buffer: &Arc<GradientBuffer>| {
+        CarCell::new(
+            name,
+            CarSpec::Cola {
+                net: Box::new(car.clone()),
+                level1: Some(Box::new(ped1.clone())),
+                buffer: buffer.clone(),
+                config: ColaConfig {
+                    alpha,
+                    ..ColaConfig::default()
+                },
+                oracle,
+            },
+        )
     };
-    let a3c = CarSpec::Policy {
-        name: A3C.into(),
-        net: Box::new(car.clone()),
-    };
+    let a3c = CarCell::new(A3C, CarSpec::Network(Box::new(car.clone())));
     let alpha0 = ColaConfig::default().alpha;
-    let run = |c: &CarSpec,
+    let run = |c: &CarCell,
                p: &PedSpec,
                seed: u64,
                what: &str|
      -> Result<(CellStats, Vec<EpisodeRecord>)> {
-        let recs = run_cell(c, p, scenario, o.episodes, seed)?;
-        let st = stats(&c.label(), &p.label(), &recs, scenario.dt);
+        let recs = run_cell(c, p, scenario, o.episodes, seed, true)?;
+        let st = stats(&c.label, &p.label(), &recs, scenario.dt);
         eprintln!(
             "mode1 {what} {} vs {}: reward {:.2}, collisions {:.2}%",
             st.car,
@@ -263,7 +264,7 @@ pub fn mode1(o: &EvalOptions, scenario: &ScenarioConfig) -> Result<String> {
         for p in &peds {
             let (st, recs) = run(c, p, o.seed, "held-out")?;
             cells.push(st);
-            records.push((c.label(), p.label(), recs));
+            records.push((c.label.clone(), p.label(), recs));
         }
     }
 
@@ -271,7 +272,7 @@ pub fn mode1(o: &EvalOptions, scenario: &ScenarioConfig) -> Result<String> {
     let mut extra = Vec::new();
     let mut extra_desc = String::new();
     if let Some(path) = &o.extra_buffer {
-        let big = load_buffer(path)?;
+        let big = Arc::new(load_buffer(path)?);
         extra_desc = format!(
             "`{}` ({})",
             path.display(),
@@ -301,7 +302,7 @@ pub fn mode1(o: &EvalOptions, scenario: &ScenarioConfig) -> Result<String> {
 
     std::fs::create_dir_all(&o.out)?;
     let groups: Vec<String> = peds.iter().map(PedSpec::label).collect();
-    let car_names: Vec<String> = cars.iter().map(CarSpec::label).collect();
+    let car_names: Vec<String> = cars.iter().map(|c| c.label.clone()).collect();
     plot_bars(
         &o.out.join("mode1_bars.png"),
         "mode 1",
@@ -377,7 +378,7 @@ pub fn mode1(o: &EvalOptions, scenario: &ScenarioConfig) -> Result<String> {
         "## The paper's claim: COLA beats vanilla A3C (held-out seeds)\n"
     );
     for c in cars.iter().skip(1) {
-        let name = c.label();
+        let name = c.label.clone();
         let _ = writeln!(md, "### {name}, mixture of types\n");
         let _ = write!(
             md,
@@ -434,41 +435,37 @@ pub fn mode2(o: &EvalOptions, scenario: &ScenarioConfig) -> Result<String> {
     let buffer = GradientBuffer::load(&o.buffer)
         .with_context(|| format!("loading {}", o.buffer.display()))?;
     let mut cars = vec![
-        CarSpec::Level0,
-        CarSpec::Policy {
-            name: "level-1 car (A3C)".into(),
-            net: Box::new(car1.clone()),
-        },
-        CarSpec::Policy {
-            name: "level-2 car".into(),
-            net: Box::new(car2),
-        },
-        CarSpec::Cola {
-            name: "level-1 car + COLA (inferred, α = 1e-3)".into(),
-            net: Box::new(car1.clone()),
-            level1: Some(Box::new(ped1.clone())),
-            buffer: Box::new(buffer),
-            config: ColaConfig {
-                seed: o.seed,
-                ..ColaConfig::default()
+        CarCell::new("level-0 car", CarSpec::Level0),
+        CarCell::new(
+            "level-1 car (A3C)",
+            CarSpec::Network(Box::new(car1.clone())),
+        ),
+        CarCell::new("level-2 car", CarSpec::Network(Box::new(car2))),
+        CarCell::new(
+            "level-1 car + COLA (inferred, α = 1e-3)",
+            CarSpec::Cola {
+                net: Box::new(car1.clone()),
+                level1: Some(Box::new(ped1.clone())),
+                buffer: Arc::new(buffer),
+                config: ColaConfig::default(),
+                oracle: false,
             },
-            oracle: false,
-        },
+        ),
     ];
     let control = o.models.join(LEVEL2_CONTROL_CAR);
     if control.with_extension("json").exists() {
         let (net, _) = load_net(&control)?;
-        cars.push(CarSpec::Policy {
-            name: "control: level-1 car fine-tuned vs level-0 mixture".into(),
-            net: Box::new(net),
-        });
+        cars.push(CarCell::new(
+            "control: level-1 car fine-tuned vs level-0 mixture",
+            CarSpec::Network(Box::new(net)),
+        ));
     }
     let ped = PedSpec::Level1(ped1);
     let mut cells = Vec::new();
     let mut records = Vec::new();
     for c in &cars {
-        let recs = run_cell(c, &ped, scenario, o.episodes, o.seed)?;
-        let st = stats(&c.label(), &ped.label(), &recs, scenario.dt);
+        let recs = run_cell(c, &ped, scenario, o.episodes, o.seed, true)?;
+        let st = stats(&c.label, &ped.label(), &recs, scenario.dt);
         eprintln!(
             "mode2 {}: reward {:.2}, collisions {:.2}%",
             st.car,
@@ -476,7 +473,7 @@ pub fn mode2(o: &EvalOptions, scenario: &ScenarioConfig) -> Result<String> {
             100.0 * st.collision_rate
         );
         cells.push(st);
-        records.push((c.label(), recs));
+        records.push((c.label.clone(), recs));
     }
     // Level-0 type 1 vs the level-1 car, for Fig. 3a's reference line.
     let t1 = run_cell(
@@ -485,10 +482,11 @@ pub fn mode2(o: &EvalOptions, scenario: &ScenarioConfig) -> Result<String> {
         scenario,
         o.episodes,
         o.seed,
+        true,
     )?;
 
     std::fs::create_dir_all(&o.out)?;
-    let names: Vec<String> = cars.iter().map(CarSpec::label).collect();
+    let names: Vec<String> = cars.iter().map(|c| c.label.clone()).collect();
     plot_bars(
         &o.out.join("mode2_bars.png"),
         "mode 2",

@@ -5,13 +5,12 @@
 
 use clap::Parser;
 use futures::{FutureExt, StreamExt};
-use lkmrl_agent::BeliefConfig;
 use lkmrl_msgs::{Observation, PedestrianBelief};
 use lkmrl_nodes::cli::{args_os, CommonArgs};
-use lkmrl_nodes::config::{InferenceParams, INFERENCE_NODE, LEVEL1};
-use lkmrl_nodes::inference_core::{build_filter, InferenceCore, InferenceEvent};
+use lkmrl_nodes::config::{InferenceParams, INFERENCE_NODE};
+use lkmrl_nodes::inference_core::{self, InferenceEvent};
 use lkmrl_nodes::runtime::{self, Startup};
-use lkmrl_nodes::{models, ros, LkTopic};
+use lkmrl_nodes::{ros, LkTopic};
 use std::pin::pin;
 use std::process::ExitCode;
 
@@ -35,37 +34,9 @@ fn main() -> ExitCode {
     runtime::main::<InferenceParams>(PROGRAM, &cli.common, INFERENCE_NODE, run)
 }
 
-fn build_core(p: &InferenceParams) -> anyhow::Result<InferenceCore> {
-    let scenario = models::load_scenario(&p.scenario_file)?;
-    let level1 = if p.hypotheses.iter().any(|h| h == LEVEL1) {
-        let (net, meta) = models::load_level1_pedestrian(&p.level1_pedestrian_model)?;
-        tracing::info!(
-            "level-1 pedestrian hypothesis: model {} from {}",
-            meta.name,
-            p.level1_pedestrian_model
-        );
-        Some(net)
-    } else {
-        None
-    };
-    let config = BeliefConfig {
-        switching_prior: p.switching_prior as f32,
-        floor: p.floor as f32,
-        prior: None,
-    };
-    let filter = build_filter(&p.hypotheses, level1, config, &scenario)?;
-    tracing::info!(
-        "belief over {:?} (switching prior {}, floor {})",
-        p.hypotheses,
-        p.switching_prior,
-        p.floor
-    );
-    Ok(InferenceCore::new(filter))
-}
-
 fn run(startup: Startup<InferenceParams>) -> anyhow::Result<()> {
     let p = startup.params.clone();
-    let mut core = build_core(&p)?;
+    let mut core = inference_core::build(&p)?;
     let executor = smol::LocalExecutor::new();
     let (context, mut node) = startup.create_node()?;
     let obs_sub =

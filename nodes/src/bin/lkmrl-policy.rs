@@ -1,23 +1,25 @@
 //! `lkmrl-policy`: observation + latest pedestrian belief → control command.
 //!
 //! Runs the level-k base car policy (level 1 or 2), adapted online by COLA
-//! from the belief (reset each episode). Safety: a non-finite or
-//! out-of-range observation gets BRAKE with `safety_override`; a stale or
-//! missing belief falls back to the uniform prior (warned once per episode)
-//! and the node keeps commanding. See docs/nodes.md.
+//! from the belief (reset each episode), or the rule car. Safety: every
+//! action passes the runtime safety shield (docs/safety.md); a non-finite
+//! or out-of-range observation gets BRAKE with `safety_override`; a stale
+//! or missing belief falls back to the uniform prior (warned once per
+//! episode) and the node keeps commanding. See docs/nodes.md.
 
 use clap::Parser;
 use futures::{FutureExt, StreamExt};
-use lkmrl_agent::{ColaAdapter, ColaConfig, ObservationBounds, Role};
+use lkmrl_agent::{Override, ShieldReason};
 use lkmrl_msgs::{ControlCommand, Observation, PedestrianBelief};
 use lkmrl_nodes::cli::{args_os, CommonArgs};
 use lkmrl_nodes::config::{PolicyParams, POLICY_NODE};
-use lkmrl_nodes::policy_core::{PolicyCore, PolicyCoreConfig, PolicyEvent};
+use lkmrl_nodes::policy_core::{self, PolicyCore, PolicyEvent};
 use lkmrl_nodes::runtime::{self, Startup};
-use lkmrl_nodes::{models, ros, LkTopic};
+use lkmrl_nodes::{ros, LkTopic};
+use lkmrl_sim::Action;
 use std::pin::pin;
 use std::process::ExitCode;
-use std::time::{Duration, Instant};
+use std::time::Instant;
 
 const PROGRAM: &str = "lkmrl-policy";
 
@@ -25,10 +27,12 @@ const PROGRAM: &str = "lkmrl-policy";
 ///
 /// Subscribes `observation` and `pedestrian_belief`, publishes
 /// `control_command` (all relative to --namespace). Parameters (see
-/// config/nodes.yaml, `--print-params`): base_policy_model,
+/// config/nodes.yaml, `--print-params`): base_policy, base_policy_model,
 /// action_selection, seed, hypotheses, belief_timeout_ms,
 /// max_belief_lag_steps, scenario_file, qos_depth, cola.{enabled, alpha,
-/// window_length, draws, mix_rule, seed, gradient_buffer}.
+/// window_length, draws, mix_rule, seed, gradient_buffer},
+/// safety.{enabled, latency_steps, margin_m, tolerance},
+/// rule.{target_speed, margin_m}.
 #[derive(Debug, Parser)]
 #[command(name = PROGRAM, version)]
 struct Cli {
@@ -41,68 +45,8 @@ fn main() -> ExitCode {
     runtime::main::<PolicyParams>(PROGRAM, &cli.common, POLICY_NODE, run)
 }
 
-fn build_core(p: &PolicyParams) -> anyhow::Result<PolicyCore> {
-    let scenario = models::load_scenario(&p.scenario_file)?;
-    let (net, meta) = models::load_policy(&p.base_policy_model, "base policy", Role::Car)?;
-    tracing::info!(
-        "base policy {} (level {}, seed {}) from {}",
-        meta.name,
-        meta.level,
-        meta.seed,
-        p.base_policy_model
-    );
-    let cola = if p.cola.enabled {
-        let buffer = models::load_buffer(&p.cola.gradient_buffer)?;
-        let config = ColaConfig {
-            alpha: p.cola.alpha as f32,
-            window_length: p.cola.window_length,
-            draws: p.cola.draws,
-            mix_rule: p.cola.mix_rule,
-            seed: p.cola.seed,
-        };
-        let adapter =
-            ColaAdapter::new(net.actor_params(), buffer, &p.hypotheses, config).map_err(|e| {
-                anyhow::anyhow!("cannot use COLA buffer {}: {e}", p.cola.gradient_buffer)
-            })?;
-        if adapter.buffer().source_model() != meta.name {
-            tracing::warn!(
-                "COLA buffer {} was made for model `{}`, base policy is `{}`",
-                p.cola.gradient_buffer,
-                adapter.buffer().source_model(),
-                meta.name
-            );
-        }
-        tracing::info!(
-            "COLA on: alpha {}, L {}, D {}, mix {:?}, buffer {} ({} hypotheses)",
-            p.cola.alpha,
-            p.cola.window_length,
-            p.cola.draws,
-            p.cola.mix_rule,
-            p.cola.gradient_buffer,
-            adapter.buffer().hypotheses().len()
-        );
-        Some(adapter)
-    } else {
-        tracing::info!("COLA off: base policy as trained");
-        None
-    };
-    Ok(PolicyCore::new(
-        net,
-        cola,
-        p.hypotheses.clone(),
-        ObservationBounds::from_scenario(&scenario),
-        PolicyCoreConfig {
-            selection: p.action_selection,
-            seed: p.seed,
-            cola_seed: p.cola.seed,
-            belief_timeout: Duration::from_millis(p.belief_timeout_ms),
-            max_belief_lag_steps: p.max_belief_lag_steps,
-        },
-    ))
-}
-
 fn log_events(core: &mut PolicyCore) {
-    for event in core.take_events() {
+    for event in core.drain_events() {
         match event {
             PolicyEvent::FallbackStarted { episode, step, why } => tracing::warn!(
                 "episode {episode} step {step}: {why}; falling back to the uniform prior \
@@ -111,14 +55,29 @@ fn log_events(core: &mut PolicyCore) {
             PolicyEvent::BeliefRecovered { episode, step } => {
                 tracing::info!("episode {episode} step {step}: fresh belief again")
             }
-            PolicyEvent::SafetyOverride {
+            PolicyEvent::FirstOverride {
                 episode,
                 step,
+                action,
                 reason,
             } => {
-                tracing::error!("episode {episode} step {step}: BRAKE (safety override): {reason}")
+                let action = match action {
+                    Action::Accelerate => "ACCELERATE",
+                    Action::Cruise => "CRUISE",
+                    Action::Decelerate => "BRAKE",
+                };
+                let line = format!(
+                    "episode {episode} step {step}: {action} (safety override): {reason} \
+                     (later ones of this kind this episode are counted, not logged)"
+                );
+                // The envelope braking for a pedestrian is the shield doing
+                // its job; broken bounds are a warning; bad input an error.
+                match reason {
+                    Override::Shield(ShieldReason::Envelope { .. }) => tracing::info!("{line}"),
+                    Override::Shield(_) => tracing::warn!("{line}"),
+                    _ => tracing::error!("{line}"),
+                }
             }
-            PolicyEvent::BadBelief { reason } => tracing::warn!("ignoring belief: {reason}"),
         }
     }
 }
@@ -127,7 +86,8 @@ fn run(startup: Startup<PolicyParams>) -> anyhow::Result<()> {
     let p = startup.params.clone();
     // Models first: a missing or corrupt file refuses start-up before the
     // node joins the network.
-    let mut core = build_core(&p)?;
+    let mut core = policy_core::build(&p)?;
+    let origin = Instant::now();
     let executor = smol::LocalExecutor::new();
     let (context, mut node) = startup.create_node()?;
     let depth = p.qos_depth;
@@ -161,9 +121,11 @@ fn run(startup: Startup<PolicyParams>) -> anyhow::Result<()> {
                     };
                     // Take any belief that is already waiting before deciding.
                     while let Some(Some(Ok((b, _)))) = beliefs.next().now_or_never() {
-                        let _ = core.on_belief(&b, Instant::now());
+                        if let Err(e) = core.on_belief(&b, origin.elapsed()) {
+                            tracing::warn!("ignoring belief: {e}");
+                        }
                     }
-                    let decision = core.decide(&obs, received);
+                    let decision = core.decide(&obs, received.duration_since(origin));
                     if decision.new_episode {
                         match last_episode {
                             Some(prev) if obs.episode_id != prev.wrapping_add(1) => tracing::info!(
@@ -183,16 +145,24 @@ fn run(startup: Startup<PolicyParams>) -> anyhow::Result<()> {
                 }
                 r = beliefs.select_next_some() => {
                     match r {
-                        Ok((b, _)) => { let _ = core.on_belief(&b, Instant::now()); }
+                        Ok((b, _)) => {
+                            if let Err(e) = core.on_belief(&b, origin.elapsed()) {
+                                tracing::warn!("ignoring belief: {e}");
+                            }
+                        }
                         Err(e) => tracing::warn!("cannot read a belief: {e:?}"),
                     }
-                    log_events(core);
                 }
             }
         }
+        let c = core.counts();
         tracing::info!(
-            "stopping: {decisions} decisions, {} on the fallback prior",
-            core.fallback_steps()
+            "stopping: {decisions} decisions, {} on the fallback prior, {} safety overrides \
+             ({} by the shield, {} assumption violations)",
+            c.fallback_steps,
+            c.safety_overrides,
+            c.shield_overrides,
+            c.assumption_violations
         );
         Ok(())
     });
