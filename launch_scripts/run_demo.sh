@@ -3,7 +3,8 @@
 # policy + the lock-step simulator with the shipped models for a default set
 # of episodes covering every pedestrian type, printing one line per episode
 # and the summary table (collision rate, time to destination, belief
-# accuracy, COLA updates, decision latency p50/p99).
+# accuracy, COLA updates, safety-shield overrides, decision latency p50/p99).
+# Every command passes the runtime safety shield (docs/safety.md).
 #
 # DDS stays on this machine: loopback-only participants on a domain id of
 # the demo's own, and, when the user may create network namespaces (root),
@@ -12,7 +13,9 @@
 # Usage: launch_scripts/run_demo.sh [options]
 #   --episodes-per-type N  episodes per pedestrian type (default 8; 4 types)
 #   --level 1|2            base car policy: models/level1_car or level2_car (default 1)
+#   --policy rule          the rule car instead of a learned policy
 #   --no-cola              the base policy without COLA adaptation
+#   --no-shield            without the safety shield (comparison only: may collide)
 #   --greedy               greedy actions instead of sampling
 #   --seed N               simulator seed (default 0)
 #   --domain-id N          DDS domain (default 87)
@@ -26,6 +29,8 @@ cd "$LKMRL_ROOT"
 
 per_type=8
 level=1
+base_policy=network
+shield=true
 cola=true
 selection=sample
 seed=0
@@ -40,6 +45,14 @@ while [[ $# -gt 0 ]]; do
         --episodes-per-type) per_type="$2"; shift 2 ;;
         --level) level="$2"; shift 2 ;;
         --no-cola) cola=false; shift ;;
+        --policy)
+            case "$2" in
+                rule) base_policy=rule ;;
+                network) base_policy=network ;;
+                *) echo "run_demo.sh: --policy must be rule or network" >&2; exit 2 ;;
+            esac
+            shift 2 ;;
+        --no-shield) shield=false; shift ;;
         --greedy) selection=greedy; shift ;;
         --seed) seed="$2"; shift 2 ;;
         --domain-id) domain="$2"; shift 2 ;;
@@ -47,7 +60,7 @@ while [[ $# -gt 0 ]]; do
         --record-bag) record_bag="$2"; shift 2 ;;
         --test-models) force_test_models=1; shift ;;
         --no-build) build=0; shift ;;
-        -h|--help) sed -n '2,24p' "$0" | sed 's/^# \{0,1\}//'; exit 0 ;;
+        -h|--help) sed -n '2,26p' "$0" | sed 's/^# \{0,1\}//'; exit 0 ;;
         *) echo "run_demo.sh: unknown option $1 (see --help)" >&2; exit 2 ;;
     esac
 done
@@ -108,11 +121,14 @@ inference:
     level1_pedestrian_model: $models/level1_pedestrian
 policy:
   ros__parameters:
+    base_policy: $base_policy
     base_policy_model: $models/level${level}_car
     action_selection: $selection
     cola:
       enabled: $cola
       gradient_buffer: $models/cola_buffer.safetensors
+    safety:
+      enabled: $shield
 YAML
 
 sim_args=(--summary-json "$summary")
@@ -141,7 +157,9 @@ stop_recorder() {
 }
 trap stop_recorder EXIT
 
-log "lock-step run: $episodes episodes ($per_type per pedestrian type), level-$level car, COLA $cola, models $models, domain $domain"
+car="level-$level car, COLA $cola"
+[[ $base_policy == rule ]] && car="rule car"
+log "lock-step run: $episodes episodes ($per_type per pedestrian type), $car, safety shield $shield, models $models, domain $domain"
 sim_arg_opts=()
 for a in "${sim_args[@]}"; do sim_arg_opts+=(--sim-arg "$a"); done
 rc=0

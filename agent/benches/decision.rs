@@ -1,18 +1,20 @@
 //! Vehicle-side latencies: one decision (observation → probabilities →
-//! action), one belief update over the four SPEC hypotheses (one a level-1
-//! network), one COLA update with D = 200.
+//! action), the safety shield's check alone, the whole decision of the
+//! policy node's core (input gate → network → selection → shield), one
+//! belief update over the four SPEC hypotheses (one a level-1 network), one
+//! COLA update with D = 200.
 
 #[path = "../tests/common/mod.rs"]
 mod common;
 
 use criterion::{criterion_group, criterion_main, Criterion};
 use lkmrl_agent::{
-    ActionSelection, BeliefConfig, BeliefFilter, ColaAdapter, ColaConfig, GradientDtype,
-    PolicyAgent,
+    ActionSelection, BeliefConfig, BeliefFilter, CarController, CarPolicy, ColaAdapter, ColaConfig,
+    ControllerConfig, GradientDtype, PolicyAgent, Shield, ShieldConfig,
 };
 use lkmrl_sim::{
-    run_episode_with, Agent, Env, Level0Car, Level0Pedestrian, Observation, PedestrianType,
-    ScenarioConfig, SimRng,
+    run_episode_with, Action, Agent, Env, Level0Car, Level0Pedestrian, Observation, PedestrianType,
+    ScenarioConfig, Script, ScriptedPedestrian, SimRng,
 };
 use rand::SeedableRng;
 use std::hint::black_box;
@@ -26,6 +28,64 @@ fn decision(c: &mut Criterion) {
         b.iter(|| {
             i = (i + 1) % observations.len();
             black_box(agent.act(black_box(&observations[i].1), &mut rng))
+        })
+    });
+}
+
+/// The shield alone, proposing ACCELERATE (the check that must look
+/// furthest ahead): over a stream of whole episodes (mostly far from any
+/// conflict, as driving is), and over the hard states only — the car within
+/// stopping distance of the crossing with the pedestrian able to reach the
+/// lane, where both fallback plans are simulated.
+fn shield(c: &mut Criterion) {
+    let cfg = ScenarioConfig::default();
+    let s = Shield::new(&cfg, ShieldConfig::default()).unwrap();
+    let stream: Vec<Observation> = dash_stream(16).into_iter().map(|(_, o)| o).collect();
+    let hard: Vec<Observation> = stream
+        .iter()
+        .copied()
+        .filter(|o| {
+            let v = s.check(o, Action::Accelerate, &[], None);
+            v.reason.is_some() || v.plan == Some(lkmrl_sim::Plan::Clear)
+        })
+        .collect();
+    assert!(!hard.is_empty());
+    let mut g = c.benchmark_group("shield");
+    for (name, obs) in [("check_episode_stream", &stream), ("check_conflict", &hard)] {
+        let mut i = 0;
+        g.bench_function(name, |b| {
+            b.iter(|| {
+                i = (i + 1) % obs.len();
+                black_box(s.check(black_box(&obs[i]), Action::Accelerate, &[], None))
+            })
+        });
+    }
+    g.finish();
+}
+
+/// The policy node's whole decision (`CarController::decide`, no COLA):
+/// gate, forward pass, sampling, shield.
+fn controller(c: &mut Criterion) {
+    let cfg = ScenarioConfig::default();
+    let mut car = CarController::new(
+        CarPolicy::Network {
+            net: common::random_net(1),
+            cola: None,
+        },
+        &cfg,
+        ControllerConfig::default(),
+    )
+    .unwrap();
+    let stream = dash_stream(16);
+    let mut i = 0;
+    c.bench_function("decision/controller_shielded", |b| {
+        b.iter(|| {
+            i = (i + 1) % stream.len();
+            let (step, o) = &stream[i];
+            if *step == 0 {
+                car.begin_episode(i as u64);
+            }
+            black_box(car.decide(*step, black_box(o), &[]))
         })
     });
 }
@@ -83,14 +143,27 @@ fn cola(c: &mut Criterion) {
 /// level-0 car (mostly informative belief updates).
 fn type1_stream(episodes: u64) -> Vec<(u32, Observation)> {
     let cfg = ScenarioConfig::default();
+    stream(
+        episodes,
+        &mut Level0Pedestrian::new(PedestrianType::Type1, &cfg),
+    )
+}
+
+/// The same with the scripted dashing pedestrian (the most conflicts).
+fn dash_stream(episodes: u64) -> Vec<(u32, Observation)> {
+    let cfg = ScenarioConfig::default();
+    stream(episodes, &mut ScriptedPedestrian::new(Script::Dash, &cfg))
+}
+
+fn stream(episodes: u64, ped: &mut dyn Agent) -> Vec<(u32, Observation)> {
+    let cfg = ScenarioConfig::default();
     let mut env = Env::new(&cfg);
     let mut car = Level0Car::new(&cfg);
-    let mut ped = Level0Pedestrian::new(PedestrianType::Type1, &cfg);
     let mut out = Vec::new();
     for seed in 0..episodes {
         out.push((0, env.reset(seed)));
         let mut step = 0;
-        run_episode_with(&mut env, &mut car, &mut ped as &mut dyn Agent, seed, |r| {
+        run_episode_with(&mut env, &mut car, ped, seed, |r| {
             step += 1;
             out.push((step, *r.next_observation));
         });
@@ -98,5 +171,5 @@ fn type1_stream(episodes: u64) -> Vec<(u32, Observation)> {
     out
 }
 
-criterion_group!(benches, decision, belief, cola);
+criterion_group!(benches, decision, shield, controller, belief, cola);
 criterion_main!(benches);

@@ -90,6 +90,24 @@ enum Command {
         #[arg(long, default_value = "docs/results")]
         out: PathBuf,
     },
+    /// The safety experiment: every car with and without the safety shield
+    /// against the level-0 types, the level-1 pedestrian and unseen
+    /// (adversarial, random, scripted) pedestrians → docs/results/safety.md.
+    /// Fails when a shielded car collides.
+    Safety {
+        /// Episodes per cell.
+        #[arg(long, default_value_t = 10_000)]
+        episodes: usize,
+        /// Episode seeds (held out: nothing is tuned on them).
+        #[arg(long, default_value_t = 2024)]
+        eval_seed: u64,
+        /// COLA gradient buffer (default: <models>/cola_buffer.safetensors).
+        #[arg(long)]
+        buffer: Option<PathBuf>,
+        /// Output directory of the report and plot.
+        #[arg(long, default_value = "docs/results")]
+        out: PathBuf,
+    },
     /// Training throughput: env steps/s and updates/s for 1 and 2 workers.
     Bench {
         /// Environment steps per measurement.
@@ -195,6 +213,32 @@ fn main() -> Result<()> {
             if mode.is_none_or(|m| m == 2) {
                 println!("{}", lkmrl_trainer::experiments::mode2(&o, &scenario)?);
             }
+        }
+        Command::Safety {
+            episodes,
+            eval_seed,
+            buffer,
+            out,
+        } => {
+            let o = lkmrl_trainer::safety::SafetyOptions {
+                models: cli.models.clone(),
+                buffer: buffer.unwrap_or_else(|| model(COLA_BUFFER).with_extension("safetensors")),
+                out,
+                episodes,
+                seed: eval_seed,
+                command: std::env::args().collect::<Vec<_>>().join(" "),
+            };
+            let t = Instant::now();
+            let rows = lkmrl_trainer::safety::run(&o, &scenario)?;
+            println!(
+                "{}",
+                lkmrl_trainer::safety::report(&o, &rows, t.elapsed().as_secs_f64())?
+            );
+            let collisions = lkmrl_trainer::safety::shielded_collisions(&rows);
+            anyhow::ensure!(
+                collisions == 0,
+                "{collisions} collisions with the shield on: a bug to explain (see the report)"
+            );
         }
         Command::Bench { steps, envs } => {
             for rows in [10, 40] {
