@@ -53,7 +53,7 @@ impl<A: Agent + ?Sized> Agent for Box<A> {
 }
 
 /// The paper's three level-0 pedestrian types.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum PedestrianType {
     /// Random each step (cruise 0.20, accelerate 0.43, move backward 0.37).

@@ -32,7 +32,7 @@ use crate::net::{self, TchNorm};
 use anyhow::{Context, Result};
 use indicatif::{ProgressBar, ProgressStyle};
 use lkmrl_agent::layout::{ACTOR_PARAMS, CRITIC_PARAMS};
-use lkmrl_agent::{Normalization, PolicyNet};
+use lkmrl_agent::{Normalization, PolicyNet, Shield, ShieldConfig};
 use lkmrl_sim::{
     derive_seed, sample_action, Action, Agent, Env, Observation, Outcome, ScenarioConfig, SimRng,
     OBS_DIM,
@@ -58,8 +58,12 @@ pub struct A3cConfig {
     pub n_steps: usize,
     /// Discount per step (20 Hz).
     pub gamma: f32,
-    /// Entropy bonus weight β.
+    /// Entropy bonus weight β at the start.
     pub entropy_coef: f32,
+    /// β reached after `entropy_anneal_steps` environment steps (linear
+    /// schedule); `None` keeps `entropy_coef` throughout.
+    pub entropy_final: Option<f32>,
+    pub entropy_anneal_steps: u64,
     /// Critic loss weight c_v.
     pub value_coef: f32,
     /// Gradient clipping: global L2 norm, applied to the actor's and the
@@ -89,6 +93,35 @@ pub struct A3cConfig {
     /// instead of fresh ones. Fresh moments make the first updates move every
     /// parameter by ≈ lr (Adam's bias-corrected first steps are ≈ lr·sign g).
     pub carry_optimizer_state: bool,
+    /// Car learner only: the safety shield in the loop. The environment
+    /// applies the shield's action; `shield_credit` says which action the
+    /// learner learns from.
+    pub shield: Option<ShieldConfig>,
+    pub shield_credit: ShieldCredit,
+    /// Opponent weights for the first episodes (then the stage's own).
+    pub curriculum: Option<Curriculum>,
+}
+
+/// With the shield in the loop, the action whose log-probability the policy
+/// gradient uses.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ShieldCredit {
+    /// The action the environment executed (the shield's when it overrode).
+    #[default]
+    Executed,
+    /// The action the policy proposed: the shield is part of the
+    /// environment, and an overridden proposal earns what its override did.
+    Proposed,
+}
+
+/// Opponent draw weights used for the first `episodes` episodes.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Curriculum {
+    pub episodes: u64,
+    /// One weight per opponent, in the stage's opponent order.
+    pub weights: Vec<f64>,
 }
 
 /// The plateau rule: the episodes are cut into consecutive blocks of
@@ -131,6 +164,8 @@ impl Default for A3cConfig {
             n_steps: 10,
             gamma: 0.99,
             entropy_coef: 0.01,
+            entropy_final: None,
+            entropy_anneal_steps: 0,
             value_coef: 0.5,
             max_grad_norm: 5.0,
             reward_scale: 0.1,
@@ -145,6 +180,23 @@ impl Default for A3cConfig {
             log_every: 500,
             checkpoint_every: 5000,
             carry_optimizer_state: false,
+            shield: None,
+            shield_credit: ShieldCredit::Executed,
+            curriculum: None,
+        }
+    }
+}
+
+impl A3cConfig {
+    /// β after `env_steps` steps.
+    pub fn entropy_at(&self, env_steps: u64) -> f32 {
+        match self.entropy_final {
+            Some(end) if self.entropy_anneal_steps > 0 => {
+                let f = (env_steps as f64 / self.entropy_anneal_steps as f64).min(1.0) as f32;
+                self.entropy_coef + (end - self.entropy_coef) * f
+            }
+            Some(end) => end,
+            None => self.entropy_coef,
         }
     }
 }
@@ -160,13 +212,31 @@ pub enum Learner {
 /// The fixed opponents: one is drawn per episode with the given weights.
 pub struct Opponents {
     pub agents: Vec<Box<dyn Agent + Send>>,
-    pub weights: Vec<f64>,
+    /// The stage's draw weights.
+    pub base_weights: Vec<f64>,
+    /// The weights in use (the curriculum's early on).
+    weights: Vec<f64>,
 }
 
 impl Opponents {
     pub fn uniform(agents: Vec<Box<dyn Agent + Send>>) -> Self {
         let weights = vec![1.0; agents.len()];
-        Self { agents, weights }
+        Self {
+            agents,
+            base_weights: weights.clone(),
+            weights,
+        }
+    }
+
+    /// The curriculum's weights while `episodes` is within it, else the
+    /// stage's own.
+    fn set_curriculum(&mut self, cfg: &A3cConfig, episodes: u64) {
+        self.weights.clone_from(&self.base_weights);
+        if let Some(c) = &cfg.curriculum {
+            if episodes < c.episodes && c.weights.len() == self.agents.len() {
+                self.weights.clone_from(&c.weights);
+            }
+        }
     }
 
     fn draw(&self, rng: &mut SimRng) -> usize {
@@ -198,6 +268,9 @@ pub struct CurveRow {
     pub collision_rate: f32,
     pub arrival_rate: f32,
     pub mean_episode_steps: f32,
+    /// Share of the learner's steps the shield overrode (shield in the loop).
+    #[serde(default)]
+    pub override_rate: f32,
 }
 
 /// Adam on a flat vector (Kingma & Ba, with bias correction).
@@ -263,6 +336,9 @@ pub struct TrainState {
     plateau_stall: u32,
     plateau_block: Vec<f32>,
     log_block: Vec<(f32, Outcome, u32)>,
+    /// Shield overrides within the current log block.
+    #[serde(default)]
+    log_overrides: u64,
     pub converged: bool,
 }
 
@@ -286,6 +362,7 @@ impl TrainState {
             plateau_stall: 0,
             plateau_block: Vec::new(),
             log_block: Vec::new(),
+            log_overrides: 0,
             converged: false,
         }
     }
@@ -295,15 +372,10 @@ impl TrainState {
     }
 
     /// Records a finished episode; applies the plateau rule and the curve.
-    fn finish_episode(
-        &mut self,
-        cfg: &A3cConfig,
-        ret: f32,
-        outcome: Outcome,
-        steps: u32,
-        wall: f64,
-    ) {
+    fn finish_episode(&mut self, cfg: &A3cConfig, e: &FinishedEpisode, wall: f64) {
+        let (ret, outcome, steps) = (e.ret, e.outcome, e.steps);
         self.episodes += 1;
+        self.log_overrides += e.overrides as u64;
         self.log_block.push((ret, outcome, steps));
         if self.log_block.len() as u64 >= cfg.log_every.max(1) {
             let n = self.log_block.len() as f32;
@@ -326,8 +398,16 @@ impl TrainState {
                 collision_rate: rate(Outcome::Collision),
                 arrival_rate: rate(Outcome::Arrived),
                 mean_episode_steps: self.log_block.iter().map(|e| e.2 as f32).sum::<f32>() / n,
+                override_rate: self.log_overrides as f32
+                    / self
+                        .log_block
+                        .iter()
+                        .map(|e| e.2 as f32)
+                        .sum::<f32>()
+                        .max(1.0),
             });
             self.log_block.clear();
+            self.log_overrides = 0;
         }
         self.plateau_block.push(ret);
         if self.plateau_block.len() as u64 >= cfg.plateau.window.max(1) {
@@ -421,6 +501,9 @@ impl A3cRun<'_> {
         let cfg = self.cfg;
         anyhow::ensure!(cfg.workers >= 1 && cfg.envs_per_worker >= 1 && cfg.n_steps >= 1);
         anyhow::ensure!(!cfg.lr_schedule.is_empty(), "lr_schedule must not be empty");
+        if let Some(c) = &cfg.shield {
+            Shield::new(self.scenario, c.clone())?;
+        }
         let mut state = match self
             .checkpoint
             .as_ref()
@@ -511,18 +594,22 @@ impl A3cRun<'_> {
         let mut slots: Vec<Slot> = Vec::with_capacity(cfg.envs_per_worker);
         {
             let mut s = shared.lock().unwrap();
+            opp.set_curriculum(cfg, s.episodes);
             for _ in 0..cfg.envs_per_worker {
                 let k = s.worker_episodes[w];
                 s.worker_episodes[w] += 1;
-                slots.push(Slot::new(self.scenario, worker_seed, k, &mut opp));
+                slots.push(Slot::new(self, worker_seed, k, &mut opp));
             }
         }
         let rows = cfg.n_steps * cfg.envs_per_worker;
         let mut batch = Batch::with_capacity(rows);
         let mut grad_actor = vec![0.0f32; ACTOR_PARAMS];
         let mut grad_critic = vec![0.0f32; CRITIC_PARAMS];
-        let mut lr = shared.lock().unwrap().lr(cfg);
-        let mut finished: Vec<(f32, Outcome, u32)> = Vec::new();
+        let (mut lr, mut env_steps, mut episodes) = {
+            let s = shared.lock().unwrap();
+            (s.lr(cfg), s.env_steps, s.episodes)
+        };
+        let mut finished: Vec<FinishedEpisode> = Vec::new();
         while !stop.load(Ordering::Relaxed) {
             batch.clear();
             finished.clear();
@@ -532,7 +619,17 @@ impl A3cRun<'_> {
                 for _ in 0..cfg.n_steps {
                     let o = slot.obs;
                     let probs = net.probabilities(&o);
-                    let mine = sample_action(&probs, &mut slot.rng);
+                    let proposed = sample_action(&probs, &mut slot.rng);
+                    let mut mine = proposed;
+                    if let Some(shield) = slot.shield.as_mut() {
+                        let v = shield.filter(&o, proposed);
+                        slot.overrides += u32::from(v.reason.is_some());
+                        mine = v.action;
+                    }
+                    let credited = match cfg.shield_credit {
+                        ShieldCredit::Executed => mine,
+                        ShieldCredit::Proposed => proposed,
+                    };
                     let theirs = opp.agents[slot.opponent].act(&o, &mut slot.rng).action;
                     let (car, ped) = match self.learner {
                         Learner::Car => (mine, theirs),
@@ -545,7 +642,7 @@ impl A3cRun<'_> {
                     };
                     slot.ret += reward;
                     slot.steps += 1;
-                    batch.push(&o, mine, reward * cfg.reward_scale);
+                    batch.push(&o, credited, reward * cfg.reward_scale);
                     let next = slot.env.observation();
                     let terminal = match self.learner {
                         Learner::Car => {
@@ -572,14 +669,20 @@ impl A3cRun<'_> {
                 let bootstrap = bootstrap.unwrap_or_else(|| net.value(&slot.obs));
                 batch.discount(seg_start, bootstrap, cfg.gamma);
                 if let Some(outcome) = slot.done.take() {
-                    finished.push((slot.ret, outcome, slot.steps));
+                    finished.push(FinishedEpisode {
+                        ret: slot.ret,
+                        outcome,
+                        steps: slot.steps,
+                        overrides: slot.overrides,
+                    });
                     let k = {
                         let mut s = shared.lock().unwrap();
                         let k = s.worker_episodes[w];
                         s.worker_episodes[w] += 1;
                         k
                     };
-                    *slot = Slot::new(self.scenario, worker_seed, k, &mut opp);
+                    opp.set_curriculum(cfg, episodes);
+                    *slot = Slot::new(self, worker_seed, k, &mut opp);
                 }
             }
 
@@ -589,6 +692,7 @@ impl A3cRun<'_> {
                 net.critic_params(),
                 &tnorm,
                 cfg,
+                cfg.entropy_at(env_steps),
                 &mut grad_actor,
                 &mut grad_critic,
             )?;
@@ -604,9 +708,9 @@ impl A3cRun<'_> {
                 s.updates += 1;
                 s.env_steps += batch.len() as u64;
                 let wall = start.elapsed().as_secs_f64();
-                for &(ret, outcome, steps) in &finished {
+                for e in &finished {
                     let before = s.episodes;
-                    s.finish_episode(cfg, ret, outcome, steps, wall);
+                    s.finish_episode(cfg, e, wall);
                     if cfg.checkpoint_every > 0
                         && before / cfg.checkpoint_every != s.episodes / cfg.checkpoint_every
                     {
@@ -616,6 +720,8 @@ impl A3cRun<'_> {
                 net.actor_params_mut().copy_from_slice(&s.actor);
                 net.critic_params_mut().copy_from_slice(&s.critic);
                 lr = s.lr(cfg);
+                env_steps = s.env_steps;
+                episodes = s.episodes;
                 if !finished.is_empty() {
                     bar.set_position(s.episodes.min(cfg.max_episodes));
                     if let Some(row) = s.curve.last() {
@@ -644,34 +750,54 @@ impl A3cRun<'_> {
     }
 }
 
+/// A finished training episode, as the curve records it.
+#[derive(Debug, Clone, Copy)]
+pub struct FinishedEpisode {
+    pub ret: f32,
+    pub outcome: Outcome,
+    pub steps: u32,
+    /// Steps the shield overrode (shield in the loop).
+    pub overrides: u32,
+}
+
 /// One environment of a worker, with its current episode.
 struct Slot {
     env: Env,
     obs: Observation,
     rng: SimRng,
     opponent: usize,
+    shield: Option<Shield>,
     ret: f32,
     steps: u32,
+    overrides: u32,
     done: Option<Outcome>,
 }
 
 impl Slot {
     /// Episode `k` of the worker seeded `worker_seed`: the episode seed fixes
     /// the scenario draw, the opponent draw and the action sampling.
-    fn new(scenario: &ScenarioConfig, worker_seed: u64, k: u64, opp: &mut Opponents) -> Self {
+    fn new(run: &A3cRun<'_>, worker_seed: u64, k: u64, opp: &mut Opponents) -> Self {
         let seed = derive_seed(worker_seed, k);
-        let mut env = Env::new(scenario);
+        let mut env = Env::new(run.scenario);
         let obs = env.reset(seed);
         let mut rng = SimRng::seed_from_u64(derive_seed(seed, 1));
         let opponent = opp.draw(&mut rng);
         opp.agents[opponent].reset();
+        let shield = match (run.learner, &run.cfg.shield) {
+            (Learner::Car, Some(c)) => Some(
+                Shield::new(run.scenario, c.clone()).expect("shield settings checked at start"),
+            ),
+            _ => None,
+        };
         Self {
             env,
             obs,
             rng,
             opponent,
+            shield,
             ret: 0.0,
             steps: 0,
+            overrides: 0,
             done: None,
         }
     }
@@ -727,12 +853,14 @@ impl Batch {
 /// Gradient of the A3C loss of `batch` with respect to the flat actor and
 /// critic vectors (tch forward + backward). Also used by the COLA buffer
 /// (with `value_coef` irrelevant: only the actor part is kept there).
+#[allow(clippy::too_many_arguments)]
 pub fn segment_gradients(
     batch: &Batch,
     actor: &[f32],
     critic: &[f32],
     norm: &TchNorm,
     cfg: &A3cConfig,
+    entropy_coef: f32,
     grad_actor: &mut [f32],
     grad_critic: &mut [f32],
 ) -> Result<()> {
@@ -748,7 +876,7 @@ pub fn segment_gradients(
     let advantage = (&returns - &values).detach();
     let scale = 1.0 / cfg.n_steps as f64;
     let actor_loss =
-        (-(logp_a * advantage) - entropy * cfg.entropy_coef as f64).sum(Kind::Float) * scale;
+        (-(logp_a * advantage) - entropy * entropy_coef as f64).sum(Kind::Float) * scale;
     let critic_loss =
         (&returns - &values).square().sum(Kind::Float) * (0.5 * cfg.value_coef as f64 * scale);
     (actor_loss + critic_loss).backward();
@@ -775,7 +903,16 @@ pub fn actor_loss_gradient(
     grad_actor: &mut [f32],
 ) -> Result<()> {
     let mut unused = vec![0.0f32; CRITIC_PARAMS];
-    segment_gradients(batch, actor, critic, norm, cfg, grad_actor, &mut unused)
+    segment_gradients(
+        batch,
+        actor,
+        critic,
+        norm,
+        cfg,
+        cfg.entropy_coef,
+        grad_actor,
+        &mut unused,
+    )
 }
 
 /// Scales `g` so its L2 norm is at most `max_norm`; returns the norm before.

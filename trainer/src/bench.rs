@@ -41,11 +41,29 @@ pub fn gradient_cost_us(rows: usize, iters: usize) -> Result<f64> {
     batch.discount(0, 0.0, 0.99);
     let (mut ga, mut gc) = (vec![0.0; ACTOR_PARAMS], vec![0.0; CRITIC_PARAMS]);
     for _ in 0..iters / 10 {
-        segment_gradients(&batch, &a, &c, &tn, &cfg, &mut ga, &mut gc)?;
+        segment_gradients(
+            &batch,
+            &a,
+            &c,
+            &tn,
+            &cfg,
+            cfg.entropy_coef,
+            &mut ga,
+            &mut gc,
+        )?;
     }
     let t = Instant::now();
     for _ in 0..iters {
-        segment_gradients(&batch, &a, &c, &tn, &cfg, &mut ga, &mut gc)?;
+        segment_gradients(
+            &batch,
+            &a,
+            &c,
+            &tn,
+            &cfg,
+            cfg.entropy_coef,
+            &mut ga,
+            &mut gc,
+        )?;
     }
     Ok(t.elapsed().as_secs_f64() * 1e6 / iters as f64)
 }

@@ -1,9 +1,21 @@
 //! The COLA gradient buffer (SPEC §3, paper Section IV): for each pedestrian
 //! hypothesis (level-0 types 1–3 and the level-1 pedestrian) the base car
-//! policy is run — sampling its actions, no optimiser step — and every
-//! L = `window` steps the gradient of the A3C actor loss of that window is
-//! stored at (episode, window), in the agent crate's buffer format
-//! ([`GradientBufferWriter`]).
+//! policy is run — sampling its actions (through the safety shield when its
+//! training had the shield in the loop), no optimiser step — and every
+//! L = `window` steps the gradient of the actor loss of that window is
+//! taken, for `episodes` episodes per hypothesis (the paper stores 1000).
+//!
+//! What is stored ([`BufferKind`]): the **mean** form (shipped) keeps, per
+//! (hypothesis, window), the mean gradient over the episodes that lasted to
+//! that window, as one "episode" of the agent crate's buffer format, so COLA's
+//! D draws of a hypothesis all read that mean: the expected COLA step of the
+//! full buffer exactly, without the noise of drawing single episodes. The
+//! **full** form keeps every (episode, window) gradient (the paper's buffer;
+//! ~60 MB per 250 episodes per hypothesis in f16, not shipped). Two controls
+//! in mean form tell whether the type information is what helps:
+//! **pooled** (every hypothesis holds the mean over all hypotheses' episodes)
+//! and **shuffled** (each episode's gradients credited to a random
+//! hypothesis).
 //!
 //! Convention of the stored gradient (the paper's `∇J` of Algorithm 1, in
 //! the units of its reward): the gradient of the window's policy-gradient
@@ -30,15 +42,20 @@ use crate::config::BufferConfig;
 use crate::net::TchNorm;
 use anyhow::{Context, Result};
 use lkmrl_agent::layout::ACTOR_PARAMS;
-use lkmrl_agent::{GradientBuffer, GradientBufferWriter, GradientDtype, PolicyNet};
+use lkmrl_agent::{GradientBuffer, GradientBufferWriter, GradientDtype, PolicyNet, Shield};
 use lkmrl_sim::{derive_seed, sample_action, Agent, Env, Outcome, ScenarioConfig, SimRng};
-use rand::SeedableRng;
-use serde::Serialize;
-use std::path::Path;
+use rand::{Rng, SeedableRng};
+use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
 
 /// One collected episode: its windows' gradients, return, outcome and the
 /// gradient norms before clipping.
-type EpisodeGradients = (Vec<Vec<f32>>, f32, Outcome, Vec<f32>);
+struct EpisodeGradients {
+    windows: Vec<Vec<f32>>,
+    ret: f32,
+    outcome: Outcome,
+    norms: Vec<f32>,
+}
 
 /// One hypothesis to collect gradients against.
 pub struct BufferHypothesis {
@@ -48,15 +65,57 @@ pub struct BufferHypothesis {
     pub make: Box<dyn Fn() -> Box<dyn Agent + Send> + Sync>,
 }
 
+/// The stored forms of a collection (see the module docs).
+#[derive(
+    Debug,
+    Clone,
+    Copy,
+    PartialEq,
+    Eq,
+    Hash,
+    PartialOrd,
+    Ord,
+    Serialize,
+    Deserialize,
+    clap::ValueEnum,
+)]
+#[serde(rename_all = "snake_case")]
+pub enum BufferKind {
+    Mean,
+    Full,
+    Pooled,
+    Shuffled,
+}
+
+impl BufferKind {
+    /// File of this form next to the mean buffer `base` (`x.safetensors` →
+    /// `x.full.safetensors`, …).
+    pub fn path(self, base: &Path) -> PathBuf {
+        match self {
+            BufferKind::Mean => base.to_path_buf(),
+            other => {
+                let tag = match other {
+                    BufferKind::Full => "full",
+                    BufferKind::Pooled => "pooled",
+                    _ => "shuffled",
+                };
+                base.with_extension(format!("{tag}.safetensors"))
+            }
+        }
+    }
+}
+
 /// Per-hypothesis figures of a collection run.
 #[derive(Debug, Clone, Serialize)]
 pub struct BufferSummary {
     pub hypothesis: String,
     pub episodes: usize,
     pub windows: usize,
+    /// Episodes that lasted to each window (the mean's denominators).
+    pub window_episodes: Vec<u32>,
     pub mean_return: f32,
     pub collision_rate: f32,
-    /// Mean and maximum L2 norm of the stored gradients (before clipping).
+    /// Mean and maximum L2 norm of the window gradients (before clipping).
     pub mean_gradient_norm: f32,
     pub max_gradient_norm: f32,
 }
@@ -75,6 +134,11 @@ fn episode_gradients(
     let mut env = Env::new(scenario);
     let mut obs = env.reset(seed);
     let mut rng = SimRng::seed_from_u64(derive_seed(seed, 1));
+    let mut shield = a3c
+        .shield
+        .clone()
+        .map(|c| Shield::new(scenario, c))
+        .transpose()?;
     ped.reset();
     let mut windows = Vec::new();
     let mut norms = Vec::new();
@@ -96,7 +160,10 @@ fn episode_gradients(
         let mut bootstrap = None;
         for _ in 0..cfg.window {
             let probs = base.probabilities(&obs);
-            let car = sample_action(&probs, &mut rng);
+            let mut car = sample_action(&probs, &mut rng);
+            if let Some(s) = shield.as_mut() {
+                car = s.filter(&obs, car).action;
+            }
             let p = ped.act(&obs, &mut rng).action;
             let r = env.step(car, p);
             batch.push(&obs, car, r.car_reward * a3c.reward_scale);
@@ -131,12 +198,52 @@ fn episode_gradients(
             break o;
         }
     };
-    Ok((windows, env.car_return(), outcome, norms))
+    Ok(EpisodeGradients {
+        windows,
+        ret: env.car_return(),
+        outcome,
+        norms,
+    })
 }
 
-/// Collects the buffer for every hypothesis (episodes split over two
-/// threads; episode `e` of hypothesis `h` is seeded
-/// `derive_seed(derive_seed(seed, h), e)` whichever thread runs it).
+/// Running per-window sums of gradients (f64) and episode counts.
+#[derive(Debug, Clone, Default)]
+struct WindowSums {
+    sums: Vec<Vec<f64>>,
+    counts: Vec<u32>,
+}
+
+impl WindowSums {
+    fn add(&mut self, windows: &[Vec<f32>]) {
+        for (w, g) in windows.iter().enumerate() {
+            if self.sums.len() <= w {
+                self.sums.push(vec![0.0; ACTOR_PARAMS]);
+                self.counts.push(0);
+            }
+            self.sums[w]
+                .iter_mut()
+                .zip(g)
+                .for_each(|(s, &x)| *s += x as f64);
+            self.counts[w] += 1;
+        }
+    }
+
+    /// The per-window means, as one episode of windows.
+    fn means(&self) -> Vec<Vec<f32>> {
+        self.sums
+            .iter()
+            .zip(&self.counts)
+            .map(|(s, &n)| s.iter().map(|&x| (x / n as f64) as f32).collect())
+            .collect()
+    }
+}
+
+/// Collects `cfg.episodes` episodes per hypothesis and writes the mean
+/// buffer to `out` and the other requested `kinds` next to it. Episodes
+/// run in blocks on two threads (episode `e` of hypothesis `h` is seeded
+/// `derive_seed(derive_seed(seed, h), e)` whichever thread runs it) and are
+/// summed in episode order, so the files do not depend on the split.
+#[allow(clippy::too_many_arguments)]
 pub fn collect(
     base: &PolicyNet,
     source_model: &str,
@@ -145,80 +252,139 @@ pub fn collect(
     cfg: &BufferConfig,
     a3c: &A3cConfig,
     seed: u64,
-) -> Result<(GradientBuffer, Vec<BufferSummary>)> {
+    out: &Path,
+    kinds: &[BufferKind],
+    progress: bool,
+) -> Result<Vec<BufferSummary>> {
     let dtype = if cfg.f16 {
         GradientDtype::F16
     } else {
         GradientDtype::F32
     };
-    let mut writer = GradientBufferWriter::new(cfg.window as u32, dtype, source_model)?;
+    let window = cfg.window as u32;
+    let mut full = GradientBufferWriter::new(window, dtype, source_model)?;
+    let mut typed: Vec<WindowSums> = vec![WindowSums::default(); hypotheses.len()];
+    let mut shuffled: Vec<WindowSums> = vec![WindowSums::default(); hypotheses.len()];
+    let mut pooled = WindowSums::default();
+    let mut label_rng = SimRng::seed_from_u64(derive_seed(seed, u64::MAX));
+    let keep_full = kinds.contains(&BufferKind::Full);
     let mut summaries = Vec::new();
+    let bar = if progress {
+        indicatif::ProgressBar::new((cfg.episodes * hypotheses.len()) as u64).with_style(
+            indicatif::ProgressStyle::with_template(
+                "{prefix:>18} [{elapsed_precise}] {wide_bar} {pos}/{len} episodes",
+            )
+            .expect("valid template"),
+        )
+    } else {
+        indicatif::ProgressBar::hidden()
+    };
+    bar.set_prefix("cola buffer");
+    const BLOCK: usize = 100;
     for (h, hyp) in hypotheses.iter().enumerate() {
         let hseed = derive_seed(seed, h as u64);
-        let threads = 2usize;
-        let results: Vec<Result<Vec<(usize, EpisodeGradients)>>> = std::thread::scope(|scope| {
-            let handles: Vec<_> = (0..threads)
-                .map(|t| {
-                    let make = &hyp.make;
-                    scope.spawn(move || {
-                        tch::set_num_threads(1);
-                        let norm = TchNorm::new(base.normalization());
-                        let mut ped = make();
-                        let mut out = Vec::new();
-                        for e in (t..cfg.episodes).step_by(threads) {
-                            let g = episode_gradients(
-                                base,
-                                ped.as_mut(),
-                                scenario,
-                                cfg,
-                                a3c,
-                                &norm,
-                                derive_seed(hseed, e as u64),
-                            )?;
-                            out.push((e, g));
-                        }
-                        Ok(out)
-                    })
-                })
-                .collect();
-            handles
-                .into_iter()
-                .map(|h| h.join().expect("buffer thread"))
-                .collect()
-        });
-        let mut episodes = Vec::new();
-        for r in results {
-            episodes.extend(r?);
+        let (mut rets, mut collisions, mut norms, mut windows) = (0.0f32, 0usize, Vec::new(), 0);
+        for block in (0..cfg.episodes).step_by(BLOCK) {
+            let end = (block + BLOCK).min(cfg.episodes);
+            let threads = 2usize;
+            let results: Vec<Result<Vec<(usize, EpisodeGradients)>>> =
+                std::thread::scope(|scope| {
+                    let handles: Vec<_> = (0..threads)
+                        .map(|t| {
+                            let make = &hyp.make;
+                            scope.spawn(move || {
+                                tch::set_num_threads(1);
+                                let norm = TchNorm::new(base.normalization());
+                                let mut ped = make();
+                                let mut out = Vec::new();
+                                for e in (block + t..end).step_by(threads) {
+                                    let g = episode_gradients(
+                                        base,
+                                        ped.as_mut(),
+                                        scenario,
+                                        cfg,
+                                        a3c,
+                                        &norm,
+                                        derive_seed(hseed, e as u64),
+                                    )?;
+                                    out.push((e, g));
+                                }
+                                Ok(out)
+                            })
+                        })
+                        .collect();
+                    handles
+                        .into_iter()
+                        .map(|h| {
+                            h.join().unwrap_or_else(|_| {
+                                Err(anyhow::anyhow!("a buffer thread panicked"))
+                            })
+                        })
+                        .collect()
+                });
+            let mut episodes = Vec::new();
+            for r in results {
+                episodes.extend(r?);
+            }
+            episodes.sort_by_key(|e| e.0);
+            for (_, ep) in episodes {
+                typed[h].add(&ep.windows);
+                pooled.add(&ep.windows);
+                shuffled[label_rng.random_range(0..hypotheses.len())].add(&ep.windows);
+                if keep_full {
+                    full.add_episode(&hyp.name, &ep.windows)
+                        .with_context(|| format!("adding an episode of {}", hyp.name))?;
+                }
+                rets += ep.ret;
+                collisions += usize::from(ep.outcome == Outcome::Collision);
+                windows += ep.windows.len();
+                norms.extend(ep.norms);
+                bar.inc(1);
+            }
         }
-        episodes.sort_by_key(|e| e.0);
-        let mut windows = 0;
-        let mut norms = Vec::new();
-        for (_, (w, _, _, n)) in &episodes {
-            writer
-                .add_episode(&hyp.name, w)
-                .with_context(|| format!("adding an episode of {}", hyp.name))?;
-            windows += w.len();
-            norms.extend_from_slice(n);
-        }
-        let n = episodes.len().max(1) as f32;
+        let n = cfg.episodes.max(1) as f32;
         summaries.push(BufferSummary {
             hypothesis: hyp.name.clone(),
-            episodes: episodes.len(),
+            episodes: cfg.episodes,
             windows,
-            mean_return: episodes.iter().map(|e| e.1 .1).sum::<f32>() / n,
-            collision_rate: episodes
-                .iter()
-                .filter(|e| e.1 .2 == Outcome::Collision)
-                .count() as f32
-                / n,
+            window_episodes: typed[h].counts.clone(),
+            mean_return: rets / n,
+            collision_rate: collisions as f32 / n,
             mean_gradient_norm: norms.iter().sum::<f32>() / norms.len().max(1) as f32,
             max_gradient_norm: norms.iter().copied().fold(0.0, f32::max),
         });
     }
-    Ok((writer.finish()?, summaries))
+    bar.finish_and_clear();
+    // One stored episode of per-window means for each hypothesis.
+    let mean_of = |sums: Vec<&WindowSums>| -> Result<GradientBuffer> {
+        let mut w = GradientBufferWriter::new(window, dtype, source_model)?;
+        for (hyp, s) in hypotheses.iter().zip(sums) {
+            w.add_episode(&hyp.name, &s.means())?;
+        }
+        Ok(w.finish()?)
+    };
+    for &kind in [BufferKind::Mean].iter().chain(kinds) {
+        let buffer = match kind {
+            BufferKind::Mean => mean_of(typed.iter().collect())?,
+            BufferKind::Pooled => mean_of(vec![&pooled; hypotheses.len()])?,
+            BufferKind::Shuffled => mean_of(shuffled.iter().collect())?,
+            BufferKind::Full => continue,
+        };
+        let path = kind.path(out);
+        buffer
+            .save(&path)
+            .with_context(|| format!("writing {}", path.display()))?;
+    }
+    if keep_full {
+        let path = BufferKind::Full.path(out);
+        full.save(&path)
+            .with_context(|| format!("writing {}", path.display()))?;
+    }
+    Ok(summaries)
 }
 
-/// Collects and writes `<out>`, plus `<out stem>.provenance.json`.
+/// Collects and writes `<out>` (and the other `kinds`), plus
+/// `<out stem>.provenance.json`.
 #[allow(clippy::too_many_arguments)]
 pub fn build_and_save(
     base: &PolicyNet,
@@ -229,16 +395,28 @@ pub fn build_and_save(
     a3c: &A3cConfig,
     seed: u64,
     out: &Path,
+    kinds: &[BufferKind],
+    progress: bool,
 ) -> Result<Vec<BufferSummary>> {
-    let (buffer, summaries) = collect(base, source_model, hypotheses, scenario, cfg, a3c, seed)?;
-    buffer
-        .save(out)
-        .with_context(|| format!("writing {}", out.display()))?;
+    let summaries = collect(
+        base,
+        source_model,
+        hypotheses,
+        scenario,
+        cfg,
+        a3c,
+        seed,
+        out,
+        kinds,
+        progress,
+    )?;
     let info = serde_json::json!({
         "buffer": out.file_name().map(|n| n.to_string_lossy().to_string()),
+        "form": "mean: one stored episode per hypothesis holding, per window, the mean gradient over the episodes that lasted to it (window_episodes)",
         "source_model": source_model,
         "seed": seed,
         "config": cfg,
+        "shield_in_collection": a3c.shield,
         "loss": {
             "convention": "sum over the window's L steps of -log pi(a|s) * A - beta * H, unscaled rewards (A = R - V / reward_scale, R the L-step return bootstrapped from the base critic)",
             "gamma": a3c.gamma,

@@ -50,11 +50,12 @@ impl Default for TrainConfig {
 
 /// The COLA gradient buffer (SPEC §3): the base car policy is run, without
 /// optimiser steps, against each hypothesis; every `window` steps the
-/// gradient of the actor loss of that window is stored at (episode, window).
+/// gradient of the actor loss of that window is taken (`trainer/src/buffer.rs`
+/// has the stored forms).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct BufferConfig {
-    /// Stored episodes per hypothesis.
+    /// Episodes per hypothesis (the paper stores 1000).
     pub episodes: usize,
     /// L: steps per window (one gradient each).
     pub window: usize,
@@ -74,10 +75,10 @@ pub struct BufferConfig {
 impl Default for BufferConfig {
     fn default() -> Self {
         Self {
-            episodes: 8,
+            episodes: 1000,
             window: 10,
             max_windows: 60,
-            f16: true,
+            f16: false,
             entropy_coef: 0.0,
             clip_norm: 0.0,
         }

@@ -146,6 +146,23 @@ pub enum PedSpec {
 }
 
 impl PedSpec {
+    /// The pedestrians that need no model file, by [`PedSpec::label`].
+    pub fn from_name(name: &str) -> Option<Self> {
+        if name == "mixture" {
+            return Some(PedSpec::Mixture);
+        }
+        PedestrianType::from_name(name)
+            .map(PedSpec::Level0)
+            .or_else(|| {
+                Script::ALL
+                    .into_iter()
+                    .find(|s| s.name() == name)
+                    .map(PedSpec::Scripted)
+            })
+            .or_else(|| (name == "adversary_greedy").then_some(PedSpec::Greedy))
+            .or_else(|| (name == "random_uniform").then_some(PedSpec::Uniform))
+    }
+
     pub fn label(&self) -> String {
         match self {
             PedSpec::Level0(t) => t.name().into(),

@@ -1,570 +1,860 @@
-//! Mode 1 and mode 2 of the paper (Section IV), written to
-//! `docs/results/mode{1,2}.md` with PNG plots.
+//! Running the experiments of `docs/results/` on the multi-seed pipeline:
+//! every function here returns typed results; `report.rs` renders them.
+//!
+//! Protocol: every tuned choice — the rule car's target speed, COLA's α in
+//! mode 1 and in mode 2, sampled or greedy actions, the seed whose models
+//! are shipped — is picked on the **validation** episode seeds; the
+//! **test** seeds are used once, for the reported tables. Every cell of a
+//! pedestrian plays the same episodes (common random numbers), so cars are
+//! compared paired, per episode.
 
-use crate::eval::{
-    car_speed_profile, plot_bars, plot_ped_speed, plot_speed, run_cell, stats, table, CarCell,
-    CarSpec, CellStats, EpisodeRecord, PedSpec, SpeedLines,
+use crate::buffer::BufferKind;
+use crate::eval::{run_cell, stats, CarCell, CarSpec, CellStats, EpisodeRecord, PedSpec};
+use crate::pipeline::{
+    load_net, COLA_BUFFER, COLA_BUFFER_LEVEL2, LEVEL1_CAR, LEVEL1_PEDESTRIAN, LEVEL2_CAR,
+    LEVEL2_CONTROL_CAR,
 };
-use crate::pipeline::{load_net, LEVEL1_CAR, LEVEL1_PEDESTRIAN, LEVEL2_CAR, LEVEL2_CONTROL_CAR};
 use anyhow::{Context, Result};
-use lkmrl_agent::{ColaConfig, GradientBuffer};
-use lkmrl_sim::{PedestrianType, ScenarioConfig};
-use std::fmt::Write as _;
+use lkmrl_agent::{ActionSelection, ColaConfig, GradientBuffer, PolicyNet};
+use lkmrl_sim::{Outcome, PedestrianType, RuleCarConfig, ScenarioConfig, Script};
+use serde::Serialize;
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
-use std::time::Instant;
 
-pub struct EvalOptions {
-    pub models: PathBuf,
-    pub buffer: PathBuf,
-    pub out: PathBuf,
+/// Episode counts and seeds of the validation / test split.
+#[derive(Debug, Clone, Serialize)]
+pub struct Protocol {
+    /// Episodes per reported (test) cell.
     pub episodes: usize,
-    /// Held-out evaluation seed (fixed episode seeds of every reported cell).
-    pub seed: u64,
-    /// Validation seed: the α sweep runs on these episodes only, never on
-    /// the evaluation ones.
+    /// Episodes per validation cell.
+    pub validation_episodes: usize,
     pub validation_seed: u64,
-    /// COLA step sizes to try on the validation seeds, besides the default α.
-    pub alpha_sweep: Vec<f32>,
-    /// A second (e.g. larger, uncommitted) buffer to compare on the held-out
-    /// seeds at the default and the validated α.
-    pub extra_buffer: Option<PathBuf>,
-    /// The command line, for the report.
-    pub command: String,
+    pub test_seed: u64,
 }
 
-pub const A3C: &str = "A3C (level-1 car)";
-
-/// Difference `a - b` of two means with its 95 % half-width.
-fn mean_diff(a: &CellStats, b: &CellStats) -> (f64, f64) {
-    let se = |c: &CellStats| c.mean_reward_ci / 1.96;
-    (
-        a.mean_reward - b.mean_reward,
-        1.96 * (se(a).powi(2) + se(b).powi(2)).sqrt(),
-    )
-}
-
-/// Difference of collision rates `a - b` with a 95 % normal half-width.
-fn rate_diff(a: &CellStats, b: &CellStats) -> (f64, f64) {
-    let v = |c: &CellStats| c.collision_rate * (1.0 - c.collision_rate) / c.episodes.max(1) as f64;
-    (
-        a.collision_rate - b.collision_rate,
-        1.96 * (v(a) + v(b)).sqrt(),
-    )
-}
-
-fn verdict(diff: f64, half: f64, better_if_positive: bool) -> &'static str {
-    let signed = if better_if_positive { diff } else { -diff };
-    if diff.abs() <= half {
-        "not significant (95% interval contains 0)"
-    } else if signed > 0.0 {
-        "HOLDS"
-    } else {
-        "FAILS (significantly the other way)"
+impl Default for Protocol {
+    fn default() -> Self {
+        Self {
+            episodes: 10_000,
+            validation_episodes: 4000,
+            validation_seed: 1013,
+            test_seed: 2024,
+        }
     }
 }
 
-fn claim_lines(better: &CellStats, worse: &CellStats, what: &str) -> String {
-    let mut s = String::new();
-    let (d, h) = mean_diff(better, worse);
-    let _ = writeln!(
-        s,
-        "- higher mean reward ({what}): {:.2} vs {:.2}, difference {:+.2} ± {:.2} → **{}**",
-        better.mean_reward,
-        worse.mean_reward,
-        d,
-        h,
-        verdict(d, h, true)
-    );
-    let _ = writeln!(
-        s,
-        "- lower variance: std {:.2} vs {:.2} → **{}**",
-        better.std_reward,
-        worse.std_reward,
-        if better.std_reward < worse.std_reward {
-            "HOLDS"
-        } else if better.std_reward == worse.std_reward {
-            "no difference"
+/// A learned model of the hierarchy.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize)]
+pub enum Model {
+    /// The level-1 car (vanilla A3C, the paper's baseline).
+    Level1,
+    /// The level-1 car fine-tuned against the level-1 pedestrian.
+    Level2,
+    /// The same fine-tune against the level-0 mixture (control).
+    Control,
+}
+
+impl Model {
+    fn file(self) -> &'static str {
+        match self {
+            Model::Level1 => LEVEL1_CAR,
+            Model::Level2 => LEVEL2_CAR,
+            Model::Control => LEVEL2_CONTROL_CAR,
+        }
+    }
+
+    fn buffer(self) -> &'static str {
+        match self {
+            Model::Level2 => COLA_BUFFER_LEVEL2,
+            _ => COLA_BUFFER,
+        }
+    }
+
+    pub fn label(self) -> &'static str {
+        match self {
+            Model::Level1 => "level-1 car (A3C)",
+            Model::Level2 => "level-2 car",
+            Model::Control => "control: level-1 car fine-tuned vs level-0 mixture",
+        }
+    }
+}
+
+/// What the COLA draws follow.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize)]
+pub enum Belief {
+    /// The true type (the paper's setting).
+    Oracle,
+    /// The agent crate's Bayesian filter.
+    Inferred,
+}
+
+/// Which car a row is.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize)]
+pub enum Car {
+    Rule,
+    Level0,
+    Learned(Model),
+    Cola {
+        model: Model,
+        belief: Belief,
+        buffer: BufferKind,
+    },
+}
+
+impl Car {
+    pub fn label(&self) -> String {
+        match *self {
+            Car::Rule => "rule car".into(),
+            Car::Level0 => "level-0 car".into(),
+            Car::Learned(m) => m.label().into(),
+            Car::Cola {
+                model,
+                belief,
+                buffer,
+            } => {
+                let base = match model {
+                    Model::Level1 => "level-1",
+                    Model::Level2 => "level-2",
+                    Model::Control => "control",
+                };
+                let belief = match belief {
+                    Belief::Oracle => "oracle",
+                    Belief::Inferred => "inferred",
+                };
+                let buffer = match buffer {
+                    BufferKind::Mean => String::new(),
+                    other => format!(", {} buffer", buffer_name(other)),
+                };
+                format!("{base} car + COLA ({belief}{buffer})")
+            }
+        }
+    }
+
+    /// Whether the car depends on a training seed.
+    pub fn learned(&self) -> bool {
+        !matches!(self, Car::Rule | Car::Level0)
+    }
+}
+
+pub fn buffer_name(b: BufferKind) -> &'static str {
+    match b {
+        BufferKind::Mean => "mean",
+        BufferKind::Full => "full",
+        BufferKind::Pooled => "pooled",
+        BufferKind::Shuffled => "shuffled-label",
+    }
+}
+
+/// Which pedestrian a row is (the level-1 pedestrian is the row's seed's).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize)]
+pub enum Ped {
+    Level0(PedestrianType),
+    Mixture,
+    Level1,
+}
+
+impl Ped {
+    pub fn label(&self) -> &'static str {
+        match self {
+            Ped::Level0(t) => t.name(),
+            Ped::Mixture => "mixture",
+            Ped::Level1 => "level1_pedestrian",
+        }
+    }
+
+    pub const MODE1: [Ped; 4] = [
+        Ped::Level0(PedestrianType::Type1),
+        Ped::Level0(PedestrianType::Type2),
+        Ped::Level0(PedestrianType::Type3),
+        Ped::Mixture,
+    ];
+}
+
+/// The identity of one evaluated cell.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize)]
+pub struct Key {
+    pub car: Car,
+    /// Training seed of the car's models (and of the level-1 pedestrian);
+    /// `None` for the rule and the level-0 car against level-0 pedestrians.
+    pub seed: Option<u64>,
+    pub ped: Ped,
+    pub shield: bool,
+    pub greedy: bool,
+}
+
+/// One cell: its figures and the per-episode values comparisons pair.
+#[derive(Debug, Clone, Serialize)]
+pub struct Cell {
+    pub stats: CellStats,
+    #[serde(skip)]
+    pub returns: Vec<f64>,
+    #[serde(skip)]
+    pub collided: Vec<bool>,
+    /// Seconds to the destination, `None` unless arrived.
+    #[serde(skip)]
+    pub arrival_s: Vec<Option<f64>>,
+    /// Per-step car speed means (the paper's "mean step speed" curve).
+    #[serde(skip)]
+    pub speed_profile: Vec<f64>,
+}
+
+impl Cell {
+    fn new(label: &str, ped: &str, recs: &[EpisodeRecord], scenario: &ScenarioConfig) -> Self {
+        let dt = scenario.dt as f64;
+        Self {
+            stats: stats(label, ped, recs, scenario.dt),
+            returns: recs.iter().map(|r| r.ret as f64).collect(),
+            collided: recs
+                .iter()
+                .map(|r| r.outcome == Outcome::Collision)
+                .collect(),
+            arrival_s: recs
+                .iter()
+                .map(|r| (r.outcome == Outcome::Arrived).then(|| r.steps as f64 * dt))
+                .collect(),
+            speed_profile: crate::eval::car_speed_profile(recs, scenario.horizon as usize),
+        }
+    }
+}
+
+/// Evaluated cells by key.
+#[derive(Debug, Clone, Default)]
+pub struct Results {
+    pub cells: BTreeMap<Key, Cell>,
+}
+
+impl Results {
+    pub fn get(&self, key: &Key) -> Option<&Cell> {
+        self.cells.get(key)
+    }
+}
+
+/// The models of one training seed (`<dir>/seed<N>/`, from `lkmrl-train all`).
+#[derive(Debug, Clone, Serialize)]
+pub struct SeedModels {
+    pub seed: u64,
+    pub dir: PathBuf,
+}
+
+impl SeedModels {
+    pub fn path(&self, name: &str) -> PathBuf {
+        self.dir.join(name)
+    }
+}
+
+/// What the experiments load once per seed.
+struct Loaded {
+    nets: BTreeMap<Model, PolicyNet>,
+    pedestrian: PolicyNet,
+    buffers: BTreeMap<(Model, BufferKind), Arc<GradientBuffer>>,
+}
+
+fn load(seed: &SeedModels, buffers: &[(Model, BufferKind)]) -> Result<Loaded> {
+    let mut nets = BTreeMap::new();
+    for m in [Model::Level1, Model::Level2, Model::Control] {
+        let p = seed.path(m.file());
+        if p.with_extension("json").exists() {
+            nets.insert(m, load_net(&p)?.0);
+        }
+    }
+    let mut bufs = BTreeMap::new();
+    for &(m, kind) in buffers {
+        let path = kind.path(&seed.path(m.buffer()).with_extension("safetensors"));
+        let b = GradientBuffer::load(&path)
+            .with_context(|| format!("loading COLA buffer {}", path.display()))?;
+        bufs.insert((m, kind), Arc::new(b));
+    }
+    Ok(Loaded {
+        nets,
+        pedestrian: load_net(&seed.path(LEVEL1_PEDESTRIAN))?.0,
+        buffers: bufs,
+    })
+}
+
+/// Everything the experiments share.
+pub struct Setup {
+    pub scenario: ScenarioConfig,
+    pub seeds: Vec<SeedModels>,
+    pub protocol: Protocol,
+    /// Candidate COLA step sizes for validation.
+    pub alphas: Vec<f32>,
+    /// Candidate target speeds of the rule car for validation.
+    pub rule_speeds: Vec<f32>,
+    /// The default safety shield of every shielded cell.
+    pub progress: bool,
+}
+
+/// The choices made on the validation seeds, with the cells they were made on.
+#[derive(Debug, Clone, Serialize)]
+pub struct Tuning {
+    pub rule: RuleCarConfig,
+    /// COLA's α of the level-1 (mode 1) and the level-2 (mode 2) car.
+    pub alpha_level1: f32,
+    pub alpha_level2: f32,
+    /// Greedy rather than sampled actions at deployment.
+    pub greedy: bool,
+    /// The training seed whose models are shipped (best level-1 car).
+    pub shipped_seed: u64,
+    /// The rule car's grid: target speed → mixture figures.
+    pub rule_grid: Vec<(f32, CellStats)>,
+    /// Per model and seed: COLA's validation figures per α.
+    pub alpha_sweep: Vec<AlphaRow>,
+    /// Per model and seed: sampled and greedy actions.
+    pub selection: Vec<SelectionRow>,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct AlphaRow {
+    pub model: Model,
+    pub seed: u64,
+    pub alpha: f32,
+    pub stats: CellStats,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct SelectionRow {
+    pub model: Model,
+    pub seed: u64,
+    pub sampled: CellStats,
+    pub greedy: CellStats,
+}
+
+/// Runs cells and records them, with a progress bar.
+struct Runner<'a> {
+    setup: &'a Setup,
+    bar: indicatif::ProgressBar,
+}
+
+impl<'a> Runner<'a> {
+    fn new(setup: &'a Setup, cells: usize, what: &str) -> Self {
+        let bar = if setup.progress {
+            indicatif::ProgressBar::new(cells as u64).with_style(
+                indicatif::ProgressStyle::with_template(
+                    "{prefix:>12} {bar:40} {pos}/{len} cells [{elapsed_precise}] {msg}",
+                )
+                .expect("valid template"),
+            )
         } else {
-            "FAILS"
-        }
-    );
-    let (d, h) = rate_diff(better, worse);
-    let _ = writeln!(
-        s,
-        "- lower collision rate: {:.2}% [{:.2}, {:.2}] vs {:.2}% [{:.2}, {:.2}], difference {:+.2} ± {:.2} points → **{}**",
-        100.0 * better.collision_rate,
-        100.0 * better.collision_ci.0,
-        100.0 * better.collision_ci.1,
-        100.0 * worse.collision_rate,
-        100.0 * worse.collision_ci.0,
-        100.0 * worse.collision_ci.1,
-        100.0 * d,
-        100.0 * h,
-        verdict(d, h, false)
-    );
-    match (
-        better.time_to_destination,
-        worse.time_to_destination,
-        better.time_to_destination_ci,
-        worse.time_to_destination_ci,
-    ) {
-        (Some(a), Some(b), Some(ca), Some(cb)) => {
-            let h = (ca * ca + cb * cb).sqrt();
-            let _ = writeln!(
-                s,
-                "- earlier arrival: {:.2} s vs {:.2} s, difference {:+.2} ± {:.2} s → **{}**",
-                a,
-                b,
-                a - b,
-                h,
-                verdict(a - b, h, false)
-            );
-        }
-        _ => {
-            let _ = writeln!(s, "- earlier arrival: no arrivals in one of the cells");
-        }
+            indicatif::ProgressBar::hidden()
+        };
+        bar.set_prefix(what.to_owned());
+        Self { setup, bar }
     }
-    s
+
+    /// Plays `episodes` episodes of `car` against `ped` from `seed`.
+    fn cell(
+        &self,
+        label: &str,
+        spec: CarSpec,
+        key: &Key,
+        ped: &PedSpec,
+        episodes: usize,
+        seed: u64,
+    ) -> Result<Cell> {
+        self.bar.set_message(format!(
+            "{label} vs {} ({} episodes)",
+            ped.label(),
+            episodes
+        ));
+        let mut car = CarCell::new(label, spec);
+        if key.greedy {
+            car = car.with_selection(ActionSelection::Greedy);
+        }
+        if !key.shield {
+            car = car.unshielded();
+        }
+        let recs = run_cell(&car, ped, &self.setup.scenario, episodes, seed, true)?;
+        self.bar.inc(1);
+        Ok(Cell::new(label, &ped.label(), &recs, &self.setup.scenario))
+    }
 }
 
-fn find<'a>(cells: &'a [CellStats], car: &str, ped: &str) -> &'a CellStats {
-    cells
-        .iter()
-        .find(|c| c.car == car && c.pedestrian == ped)
-        .expect("cell exists")
+impl Drop for Runner<'_> {
+    fn drop(&mut self) {
+        self.bar.finish_and_clear();
+    }
 }
 
-fn rel(out: &Path, file: &str) -> String {
-    let _ = out;
-    file.to_owned()
+fn ped_spec(p: Ped, loaded: Option<&Loaded>) -> Result<PedSpec> {
+    Ok(match p {
+        Ped::Level0(t) => PedSpec::Level0(t),
+        Ped::Mixture => PedSpec::Mixture,
+        Ped::Level1 => PedSpec::Level1(
+            loaded
+                .context("the level-1 pedestrian needs a seed's models")?
+                .pedestrian
+                .clone(),
+        ),
+    })
 }
 
-/// COLA car label.
-fn cola_label(oracle: bool, alpha: f32, validated: bool, tag: &str) -> String {
-    format!(
-        "COLA {} belief ({}α = {alpha:e}{tag})",
-        if oracle { "oracle" } else { "inferred" },
-        if validated { "validated " } else { "" }
-    )
-}
-
-/// Mode 1: level-1 car, A3C vs COLA, against each level-0 type and their mixture.
-pub fn mode1(o: &EvalOptions, scenario: &ScenarioConfig) -> Result<String> {
-    let t0 = Instant::now();
-    anyhow::ensure!(
-        o.validation_seed != o.seed,
-        "the validation seed must differ from the evaluation seed"
-    );
-    let (car, car_meta) = load_net(&o.models.join(LEVEL1_CAR))?;
-    let (ped1, _) = load_net(&o.models.join(LEVEL1_PEDESTRIAN))?;
-    let load_buffer =
-        |p: &Path| GradientBuffer::load(p).with_context(|| format!("loading {}", p.display()));
-    let buffer = Arc::new(load_buffer(&o.buffer)?);
-    let cola = |name: &str, oracle: bool, alpha: f32, buffer: &Arc<GradientBuffer>| {
-        CarCell::new(
-            name,
+fn car_spec(
+    car: Car,
+    loaded: Option<&Loaded>,
+    rule: &RuleCarConfig,
+    alpha: f32,
+) -> Result<CarSpec> {
+    let net = |m: Model| -> Result<Box<PolicyNet>> {
+        Ok(Box::new(
+            loaded
+                .and_then(|l| l.nets.get(&m))
+                .with_context(|| format!("no {} model", m.label()))?
+                .clone(),
+        ))
+    };
+    Ok(match car {
+        Car::Rule => CarSpec::Rule(rule.clone()),
+        Car::Level0 => CarSpec::Level0,
+        Car::Learned(m) => CarSpec::Network(net(m)?),
+        Car::Cola {
+            model,
+            belief,
+            buffer,
+        } => {
+            let l = loaded.context("COLA needs a seed's models")?;
             CarSpec::Cola {
-                net: Box::new(car.clone()),
-                level1: Some(Box::new(ped1.clone())),
-                buffer: buffer.clone(),
+                net: net(model)?,
+                level1: Some(Box::new(l.pedestrian.clone())),
+                buffer: l
+                    .buffers
+                    .get(&(model, buffer))
+                    .with_context(|| format!("no {} buffer", buffer_name(buffer)))?
+                    .clone(),
                 config: ColaConfig {
                     alpha,
                     ..ColaConfig::default()
                 },
-                oracle,
-            },
-        )
-    };
-    let a3c = CarCell::new(A3C, CarSpec::Network(Box::new(car.clone())));
-    let alpha0 = ColaConfig::default().alpha;
-    let run = |c: &CarCell,
-               p: &PedSpec,
-               seed: u64,
-               what: &str|
-     -> Result<(CellStats, Vec<EpisodeRecord>)> {
-        let recs = run_cell(c, p, scenario, o.episodes, seed, true)?;
-        let st = stats(&c.label, &p.label(), &recs, scenario.dt);
-        eprintln!(
-            "mode1 {what} {} vs {}: reward {:.2}, collisions {:.2}%",
-            st.car,
-            st.pedestrian,
-            st.mean_reward,
-            100.0 * st.collision_rate
-        );
-        Ok((st, recs))
-    };
-
-    // 1. α on the validation seeds (mixture), chosen by COLA-oracle mean reward.
-    let mut alphas: Vec<f32> = o.alpha_sweep.clone();
-    alphas.push(alpha0);
-    alphas.sort_by(f32::total_cmp);
-    alphas.dedup();
-    let mut validation = Vec::new();
-    let mut selected = alpha0;
-    if !o.alpha_sweep.is_empty() {
-        validation.push(run(&a3c, &PedSpec::Mixture, o.validation_seed, "validation")?.0);
-        let mut best = f64::NEG_INFINITY;
-        for &alpha in &alphas {
-            for oracle in [true, false] {
-                let c = cola(
-                    &cola_label(oracle, alpha, false, ""),
-                    oracle,
-                    alpha,
-                    &buffer,
-                );
-                let st = run(&c, &PedSpec::Mixture, o.validation_seed, "validation")?.0;
-                if oracle && st.mean_reward > best {
-                    best = st.mean_reward;
-                    selected = alpha;
-                }
-                validation.push(st);
+                oracle: belief == Belief::Oracle,
             }
         }
-    }
-
-    // 2. The held-out evaluation.
-    let mut cars = vec![
-        a3c.clone(),
-        cola(
-            &cola_label(true, alpha0, false, ", paper"),
-            true,
-            alpha0,
-            &buffer,
-        ),
-        cola(
-            &cola_label(false, alpha0, false, ", paper"),
-            false,
-            alpha0,
-            &buffer,
-        ),
-    ];
-    if selected != alpha0 {
-        cars.push(cola(
-            &cola_label(true, selected, true, ""),
-            true,
-            selected,
-            &buffer,
-        ));
-        cars.push(cola(
-            &cola_label(false, selected, true, ""),
-            false,
-            selected,
-            &buffer,
-        ));
-    }
-    let peds: Vec<PedSpec> = PedestrianType::ALL
-        .iter()
-        .map(|&t| PedSpec::Level0(t))
-        .chain([PedSpec::Mixture])
-        .collect();
-    let mut cells = Vec::new();
-    let mut records: Vec<(String, String, Vec<EpisodeRecord>)> = Vec::new();
-    for c in &cars {
-        for p in &peds {
-            let (st, recs) = run(c, p, o.seed, "held-out")?;
-            cells.push(st);
-            records.push((c.label.clone(), p.label(), recs));
-        }
-    }
-
-    // 3. Buffer size: a second buffer on the held-out mixture.
-    let mut extra = Vec::new();
-    let mut extra_desc = String::new();
-    if let Some(path) = &o.extra_buffer {
-        let big = Arc::new(load_buffer(path)?);
-        extra_desc = format!(
-            "`{}` ({})",
-            path.display(),
-            big.hypotheses()
-                .iter()
-                .map(|h| format!("{} {} episodes", h.name(), h.episodes()))
-                .collect::<Vec<_>>()
-                .join(", ")
-        );
-        let mut alphas = vec![alpha0];
-        if selected != alpha0 {
-            alphas.push(selected);
-        }
-        for alpha in alphas {
-            for oracle in [true, false] {
-                let tag = format!(", {} episodes/hypothesis", big.hypotheses()[0].episodes());
-                let c = cola(
-                    &cola_label(oracle, alpha, alpha != alpha0, &tag),
-                    oracle,
-                    alpha,
-                    &big,
-                );
-                extra.push(run(&c, &PedSpec::Mixture, o.seed, "buffer size")?.0);
-            }
-        }
-    }
-
-    std::fs::create_dir_all(&o.out)?;
-    let groups: Vec<String> = peds.iter().map(PedSpec::label).collect();
-    let car_names: Vec<String> = cars.iter().map(|c| c.label.clone()).collect();
-    plot_bars(
-        &o.out.join("mode1_bars.png"),
-        "mode 1",
-        &groups,
-        &car_names,
-        &cells,
-    )?;
-    let horizon = scenario.horizon as usize;
-    let speed_panels: Vec<(String, SpeedLines)> = groups
-        .iter()
-        .map(|g| {
-            (
-                g.clone(),
-                records
-                    .iter()
-                    .filter(|r| &r.1 == g)
-                    .map(|r| (r.0.clone(), car_speed_profile(&r.2, horizon)))
-                    .collect(),
-            )
-        })
-        .collect();
-    plot_speed(
-        &o.out.join("mode1_car_speed.png"),
-        &speed_panels,
-        scenario.dt,
-    )?;
-    let ped_lines: Vec<(String, &[EpisodeRecord])> = records
-        .iter()
-        .filter(|r| r.0 == A3C && r.1 != "mixture")
-        .map(|r| (r.1.clone(), r.2.as_slice()))
-        .collect();
-    plot_ped_speed(
-        &o.out.join("mode1_pedestrian_speed.png"),
-        "level-0 pedestrian speed per type (vs the A3C car; Fig. 2a)",
-        &ped_lines,
-        scenario.dt,
-        horizon,
-    )?;
-
-    let mut md = String::new();
-    let _ = writeln!(
-        md,
-        "# Mode 1: level-1 car, A3C vs COLA, against level-0 pedestrians\n"
-    );
-    let _ = writeln!(md, "Generated by `{}` ({} episodes per cell, held-out evaluation seed {}, validation seed {}, {:.0} s). Same episode seeds in every cell of a table.", o.command, o.episodes, o.seed, o.validation_seed, t0.elapsed().as_secs_f64());
-    let _ = writeln!(md, "Models: `{}` (trained {} episodes), buffer `{}` ({} hypotheses: {}). COLA: L = 10, D = 200, draws follow the belief (oracle: the true type, one-hot; inferred: the agent crate's Bayesian filter over level-0 types 1–3 and the level-1 pedestrian). Stored gradients: the window's policy-gradient loss summed over its L steps on unscaled rewards (`trainer/src/buffer.rs`). α: the paper's {alpha0:e}{}. Actions are sampled from the policy (stochastic, as trained).\n",
-        o.models.join(LEVEL1_CAR).display(),
-        car_meta.training.get("episodes").map_or("?".into(), |v| v.to_string()),
-        o.buffer.display(),
-        buffer.hypotheses().len(),
-        buffer.hypotheses().iter().map(|h| format!("{} ({} episodes)", h.name(), h.episodes())).collect::<Vec<_>>().join(", "),
-        if selected != alpha0 { format!(", and α = {selected:e} chosen on the validation seeds (below)") } else if o.alpha_sweep.is_empty() { String::new() } else { " (also the best on the validation seeds)".into() });
-    let _ = writeln!(md, "Mean step speed = the car's mean speed over an episode's steps; time to destination = over arrived episodes; collision interval = 95% Wilson; reward interval = 95% normal. Belief accuracy = fraction of steps whose most likely hypothesis is the true type: of the belief the COLA draws follow (oracle: 100% by construction), and of the Bayesian filter, which also runs (unused) alongside the oracle.\n");
-    let _ = writeln!(md, "## Held-out evaluation (seed {})\n", o.seed);
-    let _ = writeln!(md, "{}", table(&cells));
-    let _ = writeln!(
-        md,
-        "![reward and collision bars]({})\n",
-        rel(&o.out, "mode1_bars.png")
-    );
-    let _ = writeln!(
-        md,
-        "![car step speed]({})\n",
-        rel(&o.out, "mode1_car_speed.png")
-    );
-    let _ = writeln!(
-        md,
-        "![pedestrian speed per type]({})\n",
-        rel(&o.out, "mode1_pedestrian_speed.png")
-    );
-    let _ = writeln!(
-        md,
-        "## The paper's claim: COLA beats vanilla A3C (held-out seeds)\n"
-    );
-    for c in cars.iter().skip(1) {
-        let name = c.label.clone();
-        let _ = writeln!(md, "### {name}, mixture of types\n");
-        let _ = write!(
-            md,
-            "{}",
-            claim_lines(
-                find(&cells, &name, "mixture"),
-                find(&cells, A3C, "mixture"),
-                "mixture"
-            )
-        );
-        let _ = writeln!(md);
-        let _ = writeln!(
-            md,
-            "Per type (difference COLA − A3C: reward; collision rate, points):\n"
-        );
-        for g in groups.iter().filter(|g| *g != "mixture") {
-            let (a, b) = (find(&cells, &name, g), find(&cells, A3C, g));
-            let (dr, hr) = mean_diff(a, b);
-            let (dc, hc) = rate_diff(a, b);
-            let _ = writeln!(
-                md,
-                "- {g}: reward {dr:+.2} ± {hr:.2}, collisions {:+.2} ± {:.2}",
-                100.0 * dc,
-                100.0 * hc
-            );
-        }
-        let _ = writeln!(md);
-    }
-    if !validation.is_empty() {
-        let _ = writeln!(
-            md,
-            "## Choosing α on the validation seeds (seed {}, mixture)\n",
-            o.validation_seed
-        );
-        let _ = writeln!(md, "Candidates {}; chosen: the α with the highest mean reward of COLA with the oracle belief (the paper's setting) → **α = {selected:e}**, used for both beliefs in the held-out table above. None of these episodes is an evaluation episode.\n",
-            alphas.iter().map(|a| format!("{a:e}")).collect::<Vec<_>>().join(", "));
-        let _ = writeln!(md, "{}", table(&validation));
-    }
-    if !extra.is_empty() {
-        let _ = writeln!(md, "## Buffer size (held-out seeds, mixture)\n");
-        let _ = writeln!(md, "The same evaluation with the buffer {extra_desc} instead of the shipped one (compare with the mixture rows above).\n");
-        let _ = writeln!(md, "{}", table(&extra));
-    }
-    std::fs::write(o.out.join("mode1.md"), &md)?;
-    Ok(md)
+    })
 }
 
-/// Mode 2: level-0, level-1 and level-2 cars against the level-1 pedestrian.
-pub fn mode2(o: &EvalOptions, scenario: &ScenarioConfig) -> Result<String> {
-    let t0 = Instant::now();
-    let (car1, _) = load_net(&o.models.join(LEVEL1_CAR))?;
-    let (car2, meta2) = load_net(&o.models.join(LEVEL2_CAR))?;
-    let (ped1, _) = load_net(&o.models.join(LEVEL1_PEDESTRIAN))?;
-    let buffer = GradientBuffer::load(&o.buffer)
-        .with_context(|| format!("loading {}", o.buffer.display()))?;
-    let mut cars = vec![
-        CarCell::new("level-0 car", CarSpec::Level0),
-        CarCell::new(
-            "level-1 car (A3C)",
-            CarSpec::Network(Box::new(car1.clone())),
-        ),
-        CarCell::new("level-2 car", CarSpec::Network(Box::new(car2))),
-        CarCell::new(
-            "level-1 car + COLA (inferred, α = 1e-3)",
-            CarSpec::Cola {
-                net: Box::new(car1.clone()),
-                level1: Some(Box::new(ped1.clone())),
-                buffer: Arc::new(buffer),
-                config: ColaConfig::default(),
-                oracle: false,
-            },
-        ),
-    ];
-    let control = o.models.join(LEVEL2_CONTROL_CAR);
-    if control.with_extension("json").exists() {
-        let (net, _) = load_net(&control)?;
-        cars.push(CarCell::new(
-            "control: level-1 car fine-tuned vs level-0 mixture",
-            CarSpec::Network(Box::new(net)),
-        ));
-    }
-    let ped = PedSpec::Level1(ped1);
-    let mut cells = Vec::new();
-    let mut records = Vec::new();
-    for c in &cars {
-        let recs = run_cell(c, &ped, scenario, o.episodes, o.seed, true)?;
-        let st = stats(&c.label, &ped.label(), &recs, scenario.dt);
-        eprintln!(
-            "mode2 {}: reward {:.2}, collisions {:.2}%",
-            st.car,
-            st.mean_reward,
-            100.0 * st.collision_rate
-        );
-        cells.push(st);
-        records.push((c.label.clone(), recs));
-    }
-    // Level-0 type 1 vs the level-1 car, for Fig. 3a's reference line.
-    let t1 = run_cell(
-        &cars[1],
-        &PedSpec::Level0(PedestrianType::Type1),
-        scenario,
-        o.episodes,
-        o.seed,
-        true,
-    )?;
+/// The validation phase: the rule car's grid, α per mode, sampled vs
+/// greedy, and the seed to ship.
+pub fn tune(setup: &Setup) -> Result<Tuning> {
+    let p = &setup.protocol;
+    let (vs, ve) = (p.validation_seed, p.validation_episodes);
+    let n_seeds = setup.seeds.len();
+    let cells = setup.rule_speeds.len() + n_seeds * 2 * (2 + setup.alphas.len());
+    let run = Runner::new(setup, cells, "validation");
+    let shielded = |car: Car, ped: Ped, greedy: bool| Key {
+        car,
+        seed: None,
+        ped,
+        shield: true,
+        greedy,
+    };
 
-    std::fs::create_dir_all(&o.out)?;
-    let names: Vec<String> = cars.iter().map(|c| c.label.clone()).collect();
-    plot_bars(
-        &o.out.join("mode2_bars.png"),
-        "mode 2",
-        &[ped.label()],
-        &names,
-        &cells,
-    )?;
-    let horizon = scenario.horizon as usize;
-    plot_speed(
-        &o.out.join("mode2_car_speed.png"),
-        &[(
-            ped.label(),
-            records
-                .iter()
-                .map(|r| (r.0.clone(), car_speed_profile(&r.1, horizon)))
-                .collect(),
-        )],
-        scenario.dt,
-    )?;
-    let mut lines: Vec<(String, &[EpisodeRecord])> = records
+    // 1. The rule car: the target speed with the best mixture return.
+    let mut rule_grid = Vec::new();
+    for &v in &setup.rule_speeds {
+        let rule = RuleCarConfig {
+            target_speed: v,
+            ..RuleCarConfig::default()
+        };
+        let cell = run.cell(
+            &format!("rule car ({v} m/s)"),
+            CarSpec::Rule(rule),
+            &shielded(Car::Rule, Ped::Mixture, false),
+            &PedSpec::Mixture,
+            ve,
+            vs,
+        )?;
+        rule_grid.push((v, cell.stats));
+    }
+    let best_speed = rule_grid
         .iter()
-        .take(3)
-        .map(|r| (format!("level-1 pedestrian vs {}", r.0), r.1.as_slice()))
-        .collect();
-    lines.push(("level-0 type 1 vs level-1 car".into(), t1.as_slice()));
-    plot_ped_speed(
-        &o.out.join("mode2_pedestrian_speed.png"),
-        "pedestrian speed (Fig. 3a)",
-        &lines,
-        scenario.dt,
-        horizon,
-    )?;
+        .max_by(|a, b| a.1.mean_reward.total_cmp(&b.1.mean_reward))
+        .map_or(RuleCarConfig::default().target_speed, |r| r.0);
+    let rule = RuleCarConfig {
+        target_speed: best_speed,
+        ..RuleCarConfig::default()
+    };
 
-    let mut md = String::new();
-    let _ = writeln!(
-        md,
-        "# Mode 2: level-0/1/2 cars against the level-1 pedestrian\n"
-    );
-    let _ = writeln!(md, "Generated by `{}` ({} episodes per cell, seed {}, {:.0} s). Same episode seeds in every cell. The level-2 car is the level-1 car fine-tuned {} episodes at lr 1e-4 against the level-1 pedestrian (entropy coefficient {}, see `models/level2_car.json`).\n",
-        o.command, o.episodes, o.seed, t0.elapsed().as_secs_f64(),
-        meta2.training.get("episodes").map_or("?".into(), |v| v.to_string()),
-        meta2.training.get("a3c").and_then(|a| a.get("entropy_coef")).map_or("?".into(), |v| v.to_string()));
-    let _ = writeln!(md, "{}", table(&cells));
-    let _ = writeln!(md, "![reward and collision bars](mode2_bars.png)\n");
-    let _ = writeln!(md, "![car step speed](mode2_car_speed.png)\n");
-    let _ = writeln!(md, "![pedestrian speed](mode2_pedestrian_speed.png)\n");
-    let _ = writeln!(
-        md,
-        "## The paper's claim: the level-2 car beats the level-1 car against level-1 pedestrians\n"
-    );
-    let _ = write!(
-        md,
-        "{}",
-        claim_lines(&cells[2], &cells[1], "vs level-1 pedestrian")
-    );
-    if cells.len() > 4 {
-        let _ = writeln!(md, "\nLevel-2 car vs the control (the same fine-tune — settings, seed, 1000 episodes — against the level-0 mixture instead of the level-1 pedestrian): what training against the level-1 pedestrian adds beyond the fine-tune itself:\n");
-        let _ = write!(
-            md,
-            "{}",
-            claim_lines(&cells[2], &cells[4], "vs level-1 pedestrian")
-        );
-        let _ = writeln!(
-            md,
-            "\nControl vs level-1 car: what the fine-tune's settings alone do:\n"
-        );
-        let _ = write!(
-            md,
-            "{}",
-            claim_lines(&cells[4], &cells[1], "vs level-1 pedestrian")
-        );
+    // 2. Per seed: the learned cars sampled and greedy (shielded), and
+    //    COLA's α in mode 1 (mixture) and mode 2 (level-1 pedestrian).
+    let mut selection = Vec::new();
+    let mut alpha_sweep = Vec::new();
+    for seed in &setup.seeds {
+        let l = load(
+            seed,
+            &[
+                (Model::Level1, BufferKind::Mean),
+                (Model::Level2, BufferKind::Mean),
+            ],
+        )?;
+        for (model, ped) in [(Model::Level1, Ped::Mixture), (Model::Level2, Ped::Level1)] {
+            let pspec = ped_spec(ped, Some(&l))?;
+            let car = Car::Learned(model);
+            let spec = || car_spec(car, Some(&l), &rule, 0.0);
+            let sampled = run.cell(
+                &car.label(),
+                spec()?,
+                &shielded(car, ped, false),
+                &pspec,
+                ve,
+                vs,
+            )?;
+            let greedy = run.cell(
+                &car.label(),
+                spec()?,
+                &shielded(car, ped, true),
+                &pspec,
+                ve,
+                vs,
+            )?;
+            selection.push(SelectionRow {
+                model,
+                seed: seed.seed,
+                sampled: sampled.stats,
+                greedy: greedy.stats,
+            });
+            let cola = Car::Cola {
+                model,
+                belief: Belief::Inferred,
+                buffer: BufferKind::Mean,
+            };
+            for &alpha in &setup.alphas {
+                let spec = car_spec(cola, Some(&l), &rule, alpha)?;
+                let label = format!("{} α = {alpha:e}", cola.label());
+                let cell = run.cell(&label, spec, &shielded(cola, ped, false), &pspec, ve, vs)?;
+                alpha_sweep.push(AlphaRow {
+                    model,
+                    seed: seed.seed,
+                    alpha,
+                    stats: cell.stats,
+                });
+            }
+        }
     }
-    let _ = writeln!(md, "\nLevel-1 vs level-0 car, for reference:\n");
-    let _ = write!(
-        md,
-        "{}",
-        claim_lines(&cells[1], &cells[0], "vs level-1 pedestrian")
+    // α: the best mean validation return over the seeds.
+    let best_alpha = |model: Model| -> f32 {
+        let mean = |a: f32| {
+            let r: Vec<f64> = alpha_sweep
+                .iter()
+                .filter(|r| r.model == model && r.alpha == a)
+                .map(|r| r.stats.mean_reward)
+                .collect();
+            r.iter().sum::<f64>() / r.len().max(1) as f64
+        };
+        setup
+            .alphas
+            .iter()
+            .copied()
+            .max_by(|a, b| mean(*a).total_cmp(&mean(*b)))
+            .unwrap_or(ColaConfig::default().alpha)
+    };
+    let greedy_gain: f64 = selection
+        .iter()
+        .map(|r| r.greedy.mean_reward - r.sampled.mean_reward)
+        .sum();
+    let shipped_seed = selection
+        .iter()
+        .filter(|r| r.model == Model::Level1)
+        .max_by(|a, b| a.sampled.mean_reward.total_cmp(&b.sampled.mean_reward))
+        .map_or(setup.seeds[0].seed, |r| r.seed);
+    Ok(Tuning {
+        rule,
+        alpha_level1: best_alpha(Model::Level1),
+        alpha_level2: best_alpha(Model::Level2),
+        greedy: greedy_gain > 0.0,
+        shipped_seed,
+        rule_grid,
+        alpha_sweep,
+        selection,
+    })
+}
+
+/// The test phase of mode 1 (level-1 car vs level-0 pedestrians) and mode 2
+/// (cars of every level vs the level-1 pedestrian), and the buffer checks
+/// (controls, full vs mean) on the shipped seed's models.
+pub fn test(setup: &Setup, t: &Tuning) -> Result<Results> {
+    let p = &setup.protocol;
+    let (ts, te) = (p.test_seed, p.episodes);
+    let mut results = Results::default();
+    let dep = t.greedy;
+    let n_seeds = setup.seeds.len();
+    let mode1_fixed = Ped::MODE1.len() * 3;
+    let mode1_per_seed = Ped::MODE1.len() * (4 + 2 + 1);
+    let mode2_per_seed = 2 * 4 + 2 + 1;
+    let checks = 4;
+    let run = Runner::new(
+        setup,
+        mode1_fixed + n_seeds * (mode1_per_seed + mode2_per_seed) + checks,
+        "test",
     );
-    std::fs::write(o.out.join("mode2.md"), &md)?;
-    Ok(md)
+    let mut put = |key: Key, label: String, spec: CarSpec, ped: &PedSpec| -> Result<()> {
+        let cell = run.cell(&label, spec, &key, ped, te, ts)?;
+        results.cells.insert(key, cell);
+        Ok(())
+    };
+    // Mode 1 references (no training seed): rule (shielded), level-0 car
+    // with and without the shield.
+    for ped in Ped::MODE1 {
+        let pspec = ped_spec(ped, None)?;
+        for (car, shield) in [(Car::Rule, true), (Car::Level0, true), (Car::Level0, false)] {
+            let key = Key {
+                car,
+                seed: None,
+                ped,
+                shield,
+                greedy: dep,
+            };
+            put(key, car.label(), car_spec(car, None, &t.rule, 0.0)?, &pspec)?;
+        }
+    }
+    for seed in &setup.seeds {
+        let mut buffers = vec![
+            (Model::Level1, BufferKind::Mean),
+            (Model::Level2, BufferKind::Mean),
+        ];
+        let shipped = seed.seed == t.shipped_seed;
+        if shipped {
+            buffers.extend([
+                (Model::Level1, BufferKind::Pooled),
+                (Model::Level1, BufferKind::Shuffled),
+                (Model::Level1, BufferKind::Full),
+            ]);
+        }
+        let l = load(seed, &buffers)?;
+        let cola = |model: Model, belief: Belief, buffer: BufferKind| Car::Cola {
+            model,
+            belief,
+            buffer,
+        };
+        // Mode 1.
+        for ped in Ped::MODE1 {
+            let pspec = ped_spec(ped, Some(&l))?;
+            let mut cells: Vec<(Car, bool, bool)> = Vec::new();
+            for car in [
+                Car::Learned(Model::Level1),
+                cola(Model::Level1, Belief::Inferred, BufferKind::Mean),
+            ] {
+                for shield in [true, false] {
+                    cells.push((car, shield, dep));
+                }
+                cells.push((car, true, !dep));
+            }
+            cells.push((
+                cola(Model::Level1, Belief::Oracle, BufferKind::Mean),
+                true,
+                dep,
+            ));
+            for (car, shield, greedy) in cells {
+                let key = Key {
+                    car,
+                    seed: Some(seed.seed),
+                    ped,
+                    shield,
+                    greedy,
+                };
+                let spec = car_spec(car, Some(&l), &t.rule, t.alpha_level1)?;
+                put(key, car.label(), spec, &pspec)?;
+            }
+        }
+        // Mode 2: every car against this seed's level-1 pedestrian.
+        let pspec = ped_spec(Ped::Level1, Some(&l))?;
+        let mut cells: Vec<(Car, bool, bool)> = Vec::new();
+        for car in [
+            Car::Level0,
+            Car::Learned(Model::Level1),
+            Car::Learned(Model::Level2),
+            cola(Model::Level2, Belief::Inferred, BufferKind::Mean),
+        ] {
+            cells.push((car, true, dep));
+            cells.push((car, false, dep));
+        }
+        cells.push((Car::Rule, true, dep));
+        cells.push((Car::Learned(Model::Level2), true, !dep));
+        cells.push((Car::Learned(Model::Control), true, dep));
+        for (car, shield, greedy) in cells {
+            let key = Key {
+                car,
+                seed: Some(seed.seed),
+                ped: Ped::Level1,
+                shield,
+                greedy,
+            };
+            let spec = car_spec(car, Some(&l), &t.rule, t.alpha_level2)?;
+            put(key, car.label(), spec, &pspec)?;
+        }
+        // Buffer checks on the shipped seed: the mixture, shielded.
+        if shipped {
+            for buffer in [BufferKind::Pooled, BufferKind::Shuffled, BufferKind::Full] {
+                let car = cola(Model::Level1, Belief::Inferred, buffer);
+                let key = Key {
+                    car,
+                    seed: Some(seed.seed),
+                    ped: Ped::Mixture,
+                    shield: true,
+                    greedy: dep,
+                };
+                let spec = car_spec(car, Some(&l), &t.rule, t.alpha_level1)?;
+                put(key, car.label(), spec, &ped_spec(Ped::Mixture, Some(&l))?)?;
+            }
+        }
+    }
+    Ok(results)
+}
+
+/// The seeds' model directories under `dir` (`seed<N>/`).
+pub fn seed_models(dir: &Path, seeds: &[u64]) -> Vec<SeedModels> {
+    seeds
+        .iter()
+        .map(|&seed| SeedModels {
+            seed,
+            dir: dir.join(format!("seed{seed}")),
+        })
+        .collect()
+}
+
+// ---------------------------------------------------------------- safety
+
+/// The safety experiment (`lkmrl-train safety`): every car with and without
+/// the runtime safety shield, against the level-0 types, the level-1
+/// pedestrian and pedestrians no model was trained on (the greedy
+/// adversary, a uniformly random walker, five scripted behaviours), on
+/// common random numbers. `report::safety` renders it.
+
+pub struct SafetyOptions {
+    pub models: PathBuf,
+    pub buffer: PathBuf,
+    pub out: PathBuf,
+    pub episodes: usize,
+    /// Episode seeds (held out: no choice is made on them).
+    pub seed: u64,
+    /// The rule car (its validated settings).
+    pub rule: RuleCarConfig,
+    /// The command line, for the report.
+    pub command: String,
+}
+
+/// Mean of `a − b` over paired episodes, with its 95 % half-width.
+fn paired_diff(a: &[f64], b: &[f64]) -> (f64, f64) {
+    let n = a.len().min(b.len());
+    if n < 2 {
+        return (f64::NAN, f64::NAN);
+    }
+    let d: Vec<f64> = a.iter().zip(b).map(|(x, y)| x - y).collect();
+    let m = d.iter().sum::<f64>() / n as f64;
+    let v = d.iter().map(|x| (x - m).powi(2)).sum::<f64>() / (n as f64 - 1.0);
+    (m, 1.96 * (v / n as f64).sqrt())
+}
+
+/// One car against one pedestrian, shielded and (for the learned and the
+/// level-0 car) unshielded, on the same episode seeds.
+#[derive(Debug, Clone, Serialize)]
+pub struct SafetyRow {
+    pub shielded: CellStats,
+    pub unshielded: Option<CellStats>,
+    /// Shielded − unshielded return, paired per episode.
+    pub return_diff: Option<(f64, f64)>,
+}
+
+fn returns(recs: &[EpisodeRecord]) -> Vec<f64> {
+    recs.iter().map(|r| r.ret as f64).collect()
+}
+
+/// The cars of the experiment (shielded), and whether to run each
+/// unshielded too (the rule car is built on the envelope itself).
+fn safety_cars(o: &SafetyOptions) -> Result<Vec<(CarCell, bool)>> {
+    let (car1, _) = load_net(&o.models.join(LEVEL1_CAR))?;
+    let (car2, _) = load_net(&o.models.join(LEVEL2_CAR))?;
+    let (ped1, _) = load_net(&o.models.join(LEVEL1_PEDESTRIAN))?;
+    let buffer = Arc::new(
+        GradientBuffer::load(&o.buffer)
+            .with_context(|| format!("loading {}", o.buffer.display()))?,
+    );
+    Ok(vec![
+        (
+            CarCell::new("rule car", CarSpec::Rule(o.rule.clone())),
+            false,
+        ),
+        (CarCell::new("level-0 car", CarSpec::Level0), true),
+        (
+            CarCell::new(
+                "level-1 car (A3C)",
+                CarSpec::Network(Box::new(car1.clone())),
+            ),
+            true,
+        ),
+        (
+            CarCell::new(
+                "level-1 car + COLA (inferred)",
+                CarSpec::Cola {
+                    net: Box::new(car1),
+                    level1: Some(Box::new(ped1)),
+                    buffer,
+                    config: ColaConfig::default(),
+                    oracle: false,
+                },
+            ),
+            true,
+        ),
+        (
+            CarCell::new("level-2 car", CarSpec::Network(Box::new(car2))),
+            true,
+        ),
+    ])
+}
+
+fn safety_pedestrians(o: &SafetyOptions) -> Result<Vec<PedSpec>> {
+    let (ped1, _) = load_net(&o.models.join(LEVEL1_PEDESTRIAN))?;
+    Ok(PedestrianType::ALL
+        .into_iter()
+        .map(PedSpec::Level0)
+        .chain([PedSpec::Level1(ped1), PedSpec::Greedy, PedSpec::Uniform])
+        .chain(Script::ALL.into_iter().map(PedSpec::Scripted))
+        .collect())
+}
+
+/// Runs every cell.
+pub fn safety(o: &SafetyOptions, scenario: &ScenarioConfig) -> Result<Vec<SafetyRow>> {
+    let cars = safety_cars(o)?;
+    let peds = safety_pedestrians(o)?;
+    let bar = indicatif::ProgressBar::new(
+        (cars
+            .iter()
+            .map(|(_, both)| 1 + usize::from(*both))
+            .sum::<usize>()
+            * peds.len()) as u64,
+    )
+    .with_style(
+        indicatif::ProgressStyle::with_template("{bar:40} {pos}/{len} cells, {elapsed} {msg}")
+            .expect("valid template"),
+    );
+    let mut rows = Vec::new();
+    for (car, both) in &cars {
+        for ped in &peds {
+            bar.set_message(format!("{} vs {}", car.label, ped.label()));
+            let recs = run_cell(car, ped, scenario, o.episodes, o.seed, false)?;
+            bar.inc(1);
+            let shielded = stats(&car.label, &ped.label(), &recs, scenario.dt);
+            let (unshielded, return_diff) = if *both {
+                let plain = car.clone().unshielded();
+                let free = run_cell(&plain, ped, scenario, o.episodes, o.seed, false)?;
+                bar.inc(1);
+                (
+                    Some(stats(&car.label, &ped.label(), &free, scenario.dt)),
+                    Some(paired_diff(&returns(&recs), &returns(&free))),
+                )
+            } else {
+                (None, None)
+            };
+            rows.push(SafetyRow {
+                shielded,
+                unshielded,
+                return_diff,
+            });
+        }
+    }
+    bar.finish_and_clear();
+    Ok(rows)
+}
+
+/// Collisions of shielded cells, for the command's exit status.
+pub fn shielded_collisions(rows: &[SafetyRow]) -> usize {
+    rows.iter().map(|r| r.shielded.collisions).sum()
 }

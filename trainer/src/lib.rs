@@ -19,4 +19,4 @@ pub mod experiments;
 pub mod net;
 pub mod pipeline;
 pub mod plot;
-pub mod safety;
+pub mod report;

@@ -2,10 +2,12 @@
 
 use anyhow::Result;
 use clap::{Parser, Subcommand};
+use lkmrl_trainer::buffer::BufferKind;
 use lkmrl_trainer::buffer::BufferSummary;
 use lkmrl_trainer::config::TrainConfig;
 use lkmrl_trainer::pipeline::{
-    self, StageOptions, COLA_BUFFER, LEVEL1_CAR, LEVEL1_PEDESTRIAN, LEVEL2_CAR, LEVEL2_CONTROL_CAR,
+    self, StageOptions, COLA_BUFFER, COLA_BUFFER_LEVEL2, LEVEL1_CAR, LEVEL1_PEDESTRIAN, LEVEL2_CAR,
+    LEVEL2_CONTROL_CAR,
 };
 use std::path::Path;
 use std::path::PathBuf;
@@ -41,6 +43,35 @@ struct Cli {
 enum Command {
     /// Level-1 pedestrian vs the level-0 car (pedestrian reward).
     Pedestrian,
+    /// One evaluation cell: a car against a pedestrian for N episodes
+    /// (through the agent crate's decision core, shield on unless
+    /// --no-shield), printed as a table row.
+    Evaluate {
+        /// Car: a model stem (e.g. models/level1_car), `rule` or `level0`.
+        #[arg(long)]
+        car: String,
+        /// level0_type1|2|3, mixture, level1 (the level-1 pedestrian of
+        /// --models), adversary_greedy, random_uniform or a script name
+        /// (scripted_dash, ...).
+        #[arg(long, default_value = "mixture")]
+        pedestrian: String,
+        #[arg(long, default_value_t = 1000)]
+        episodes: usize,
+        /// Episode seeds.
+        #[arg(long, default_value_t = 1013)]
+        eval_seed: u64,
+        /// Greedy actions instead of sampling.
+        #[arg(long)]
+        greedy: bool,
+        #[arg(long)]
+        no_shield: bool,
+        /// The rule car's target speed (with --car rule).
+        #[arg(long)]
+        target_speed: Option<f32>,
+        /// Print the cell's figures as JSON instead of a table row.
+        #[arg(long)]
+        json: bool,
+    },
     /// Level-1 car (vanilla A3C baseline) vs the mixture of level-0 types 1–3.
     Car,
     /// Level-2 car: the level-1 car fine-tuned vs level-1 pedestrians.
@@ -50,42 +81,61 @@ enum Command {
         #[arg(long)]
         control_level0: bool,
     },
-    /// COLA gradient buffer of the level-1 car per hypothesis (level-0 types 1-3, level-1 pedestrian).
+    /// COLA gradient buffer of the level-1 (or level-2) car per hypothesis
+    /// (level-0 types 1-3, level-1 pedestrian), in mean form.
     Buffer {
-        /// Stored episodes per hypothesis (overrides the config).
+        /// Whose buffer: 1 = models/level1_car → cola_buffer, 2 =
+        /// models/level2_car → cola_buffer_level2.
+        #[arg(long, default_value_t = 1)]
+        level: u32,
+        /// Episodes per hypothesis (overrides the config).
         #[arg(long)]
         episodes: Option<usize>,
         /// Windows kept per episode (overrides the config).
         #[arg(long)]
         max_windows: Option<usize>,
-        /// Output file (default: <models>/cola_buffer.safetensors).
+        /// Also write these forms next to it: full, pooled, shuffled.
+        #[arg(long, value_delimiter = ',')]
+        also: Vec<BufferKind>,
+        /// Output file (default: <models>/cola_buffer[_level2].safetensors).
         #[arg(long)]
         out: Option<PathBuf>,
     },
-    /// The paper's experiments through the agent crate: mode 1 and/or mode 2 → docs/results.
-    Eval {
-        /// 1, 2 or both (default).
-        #[arg(long)]
-        mode: Option<u32>,
-        /// Episodes per cell.
-        #[arg(long, default_value_t = 1000)]
+    /// The paper's experiments on the multi-seed pipeline → docs/results/
+    /// mode1.md, mode2.md (+ PNGs, tuning.json): every choice on the
+    /// validation seeds, the test seeds once. Needs `lkmrl-train --seed N
+    /// --models <seeds-dir>/seed<N> all` for each seed first.
+    Experiments {
+        /// Training seeds (each a full pipeline under --seeds-dir).
+        #[arg(long, value_delimiter = ',', default_value = "1,2,3")]
+        seeds: Vec<u64>,
+        /// Folder holding seed<N>/ model folders.
+        #[arg(long, default_value = "target/seeds")]
+        seeds_dir: PathBuf,
+        /// Episodes per test cell.
+        #[arg(long, default_value_t = 10_000)]
         episodes: usize,
-        /// Evaluation seed (fixed episode seeds).
+        /// Episodes per validation cell.
+        #[arg(long, default_value_t = 4000)]
+        validation_episodes: usize,
         #[arg(long, default_value_t = 2024)]
-        eval_seed: u64,
-        /// COLA gradient buffer (default: <models>/cola_buffer.safetensors).
-        #[arg(long)]
-        buffer: Option<PathBuf>,
-        /// Validation seed of the α sweep (must differ from --eval-seed).
+        test_seed: u64,
         #[arg(long, default_value_t = 1013)]
         validation_seed: u64,
-        /// COLA step sizes to try in mode 1 on the validation seeds (comma
-        /// separated); the best is then reported on the evaluation seeds.
-        #[arg(long, value_delimiter = ',')]
-        alpha_sweep: Vec<f32>,
-        /// A second COLA buffer (e.g. larger) to compare in mode 1.
-        #[arg(long)]
-        extra_buffer: Option<PathBuf>,
+        /// COLA step sizes tried on the validation seeds.
+        #[arg(
+            long,
+            value_delimiter = ',',
+            default_value = "0.001,0.003,0.01,0.03,0.1,0.3,1"
+        )]
+        alphas: Vec<f32>,
+        /// Rule-car target speeds tried on the validation seeds, m/s.
+        #[arg(
+            long,
+            value_delimiter = ',',
+            default_value = "9,10,11,12,12.5,13,13.5,13.9,14.5,15"
+        )]
+        rule_speeds: Vec<f32>,
         /// Output directory of the reports and plots.
         #[arg(long, default_value = "docs/results")]
         out: PathBuf,
@@ -117,7 +167,7 @@ enum Command {
         #[arg(long, value_delimiter = ',', default_value = "1")]
         envs: Vec<usize>,
     },
-    /// The whole hierarchy: pedestrian, car, buffer, level2, level2 control (existing models are kept unless --fresh).
+    /// The whole hierarchy: pedestrian, car, its buffer, level2, its buffer, level2 control (existing models are kept unless --fresh).
     All,
 }
 
@@ -144,6 +194,48 @@ fn main() -> Result<()> {
     let model = |name: &str| cli.models.join(name);
     let t0 = Instant::now();
     match cli.command {
+        Command::Evaluate {
+            car,
+            pedestrian,
+            episodes,
+            eval_seed,
+            greedy,
+            no_shield,
+            target_speed,
+            json,
+        } => {
+            use lkmrl_trainer::eval::{run_cell, stats, table, CarCell, CarSpec, PedSpec};
+            let spec = match car.as_str() {
+                "rule" => {
+                    let mut rule = lkmrl_sim::RuleCarConfig::default();
+                    if let Some(v) = target_speed {
+                        rule.target_speed = v;
+                    }
+                    CarSpec::Rule(rule)
+                }
+                "level0" => CarSpec::Level0,
+                path => CarSpec::Network(Box::new(pipeline::load_net(Path::new(path))?.0)),
+            };
+            let mut cell = CarCell::new(car.clone(), spec);
+            if greedy {
+                cell = cell.with_selection(lkmrl_agent::ActionSelection::Greedy);
+            }
+            if no_shield {
+                cell = cell.unshielded();
+            }
+            let ped = match pedestrian.as_str() {
+                "level1" => PedSpec::Level1(pipeline::load_net(&model(LEVEL1_PEDESTRIAN))?.0),
+                name => PedSpec::from_name(name)
+                    .ok_or_else(|| anyhow::anyhow!("unknown pedestrian `{name}`"))?,
+            };
+            let recs = run_cell(&cell, &ped, &scenario, episodes, eval_seed, false)?;
+            let st = stats(&cell.label, &ped.label(), &recs, scenario.dt);
+            if json {
+                println!("{}", serde_json::to_string(&st)?);
+                return Ok(());
+            }
+            print!("{}", table(&[st]));
+        }
         Command::Pedestrian => println!(
             "{}",
             pipeline::train_pedestrian(&cfg, &scenario, &opts)?.line()
@@ -162,57 +254,115 @@ fn main() -> Result<()> {
             .line()
         ),
         Command::Buffer {
+            level,
             episodes,
             max_windows,
+            also,
             out,
         } => {
+            anyhow::ensure!(level == 1 || level == 2, "--level must be 1 or 2");
             if let Some(e) = episodes {
                 cfg.buffer.episodes = e;
             }
             if let Some(m) = max_windows {
                 cfg.buffer.max_windows = m;
             }
-            let file = out.unwrap_or_else(|| model(COLA_BUFFER).with_extension("safetensors"));
+            let (car, buffer) = match level {
+                1 => (LEVEL1_CAR, COLA_BUFFER),
+                _ => (LEVEL2_CAR, COLA_BUFFER_LEVEL2),
+            };
+            let file = out.unwrap_or_else(|| model(buffer).with_extension("safetensors"));
             let ped = model(LEVEL1_PEDESTRIAN);
             let ped = ped.with_extension("json").exists().then_some(ped);
             print_buffer(
                 &pipeline::build_buffer(
                     &cfg,
                     &scenario,
-                    &model(LEVEL1_CAR),
+                    level,
+                    &model(car),
                     ped.as_deref(),
                     &file,
+                    &also,
+                    !cli.quiet,
                 )?,
                 &file,
             );
         }
-        Command::Eval {
-            mode,
+        Command::Experiments {
+            seeds,
+            seeds_dir,
             episodes,
-            eval_seed,
-            buffer,
+            validation_episodes,
+            test_seed,
             validation_seed,
-            alpha_sweep,
-            extra_buffer,
+            alphas,
+            rule_speeds,
             out,
         } => {
-            let o = lkmrl_trainer::experiments::EvalOptions {
-                models: cli.models.clone(),
-                buffer: buffer.unwrap_or_else(|| model(COLA_BUFFER).with_extension("safetensors")),
-                out,
-                episodes,
-                seed: eval_seed,
-                validation_seed,
-                alpha_sweep,
-                extra_buffer,
-                command: std::env::args().collect::<Vec<_>>().join(" "),
+            use lkmrl_trainer::experiments as ex;
+            anyhow::ensure!(
+                validation_seed != test_seed,
+                "the validation and test seeds must differ"
+            );
+            let setup = ex::Setup {
+                scenario: scenario.clone(),
+                seeds: ex::seed_models(&seeds_dir, &seeds),
+                protocol: ex::Protocol {
+                    episodes,
+                    validation_episodes,
+                    validation_seed,
+                    test_seed,
+                },
+                alphas,
+                rule_speeds,
+                progress: !cli.quiet,
             };
-            if mode.is_none_or(|m| m == 1) {
-                println!("{}", lkmrl_trainer::experiments::mode1(&o, &scenario)?);
+            let t = Instant::now();
+            let tuning = ex::tune(&setup)?;
+            println!(
+                "validation: rule car {} m/s, alpha {:e} / {:e}, {} actions, shipped seed {}",
+                tuning.rule.target_speed,
+                tuning.alpha_level1,
+                tuning.alpha_level2,
+                if tuning.greedy { "greedy" } else { "sampled" },
+                tuning.shipped_seed
+            );
+            // The controls and the full buffer of the shipped seed.
+            let shipped = seeds_dir.join(format!("seed{}", tuning.shipped_seed));
+            let buffer = shipped.join(COLA_BUFFER).with_extension("safetensors");
+            let kinds = [BufferKind::Pooled, BufferKind::Shuffled, BufferKind::Full];
+            if kinds.iter().any(|k| !k.path(&buffer).exists()) {
+                let mut seed_cfg = cfg.clone();
+                seed_cfg.seed = tuning.shipped_seed;
+                pipeline::build_buffer(
+                    &seed_cfg,
+                    &scenario,
+                    1,
+                    &shipped.join(LEVEL1_CAR),
+                    Some(&shipped.join(LEVEL1_PEDESTRIAN)),
+                    &buffer,
+                    &kinds,
+                    !cli.quiet,
+                )?;
             }
-            if mode.is_none_or(|m| m == 2) {
-                println!("{}", lkmrl_trainer::experiments::mode2(&o, &scenario)?);
-            }
+            let results = ex::test(&setup, &tuning)?;
+            let command = std::env::args().collect::<Vec<_>>().join(" ");
+            let ctx = lkmrl_trainer::report::Context {
+                results: &results,
+                tuning: &tuning,
+                protocol: &setup.protocol,
+                seeds: &seeds,
+                command: &command,
+                seconds: t.elapsed().as_secs_f64(),
+                dt: scenario.dt,
+            };
+            std::fs::create_dir_all(&out)?;
+            println!("{}", lkmrl_trainer::report::mode1(&ctx, &out)?);
+            println!("{}", lkmrl_trainer::report::mode2(&ctx, &out)?);
+            std::fs::write(
+                out.join("tuning.json"),
+                serde_json::to_string_pretty(&tuning)? + "\n",
+            )?;
         }
         Command::Safety {
             episodes,
@@ -220,21 +370,22 @@ fn main() -> Result<()> {
             buffer,
             out,
         } => {
-            let o = lkmrl_trainer::safety::SafetyOptions {
+            let o = lkmrl_trainer::experiments::SafetyOptions {
                 models: cli.models.clone(),
                 buffer: buffer.unwrap_or_else(|| model(COLA_BUFFER).with_extension("safetensors")),
                 out,
                 episodes,
                 seed: eval_seed,
+                rule: lkmrl_sim::RuleCarConfig::default(),
                 command: std::env::args().collect::<Vec<_>>().join(" "),
             };
             let t = Instant::now();
-            let rows = lkmrl_trainer::safety::run(&o, &scenario)?;
+            let rows = lkmrl_trainer::experiments::safety(&o, &scenario)?;
             println!(
                 "{}",
-                lkmrl_trainer::safety::report(&o, &rows, t.elapsed().as_secs_f64())?
+                lkmrl_trainer::report::safety(&o, &rows, t.elapsed().as_secs_f64())?
             );
-            let collisions = lkmrl_trainer::safety::shielded_collisions(&rows);
+            let collisions = lkmrl_trainer::experiments::shielded_collisions(&rows);
             anyhow::ensure!(
                 collisions == 0,
                 "{collisions} collisions with the shield on: a bug to explain (see the report)"
@@ -268,51 +419,63 @@ fn main() -> Result<()> {
         Command::All => {
             let exists = |name: &str| model(name).with_extension("json").exists();
             let skip = |name: &str| !cli.fresh && exists(name);
-            for (name, stage) in [
-                (LEVEL1_PEDESTRIAN, 0),
-                (LEVEL1_CAR, 1),
-                (COLA_BUFFER, 2),
-                (LEVEL2_CAR, 3),
-                (LEVEL2_CONTROL_CAR, 4),
+            enum Stage {
+                Train(&'static str),
+                Buffer(u32, &'static str, &'static str),
+            }
+            for stage in [
+                Stage::Train(LEVEL1_PEDESTRIAN),
+                Stage::Train(LEVEL1_CAR),
+                Stage::Buffer(1, LEVEL1_CAR, COLA_BUFFER),
+                Stage::Train(LEVEL2_CAR),
+                Stage::Buffer(2, LEVEL2_CAR, COLA_BUFFER_LEVEL2),
+                Stage::Train(LEVEL2_CONTROL_CAR),
             ] {
                 let t = Instant::now();
-                if stage == 2 {
-                    let file = model(COLA_BUFFER).with_extension("safetensors");
-                    if !cli.fresh && file.exists() {
-                        println!("{name}: exists, kept (use --fresh to rebuild)");
-                    } else {
+                match stage {
+                    Stage::Buffer(level, car, name) => {
+                        let file = model(name).with_extension("safetensors");
+                        if !cli.fresh && file.exists() {
+                            println!("{name}: exists, kept (use --fresh to rebuild)");
+                            continue;
+                        }
                         let ped = model(LEVEL1_PEDESTRIAN);
                         print_buffer(
                             &pipeline::build_buffer(
                                 &cfg,
                                 &scenario,
-                                &model(LEVEL1_CAR),
+                                level,
+                                &model(car),
                                 Some(&ped),
                                 &file,
+                                &[],
+                                !cli.quiet,
                             )?,
                             &file,
                         );
                         println!("{name}: {:.1} s", t.elapsed().as_secs_f64());
                     }
-                    continue;
+                    Stage::Train(name) if skip(name) => {
+                        println!("{name}: exists, kept (use --fresh to retrain)");
+                    }
+                    Stage::Train(name) => {
+                        let report = match name {
+                            LEVEL1_PEDESTRIAN => {
+                                pipeline::train_pedestrian(&cfg, &scenario, &opts)?
+                            }
+                            LEVEL1_CAR => pipeline::train_car(&cfg, &scenario, &opts)?,
+                            _ => pipeline::train_level2(
+                                &cfg,
+                                &scenario,
+                                &model(LEVEL1_CAR),
+                                &model(LEVEL1_PEDESTRIAN),
+                                &opts,
+                                name == LEVEL2_CONTROL_CAR,
+                            )?,
+                        };
+                        println!("{}", report.line());
+                    }
                 }
-                if skip(name) {
-                    println!("{name}: exists, kept (use --fresh to retrain)");
-                    continue;
-                }
-                let report = match stage {
-                    0 => pipeline::train_pedestrian(&cfg, &scenario, &opts)?,
-                    1 => pipeline::train_car(&cfg, &scenario, &opts)?,
-                    _ => pipeline::train_level2(
-                        &cfg,
-                        &scenario,
-                        &model(LEVEL1_CAR),
-                        &model(LEVEL1_PEDESTRIAN),
-                        &opts,
-                        stage == 4,
-                    )?,
-                };
-                println!("{}", report.line());
             }
         }
     }

@@ -6,6 +6,7 @@ use crate::a3c::{
     write_curve_csv, A3cConfig, A3cRun, Checkpointing, CurveRow, Learner, Opponents,
     OptimizerState, RunStats, TrainState,
 };
+use crate::buffer::BufferKind;
 use crate::config::TrainConfig;
 use crate::net;
 use crate::plot::{self, Panel, Series};
@@ -25,6 +26,8 @@ pub const LEVEL2_CAR: &str = "level2_car";
 /// episodes) against the level-0 mixture instead of the level-1 pedestrian.
 pub const LEVEL2_CONTROL_CAR: &str = "level2_control_car";
 pub const COLA_BUFFER: &str = "cola_buffer";
+/// The level-2 car's COLA buffer (the paper's "level-2 meta car").
+pub const COLA_BUFFER_LEVEL2: &str = "cola_buffer_level2";
 
 /// Stream indices for [`derive_seed`] so every stage has its own seed.
 pub mod stream {
@@ -32,6 +35,7 @@ pub mod stream {
     pub const CAR: u64 = 2;
     pub const BUFFER: u64 = 3;
     pub const LEVEL2: u64 = 4;
+    pub const BUFFER_LEVEL2: u64 = 5;
 }
 
 /// Options shared by every stage run from the command line.
@@ -97,6 +101,7 @@ struct StageSpec<'a> {
     learner: Learner,
     opponent_names: Vec<String>,
     seed: u64,
+    pipeline_seed: u64,
     a3c: &'a A3cConfig,
 }
 
@@ -176,6 +181,9 @@ fn run_stage(
     training.insert("converged".into(), json!(state.converged));
     training.insert("scenario".into(), serde_json::to_value(scenario)?);
     training.insert("trainer_version".into(), json!(env!("CARGO_PKG_VERSION")));
+    // The seed of the whole pipeline run (`lkmrl-train --seed N all`); the
+    // model's own `seed` is this stage's, derived from it.
+    training.insert("pipeline_seed".into(), json!(spec.pipeline_seed));
     training.extend(extra);
     let mut meta = ModelMeta::new(spec.name, spec.role, spec.level, spec.seed, training);
     meta.curve = Some(csv_name);
@@ -219,6 +227,7 @@ pub fn train_pedestrian(
         learner: Learner::Pedestrian,
         opponent_names: vec!["level0_car".into()],
         seed: derive_seed(cfg.seed, stream::PEDESTRIAN),
+        pipeline_seed: cfg.seed,
         a3c: &cfg.pedestrian,
     };
     let factory = |_w: usize| {
@@ -246,6 +255,7 @@ pub fn train_car(
             .map(|t| t.name().to_owned())
             .collect(),
         seed: derive_seed(cfg.seed, stream::CAR),
+        pipeline_seed: cfg.seed,
         a3c: &cfg.car,
     };
     let factory = |_w: usize| Opponents::uniform(level0_pedestrians(scenario));
@@ -286,6 +296,7 @@ pub fn train_level2(
         learner: Learner::Car,
         opponent_names,
         seed: derive_seed(cfg.seed, stream::LEVEL2),
+        pipeline_seed: cfg.seed,
         a3c: &cfg.level2,
     };
     let factory = |_w: usize| {
@@ -405,14 +416,19 @@ pub fn buffer_hypotheses(
     out
 }
 
-/// `buffer` stage: the level-1 car's gradients against every hypothesis,
-/// written to `<out>/cola_buffer.safetensors` (or `file`).
+/// `buffer` stage: the gradients of the level-`level` car (`base`, trained
+/// with `cfg.car` for level 1, `cfg.level2` for level 2) against every
+/// hypothesis, written to `file` and, for the other `kinds`, next to it.
+#[allow(clippy::too_many_arguments)]
 pub fn build_buffer(
     cfg: &TrainConfig,
     scenario: &ScenarioConfig,
+    level: u32,
     base: &Path,
     pedestrian: Option<&Path>,
     file: &Path,
+    kinds: &[BufferKind],
+    progress: bool,
 ) -> Result<Vec<crate::buffer::BufferSummary>> {
     let (net, meta) = load_net(base)?;
     let ped = pedestrian
@@ -422,14 +438,20 @@ pub fn build_buffer(
     if let Some(dir) = file.parent() {
         std::fs::create_dir_all(dir)?;
     }
+    let (a3c, seed_stream) = match level {
+        1 => (&cfg.car, stream::BUFFER),
+        _ => (&cfg.level2, stream::BUFFER_LEVEL2),
+    };
     crate::buffer::build_and_save(
         &net,
         &meta.name,
         &hyps,
         scenario,
         &cfg.buffer,
-        &cfg.car,
-        derive_seed(cfg.seed, stream::BUFFER),
+        a3c,
+        derive_seed(cfg.seed, seed_stream),
         file,
+        kinds,
+        progress,
     )
 }
