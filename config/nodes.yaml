@@ -75,7 +75,8 @@ policy:
     # network: the learned base_policy_model (with COLA if cola.enabled);
     # rule: the rule car (rule.target_speed within the braking envelope).
     base_policy: network
-    # Base car policy model: models/level1_car (level-1) or models/level2_car.
+    # Base car policy model: models/level1_car (level-1) or models/level2_car
+    # (then use cola.gradient_buffer models/cola_buffer_level2.safetensors).
     base_policy_model: models/level1_car
     # sample (as trained) | greedy
     action_selection: sample
@@ -93,7 +94,9 @@ policy:
       # COLA online adaptation on/off (off = the base policy as trained).
       enabled: true
       # theta <- theta - (alpha / D) * sum of D drawn gradients, every L steps.
-      alpha: 0.001
+      # 0.01 was chosen on validation seeds for the level-1 car, 0.001 for the
+      # level-2 car (docs/results/mode1.md, mode2.md); the paper uses 0.001.
+      alpha: 0.01
       # L (must equal the gradient buffer's window length).
       window_length: 10
       # D

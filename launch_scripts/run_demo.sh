@@ -65,6 +65,13 @@ while [[ $# -gt 0 ]]; do
     esac
 done
 [[ "$level" == 1 || "$level" == 2 ]] || { echo "run_demo.sh: --level must be 1 or 2" >&2; exit 2; }
+# Each car has its own COLA buffer and the α validated for it
+# (docs/results/mode1.md, mode2.md).
+if [[ "$level" == 2 ]]; then
+    buffer=cola_buffer_level2.safetensors; alpha=0.001
+else
+    buffer=cola_buffer.safetensors; alpha=0.01
+fi
 
 if [[ $build == 1 && -z "${LKMRL_DEMO_INNER:-}" ]]; then
     log "building the node suite (cargo build --release)"
@@ -78,7 +85,7 @@ fi
 models=models
 missing=()
 for f in "level${level}_car.safetensors" "level${level}_car.json" level1_pedestrian.safetensors \
-         level1_pedestrian.json cola_buffer.safetensors; do
+         level1_pedestrian.json "$buffer"; do
     [[ -f "models/$f" ]] || missing+=("models/$f")
 done
 if [[ $force_test_models == 1 || ${#missing[@]} -gt 0 ]]; then
@@ -126,7 +133,8 @@ policy:
     action_selection: $selection
     cola:
       enabled: $cola
-      gradient_buffer: $models/cola_buffer.safetensors
+      alpha: $alpha
+      gradient_buffer: $models/$buffer
     safety:
       enabled: $shield
 YAML

@@ -4,10 +4,8 @@
 //! belief update over the four SPEC hypotheses (one a level-1 network), one
 //! COLA update with D = 200.
 
-#[path = "../tests/common/mod.rs"]
-mod common;
-
 use criterion::{criterion_group, criterion_main, Criterion};
+use lkmrl_agent::test_support::{random_buffer, random_net};
 use lkmrl_agent::{
     ActionSelection, BeliefConfig, BeliefFilter, CarController, CarPolicy, ColaAdapter, ColaConfig,
     ControllerConfig, GradientDtype, PolicyAgent, Shield, ShieldConfig,
@@ -20,7 +18,7 @@ use rand::SeedableRng;
 use std::hint::black_box;
 
 fn decision(c: &mut Criterion) {
-    let mut agent = PolicyAgent::new(common::random_net(1), "bench", ActionSelection::Sample);
+    let mut agent = PolicyAgent::new(random_net(1), "bench", ActionSelection::Sample);
     let mut rng = SimRng::seed_from_u64(0);
     let observations = type1_stream(8);
     let mut i = 0;
@@ -69,7 +67,7 @@ fn controller(c: &mut Criterion) {
     let cfg = ScenarioConfig::default();
     let mut car = CarController::new(
         CarPolicy::Network {
-            net: common::random_net(1),
+            net: random_net(1),
             cola: None,
         },
         &cfg,
@@ -93,7 +91,7 @@ fn controller(c: &mut Criterion) {
 fn belief(c: &mut Criterion) {
     let cfg = ScenarioConfig::default();
     let mut filter =
-        BeliefFilter::standard(&cfg, Some(common::random_net(2)), BeliefConfig::default()).unwrap();
+        BeliefFilter::standard(&cfg, Some(random_net(2)), BeliefConfig::default()).unwrap();
     let stream = type1_stream(8);
     let mut i = 0;
     c.bench_function("belief/update_4_hypotheses", |b| {
@@ -112,7 +110,7 @@ fn belief(c: &mut Criterion) {
 fn cola(c: &mut Criterion) {
     let names = ["level0_type1", "level0_type2", "level0_type3", "level1"];
     let belief = [0.4, 0.3, 0.2, 0.1];
-    let base = common::random_net(3);
+    let base = random_net(3);
     let mut g = c.benchmark_group("cola/update_d200");
     // (label, episodes per hypothesis, dtype): "shipped" is a committable
     // buffer (4 × 10 × 30 windows, 7 MB in f16); "large" has 100 episodes
@@ -123,7 +121,7 @@ fn cola(c: &mut Criterion) {
         ("large_f16", 100, GradientDtype::F16),
     ];
     for (label, episodes, dtype) in cases {
-        let buffer = common::random_buffer(&names, episodes, 30, dtype, 4);
+        let buffer = random_buffer(&names, episodes, 30, dtype, 1.0, 4);
         let mut adapter =
             ColaAdapter::new(base.actor_params(), buffer, &names, ColaConfig::default()).unwrap();
         let mut rng = SimRng::seed_from_u64(5);

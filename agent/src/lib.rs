@@ -28,6 +28,8 @@ mod online_car;
 mod policy;
 pub mod shield;
 mod tensor_file;
+#[cfg(feature = "test-support")]
+pub mod test_support;
 
 pub use belief::{
     BeliefConfig, BeliefError, BeliefFilter, BeliefUpdate, Hypothesis, SkipReason,

@@ -2,6 +2,7 @@
 
 mod common;
 
+use lkmrl_agent::test_support;
 use lkmrl_agent::{
     ActionSelection, BeliefConfig, BeliefError, BeliefFilter, BeliefUpdate, Hypothesis,
     PolicyAgent, SkipReason,
@@ -19,7 +20,7 @@ const LEVEL1_PROBS: [f32; 3] = [0.1, 0.2, 0.7];
 fn filter(cfg: &ScenarioConfig) -> BeliefFilter {
     BeliefFilter::standard(
         cfg,
-        Some(common::constant_net(LEVEL1_PROBS)),
+        Some(test_support::constant_net(LEVEL1_PROBS)),
         BeliefConfig::default(),
     )
     .unwrap()
@@ -55,7 +56,7 @@ fn updates_to_identify(
 
 fn level1_pedestrian() -> PolicyAgent {
     PolicyAgent::new(
-        common::constant_net(LEVEL1_PROBS),
+        test_support::constant_net(LEVEL1_PROBS),
         "level1",
         ActionSelection::Sample,
     )
@@ -399,7 +400,8 @@ fn reset_restores_a_configured_prior() {
         ..BeliefConfig::default()
     };
     let mut f =
-        BeliefFilter::standard(&cfg, Some(common::constant_net(LEVEL1_PROBS)), config).unwrap();
+        BeliefFilter::standard(&cfg, Some(test_support::constant_net(LEVEL1_PROBS)), config)
+            .unwrap();
     assert_eq!(f.probabilities(), &[0.125, 0.125, 0.125, 0.625]);
     for (t, o) in type2_stream(&cfg, 0).iter().enumerate() {
         f.update(t as u32, o);

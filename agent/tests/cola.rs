@@ -4,6 +4,7 @@
 mod common;
 
 use lkmrl_agent::layout::ACTOR_PARAMS;
+use lkmrl_agent::test_support;
 use lkmrl_agent::{
     BeliefConfig, BeliefFilter, CarController, CarPolicy, ColaAdapter, ColaConfig, ColaError,
     ControllerConfig, GradientBuffer, GradientBufferError, GradientBufferWriter, GradientDtype,
@@ -19,7 +20,13 @@ const A: &str = "level0_type1";
 const B: &str = "level0_type2";
 
 fn adapter(buffer: GradientBuffer, names: &[&str], config: ColaConfig) -> ColaAdapter {
-    ColaAdapter::new(common::random_net(1).actor_params(), buffer, names, config).unwrap()
+    ColaAdapter::new(
+        test_support::random_net(1).actor_params(),
+        buffer,
+        names,
+        config,
+    )
+    .unwrap()
 }
 
 fn rng() -> SimRng {
@@ -36,7 +43,7 @@ fn step(before: &[f32], after: &[f32]) -> Vec<f32> {
 #[test]
 fn one_hot_belief_applies_the_formula_exactly() {
     for dtype in [GradientDtype::F32, GradientDtype::F16] {
-        let buffer = common::constant_buffer(&[A, B], &[0.5, -3.0], 7, |_| 4, dtype);
+        let buffer = test_support::constant_buffer(&[A, B], &[0.5, -3.0], 7, |_| 4, dtype);
         let config = ColaConfig::default();
         let (alpha, d) = (config.alpha, config.draws as f32);
         let mut cola = adapter(buffer, &[A, B], config);
@@ -58,7 +65,7 @@ fn one_hot_belief_applies_the_formula_exactly() {
 /// draws each: `θ' = θ − α (gA + gB) / 2`.
 #[test]
 fn argmax_votes_split_the_draws_exactly() {
-    let buffer = common::constant_buffer(&[A, B], &[1.0, 3.0], 5, |_| 3, GradientDtype::F32);
+    let buffer = test_support::constant_buffer(&[A, B], &[1.0, 3.0], 5, |_| 3, GradientDtype::F32);
     let config = ColaConfig {
         mix_rule: MixRule::ArgmaxVotes,
         ..ColaConfig::default()
@@ -84,7 +91,7 @@ fn argmax_votes_split_the_draws_exactly() {
 /// binomial(20 000, 0.5) — within 5 standard deviations (±354).
 #[test]
 fn split_belief_samples_hypotheses_in_proportion() {
-    let buffer = common::constant_buffer(&[A, B], &[1.0, -1.0], 3, |_| 2, GradientDtype::F32);
+    let buffer = test_support::constant_buffer(&[A, B], &[1.0, -1.0], 3, |_| 2, GradientDtype::F32);
     let config = ColaConfig::default();
     let (alpha, d) = (config.alpha, config.draws as f32);
     let mut cola = adapter(buffer, &[A, B], config);
@@ -163,7 +170,7 @@ fn lookahead_uses_the_next_window_of_episodes_that_have_it() {
 
 #[test]
 fn updates_happen_only_every_l_steps_and_reset_restores_the_base() {
-    let buffer = common::constant_buffer(&[A], &[1.0], 2, |_| 10, GradientDtype::F32);
+    let buffer = test_support::constant_buffer(&[A], &[1.0], 2, |_| 10, GradientDtype::F32);
     let mut cola = adapter(buffer, &[A], ColaConfig::default());
     let base = cola.base_params().to_vec();
     let mut r = rng();
@@ -183,7 +190,7 @@ fn updates_happen_only_every_l_steps_and_reset_restores_the_base() {
 /// its draws are skipped and the step shrinks (still divided by D).
 #[test]
 fn draws_for_a_hypothesis_without_gradients_are_skipped() {
-    let buffer = common::constant_buffer(&[A], &[1.0], 2, |_| 3, GradientDtype::F32);
+    let buffer = test_support::constant_buffer(&[A], &[1.0], 2, |_| 3, GradientDtype::F32);
     let config = ColaConfig::default();
     let (alpha, d) = (config.alpha, config.draws as f32);
     let mut cola = adapter(buffer, &[A, "level1"], config);
@@ -200,8 +207,8 @@ fn draws_for_a_hypothesis_without_gradients_are_skipped() {
 
 #[test]
 fn adapter_configuration_errors() {
-    let buffer = || common::constant_buffer(&[A], &[1.0], 1, |_| 1, GradientDtype::F32);
-    let base = common::random_net(1);
+    let buffer = || test_support::constant_buffer(&[A], &[1.0], 1, |_| 1, GradientDtype::F32);
+    let base = test_support::random_net(1);
     let new = |buffer, names: &[&str], config| {
         ColaAdapter::new(base.actor_params(), buffer, names, config).unwrap_err()
     };
@@ -310,7 +317,8 @@ fn load_error(
     ),
 ) -> String {
     let path = common::scratch_dir(test).join("buffer.safetensors");
-    let buffer = common::constant_buffer(&[A, B], &[1.0, 2.0], 2, |e| e + 1, GradientDtype::F16);
+    let buffer =
+        test_support::constant_buffer(&[A, B], &[1.0, 2.0], 2, |e| e + 1, GradientDtype::F16);
     buffer.save(&path).unwrap();
     common::rewrite_tensors(&path, edit);
     GradientBuffer::load(&path).unwrap_err().to_string()
@@ -399,7 +407,7 @@ fn bad_buffer_files_are_refused() {
         );
     }
     let path = common::scratch_dir("b_truncated").join("buffer.safetensors");
-    common::constant_buffer(&[A], &[1.0], 2, |_| 2, GradientDtype::F16)
+    test_support::constant_buffer(&[A], &[1.0], 2, |_| 2, GradientDtype::F16)
         .save(&path)
         .unwrap();
     let bytes = std::fs::read(&path).unwrap();
@@ -441,7 +449,7 @@ fn drive(
 #[test]
 fn cola_car_runs_in_the_simulator() {
     let cfg = ScenarioConfig::default();
-    let net = common::random_net(11);
+    let net = test_support::random_net(11);
     let names = ["level0_type1", "level0_type2", "level0_type3"];
     let buffer = common::random_buffer(&names, 4, 20, GradientDtype::F16, 2);
     let controller = |cola: Option<ColaAdapter>| {

@@ -4,6 +4,7 @@
 mod common;
 
 use lkmrl_agent::layout::{ACTOR_PARAMS, CRITIC_PARAMS};
+use lkmrl_agent::test_support;
 use lkmrl_agent::{load_model, save_model, ModelMeta, ModelPaths, Normalization, PolicyNet, Role};
 use safetensors::Dtype;
 use serde_json::json;
@@ -22,7 +23,7 @@ fn meta() -> ModelMeta {
 /// Saves the random network under `<test dir>/level1_car` and returns the stem.
 fn saved(test: &str) -> (PathBuf, PolicyNet) {
     let stem = common::scratch_dir(test).join("level1_car");
-    let net = common::random_net(7);
+    let net = test_support::random_net(7);
     save_model(&stem, &net, &meta()).unwrap();
     (stem, net)
 }

@@ -4,6 +4,7 @@
 
 mod common;
 
+use lkmrl_agent::test_support;
 use lkmrl_agent::{
     ActionSelection, BeliefConfig, BeliefFilter, CarController, CarPolicy, ColaAdapter, ColaConfig,
     ControllerConfig, GradientDtype, MixRule, OnlineCar, PolicyAgent,
@@ -19,11 +20,16 @@ static GLOBAL: CountingAllocator = CountingAllocator;
 fn decisions_beliefs_and_cola_updates_allocate_nothing() {
     let cfg = ScenarioConfig::default();
     let names = ["level0_type1", "level0_type2", "level0_type3", "level1"];
-    let net = common::random_net(1);
+    let net = test_support::random_net(1);
     let mut policy = PolicyAgent::new(net.clone(), "car", ActionSelection::Sample);
     let mut greedy = PolicyAgent::new(net.clone(), "car", ActionSelection::Greedy);
     let new_belief = || {
-        BeliefFilter::standard(&cfg, Some(common::random_net(2)), BeliefConfig::default()).unwrap()
+        BeliefFilter::standard(
+            &cfg,
+            Some(test_support::random_net(2)),
+            BeliefConfig::default(),
+        )
+        .unwrap()
     };
     let mut belief = new_belief();
     let buffer = common::random_buffer(&names, 3, 30, GradientDtype::F16, 3);

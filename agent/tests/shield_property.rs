@@ -19,6 +19,7 @@
 
 mod common;
 
+use lkmrl_agent::test_support;
 use lkmrl_agent::{
     load_model, ActionSelection, CarController, CarPolicy, ControllerConfig, Override, PolicyNet,
     ShieldConfig, ShieldReason,
@@ -37,12 +38,12 @@ fn base_policies() -> Vec<(String, PolicyNet, ActionSelection)> {
     let mut out = vec![
         (
             "uniform random".to_string(),
-            common::constant_net([1.0 / 3.0; 3]),
+            test_support::constant_net([1.0 / 3.0; 3]),
             ActionSelection::Sample,
         ),
         (
             "always accelerate".to_string(),
-            common::constant_net([0.01, 0.01, 0.98]),
+            test_support::constant_net([0.01, 0.01, 0.98]),
             ActionSelection::Greedy,
         ),
     ];

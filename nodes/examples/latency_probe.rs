@@ -14,6 +14,7 @@ use futures::{FutureExt, StreamExt};
 use lkmrl_msgs::{ControlCommand, Header, Observation, Time};
 use lkmrl_nodes::report::percentile;
 use lkmrl_nodes::ros::{self, DdsOptions};
+use lkmrl_nodes::runtime::NodeHandle;
 use lkmrl_nodes::LkTopic;
 use lkmrl_sim::{Action, Env, ScenarioConfig};
 use std::pin::pin;
@@ -65,20 +66,20 @@ fn stats(v: &[f64]) -> serde_json::Value {
 }
 
 fn main() -> anyhow::Result<()> {
+    lkmrl_nodes::ros::prepare_environment();
     let a = parse().map_err(|e| anyhow::anyhow!(e))?;
-    let context = ros::create_context(&DdsOptions {
+    let dds = DdsOptions {
         domain_id: a.domain,
         loopback_only: true,
-    })?;
-    let mut node = ros::create_node(&context, "/lkmrl", "latency_probe", vec![], false)?;
-    let obs_pub = ros::create_publisher::<Observation>(&mut node, LkTopic::Observation, 10)?;
-    let cmd_sub =
-        ros::create_subscription::<ControlCommand>(&mut node, LkTopic::ControlCommand, 10)?;
-    let executor = smol::LocalExecutor::new();
+    };
+    let mut handle = NodeHandle::create(&dds, "/lkmrl", "latency_probe")?;
+    let node = handle.node_mut();
+    let obs_pub = ros::create_publisher::<Observation>(node, LkTopic::Observation, 10)?;
+    let cmd_sub = ros::create_subscription::<ControlCommand>(node, LkTopic::ControlCommand, 10)?;
     // A realistic observation sequence: the scenario with the car cruising.
     let cfg = ScenarioConfig::default();
     let mut env = Env::new(&cfg);
-    let result = lkmrl_nodes::runtime::run_node(&executor, &mut node, |node| async {
+    let result = handle.run(|node| async {
         let mut cmds = pin!(cmd_sub.async_stream());
         let started = Instant::now();
         while node.subscription_count(&LkTopic::Observation.full_name("/lkmrl")) == 0
@@ -154,10 +155,5 @@ fn main() -> anyhow::Result<()> {
     if let Some(path) = a.json {
         std::fs::write(path, serde_json::to_string_pretty(&report)? + "\n")?;
     }
-    drop(cmd_sub);
-    drop(obs_pub);
-    drop(node);
-    drop(executor);
-    drop(context);
     Ok(())
 }

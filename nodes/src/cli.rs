@@ -2,7 +2,7 @@
 //! `--ros-args` syntax (what `ros2 run` / `ros2 launch` pass) into them.
 
 use crate::params::ParamSources;
-use crate::ros::{DdsOptions, DEFAULT_NAMESPACE};
+use crate::ros::{fully_qualified, normalize_namespace, DdsOptions, DEFAULT_NAMESPACE};
 use clap::Args;
 use std::path::PathBuf;
 
@@ -80,22 +80,6 @@ impl CommonArgs {
             domain_id: crate::ros::resolve_domain_id(self.domain_id)?,
             loopback_only: self.loopback_only || env_loopback,
         })
-    }
-}
-
-/// `lkmrl` → `/lkmrl`, `/a/b/` → `/a/b`, `` → `/`.
-pub fn normalize_namespace(ns: &str) -> String {
-    let trimmed = ns.trim().trim_matches('/');
-    format!("/{trimmed}")
-}
-
-/// `/lkmrl` + `policy` → `/lkmrl/policy`; `/` + `policy` → `/policy`.
-pub fn fully_qualified(namespace: &str, name: &str) -> String {
-    let ns = normalize_namespace(namespace);
-    if ns == "/" {
-        format!("/{name}")
-    } else {
-        format!("{ns}/{name}")
     }
 }
 

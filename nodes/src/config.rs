@@ -22,23 +22,91 @@ pub const DEFAULT_COLA_BUFFER: &str = "models/cola_buffer.safetensors";
 /// Name of the level-1 pedestrian model everywhere.
 pub const LEVEL1: &str = "level1";
 
-/// The pedestrian model names a simulator or filter knows.
-pub fn known_pedestrian_models() -> Vec<&'static str> {
-    PedestrianType::ALL
-        .iter()
-        .map(|t| t.name())
-        .chain([LEVEL1])
-        .collect()
+/// A pedestrian model the simulator runs and the belief weighs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum PedModel {
+    Level0Type1,
+    Level0Type2,
+    Level0Type3,
+    /// The trained level-1 pedestrian (needs its model file).
+    Level1,
 }
 
-fn check_model_name(field: &str, name: &str) -> Result<(), String> {
-    if known_pedestrian_models().contains(&name) {
-        Ok(())
-    } else {
-        Err(format!(
-            "{field}: unknown pedestrian model `{name}` (known: {})",
-            known_pedestrian_models().join(", ")
-        ))
+impl PedModel {
+    pub const ALL: [PedModel; 4] = [
+        PedModel::Level0Type1,
+        PedModel::Level0Type2,
+        PedModel::Level0Type3,
+        PedModel::Level1,
+    ];
+
+    /// The name in configs, messages and reports (`level0_type2`, `level1`).
+    pub fn name(self) -> &'static str {
+        match self.level0() {
+            Some(t) => t.name(),
+            None => LEVEL1,
+        }
+    }
+
+    pub fn from_name(name: &str) -> Option<PedModel> {
+        Self::ALL.into_iter().find(|m| m.name() == name)
+    }
+
+    /// The scripted type, `None` for the level-1 pedestrian.
+    pub fn level0(self) -> Option<PedestrianType> {
+        match self {
+            PedModel::Level0Type1 => Some(PedestrianType::Type1),
+            PedModel::Level0Type2 => Some(PedestrianType::Type2),
+            PedModel::Level0Type3 => Some(PedestrianType::Type3),
+            PedModel::Level1 => None,
+        }
+    }
+}
+
+/// The pedestrian model names a simulator or filter knows.
+pub fn known_pedestrian_models() -> Vec<&'static str> {
+    PedModel::ALL.iter().map(|m| m.name()).collect()
+}
+
+/// Names of `models`, e.g. for a belief's hypotheses.
+pub fn model_names(models: &[PedModel]) -> Vec<String> {
+    models.iter().map(|m| m.name().to_string()).collect()
+}
+
+/// The simulator's `pedestrian_model`: one model for every episode, or
+/// `mix` (the models of `mix_models`, in `mix_order`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(try_from = "String", into = "String")]
+pub enum PedestrianChoice {
+    Mix,
+    Model(PedModel),
+}
+
+impl TryFrom<String> for PedestrianChoice {
+    type Error = String;
+
+    fn try_from(s: String) -> Result<Self, String> {
+        if s == "mix" {
+            return Ok(PedestrianChoice::Mix);
+        }
+        PedModel::from_name(&s)
+            .map(PedestrianChoice::Model)
+            .ok_or_else(|| {
+                format!(
+                    "unknown pedestrian model `{s}` (known: mix, {})",
+                    known_pedestrian_models().join(", ")
+                )
+            })
+    }
+}
+
+impl From<PedestrianChoice> for String {
+    fn from(c: PedestrianChoice) -> String {
+        match c {
+            PedestrianChoice::Mix => "mix".into(),
+            PedestrianChoice::Model(m) => m.name().into(),
+        }
     }
 }
 
@@ -81,21 +149,23 @@ pub enum MixOrder {
     Random,
 }
 
-/// The car action applied when no command is available in time.
+/// The car action the simulator applies when no command is available in
+/// time. `brake` (the default) is what a vehicle should do; the others exist
+/// to test what a policy or the shield makes of a different fallback.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
-pub enum SafeAction {
+pub enum DefaultAction {
     Brake,
     Cruise,
     Accelerate,
 }
 
-impl SafeAction {
+impl DefaultAction {
     pub fn action(self) -> lkmrl_sim::Action {
         match self {
-            SafeAction::Brake => lkmrl_sim::Action::Decelerate,
-            SafeAction::Cruise => lkmrl_sim::Action::Cruise,
-            SafeAction::Accelerate => lkmrl_sim::Action::Accelerate,
+            DefaultAction::Brake => lkmrl_sim::Action::Decelerate,
+            DefaultAction::Cruise => lkmrl_sim::Action::Cruise,
+            DefaultAction::Accelerate => lkmrl_sim::Action::Accelerate,
         }
     }
 }
@@ -109,9 +179,9 @@ pub struct SimulatorParams {
     /// Episodes to run; 0 runs until stopped.
     pub episodes: u32,
     /// `level0_type1|2|3`, `level1` or `mix`.
-    pub pedestrian_model: String,
+    pub pedestrian_model: PedestrianChoice,
     /// The models `mix` chooses from.
-    pub mix_models: Vec<String>,
+    pub mix_models: Vec<PedModel>,
     /// `cycle` or `random`.
     pub mix_order: MixOrder,
     /// Base seed: episode k is seeded `derive_seed(seed, k)`.
@@ -122,7 +192,7 @@ pub struct SimulatorParams {
     pub step_timeout_ms: u64,
     /// Action applied on a missed deadline (lock-step), or in real time
     /// before the first command of an episode.
-    pub default_action: SafeAction,
+    pub default_action: DefaultAction,
     /// Level-1 pedestrian model (stem or file); loaded only when used.
     pub level1_pedestrian_model: String,
     /// Scenario YAML (sim crate format); empty = the SPEC defaults.
@@ -157,16 +227,13 @@ impl Default for SimulatorParams {
         Self {
             mode: SimMode::Lockstep,
             episodes: 32,
-            pedestrian_model: "mix".into(),
-            mix_models: known_pedestrian_models()
-                .into_iter()
-                .map(String::from)
-                .collect(),
+            pedestrian_model: PedestrianChoice::Mix,
+            mix_models: PedModel::ALL.to_vec(),
             mix_order: MixOrder::Cycle,
             seed: 0,
             rate_hz: 20.0,
             step_timeout_ms: 200,
-            default_action: SafeAction::Brake,
+            default_action: DefaultAction::Brake,
             level1_pedestrian_model: DEFAULT_LEVEL1_PEDESTRIAN.into(),
             scenario_file: String::new(),
             qos_depth: DEFAULT_QOS_DEPTH,
@@ -184,24 +251,24 @@ impl Default for SimulatorParams {
 }
 
 impl SimulatorParams {
+    /// The models episodes can use.
+    pub fn models(&self) -> Vec<PedModel> {
+        match self.pedestrian_model {
+            PedestrianChoice::Mix => self.mix_models.clone(),
+            PedestrianChoice::Model(m) => vec![m],
+        }
+    }
+
     /// Does any episode use the level-1 pedestrian?
     pub fn uses_level1(&self) -> bool {
-        self.pedestrian_model == LEVEL1
-            || (self.pedestrian_model == "mix" && self.mix_models.iter().any(|m| m == LEVEL1))
+        self.models().contains(&PedModel::Level1)
     }
 }
 
 impl Validate for SimulatorParams {
     fn validate(&self) -> Result<(), String> {
-        if self.pedestrian_model != "mix" {
-            check_model_name("pedestrian_model", &self.pedestrian_model)?;
-        } else {
-            if self.mix_models.is_empty() {
-                return Err("mix_models must not be empty when pedestrian_model is mix".into());
-            }
-            for m in &self.mix_models {
-                check_model_name("mix_models", m)?;
-            }
+        if self.pedestrian_model == PedestrianChoice::Mix && self.mix_models.is_empty() {
+            return Err("mix_models must not be empty when pedestrian_model is mix".into());
         }
         positive("rate_hz", self.rate_hz)?;
         if self.step_timeout_ms == 0 {
@@ -225,7 +292,7 @@ impl Validate for SimulatorParams {
 #[serde(default, deny_unknown_fields)]
 pub struct InferenceParams {
     /// Hypotheses of the filter, in message order.
-    pub hypotheses: Vec<String>,
+    pub hypotheses: Vec<PedModel>,
     /// Level-1 pedestrian model, needed when `level1` is a hypothesis.
     pub level1_pedestrian_model: String,
     /// ε of the switching prior `mix(b) = (1-ε) b + ε/|H|`.
@@ -240,10 +307,7 @@ pub struct InferenceParams {
 impl Default for InferenceParams {
     fn default() -> Self {
         Self {
-            hypotheses: known_pedestrian_models()
-                .into_iter()
-                .map(String::from)
-                .collect(),
+            hypotheses: PedModel::ALL.to_vec(),
             level1_pedestrian_model: DEFAULT_LEVEL1_PEDESTRIAN.into(),
             switching_prior: 0.01,
             floor: 1e-4,
@@ -257,9 +321,6 @@ impl Validate for InferenceParams {
     fn validate(&self) -> Result<(), String> {
         if self.hypotheses.is_empty() {
             return Err("hypotheses must not be empty".into());
-        }
-        for h in &self.hypotheses {
-            check_model_name("hypotheses", h)?;
         }
         if !(0.0..=1.0).contains(&self.switching_prior) {
             return Err(format!(
@@ -306,7 +367,9 @@ impl Default for ColaParams {
     fn default() -> Self {
         Self {
             enabled: true,
-            alpha: 1e-3,
+            // Chosen on the validation seeds for the level-1 car
+            // (docs/results/mode1.md); the paper's is 1e-3.
+            alpha: 1e-2,
             window_length: 10,
             draws: 200,
             mix_rule: lkmrl_agent::MixRule::Belief,
@@ -405,9 +468,9 @@ pub struct PolicyParams {
     pub action_selection: lkmrl_agent::ActionSelection,
     /// Seed of action sampling (episode k uses `derive_seed(seed, k)`).
     pub seed: u64,
-    /// Belief hypotheses COLA weighs, by name (matched against the belief
+    /// Belief hypotheses COLA weighs (matched by name against the belief
     /// messages; the fallback prior is uniform over them).
-    pub hypotheses: Vec<String>,
+    pub hypotheses: Vec<PedModel>,
     /// A belief received longer ago than this is stale → uniform prior.
     pub belief_timeout_ms: u64,
     /// A belief more than this many steps behind the observation (or for
@@ -428,10 +491,7 @@ impl Default for PolicyParams {
             base_policy_model: DEFAULT_LEVEL1_CAR.into(),
             action_selection: lkmrl_agent::ActionSelection::Sample,
             seed: 0,
-            hypotheses: known_pedestrian_models()
-                .into_iter()
-                .map(String::from)
-                .collect(),
+            hypotheses: PedModel::ALL.to_vec(),
             belief_timeout_ms: 250,
             max_belief_lag_steps: 10,
             scenario_file: String::new(),

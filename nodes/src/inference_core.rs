@@ -3,31 +3,30 @@
 
 use lkmrl_agent::{BeliefConfig, BeliefFilter, BeliefUpdate, Hypothesis, PolicyNet, SkipReason};
 use lkmrl_msgs::{Observation as ObservationMsg, PedestrianBelief};
-use lkmrl_sim::{PedestrianType, ScenarioConfig};
+use lkmrl_sim::ScenarioConfig;
 
-use crate::config::{InferenceParams, LEVEL1};
+use crate::config::{InferenceParams, PedModel};
 use crate::models;
 
-/// Builds the filter over `names` (level-0 type names and `level1`, which
-/// needs `level1_net`).
+/// Builds the filter over `models` (the level-1 pedestrian needs
+/// `level1_net`).
 pub fn build_filter(
-    names: &[String],
+    models: &[PedModel],
     level1_net: Option<PolicyNet>,
     config: BeliefConfig,
     scenario: &ScenarioConfig,
 ) -> anyhow::Result<BeliefFilter> {
     let mut level1_net = level1_net;
-    let mut hypotheses = Vec::with_capacity(names.len());
-    for name in names {
-        if name == LEVEL1 {
-            let net = level1_net.take().ok_or_else(|| {
-                anyhow::anyhow!("hypothesis `level1` needs the level-1 pedestrian model")
-            })?;
-            hypotheses.push(Hypothesis::level1(net));
-        } else {
-            let kind = PedestrianType::from_name(name)
-                .ok_or_else(|| anyhow::anyhow!("unknown hypothesis `{name}`"))?;
-            hypotheses.push(Hypothesis::level0(kind, scenario));
+    let mut hypotheses = Vec::with_capacity(models.len());
+    for &m in models {
+        match m.level0() {
+            Some(kind) => hypotheses.push(Hypothesis::level0(kind, scenario)),
+            None => {
+                let net = level1_net.take().ok_or_else(|| {
+                    anyhow::anyhow!("hypothesis `level1` needs the level-1 pedestrian model")
+                })?;
+                hypotheses.push(Hypothesis::level1(net));
+            }
         }
     }
     BeliefFilter::new(hypotheses, config, scenario).map_err(|e| anyhow::anyhow!("{e}"))
@@ -126,7 +125,7 @@ impl InferenceCore {
 /// replayed belief with this too.
 pub fn build(p: &InferenceParams) -> anyhow::Result<InferenceCore> {
     let scenario = models::load_scenario(&p.scenario_file)?;
-    let level1 = if p.hypotheses.iter().any(|h| h == LEVEL1) {
+    let level1 = if p.hypotheses.contains(&PedModel::Level1) {
         let (net, meta) = models::load_level1_pedestrian(&p.level1_pedestrian_model)?;
         tracing::info!(
             "level-1 pedestrian hypothesis: model {} from {}",

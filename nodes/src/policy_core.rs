@@ -8,7 +8,7 @@
 //! Time is a [`Duration`] since any fixed origin (the node uses its start,
 //! bag playback the log times), so replays see the same freshness.
 
-use crate::config::{BasePolicy, PolicyParams};
+use crate::config::{model_names, BasePolicy, PolicyParams};
 use crate::models;
 use lkmrl_agent::{
     CarController, CarDecision, CarPolicy, ColaAdapter, ColaConfig, ControllerConfig, Override,
@@ -513,7 +513,7 @@ pub fn build(p: &PolicyParams) -> anyhow::Result<PolicyCore> {
     )?;
     Ok(PolicyCore::new(
         controller,
-        p.hypotheses.clone(),
+        model_names(&p.hypotheses),
         PolicyCoreConfig {
             belief_timeout: Duration::from_millis(p.belief_timeout_ms),
             max_belief_lag_steps: p.max_belief_lag_steps,
@@ -529,8 +529,13 @@ fn build_cola(p: &PolicyParams, net: &PolicyNet, model: &str) -> anyhow::Result<
         draws: p.cola.draws,
         mix_rule: p.cola.mix_rule,
     };
-    let adapter = ColaAdapter::new(net.actor_params(), buffer, &p.hypotheses, config)
-        .map_err(|e| anyhow::anyhow!("cannot use COLA buffer {}: {e}", p.cola.gradient_buffer))?;
+    let adapter = ColaAdapter::new(
+        net.actor_params(),
+        buffer,
+        &model_names(&p.hypotheses),
+        config,
+    )
+    .map_err(|e| anyhow::anyhow!("cannot use COLA buffer {}: {e}", p.cola.gradient_buffer))?;
     if adapter.buffer().source_model() != model {
         tracing::warn!(
             "COLA buffer {} was made for model `{}`, base policy is `{model}`",

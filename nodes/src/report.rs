@@ -30,6 +30,42 @@ fn mean(values: impl IntoIterator<Item = f64>) -> Option<f64> {
     (n > 0).then(|| s / n as f64)
 }
 
+/// How an episode ended, as the simulator reports it.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum EpisodeOutcome {
+    /// Still running (not finished yet).
+    #[default]
+    Running,
+    Collision,
+    Arrived,
+    Timeout,
+    /// Stopped by a signal before it ended.
+    Interrupted,
+}
+
+impl From<lkmrl_sim::Outcome> for EpisodeOutcome {
+    fn from(o: lkmrl_sim::Outcome) -> Self {
+        match o {
+            lkmrl_sim::Outcome::Collision => EpisodeOutcome::Collision,
+            lkmrl_sim::Outcome::Arrived => EpisodeOutcome::Arrived,
+            lkmrl_sim::Outcome::Timeout => EpisodeOutcome::Timeout,
+        }
+    }
+}
+
+impl EpisodeOutcome {
+    pub fn name(self) -> &'static str {
+        match self {
+            EpisodeOutcome::Running => "running",
+            EpisodeOutcome::Collision => "collision",
+            EpisodeOutcome::Arrived => "arrived",
+            EpisodeOutcome::Timeout => "timeout",
+            EpisodeOutcome::Interrupted => "interrupted",
+        }
+    }
+}
+
 /// One finished episode as the simulator saw it.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 pub struct EpisodeRecord {
@@ -37,8 +73,7 @@ pub struct EpisodeRecord {
     pub seed: u64,
     /// True pedestrian model, e.g. `level0_type2`.
     pub pedestrian_model: String,
-    /// `collision`, `arrived`, `timeout`, or `interrupted` (stopped by a signal).
-    pub outcome: String,
+    pub outcome: EpisodeOutcome,
     pub steps: u32,
     pub car_return: f64,
     pub ped_return: f64,
@@ -87,7 +122,7 @@ impl EpisodeRecord {
             "episode {:>3} {:<13} {:<9} steps {:>3}  return {:>7.2}",
             self.episode_id,
             self.pedestrian_model,
-            self.outcome.to_uppercase(),
+            self.outcome.name().to_uppercase(),
             self.steps,
             self.car_return
         );
@@ -157,9 +192,12 @@ pub struct SummaryRow {
 
 impl SummaryRow {
     pub fn of(name: &str, eps: &[&EpisodeRecord]) -> SummaryRow {
-        let count = |o: &str| eps.iter().filter(|e| e.outcome == o).count();
-        let finished = eps.iter().filter(|e| e.outcome != "interrupted").count();
-        let collisions = count("collision");
+        let count = |o: EpisodeOutcome| eps.iter().filter(|e| e.outcome == o).count();
+        let finished = eps
+            .iter()
+            .filter(|e| e.outcome != EpisodeOutcome::Interrupted)
+            .count();
+        let collisions = count(EpisodeOutcome::Collision);
         let lat: Vec<f64> = eps
             .iter()
             .flat_map(|e| e.decision_latency_us.iter().copied())
@@ -178,9 +216,9 @@ impl SummaryRow {
             pedestrian_model: name.to_string(),
             episodes: eps.len(),
             collisions,
-            arrivals: count("arrived"),
-            timeouts: count("timeout"),
-            interrupted: count("interrupted"),
+            arrivals: count(EpisodeOutcome::Arrived),
+            timeouts: count(EpisodeOutcome::Timeout),
+            interrupted: count(EpisodeOutcome::Interrupted),
             collision_rate: if finished > 0 {
                 collisions as f64 / finished as f64
             } else {

@@ -86,7 +86,7 @@ impl LkTopic {
 
     /// Fully qualified topic name in `namespace`, e.g. `/lkmrl/observation`.
     pub fn full_name(self, namespace: &str) -> String {
-        crate::cli::fully_qualified(namespace, self.name())
+        fully_qualified(namespace, self.name())
     }
 
     /// DDS topic name in `namespace`, e.g. `rt/lkmrl/observation`.
@@ -96,6 +96,22 @@ impl LkTopic {
 
     pub fn from_name(name: &str) -> Option<LkTopic> {
         Self::ALL.into_iter().find(|t| t.name() == name)
+    }
+}
+
+/// `lkmrl` → `/lkmrl`, `/a/b/` → `/a/b`, `` → `/`.
+pub fn normalize_namespace(ns: &str) -> String {
+    let trimmed = ns.trim().trim_matches('/');
+    format!("/{trimmed}")
+}
+
+/// `/lkmrl` + `policy` → `/lkmrl/policy`; `/` + `policy` → `/policy`.
+pub fn fully_qualified(namespace: &str, name: &str) -> String {
+    let ns = normalize_namespace(namespace);
+    if ns == "/" {
+        format!("/{name}")
+    } else {
+        format!("{ns}/{name}")
     }
 }
 
@@ -165,14 +181,19 @@ pub fn domain_participant(opts: &DdsOptions) -> anyhow::Result<DomainParticipant
     })
 }
 
-/// A ros2-client context on our own participant (domain and loopback
-/// option honoured). Sets `ROS_DISTRO=kilted` when unset, which silences
-/// ros2-client's start-up warning.
-pub fn create_context(opts: &DdsOptions) -> anyhow::Result<Context> {
+/// Sets `ROS_DISTRO=kilted` when unset (silences ros2-client's start-up
+/// warning). Call first thing in `main`, before any thread exists: setting
+/// the environment while another thread may read it is undefined behaviour
+/// on glibc. The node binaries do (`runtime::main`), so does `lkmrl-bag`.
+pub fn prepare_environment() {
     if std::env::var_os("ROS_DISTRO").is_none() {
-        // Called at start-up, before any thread that reads the environment.
         std::env::set_var("ROS_DISTRO", "kilted");
     }
+}
+
+/// A ros2-client context on our own participant (domain and loopback
+/// option honoured). Run [`prepare_environment`] at start-up first.
+pub fn create_context(opts: &DdsOptions) -> anyhow::Result<Context> {
     let participant = domain_participant(opts)?;
     Context::from_domain_participant(participant)
         .map_err(|e| anyhow::anyhow!("cannot create the ROS 2 context: {e:?}"))
@@ -188,7 +209,7 @@ pub fn create_node(
     params: Vec<Parameter>,
     rosout: bool,
 ) -> anyhow::Result<Node> {
-    let ns = crate::cli::normalize_namespace(namespace);
+    let ns = normalize_namespace(namespace);
     let node_name = NodeName::new(&ns, name)
         .map_err(|e| anyhow::anyhow!("bad node name {ns:?} / {name:?}: {e}"))?;
     // The validator also sees the declared values at creation: accept

@@ -71,9 +71,10 @@ where
 }
 
 impl<P> Startup<P> {
-    /// The context (own participant) and the node, parameters declared,
-    /// logging attached to its /rosout writer.
-    pub fn create_node(&self) -> anyhow::Result<(Context, Node)> {
+    /// The node on its own participant, parameters declared, logging
+    /// attached to its /rosout writer. Create publishers and subscriptions
+    /// after it, so they are dropped before it.
+    pub fn create_node(&self) -> anyhow::Result<NodeHandle> {
         let context = ros::create_context(&self.dds)?;
         let declared: Vec<Parameter> = self
             .flat
@@ -91,6 +92,7 @@ impl<P> Startup<P> {
             self.rosout_enabled,
         )?;
         self.rosout.attach(&node, &ros::logger_name(&self.fqn));
+        let handle = NodeHandle::from_parts(context, node, Some(self.rosout.clone()));
         tracing::info!(
             "node {} up (domain {}, {}; {} parameters)",
             self.fqn,
@@ -102,7 +104,76 @@ impl<P> Startup<P> {
             },
             self.flat.len()
         );
-        Ok((context, node))
+        Ok(handle)
+    }
+}
+
+/// A running node with its participant and the executor of its spinner.
+/// Dropping it tears down in the one order that works — the fields drop in
+/// declaration order: /rosout detached, the node (its drop signals the
+/// spinner, which must still exist), the executor with the spinner task,
+/// then the participant.
+pub struct NodeHandle {
+    _rosout: DetachRosout,
+    node: Node,
+    executor: smol::LocalExecutor<'static>,
+    _context: Context,
+}
+
+/// Stops logging to /rosout when dropped (before the node goes).
+struct DetachRosout(Option<RosoutHandle>);
+
+impl Drop for DetachRosout {
+    fn drop(&mut self) {
+        if let Some(r) = &self.0 {
+            r.detach();
+        }
+    }
+}
+
+impl NodeHandle {
+    /// A node without parameters or /rosout (tools, examples): `name` in
+    /// `namespace` on its own participant.
+    pub fn create(dds: &DdsOptions, namespace: &str, name: &str) -> anyhow::Result<NodeHandle> {
+        let context = ros::create_context(dds)?;
+        let node = ros::create_node(&context, namespace, name, Vec::new(), false)?;
+        Ok(NodeHandle::from_parts(context, node, None))
+    }
+
+    fn from_parts(context: Context, node: Node, rosout: Option<RosoutHandle>) -> NodeHandle {
+        NodeHandle {
+            _rosout: DetachRosout(rosout),
+            node,
+            executor: smol::LocalExecutor::new(),
+            _context: context,
+        }
+    }
+
+    /// For creating topics, publishers and subscriptions.
+    pub fn node_mut(&mut self) -> &mut Node {
+        &mut self.node
+    }
+
+    /// Runs `body` on the executor, which also runs the node's spinner
+    /// (ros2-client does discovery, graph events and parameter services
+    /// there), until `body` finishes.
+    pub fn run<'n, F, T>(&'n mut self, body: impl FnOnce(&'n Node) -> F) -> anyhow::Result<T>
+    where
+        F: std::future::Future<Output = anyhow::Result<T>> + 'n,
+    {
+        let spinner = self
+            .node
+            .spinner()
+            .map_err(|e| anyhow::anyhow!("cannot create the node spinner: {e:?}"))?;
+        self.executor
+            .spawn(async move {
+                if let Err(e) = spinner.spin().await {
+                    tracing::warn!("spinner stopped: {e:?}");
+                }
+            })
+            .detach();
+        let node: &'n Node = &self.node;
+        smol::block_on(self.executor.run(body(node)))
     }
 }
 
@@ -123,6 +194,8 @@ pub fn main<P>(
 where
     P: Serialize + DeserializeOwned + Default + Validate,
 {
+    // Before any thread (logging, signal handler, DDS) starts.
+    ros::prepare_environment();
     match start::<P>(common, default_name) {
         Ok(Some(startup)) => exit_with(program, run(startup), EXIT_FAILURE),
         Ok(None) => ExitCode::SUCCESS,
@@ -142,32 +215,4 @@ pub fn exit_with(program: &str, result: anyhow::Result<()>, code_on_error: u8) -
             ExitCode::from(code_on_error)
         }
     }
-}
-
-/// Runs `body` on `executor`, which also runs the node's spinner
-/// (ros2-client does discovery, graph events and parameter services there).
-///
-/// Declare the executor before the node so the node is dropped first: the
-/// node's drop then signals a spinner that still exists (no "Cannot notify
-/// spin task to stop" error), and the spinner task goes with the executor.
-pub fn run_node<'n, F, T>(
-    executor: &smol::LocalExecutor<'_>,
-    node: &'n mut Node,
-    body: impl FnOnce(&'n Node) -> F,
-) -> anyhow::Result<T>
-where
-    F: std::future::Future<Output = anyhow::Result<T>> + 'n,
-{
-    let spinner = node
-        .spinner()
-        .map_err(|e| anyhow::anyhow!("cannot create the node spinner: {e:?}"))?;
-    executor
-        .spawn(async move {
-            if let Err(e) = spinner.spin().await {
-                tracing::warn!("spinner stopped: {e:?}");
-            }
-        })
-        .detach();
-    let node_ref: &'n Node = node;
-    smol::block_on(executor.run(body(node_ref)))
 }

@@ -1,9 +1,11 @@
 //! The simulator node's logic without DDS: episodes of the sim crate's
 //! scenario with a configured pedestrian, the command bookkeeping of both
-//! modes, and the per-episode record.
+//! modes, the per-episode record, and [`SimRun`] — the whole run as a
+//! state machine the binary drives with received messages and deadlines
+//! (and tests drive without DDS).
 
-use crate::config::{MixOrder, LEVEL1};
-use crate::report::EpisodeRecord;
+use crate::config::{MixOrder, PedModel, SimMode, SimulatorParams};
+use crate::report::{EpisodeOutcome, EpisodeRecord, Summary};
 use lkmrl_agent::{ActionSelection, PolicyAgent, PolicyNet};
 use lkmrl_msgs::{
     ControlCommand, EpisodeStatus, Header, Observation as ObservationMsg, PedestrianBelief, Time,
@@ -13,23 +15,21 @@ use lkmrl_sim::{
     ScenarioConfig, SimRng,
 };
 use rand::{Rng, SeedableRng};
+use std::collections::BTreeMap;
+use std::time::Duration;
 
 /// Which pedestrian model each episode uses.
 #[derive(Debug, Clone)]
 pub struct ModelSchedule {
-    models: Vec<String>,
+    models: Vec<PedModel>,
     order: MixOrder,
     seed: u64,
 }
 
 impl ModelSchedule {
-    /// `model` is a model name or `mix` (then `mix_models` in `order`).
-    pub fn new(model: &str, mix_models: &[String], order: MixOrder, seed: u64) -> Self {
-        let models = if model == "mix" {
-            mix_models.to_vec()
-        } else {
-            vec![model.to_string()]
-        };
+    /// Episodes draw from `models` (one model: every episode) in `order`.
+    pub fn new(models: Vec<PedModel>, order: MixOrder, seed: u64) -> Self {
+        assert!(!models.is_empty(), "a schedule needs at least one model");
         Self {
             models,
             order,
@@ -38,7 +38,7 @@ impl ModelSchedule {
     }
 
     /// The model of episode `k`.
-    pub fn model(&self, k: u32) -> &str {
+    pub fn model(&self, k: u32) -> PedModel {
         let i = match self.order {
             MixOrder::Cycle => k as usize % self.models.len(),
             MixOrder::Random => {
@@ -46,28 +46,28 @@ impl ModelSchedule {
                 rng.random_range(0..self.models.len())
             }
         };
-        &self.models[i]
+        self.models[i]
     }
 }
 
-/// Builds the pedestrian agent for a model name.
+/// Builds the pedestrian agent of a model.
 pub fn pedestrian_agent(
-    name: &str,
+    model: PedModel,
     scenario: &ScenarioConfig,
     level1: Option<&PolicyNet>,
 ) -> anyhow::Result<Box<dyn Agent>> {
-    if name == LEVEL1 {
-        let net = level1
-            .ok_or_else(|| anyhow::anyhow!("pedestrian model level1 needs its model file"))?;
-        return Ok(Box::new(PolicyAgent::new(
-            net.clone(),
-            LEVEL1,
-            ActionSelection::Sample,
-        )));
+    match model.level0() {
+        Some(kind) => Ok(Box::new(Level0Pedestrian::new(kind, scenario))),
+        None => {
+            let net = level1
+                .ok_or_else(|| anyhow::anyhow!("pedestrian model level1 needs its model file"))?;
+            Ok(Box::new(PolicyAgent::new(
+                net.clone(),
+                model.name(),
+                ActionSelection::Sample,
+            )))
+        }
     }
-    let kind = PedestrianType::from_name(name)
-        .ok_or_else(|| anyhow::anyhow!("unknown pedestrian model `{name}`"))?;
-    Ok(Box::new(Level0Pedestrian::new(kind, scenario)))
 }
 
 /// How a received command relates to the step the simulator waits on.
@@ -146,7 +146,7 @@ pub struct SimCore {
     rng: SimRng,
     pub episode_id: u32,
     pub seed: u64,
-    pub model: String,
+    pub model: PedModel,
     observation: Observation,
     outcome: Option<Outcome>,
     pub missed_deadlines: u32,
@@ -165,7 +165,7 @@ impl SimCore {
             rng: SimRng::seed_from_u64(0),
             episode_id: 0,
             seed: 0,
-            model: String::new(),
+            model: PedModel::Level0Type1,
             outcome: None,
             missed_deadlines: 0,
             record: EpisodeRecord::default(),
@@ -182,7 +182,7 @@ impl SimCore {
         &mut self,
         episode_id: u32,
         seed: u64,
-        model: &str,
+        model: PedModel,
         mut pedestrian: Box<dyn Agent>,
     ) {
         pedestrian.reset();
@@ -191,15 +191,14 @@ impl SimCore {
         self.observation = self.env.reset(seed);
         self.episode_id = episode_id;
         self.seed = seed;
-        self.model = model.to_string();
+        self.model = model;
         self.outcome = None;
         self.missed_deadlines = 0;
         self.sim_time_ns = 0;
         self.record = EpisodeRecord {
             episode_id,
             seed,
-            pedestrian_model: model.to_string(),
-            outcome: "running".into(),
+            pedestrian_model: model.name().to_string(),
             ..EpisodeRecord::default()
         };
     }
@@ -274,7 +273,7 @@ impl SimCore {
             time_to_destination: ttd,
             mean_car_speed: self.env.mean_car_speed(),
             min_distance,
-            pedestrian_model: self.model.clone(),
+            pedestrian_model: self.model.name().to_string(),
             missed_deadlines: self.missed_deadlines,
             safety_overrides: self.record.safety_overrides,
             shield_overrides: self.record.shield_overrides,
@@ -318,12 +317,9 @@ impl SimCore {
         let status = self.status_msg();
         let r = &mut self.record;
         r.outcome = match self.outcome {
-            None => "interrupted",
-            Some(Outcome::Collision) => "collision",
-            Some(Outcome::Arrived) => "arrived",
-            Some(Outcome::Timeout) => "timeout",
-        }
-        .into();
+            None => EpisodeOutcome::Interrupted,
+            Some(o) => EpisodeOutcome::from(o),
+        };
         r.steps = status.step;
         r.car_return = status.car_return as f64;
         r.ped_return = status.ped_return as f64;
@@ -362,5 +358,385 @@ impl BeliefTally {
         record.beliefs = self.beliefs;
         record.beliefs_correct = self.correct;
         record.final_belief = self.last.as_ref().map(|(_, m)| m.clone());
+    }
+}
+
+/// The timing and episode settings of a run (from the parameters).
+#[derive(Debug, Clone, PartialEq)]
+pub struct RunSettings {
+    pub mode: SimMode,
+    /// Episodes to run; 0 runs until stopped.
+    pub episodes: u32,
+    /// Base seed: episode k is seeded `derive_seed(seed, k)`.
+    pub seed: u64,
+    /// Lock-step: how long to wait for the command of a step.
+    pub step_timeout: Duration,
+    /// Real time: the step period.
+    pub period: Duration,
+    pub default_action: Action,
+    /// A RUNNING status every this many steps (0 = only start and end).
+    pub status_period: u32,
+    pub episode_gap: Duration,
+    /// After the last episode: keep collecting late beliefs this long.
+    pub final_drain: Duration,
+}
+
+impl RunSettings {
+    pub fn from_params(p: &SimulatorParams) -> Self {
+        Self {
+            mode: p.mode,
+            episodes: p.episodes,
+            seed: p.seed,
+            step_timeout: Duration::from_millis(p.step_timeout_ms),
+            period: Duration::from_secs_f64(1.0 / p.rate_hz),
+            default_action: p.default_action.action(),
+            status_period: p.status_period_steps,
+            episode_gap: Duration::from_millis(p.episode_gap_ms),
+            final_drain: Duration::from_millis(p.final_drain_ms),
+        }
+    }
+}
+
+/// What the node must do after an event.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Output {
+    Observation(ObservationMsg),
+    Status(EpisodeStatus),
+    /// An episode ended (or was interrupted): log its line.
+    EpisodeDone(EpisodeRecord),
+    /// Something the log should say (missed deadline, a lagging real-time
+    /// loop, a command with an unknown action code).
+    Log(tracing::Level, String),
+}
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum Phase {
+    /// Not started yet.
+    Idle,
+    /// An episode is running: the observation of the current step went out
+    /// at `sent`; the step's command is due by `deadline` (lock-step) or the
+    /// step ends at the tick `deadline` (real time).
+    Stepping {
+        sent: Duration,
+        deadline: Duration,
+    },
+    /// Between two episodes until `until`.
+    Gap {
+        until: Duration,
+    },
+    /// After the last episode, reading late beliefs until `until`.
+    Drain {
+        until: Duration,
+    },
+    Done,
+}
+
+/// The whole simulator run as a state machine: [`start`](SimRun::start),
+/// then feed it every received command and belief and every passed
+/// [`deadline`](SimRun::deadline), and publish what it outputs. Time is a
+/// [`Duration`] since any fixed origin.
+pub struct SimRun {
+    settings: RunSettings,
+    scenario: ScenarioConfig,
+    level1: Option<PolicyNet>,
+    schedule: ModelSchedule,
+    sim: SimCore,
+    held: HeldCommand,
+    phase: Phase,
+    /// Index of the episode in progress (or the next one).
+    episode: u32,
+    records: Vec<EpisodeRecord>,
+    truth: BTreeMap<u32, PedModel>,
+    tallies: BTreeMap<u32, BeliefTally>,
+    stray_commands: u64,
+    /// When the last episode ended (before the drain).
+    episodes_ended_at: Option<Duration>,
+}
+
+impl SimRun {
+    /// Checks that every model the schedule can pick builds (a missing
+    /// level-1 model fails here, not mid-run).
+    pub fn new(
+        p: &SimulatorParams,
+        scenario: ScenarioConfig,
+        level1: Option<PolicyNet>,
+    ) -> anyhow::Result<Self> {
+        let models = p.models();
+        for &m in &models {
+            pedestrian_agent(m, &scenario, level1.as_ref())?;
+        }
+        Ok(Self {
+            settings: RunSettings::from_params(p),
+            schedule: ModelSchedule::new(models, p.mix_order, p.seed),
+            sim: SimCore::new(&scenario),
+            scenario,
+            level1,
+            held: HeldCommand::default(),
+            phase: Phase::Idle,
+            episode: 0,
+            records: Vec::new(),
+            truth: BTreeMap::new(),
+            tallies: BTreeMap::new(),
+            stray_commands: 0,
+            episodes_ended_at: None,
+        })
+    }
+
+    /// When the last episode ended or was interrupted (the run's wall time
+    /// without the final drain).
+    pub fn episodes_ended_at(&self) -> Option<Duration> {
+        self.episodes_ended_at
+    }
+
+    pub fn settings(&self) -> &RunSettings {
+        &self.settings
+    }
+
+    /// Begins the first episode.
+    pub fn start(&mut self, now: Duration, out: &mut Vec<Output>) {
+        if self.phase == Phase::Idle {
+            self.begin_episode(now, out);
+        }
+    }
+
+    /// When the next deadline (command due, tick, end of a pause) is; `None`
+    /// once done.
+    pub fn deadline(&self) -> Option<Duration> {
+        match self.phase {
+            Phase::Stepping { deadline, .. } => Some(deadline),
+            Phase::Gap { until } | Phase::Drain { until } => Some(until),
+            Phase::Idle | Phase::Done => None,
+        }
+    }
+
+    pub fn is_done(&self) -> bool {
+        self.phase == Phase::Done
+    }
+
+    /// Commands received for an episode other than the current one.
+    pub fn stray_commands(&self) -> u64 {
+        self.stray_commands
+    }
+
+    fn more_episodes(&self) -> bool {
+        self.settings.episodes == 0 || self.episode < self.settings.episodes
+    }
+
+    fn begin_episode(&mut self, now: Duration, out: &mut Vec<Output>) {
+        let k = self.episode;
+        let model = self.schedule.model(k);
+        let seed = derive_seed(self.settings.seed, k as u64);
+        // Checked in `new`: every scheduled model builds.
+        let ped = match pedestrian_agent(model, &self.scenario, self.level1.as_ref()) {
+            Ok(p) => p,
+            Err(e) => {
+                out.push(Output::Log(tracing::Level::ERROR, format!("{e:#}")));
+                self.phase = Phase::Done;
+                return;
+            }
+        };
+        self.sim.begin(k, seed, model, ped);
+        self.held.clear();
+        self.truth.insert(k, model);
+        out.push(Output::Status(self.sim.status_msg()));
+        self.publish_step(now, out, now + self.first_wait());
+    }
+
+    /// Lock-step: the command timeout; real time: one period.
+    fn first_wait(&self) -> Duration {
+        match self.settings.mode {
+            SimMode::Lockstep => self.settings.step_timeout,
+            SimMode::Realtime => self.settings.period,
+        }
+    }
+
+    fn publish_step(&mut self, now: Duration, out: &mut Vec<Output>, deadline: Duration) {
+        out.push(Output::Observation(self.sim.observation_msg()));
+        self.phase = Phase::Stepping {
+            sent: now,
+            deadline,
+        };
+    }
+
+    /// A received command.
+    pub fn on_command(&mut self, cmd: &ControlCommand, now: Duration, out: &mut Vec<Output>) {
+        let Phase::Stepping { sent, .. } = self.phase else {
+            return; // between episodes or done: nothing waits for it
+        };
+        let step = self.sim.step_index();
+        let m = classify_command(cmd, self.sim.episode_id, step);
+        let rtt = (m == CommandMatch::Current).then(|| (now - sent).as_secs_f64() * 1e6);
+        match m {
+            CommandMatch::OtherEpisode => {
+                self.stray_commands += 1;
+                return;
+            }
+            CommandMatch::Late | CommandMatch::Early => self.sim.note_command(cmd, None),
+            CommandMatch::Current => self.sim.note_command(cmd, rtt),
+        }
+        match self.settings.mode {
+            SimMode::Realtime => {
+                self.held.offer(cmd, self.sim.episode_id);
+            }
+            SimMode::Lockstep if m == CommandMatch::Current => {
+                let action = command_action(cmd).unwrap_or_else(|| {
+                    out.push(Output::Log(
+                        tracing::Level::WARN,
+                        format!(
+                            "episode {} step {step}: command has unknown action code {}; applying {:?}",
+                            self.sim.episode_id, cmd.action, self.settings.default_action
+                        ),
+                    ));
+                    self.sim.missed_deadlines += 1;
+                    self.settings.default_action
+                });
+                self.advance(action, now, out);
+            }
+            SimMode::Lockstep => {}
+        }
+    }
+
+    /// A received belief (tallied against the episode's true model).
+    pub fn on_belief(&mut self, b: &PedestrianBelief) {
+        if let Some(truth) = self.truth.get(&b.episode_id) {
+            self.tallies
+                .entry(b.episode_id)
+                .or_default()
+                .add(b, truth.name());
+        }
+    }
+
+    /// The deadline passed (call when `now >= deadline()`).
+    pub fn on_deadline(&mut self, now: Duration, out: &mut Vec<Output>) {
+        match self.phase {
+            Phase::Stepping { deadline, .. } if now >= deadline => match self.settings.mode {
+                SimMode::Lockstep => {
+                    let step = self.sim.step_index();
+                    let level = if self.sim.missed_deadlines == 0 {
+                        tracing::Level::WARN
+                    } else {
+                        tracing::Level::DEBUG
+                    };
+                    out.push(Output::Log(
+                        level,
+                        format!(
+                            "episode {} step {step}: no command within {} ms; applying {:?} \
+                             (missed deadline; further ones this episode at debug level)",
+                            self.sim.episode_id,
+                            self.settings.step_timeout.as_millis(),
+                            self.settings.default_action
+                        ),
+                    ));
+                    self.sim.missed_deadlines += 1;
+                    self.advance(self.settings.default_action, now, out);
+                }
+                SimMode::Realtime => {
+                    let step = self.sim.step_index();
+                    let (action, on_time) =
+                        self.held
+                            .at_tick(self.sim.episode_id, step, self.settings.default_action);
+                    if !on_time {
+                        self.sim.missed_deadlines += 1;
+                    }
+                    self.advance(action, now, out);
+                }
+            },
+            Phase::Gap { until } if now >= until => self.begin_episode(now, out),
+            Phase::Drain { until } if now >= until => self.phase = Phase::Done,
+            _ => {}
+        }
+    }
+
+    /// Applies the car's action for the current step, then publishes the
+    /// next observation or ends the episode.
+    fn advance(&mut self, action: Action, now: Duration, out: &mut Vec<Output>) {
+        let previous_deadline = match self.phase {
+            Phase::Stepping { deadline, .. } => deadline,
+            _ => now,
+        };
+        if self.sim.step(action).is_some() {
+            self.finish_episode(now, out);
+            return;
+        }
+        let step = self.sim.step_index();
+        if self.settings.status_period > 0 && step.is_multiple_of(self.settings.status_period) {
+            out.push(Output::Status(self.sim.status_msg()));
+        }
+        let deadline = match self.settings.mode {
+            SimMode::Lockstep => now + self.settings.step_timeout,
+            SimMode::Realtime => {
+                let period = self.settings.period;
+                let next = previous_deadline + period;
+                if next + period < now {
+                    out.push(Output::Log(
+                        tracing::Level::WARN,
+                        format!(
+                            "real-time loop is {} ms behind; skipping ahead",
+                            (now - next).as_millis()
+                        ),
+                    ));
+                    now + period
+                } else {
+                    next
+                }
+            }
+        };
+        self.publish_step(now, out, deadline);
+    }
+
+    fn finish_episode(&mut self, now: Duration, out: &mut Vec<Output>) {
+        out.push(Output::Status(self.sim.status_msg()));
+        self.close_record(out);
+        self.episode += 1;
+        if !self.more_episodes() {
+            self.episodes_ended_at = Some(now);
+        }
+        self.phase = if !self.more_episodes() {
+            if self.settings.final_drain > Duration::ZERO {
+                Phase::Drain {
+                    until: now + self.settings.final_drain,
+                }
+            } else {
+                Phase::Done
+            }
+        } else if self.settings.episode_gap > Duration::ZERO {
+            Phase::Gap {
+                until: now + self.settings.episode_gap,
+            }
+        } else {
+            self.begin_episode(now, out);
+            return;
+        };
+    }
+
+    fn close_record(&mut self, out: &mut Vec<Output>) {
+        let mut record = self.sim.finish_record();
+        if let Some(t) = self.tallies.get(&record.episode_id) {
+            t.apply_to(&mut record);
+        }
+        out.push(Output::EpisodeDone(record.clone()));
+        self.records.push(record);
+    }
+
+    /// A stop request: an episode in progress ends as interrupted (its
+    /// RUNNING status goes out); no drain.
+    pub fn stop(&mut self, now: Duration, out: &mut Vec<Output>) {
+        if let Phase::Stepping { .. } = self.phase {
+            out.push(Output::Status(self.sim.status_msg()));
+            self.close_record(out);
+        }
+        self.episodes_ended_at.get_or_insert(now);
+        self.phase = Phase::Done;
+    }
+
+    /// The summary so far (late beliefs included).
+    pub fn summary(&self, wall_time_s: f64) -> Summary {
+        let mut records = self.records.clone();
+        for r in &mut records {
+            if let Some(t) = self.tallies.get(&r.episode_id) {
+                t.apply_to(r);
+            }
+        }
+        Summary::new(self.settings.mode.name(), wall_time_s, records)
     }
 }

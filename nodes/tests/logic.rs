@@ -9,7 +9,7 @@ use lkmrl_agent::{
     ShieldReason,
 };
 use lkmrl_msgs::{ControlCommand, Header, Observation as ObsMsg, PedestrianBelief, Time};
-use lkmrl_nodes::config::MixOrder;
+use lkmrl_nodes::config::{MixOrder, PedModel};
 use lkmrl_nodes::inference_core::{build_filter, InferenceCore, InferenceEvent};
 use lkmrl_nodes::policy_core::{
     BeliefError, BeliefUse, PolicyCore, PolicyCoreConfig, PolicyEvent, Staleness,
@@ -392,33 +392,33 @@ fn realtime_holds_the_latest_command() {
 
 #[test]
 fn model_schedule_cycles_or_draws() {
-    let models: Vec<String> = HYPS.iter().map(|s| s.to_string()).collect();
-    let s = ModelSchedule::new("mix", &models, MixOrder::Cycle, 0);
+    let models = PedModel::ALL.to_vec();
+    let s = ModelSchedule::new(models.clone(), MixOrder::Cycle, 0);
     assert_eq!(
-        (0..5).map(|k| s.model(k)).collect::<Vec<_>>(),
+        (0..5).map(|k| s.model(k).name()).collect::<Vec<_>>(),
         vec![HYPS[0], HYPS[1], HYPS[2], HYPS[3], HYPS[0]]
     );
-    let r = ModelSchedule::new("mix", &models, MixOrder::Random, 3);
-    let drawn: Vec<&str> = (0..40).map(|k| r.model(k)).collect();
+    let r = ModelSchedule::new(models, MixOrder::Random, 3);
+    let drawn: Vec<&str> = (0..40).map(|k| r.model(k).name()).collect();
     assert_eq!(
         drawn,
-        (0..40).map(|k| r.model(k)).collect::<Vec<_>>(),
+        (0..40).map(|k| r.model(k).name()).collect::<Vec<_>>(),
         "seeded"
     );
     for h in HYPS {
         assert!(drawn.contains(&h), "{h} never drawn in 40 episodes");
     }
-    let one = ModelSchedule::new("level0_type3", &models, MixOrder::Random, 3);
-    assert!((0..5).all(|k| one.model(k) == "level0_type3"));
+    let one = ModelSchedule::new(vec![PedModel::Level0Type3], MixOrder::Random, 3);
+    assert!((0..5).all(|k| one.model(k) == PedModel::Level0Type3));
 }
 
 #[test]
 fn sim_core_runs_an_episode_and_reports_it() {
     let cfg = ScenarioConfig::default();
     let mut sim = SimCore::new(&cfg);
-    let ped = pedestrian_agent("level0_type2", &cfg, None).unwrap();
-    assert!(pedestrian_agent("level1", &cfg, None).is_err());
-    sim.begin(3, 42, "level0_type2", ped);
+    let ped = pedestrian_agent(PedModel::Level0Type2, &cfg, None).unwrap();
+    assert!(pedestrian_agent(PedModel::Level1, &cfg, None).is_err());
+    sim.begin(3, 42, PedModel::Level0Type2, ped);
     let first = sim.observation_msg();
     assert_eq!((first.episode_id, first.step), (3, 0));
     assert_eq!(first.values()[..6], first.values()[6..]);
@@ -435,10 +435,10 @@ fn sim_core_runs_an_episode_and_reports_it() {
     let record = sim.finish_record();
     assert_eq!(record.steps, status.step);
     assert_eq!(record.episode_id, 3);
-    assert!(["collision", "arrived", "timeout"].contains(&record.outcome.as_str()));
+    assert!(["collision", "arrived", "timeout"].contains(&record.outcome.name()));
     // Seeded: the same episode again gives the same record.
-    let ped = pedestrian_agent("level0_type2", &cfg, None).unwrap();
-    sim.begin(3, 42, "level0_type2", ped);
+    let ped = pedestrian_agent(PedModel::Level0Type2, &cfg, None).unwrap();
+    sim.begin(3, 42, PedModel::Level0Type2, ped);
     while sim.step(Action::Accelerate).is_none() {}
     assert_eq!(sim.finish_record(), record);
 }
@@ -447,8 +447,8 @@ fn sim_core_runs_an_episode_and_reports_it() {
 fn inference_core_resets_per_episode_and_notes_skips() {
     let cfg = ScenarioConfig::default();
     let names: Vec<String> = HYPS[..3].iter().map(|s| s.to_string()).collect();
-    assert!(build_filter(&hyps(), None, BeliefConfig::default(), &cfg).is_err());
-    let filter = build_filter(&names, None, BeliefConfig::default(), &cfg).unwrap();
+    assert!(build_filter(&PedModel::ALL, None, BeliefConfig::default(), &cfg).is_err());
+    let filter = build_filter(&PedModel::ALL[..3], None, BeliefConfig::default(), &cfg).unwrap();
     let mut core = InferenceCore::new(filter);
     let (b, events) = core.on_observation(&obs(0, 0));
     assert_eq!(events, vec![InferenceEvent::NewEpisode { episode: 0 }]);
@@ -476,10 +476,11 @@ fn percentiles_and_summary() {
     assert_eq!(percentile(&v, 1.0), Some(100.0));
     assert_eq!(percentile(&[f64::NAN, 3.0], 0.5), Some(3.0));
 
-    let rec = |id, model: &str, outcome: &str, t: Option<f64>| lkmrl_nodes::report::EpisodeRecord {
+    use lkmrl_nodes::report::EpisodeOutcome;
+    let rec = |id, model: &str, outcome, t: Option<f64>| lkmrl_nodes::report::EpisodeRecord {
         episode_id: id,
         pedestrian_model: model.into(),
-        outcome: outcome.into(),
+        outcome,
         steps: 100,
         time_to_destination: t,
         beliefs: 10,
@@ -492,9 +493,9 @@ fn percentiles_and_summary() {
         "lockstep",
         2.0,
         vec![
-            rec(0, "level0_type1", "collision", None),
-            rec(1, "level0_type1", "arrived", Some(5.0)),
-            rec(2, "level1", "arrived", Some(7.0)),
+            rec(0, "level0_type1", EpisodeOutcome::Collision, None),
+            rec(1, "level0_type1", EpisodeOutcome::Arrived, Some(5.0)),
+            rec(2, "level1", EpisodeOutcome::Arrived, Some(7.0)),
         ],
     );
     assert_eq!(s.rows.len(), 2);
@@ -513,4 +514,178 @@ fn percentiles_and_summary() {
         line.contains("COLLISION") && line.contains("acc  50%"),
         "{line}"
     );
+}
+
+/// The simulator run as a state machine, driven without DDS.
+mod sim_run {
+    use super::*;
+    use lkmrl_msgs::EpisodeStatus;
+    use lkmrl_nodes::config::{PedestrianChoice, SimulatorParams};
+    use lkmrl_nodes::report::EpisodeOutcome;
+    use lkmrl_nodes::sim_core::{Output, SimRun};
+
+    fn params(mode: SimMode) -> SimulatorParams {
+        SimulatorParams {
+            mode,
+            episodes: 2,
+            pedestrian_model: PedestrianChoice::Model(PedModel::Level0Type3),
+            step_timeout_ms: 100,
+            rate_hz: 20.0,
+            status_period_steps: 0,
+            final_drain_ms: 0,
+            ..SimulatorParams::default()
+        }
+    }
+
+    fn observations(out: &[Output]) -> Vec<(u32, u32)> {
+        out.iter()
+            .filter_map(|o| match o {
+                Output::Observation(m) => Some((m.episode_id, m.step)),
+                _ => None,
+            })
+            .collect()
+    }
+
+    fn answer(o: &(u32, u32), action: i8) -> ControlCommand {
+        ControlCommand {
+            episode_id: o.0,
+            step: o.1,
+            action,
+            ..Default::default()
+        }
+    }
+
+    use lkmrl_nodes::config::SimMode;
+
+    #[test]
+    fn lockstep_steps_on_each_command_and_brakes_on_a_missed_deadline() {
+        let mut run =
+            SimRun::new(&params(SimMode::Lockstep), ScenarioConfig::default(), None).unwrap();
+        let mut out = Vec::new();
+        let ms = Duration::from_millis;
+        run.start(ms(0), &mut out);
+        assert!(matches!(out[0], Output::Status(ref s) if s.outcome == EpisodeStatus::RUNNING));
+        assert_eq!(observations(&out), vec![(0, 0)]);
+        assert_eq!(run.deadline(), Some(ms(100)));
+        out.clear();
+        // A command of another step or episode is not the one waited for.
+        run.on_command(&answer(&(0, 5), 1), ms(1), &mut out);
+        run.on_command(&answer(&(7, 0), 1), ms(1), &mut out);
+        assert!(out.is_empty());
+        assert_eq!(run.stray_commands(), 1);
+        run.on_command(&answer(&(0, 0), 1), ms(2), &mut out);
+        assert_eq!(observations(&out), vec![(0, 1)]);
+        assert_eq!(run.deadline(), Some(ms(102)));
+        out.clear();
+        // Nothing by the deadline: a missed deadline, the default (brake).
+        run.on_deadline(ms(102), &mut out);
+        assert_eq!(observations(&out), vec![(0, 2)]);
+        assert!(out.iter().any(
+            |o| matches!(o, Output::Log(l, m) if *l == tracing::Level::WARN && m.contains("missed deadline"))
+        ));
+        // An unknown action code is applied as the default and counted.
+        out.clear();
+        run.on_command(&answer(&(0, 2), 5), ms(103), &mut out);
+        assert!(out
+            .iter()
+            .any(|o| matches!(o, Output::Log(_, m) if m.contains("unknown action code"))));
+        // Drive both episodes to their ends with ACCELERATE.
+        let mut t = 104;
+        let mut done = Vec::new();
+        while !run.is_done() {
+            let last = *observations(&out).last().unwrap();
+            out.clear();
+            run.on_command(&answer(&last, 1), ms(t), &mut out);
+            t += 1;
+            done.extend(out.iter().filter_map(|o| match o {
+                Output::EpisodeDone(r) => Some(r.clone()),
+                _ => None,
+            }));
+            if run.is_done() {
+                break;
+            }
+        }
+        assert_eq!(done.len(), 2);
+        assert_eq!(done[0].missed_deadlines, 2);
+        assert_eq!(done[1].missed_deadlines, 0);
+        assert!(done
+            .iter()
+            .all(|r| r.outcome != EpisodeOutcome::Interrupted));
+        let summary = run.summary(1.0);
+        assert_eq!(summary.total.episodes, 2);
+        assert_eq!(summary.total.missed_deadlines, 2);
+    }
+
+    #[test]
+    fn realtime_holds_the_latest_command_and_reports_lag() {
+        let mut run =
+            SimRun::new(&params(SimMode::Realtime), ScenarioConfig::default(), None).unwrap();
+        let mut out = Vec::new();
+        let ms = Duration::from_millis;
+        run.start(ms(0), &mut out);
+        assert_eq!(run.deadline(), Some(ms(50)));
+        run.on_command(&answer(&(0, 0), 1), ms(3), &mut out);
+        out.clear();
+        run.on_deadline(ms(50), &mut out);
+        assert_eq!(observations(&out), vec![(0, 1)]);
+        assert_eq!(run.deadline(), Some(ms(100)));
+        // No command for step 1: the held one applies, a missed deadline;
+        // the loop 300 ms late skips ahead and says so.
+        out.clear();
+        run.on_deadline(ms(400), &mut out);
+        assert!(out.iter().any(
+            |o| matches!(o, Output::Log(l, m) if *l == tracing::Level::WARN && m.contains("behind"))
+        ));
+        assert_eq!(run.deadline(), Some(ms(450)));
+        out.clear();
+        run.stop(ms(401), &mut out);
+        let record = out
+            .iter()
+            .find_map(|o| match o {
+                Output::EpisodeDone(r) => Some(r.clone()),
+                _ => None,
+            })
+            .unwrap();
+        assert_eq!(record.outcome, EpisodeOutcome::Interrupted);
+        assert_eq!(record.missed_deadlines, 1);
+        assert!(run.is_done());
+    }
+
+    #[test]
+    fn gaps_and_drain_are_deadlines_too() {
+        let mut p = params(SimMode::Lockstep);
+        p.episode_gap_ms = 30;
+        p.final_drain_ms = 20;
+        p.episodes = 2;
+        let mut run = SimRun::new(&p, ScenarioConfig::default(), None).unwrap();
+        let mut out = Vec::new();
+        let ms = Duration::from_millis;
+        run.start(ms(0), &mut out);
+        let mut t = 0u64;
+        let mut gaps = 0;
+        while !run.is_done() {
+            let deadline = run.deadline().unwrap();
+            let before = observations(&out).last().copied();
+            out.clear();
+            match before {
+                Some(o) => run.on_command(&answer(&o, 1), ms(t), &mut out),
+                None => {
+                    // In a pause: only its end moves the run on.
+                    gaps += 1;
+                    t = deadline.as_millis() as u64;
+                    run.on_deadline(deadline, &mut out);
+                }
+            }
+            t += 1;
+        }
+        assert_eq!(
+            gaps, 2,
+            "one gap between the episodes, one drain after them"
+        );
+        // A belief for a finished episode still counts (late delivery).
+        run.on_belief(&belief(1, 3, [0.1, 0.1, 0.7, 0.1]));
+        let s = run.summary(1.0);
+        assert_eq!(s.episodes.len(), 2);
+        assert_eq!(s.episodes[1].beliefs, 1);
+    }
 }

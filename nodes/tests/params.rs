@@ -1,8 +1,9 @@
 //! Parameter files, `-p` overrides and the `--ros-args` translation (no DDS).
 
-use lkmrl_nodes::cli::{fully_qualified, normalize_namespace, translate_ros_args};
-use lkmrl_nodes::config::{InferenceParams, PolicyParams, SimMode, SimulatorParams};
+use lkmrl_nodes::cli::translate_ros_args;
+use lkmrl_nodes::config::{InferenceParams, PedModel, PolicyParams, SimMode, SimulatorParams};
 use lkmrl_nodes::params::{self, node_pattern_matches, ParamError, ParamSources};
+use lkmrl_nodes::ros::{fully_qualified, normalize_namespace};
 use std::path::PathBuf;
 
 fn write(dir: &tempdir::TempDir, name: &str, text: &str) -> PathBuf {
@@ -97,7 +98,7 @@ fn file_entries_wildcards_order_and_overrides() {
         "-p wins, an integer is fine for a double"
     );
     assert!(!p.cola.enabled);
-    assert_eq!(p.hypotheses, vec!["level0_type1", "level1"]);
+    assert_eq!(p.hypotheses, vec![PedModel::Level0Type1, PedModel::Level1]);
     assert_eq!(loaded.matched_entries.len(), 3);
 }
 

@@ -25,16 +25,24 @@ fn count() {
     }
 }
 
+// SAFETY: every method forwards to `System` with the caller's arguments
+// unchanged, so the `GlobalAlloc` contract the caller upholds for us is the
+// one `System` needs; counting touches only an atomic and a thread-local
+// flag (`try_with`: no allocation, no panic during thread teardown).
 unsafe impl GlobalAlloc for CountingAllocator {
     unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
         count();
+        // SAFETY: `layout` is the caller's, valid for `alloc` by contract.
         unsafe { System.alloc(layout) }
     }
     unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
+        // SAFETY: `ptr` came from this allocator (i.e. from `System`) with
+        // this `layout`, by the caller's contract.
         unsafe { System.dealloc(ptr, layout) }
     }
     unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
         count();
+        // SAFETY: as for `dealloc`, and `new_size` is valid by contract.
         unsafe { System.realloc(ptr, layout, new_size) }
     }
 }

@@ -72,6 +72,9 @@ pub struct A3cConfig {
     /// Rewards are multiplied by this before learning (keeps value targets
     /// near unit scale; reported returns are unscaled).
     pub reward_scale: f32,
+    /// Scale the observation into about [-1, 1] with the scenario's ranges
+    /// (the normalisation stored with the model); `false` feeds it raw.
+    pub normalize_observations: bool,
     /// Learning rates, used in order; the next one is taken on a plateau.
     pub lr_schedule: Vec<f64>,
     pub adam_beta1: f64,
@@ -167,6 +170,7 @@ impl Default for A3cConfig {
             entropy_final: None,
             entropy_anneal_steps: 0,
             value_coef: 0.5,
+            normalize_observations: true,
             max_grad_norm: 5.0,
             reward_scale: 0.1,
             lr_schedule: vec![1e-4, 1e-5, 1e-6],

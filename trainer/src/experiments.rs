@@ -727,6 +727,8 @@ pub struct SafetyOptions {
     pub seed: u64,
     /// The rule car (its validated settings).
     pub rule: RuleCarConfig,
+    /// COLA's α.
+    pub alpha: f32,
     /// The command line, for the report.
     pub command: String,
 }
@@ -787,7 +789,10 @@ fn safety_cars(o: &SafetyOptions) -> Result<Vec<(CarCell, bool)>> {
                     net: Box::new(car1),
                     level1: Some(Box::new(ped1)),
                     buffer,
-                    config: ColaConfig::default(),
+                    config: ColaConfig {
+                        alpha: o.alpha,
+                        ..ColaConfig::default()
+                    },
                     oracle: false,
                 },
             ),

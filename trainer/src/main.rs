@@ -154,6 +154,10 @@ enum Command {
         /// COLA gradient buffer (default: <models>/cola_buffer.safetensors).
         #[arg(long)]
         buffer: Option<PathBuf>,
+        /// COLA's α (the value validated for the level-1 car,
+        /// docs/results/mode1.md).
+        #[arg(long, default_value_t = 0.01)]
+        alpha: f32,
         /// Output directory of the report and plot.
         #[arg(long, default_value = "docs/results")]
         out: PathBuf,
@@ -368,6 +372,7 @@ fn main() -> Result<()> {
             episodes,
             eval_seed,
             buffer,
+            alpha,
             out,
         } => {
             let o = lkmrl_trainer::experiments::SafetyOptions {
@@ -376,6 +381,7 @@ fn main() -> Result<()> {
                 out,
                 episodes,
                 seed: eval_seed,
+                alpha,
                 rule: lkmrl_sim::RuleCarConfig::default(),
                 command: std::env::args().collect::<Vec<_>>().join(" "),
             };

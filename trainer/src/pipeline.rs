@@ -129,7 +129,8 @@ fn run_stage(
     }
     let norm = match init {
         Some(n) => *n.normalization(),
-        None => net::scenario_normalization(scenario),
+        None if spec.a3c.normalize_observations => net::scenario_normalization(scenario),
+        None => lkmrl_agent::Normalization::identity(),
     };
     let mut state = match init {
         Some(n) => TrainState::new(

@@ -319,7 +319,7 @@ impl Context<'_> {
             diffs.push(p.ret.0);
             let _ = writeln!(
                 s,
-                "  - seed {seed}: {:.2} vs {:.2}, paired difference {:+.2} ± {:.2} → **{}**; collisions {:+.2} ± {:.2} points",
+                "  - seed {seed}: {:.3} vs {:.3}, paired difference {:+.3} ± {:.3} → **{}**; collisions {:+.2} ± {:.2} points",
                 ca.stats.mean_reward,
                 cb.stats.mean_reward,
                 p.ret.0,

@@ -37,19 +37,15 @@ fn main() -> ExitCode {
 fn run(startup: Startup<InferenceParams>) -> anyhow::Result<()> {
     let p = startup.params.clone();
     let mut core = inference_core::build(&p)?;
-    let executor = smol::LocalExecutor::new();
-    let (context, mut node) = startup.create_node()?;
-    let obs_sub =
-        ros::create_subscription::<Observation>(&mut node, LkTopic::Observation, p.qos_depth)?;
-    let belief_pub = ros::create_publisher::<PedestrianBelief>(
-        &mut node,
-        LkTopic::PedestrianBelief,
-        p.qos_depth,
-    )?;
+    let mut handle = startup.create_node()?;
+    let node = handle.node_mut();
+    let obs_sub = ros::create_subscription::<Observation>(node, LkTopic::Observation, p.qos_depth)?;
+    let belief_pub =
+        ros::create_publisher::<PedestrianBelief>(node, LkTopic::PedestrianBelief, p.qos_depth)?;
     let shutdown = startup.shutdown.clone();
     let (core_ref, obs_sub_ref, belief_pub_ref) = (&mut core, &obs_sub, &belief_pub);
 
-    let result = runtime::run_node(&executor, &mut node, move |_node| async move {
+    handle.run(move |_node| async move {
         let (core, obs_sub, belief_pub) = (core_ref, obs_sub_ref, belief_pub_ref);
         let mut observations = pin!(obs_sub.async_stream());
         let mut stop = pin!(shutdown.wait().fuse());
@@ -91,14 +87,5 @@ fn run(startup: Startup<InferenceParams>) -> anyhow::Result<()> {
         }
         tracing::info!("stopping after {count} beliefs");
         Ok(())
-    });
-    startup.rosout.detach();
-    drop(belief_pub);
-    drop(obs_sub);
-    // Node first (its drop signals the still existing spinner), then the
-    // executor with the spinner's endpoints, then the participant.
-    drop(node);
-    drop(executor);
-    drop(context);
-    result
+    })
 }

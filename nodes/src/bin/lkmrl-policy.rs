@@ -88,19 +88,18 @@ fn run(startup: Startup<PolicyParams>) -> anyhow::Result<()> {
     // node joins the network.
     let mut core = policy_core::build(&p)?;
     let origin = Instant::now();
-    let executor = smol::LocalExecutor::new();
-    let (context, mut node) = startup.create_node()?;
+    let mut handle = startup.create_node()?;
+    let node = handle.node_mut();
     let depth = p.qos_depth;
-    let obs_sub = ros::create_subscription::<Observation>(&mut node, LkTopic::Observation, depth)?;
+    let obs_sub = ros::create_subscription::<Observation>(node, LkTopic::Observation, depth)?;
     let belief_sub =
-        ros::create_subscription::<PedestrianBelief>(&mut node, LkTopic::PedestrianBelief, depth)?;
-    let cmd_pub =
-        ros::create_publisher::<ControlCommand>(&mut node, LkTopic::ControlCommand, depth)?;
+        ros::create_subscription::<PedestrianBelief>(node, LkTopic::PedestrianBelief, depth)?;
+    let cmd_pub = ros::create_publisher::<ControlCommand>(node, LkTopic::ControlCommand, depth)?;
     let shutdown = startup.shutdown.clone();
     let (core, obs_sub_ref, belief_sub_ref, cmd_pub_ref) =
         (&mut core, &obs_sub, &belief_sub, &cmd_pub);
 
-    let result = runtime::run_node(&executor, &mut node, move |_node| async move {
+    handle.run(move |_node| async move {
         let (obs_sub, belief_sub, cmd_pub) = (obs_sub_ref, belief_sub_ref, cmd_pub_ref);
         let mut observations = pin!(obs_sub.async_stream());
         let mut beliefs = pin!(belief_sub.async_stream());
@@ -165,15 +164,5 @@ fn run(startup: Startup<PolicyParams>) -> anyhow::Result<()> {
             c.assumption_violations
         );
         Ok(())
-    });
-    startup.rosout.detach();
-    drop(cmd_pub);
-    drop(obs_sub);
-    drop(belief_sub);
-    // Node first (its drop signals the still existing spinner), then the
-    // executor with the spinner's endpoints, then the participant.
-    drop(node);
-    drop(executor);
-    drop(context);
-    result
+    })
 }

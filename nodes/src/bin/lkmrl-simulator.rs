@@ -9,29 +9,22 @@
 //!   episode (held); a tick without the command of its step is a missed
 //!   deadline.
 //!
-//! Prints one line per episode and an end-of-run summary table
-//! (`--summary-json PATH` also writes it as JSON). See docs/nodes.md.
+//! The run itself is `lkmrl_nodes::sim_core::SimRun` (tested without DDS);
+//! this binary waits for its peers, feeds it messages and deadlines and
+//! publishes what it outputs, then prints the per-episode lines and the
+//! summary table (`--summary-json PATH` also writes it). See docs/nodes.md.
 
 use clap::Parser;
-use futures::stream::FusedStream;
 use futures::{FutureExt, StreamExt};
-use lkmrl_agent::PolicyNet;
 use lkmrl_msgs::{ControlCommand, EpisodeStatus, Observation, PedestrianBelief};
 use lkmrl_nodes::cli::{args_os, CommonArgs};
 use lkmrl_nodes::config::{SimMode, SimulatorParams, SIMULATOR_NODE};
-use lkmrl_nodes::report::{EpisodeRecord, Summary};
 use lkmrl_nodes::runtime::{self, Startup};
-use lkmrl_nodes::sim_core::{
-    classify_command, command_action, pedestrian_agent, BeliefTally, CommandMatch, HeldCommand,
-    ModelSchedule, SimCore,
-};
+use lkmrl_nodes::sim_core::{Output, SimRun};
 use lkmrl_nodes::{models, ros, LkTopic};
-use lkmrl_sim::{derive_seed, Action, ScenarioConfig};
-use ros2_client::{MessageInfo, Node, Publisher, ReadResult};
-use std::collections::BTreeMap;
-use std::future::Future;
+use ros2_client::{Node, Publisher};
 use std::path::PathBuf;
-use std::pin::{pin, Pin};
+use std::pin::pin;
 use std::process::ExitCode;
 use std::time::{Duration, Instant};
 
@@ -68,310 +61,9 @@ fn main() -> ExitCode {
     })
 }
 
-type CmdItem = ReadResult<(ControlCommand, MessageInfo)>;
-type BeliefItem = ReadResult<(PedestrianBelief, MessageInfo)>;
-
-enum Event {
-    Command(ControlCommand, Instant),
-    Deadline,
-    Stop,
-}
-
-/// How an episode loop ended.
-#[derive(PartialEq, Eq)]
-enum EpisodeEnd {
-    Finished,
-    Interrupted,
-}
-
-/// The node's topics and the bookkeeping every loop shares.
-struct Io<'a, C, B, S> {
-    cmds: Pin<&'a mut C>,
-    beliefs: Pin<&'a mut B>,
-    stop: Pin<&'a mut S>,
-    stopped: bool,
-    obs_pub: &'a Publisher<Observation>,
-    status_pub: &'a Publisher<EpisodeStatus>,
-    /// True pedestrian model of every episode started.
-    truth: BTreeMap<u32, String>,
-    tallies: BTreeMap<u32, BeliefTally>,
-    /// Commands for another episode than the current one.
-    stray_commands: u64,
-}
-
-struct EpisodeSettings {
-    mode: SimMode,
-    timeout: Duration,
-    period: Duration,
-    default_action: Action,
-    status_period: u32,
-}
-
-/// Counts a command that is not the one waited for.
-fn stray(sim: &mut SimCore, cmd: &ControlCommand, m: CommandMatch, strays: &mut u64) {
-    match m {
-        CommandMatch::OtherEpisode => {
-            *strays += 1;
-            tracing::debug!(
-                "ignoring command for episode {} step {} (current episode {})",
-                cmd.episode_id,
-                cmd.step,
-                sim.episode_id
-            );
-        }
-        CommandMatch::Late | CommandMatch::Early => {
-            sim.note_command(cmd, None);
-            tracing::debug!(
-                "ignoring command for step {} of episode {} (current step {})",
-                cmd.step,
-                cmd.episode_id,
-                sim.step_index()
-            );
-        }
-        CommandMatch::Current => {}
-    }
-}
-
-impl<C, B, S> Io<'_, C, B, S>
-where
-    C: FusedStream<Item = CmdItem>,
-    B: FusedStream<Item = BeliefItem>,
-    S: Future<Output = ()> + futures::future::FusedFuture,
-{
-    /// The next command, or the deadline, or a stop request; beliefs are
-    /// tallied on the way.
-    async fn next(&mut self, deadline: Instant) -> Event {
-        if self.stopped {
-            return Event::Stop;
-        }
-        let mut timer = FutureExt::fuse(smol::Timer::at(deadline));
-        loop {
-            futures::select_biased! {
-                _ = self.stop.as_mut() => {
-                    self.stopped = true;
-                    return Event::Stop;
-                }
-                r = self.cmds.select_next_some() => match r {
-                    Ok((cmd, _)) => return Event::Command(cmd, Instant::now()),
-                    Err(e) => tracing::warn!("cannot read a control command: {e:?}"),
-                },
-                r = self.beliefs.select_next_some() => match r {
-                    Ok((b, _)) => self.tally(&b),
-                    Err(e) => tracing::warn!("cannot read a belief: {e:?}"),
-                },
-                _ = timer => return Event::Deadline,
-            }
-        }
-    }
-
-    fn tally(&mut self, b: &PedestrianBelief) {
-        match self.truth.get(&b.episode_id) {
-            Some(truth) => self.tallies.entry(b.episode_id).or_default().add(b, truth),
-            None => tracing::debug!(
-                "belief for unknown episode {} (step {}) ignored",
-                b.episode_id,
-                b.step
-            ),
-        }
-    }
-
-    /// Sleeps until `until`, still reading (and tallying / dropping) input.
-    async fn pause(&mut self, until: Instant) -> bool {
-        loop {
-            match self.next(until).await {
-                Event::Deadline => return true,
-                Event::Stop => return false,
-                Event::Command(cmd, _) => tracing::debug!(
-                    "command for episode {} step {} between episodes ignored",
-                    cmd.episode_id,
-                    cmd.step
-                ),
-            }
-        }
-    }
-
-    async fn publish_observation(&self, sim: &SimCore) -> Instant {
-        let sent = Instant::now();
-        ros::publish(self.obs_pub, LkTopic::Observation, sim.observation_msg()).await;
-        sent
-    }
-
-    async fn publish_status(&self, sim: &SimCore) {
-        ros::publish(self.status_pub, LkTopic::EpisodeStatus, sim.status_msg()).await;
-    }
-
-    async fn lockstep_episode(&mut self, sim: &mut SimCore, s: &EpisodeSettings) -> EpisodeEnd {
-        loop {
-            let step = sim.step_index();
-            let sent = self.publish_observation(sim).await;
-            let deadline = sent + s.timeout;
-            let action = loop {
-                match self.next(deadline).await {
-                    Event::Command(cmd, at) => {
-                        let m = classify_command(&cmd, sim.episode_id, step);
-                        if m != CommandMatch::Current {
-                            stray(sim, &cmd, m, &mut self.stray_commands);
-                            continue;
-                        }
-                        let rtt = at.duration_since(sent).as_secs_f64() * 1e6;
-                        sim.note_command(&cmd, Some(rtt));
-                        match command_action(&cmd) {
-                            Some(a) => break Some(a),
-                            None => {
-                                tracing::warn!(
-                                    "episode {} step {step}: command has unknown action code {}; \
-                                     applying {:?}",
-                                    sim.episode_id,
-                                    cmd.action,
-                                    s.default_action
-                                );
-                                break None;
-                            }
-                        }
-                    }
-                    Event::Deadline => {
-                        if sim.missed_deadlines == 0 {
-                            tracing::warn!(
-                                "episode {} step {step}: no command within {} ms; applying {:?} \
-                                 (missed deadline; further ones this episode at debug level)",
-                                sim.episode_id,
-                                s.timeout.as_millis(),
-                                s.default_action
-                            );
-                        } else {
-                            tracing::debug!(
-                                "episode {} step {step}: missed deadline",
-                                sim.episode_id
-                            );
-                        }
-                        break None;
-                    }
-                    Event::Stop => return EpisodeEnd::Interrupted,
-                }
-            };
-            if action.is_none() {
-                sim.missed_deadlines += 1;
-            }
-            if sim.step(action.unwrap_or(s.default_action)).is_some() {
-                return EpisodeEnd::Finished;
-            }
-            if s.status_period > 0 && sim.step_index().is_multiple_of(s.status_period) {
-                self.publish_status(sim).await;
-            }
-        }
-    }
-
-    async fn realtime_episode(&mut self, sim: &mut SimCore, s: &EpisodeSettings) -> EpisodeEnd {
-        let mut held = HeldCommand::default();
-        let mut sent = self.publish_observation(sim).await;
-        let mut next_tick = sent + s.period;
-        loop {
-            match self.next(next_tick).await {
-                Event::Command(cmd, at) => {
-                    let step = sim.step_index();
-                    let m = classify_command(&cmd, sim.episode_id, step);
-                    if m == CommandMatch::Current {
-                        let rtt = at.duration_since(sent).as_secs_f64() * 1e6;
-                        sim.note_command(&cmd, Some(rtt));
-                    } else {
-                        stray(sim, &cmd, m, &mut self.stray_commands);
-                    }
-                    if m != CommandMatch::OtherEpisode && !held.offer(&cmd, sim.episode_id) {
-                        tracing::debug!("command with action code {} not held", cmd.action);
-                    }
-                }
-                Event::Deadline => {
-                    let step = sim.step_index();
-                    let (action, on_time) = held.at_tick(sim.episode_id, step, s.default_action);
-                    if !on_time {
-                        sim.missed_deadlines += 1;
-                        tracing::debug!(
-                            "episode {} step {step}: no command for this step by the tick; \
-                             applying {action:?}",
-                            sim.episode_id
-                        );
-                    }
-                    if sim.step(action).is_some() {
-                        return EpisodeEnd::Finished;
-                    }
-                    let now = Instant::now();
-                    next_tick += s.period;
-                    if next_tick + s.period < now {
-                        tracing::warn!(
-                            "real-time loop is {} ms behind; skipping ahead",
-                            (now - next_tick).as_millis()
-                        );
-                        next_tick = now + s.period;
-                    }
-                    sent = self.publish_observation(sim).await;
-                    if s.status_period > 0 && sim.step_index().is_multiple_of(s.status_period) {
-                        self.publish_status(sim).await;
-                    }
-                }
-                Event::Stop => return EpisodeEnd::Interrupted,
-            }
-        }
-    }
-
-    /// Waits until `want_readers` observation subscribers and (lock-step) a
-    /// command publisher matched. `Ok(false)` when stopped meanwhile.
-    async fn wait_for_peers(
-        &mut self,
-        node: &Node,
-        namespace: &str,
-        p: &SimulatorParams,
-    ) -> anyhow::Result<bool> {
-        let want_cmd = p.mode == SimMode::Lockstep && p.wait_for_command_publisher;
-        let obs_topic = LkTopic::Observation.full_name(namespace);
-        let cmd_topic = LkTopic::ControlCommand.full_name(namespace);
-        let started = Instant::now();
-        let mut last_report = started;
-        loop {
-            // Discovered endpoints on the DDS topics (this node has no reader of
-            // its own observations nor writer of commands, so all are remote).
-            let readers = node.subscription_count(&obs_topic);
-            let writers = node.publisher_count(&cmd_topic);
-            if readers >= p.wait_for_subscribers && (!want_cmd || writers >= 1) {
-                tracing::info!(
-                    "peers matched after {:.2} s: {readers} observation subscriber(s), {writers} \
-                     command publisher(s)",
-                    started.elapsed().as_secs_f64()
-                );
-                return Ok(true);
-            }
-            if p.start_timeout_s > 0.0 && started.elapsed().as_secs_f64() > p.start_timeout_s {
-                anyhow::bail!(
-                    "gave up after {} s waiting for peers: {readers}/{} observation subscribers, \
-                     {writers} command publisher(s){} — start the inference and policy nodes \
-                     (launch_scripts/run_nodes.sh) in the same domain and namespace, or set \
-                     wait_for_subscribers:=0 / wait_for_command_publisher:=false",
-                    p.start_timeout_s,
-                    p.wait_for_subscribers,
-                    if want_cmd { " (need 1)" } else { "" }
-                );
-            }
-            if last_report.elapsed() > Duration::from_secs(5) {
-                last_report = Instant::now();
-                tracing::info!(
-                    "waiting for peers: {readers}/{} observation subscribers, {writers} command \
-                     publisher(s)",
-                    p.wait_for_subscribers
-                );
-            }
-            if !self.pause(Instant::now() + Duration::from_millis(50)).await {
-                return Ok(false);
-            }
-        }
-    }
-}
-
-struct Prepared {
-    scenario: ScenarioConfig,
-    level1: Option<PolicyNet>,
-    schedule: ModelSchedule,
-}
-
-fn prepare(p: &SimulatorParams) -> anyhow::Result<Prepared> {
+/// The run from the parameters: scenario, models (a missing or corrupt
+/// file refuses start-up before the node joins the network).
+fn prepare(p: &SimulatorParams) -> anyhow::Result<SimRun> {
     let scenario = models::load_scenario(&p.scenario_file)?;
     let level1 = if p.uses_level1() {
         let (net, meta) = models::load_level1_pedestrian(&p.level1_pedestrian_model)?;
@@ -384,84 +76,116 @@ fn prepare(p: &SimulatorParams) -> anyhow::Result<Prepared> {
     } else {
         None
     };
-    let schedule = ModelSchedule::new(&p.pedestrian_model, &p.mix_models, p.mix_order, p.seed);
-    // Every model the schedule can pick must build now, not mid-run.
-    let used: Vec<&String> = if p.pedestrian_model == "mix" {
-        p.mix_models.iter().collect()
-    } else {
-        vec![&p.pedestrian_model]
-    };
-    for m in used {
-        pedestrian_agent(m, &scenario, level1.as_ref())?;
+    SimRun::new(p, scenario, level1)
+}
+
+fn log(level: tracing::Level, line: &str) {
+    match level {
+        tracing::Level::ERROR => tracing::error!("{line}"),
+        tracing::Level::WARN => tracing::warn!("{line}"),
+        tracing::Level::INFO => tracing::info!("{line}"),
+        _ => tracing::debug!("{line}"),
     }
-    Ok(Prepared {
-        scenario,
-        level1,
-        schedule,
-    })
+}
+
+/// Publishes (and logs) what the run output.
+async fn perform(
+    out: &mut Vec<Output>,
+    obs_pub: &Publisher<Observation>,
+    status_pub: &Publisher<EpisodeStatus>,
+) {
+    for o in out.drain(..) {
+        match o {
+            Output::Observation(m) => {
+                ros::publish(obs_pub, LkTopic::Observation, m).await;
+            }
+            Output::Status(m) => {
+                ros::publish(status_pub, LkTopic::EpisodeStatus, m).await;
+            }
+            Output::EpisodeDone(r) => tracing::info!("{}", r.line()),
+            Output::Log(level, line) => log(level, &line),
+        }
+    }
+}
+
+/// Waits until `p.wait_for_subscribers` observation subscribers and (in
+/// lock-step) a command publisher matched. `Ok(false)` when stopped first.
+async fn wait_for_peers(
+    node: &Node,
+    namespace: &str,
+    p: &SimulatorParams,
+    stop: &lkmrl_nodes::shutdown::Shutdown,
+) -> anyhow::Result<bool> {
+    let want_cmd = p.mode == SimMode::Lockstep && p.wait_for_command_publisher;
+    let obs_topic = LkTopic::Observation.full_name(namespace);
+    let cmd_topic = LkTopic::ControlCommand.full_name(namespace);
+    let started = Instant::now();
+    let mut last_report = started;
+    loop {
+        // Discovered endpoints on the DDS topics (this node has no reader of
+        // its own observations nor writer of commands, so all are remote).
+        let readers = node.subscription_count(&obs_topic);
+        let writers = node.publisher_count(&cmd_topic);
+        if readers >= p.wait_for_subscribers && (!want_cmd || writers >= 1) {
+            tracing::info!(
+                "peers matched after {:.2} s: {readers} observation subscriber(s), {writers} \
+                 command publisher(s)",
+                started.elapsed().as_secs_f64()
+            );
+            return Ok(true);
+        }
+        if p.start_timeout_s > 0.0 && started.elapsed().as_secs_f64() > p.start_timeout_s {
+            anyhow::bail!(
+                "gave up after {} s waiting for peers: {readers}/{} observation subscribers, \
+                 {writers} command publisher(s){} — start the inference and policy nodes \
+                 (launch_scripts/run_nodes.sh) in the same domain and namespace, or set \
+                 wait_for_subscribers:=0 / wait_for_command_publisher:=false",
+                p.start_timeout_s,
+                p.wait_for_subscribers,
+                if want_cmd { " (need 1)" } else { "" }
+            );
+        }
+        if last_report.elapsed() > Duration::from_secs(5) {
+            last_report = Instant::now();
+            tracing::info!(
+                "waiting for peers: {readers}/{} observation subscribers, {writers} command \
+                 publisher(s)",
+                p.wait_for_subscribers
+            );
+        }
+        if stop.requested() {
+            return Ok(false);
+        }
+        smol::Timer::after(Duration::from_millis(50)).await;
+    }
 }
 
 fn run(startup: Startup<SimulatorParams>) -> anyhow::Result<()> {
     let p = startup.params.clone();
-    let prepared = prepare(&p)?;
-    let executor = smol::LocalExecutor::new();
-    let (context, mut node) = startup.create_node()?;
+    let mut sim = prepare(&p)?;
+    let mut handle = startup.create_node()?;
     let depth = p.qos_depth;
-    let obs_pub = ros::create_publisher::<Observation>(&mut node, LkTopic::Observation, depth)?;
-    let status_pub =
-        ros::create_publisher::<EpisodeStatus>(&mut node, LkTopic::EpisodeStatus, depth)?;
-    let cmd_sub =
-        ros::create_subscription::<ControlCommand>(&mut node, LkTopic::ControlCommand, depth)?;
+    let node = handle.node_mut();
+    let obs_pub = ros::create_publisher::<Observation>(node, LkTopic::Observation, depth)?;
+    let status_pub = ros::create_publisher::<EpisodeStatus>(node, LkTopic::EpisodeStatus, depth)?;
+    let cmd_sub = ros::create_subscription::<ControlCommand>(node, LkTopic::ControlCommand, depth)?;
     let belief_sub =
-        ros::create_subscription::<PedestrianBelief>(&mut node, LkTopic::PedestrianBelief, depth)?;
+        ros::create_subscription::<PedestrianBelief>(node, LkTopic::PedestrianBelief, depth)?;
     let shutdown = startup.shutdown.clone();
     let namespace = startup.namespace.clone();
-    let refs = (
-        &obs_pub,
-        &status_pub,
-        &cmd_sub,
-        &belief_sub,
-        &prepared,
-        &p,
-        namespace.as_str(),
-    );
+    let (sim, obs_pub, status_pub, cmd_sub, belief_sub, p) =
+        (&mut sim, &obs_pub, &status_pub, &cmd_sub, &belief_sub, &p);
 
-    let result = runtime::run_node(&executor, &mut node, move |node| async move {
-        let (obs_pub, status_pub, cmd_sub, belief_sub, prepared, p, namespace) = refs;
-        let cmds = pin!(cmd_sub.async_stream());
-        let beliefs = pin!(belief_sub.async_stream());
-        let stop = pin!(shutdown.wait().fuse());
-        let mut io = Io {
-            cmds,
-            beliefs,
-            stop,
-            stopped: false,
-            obs_pub,
-            status_pub,
-            truth: BTreeMap::new(),
-            tallies: BTreeMap::new(),
-            stray_commands: 0,
-        };
+    handle.run(move |node| async move {
         if p.wait_for_subscribers > 0 || p.mode == SimMode::Lockstep && p.wait_for_command_publisher
         {
-            if !io.wait_for_peers(node, namespace, p).await? {
+            if !wait_for_peers(node, &namespace, p, &shutdown).await? {
                 tracing::info!("stopped before the first episode");
                 return Ok(());
             }
-            if !io
-                .pause(Instant::now() + Duration::from_millis(p.start_delay_ms))
-                .await
-            {
-                return Ok(());
-            }
+            // Lets both sides of every reader/writer pair finish matching.
+            smol::Timer::after(Duration::from_millis(p.start_delay_ms)).await;
         }
-        let settings = EpisodeSettings {
-            mode: p.mode,
-            timeout: Duration::from_millis(p.step_timeout_ms),
-            period: Duration::from_secs_f64(1.0 / p.rate_hz),
-            default_action: p.default_action.action(),
-            status_period: p.status_period_steps,
-        };
         tracing::info!(
             "{} mode, {} episodes of {}{}",
             p.mode.name(),
@@ -470,67 +194,51 @@ fn run(startup: Startup<SimulatorParams>) -> anyhow::Result<()> {
             } else {
                 p.episodes.to_string()
             },
-            p.pedestrian_model,
-            if p.pedestrian_model == "mix" {
-                format!(" {:?} ({:?})", p.mix_models, p.mix_order)
+            String::from(p.pedestrian_model),
+            if p.pedestrian_model == lkmrl_nodes::config::PedestrianChoice::Mix {
+                format!(
+                    " {:?} ({:?})",
+                    lkmrl_nodes::config::model_names(&p.mix_models),
+                    p.mix_order
+                )
             } else {
                 String::new()
             }
         );
-        let mut sim = SimCore::new(&prepared.scenario);
-        let mut records: Vec<EpisodeRecord> = Vec::new();
-        let started = Instant::now();
-        let mut episode: u32 = 0;
-        while p.episodes == 0 || episode < p.episodes {
-            let model = prepared.schedule.model(episode).to_string();
-            let seed = derive_seed(p.seed, episode as u64);
-            let ped = pedestrian_agent(&model, &prepared.scenario, prepared.level1.as_ref())?;
-            sim.begin(episode, seed, &model, ped);
-            io.truth.insert(episode, model);
-            io.publish_status(&sim).await;
-            let end = match settings.mode {
-                SimMode::Lockstep => io.lockstep_episode(&mut sim, &settings).await,
-                SimMode::Realtime => io.realtime_episode(&mut sim, &settings).await,
-            };
-            // The final status (the outcome; RUNNING when interrupted).
-            io.publish_status(&sim).await;
-            let mut record = sim.finish_record();
-            if let Some(t) = io.tallies.get(&episode) {
-                t.apply_to(&mut record);
+        let mut commands = pin!(cmd_sub.async_stream());
+        let mut beliefs = pin!(belief_sub.async_stream());
+        let mut stop = pin!(shutdown.wait().fuse());
+        let origin = Instant::now();
+        let mut out = Vec::new();
+        sim.start(origin.elapsed(), &mut out);
+        perform(&mut out, obs_pub, status_pub).await;
+        while let Some(deadline) = sim.deadline() {
+            let mut timer = FutureExt::fuse(smol::Timer::at(origin + deadline));
+            futures::select_biased! {
+                _ = stop => {
+                    tracing::info!("stop requested");
+                    sim.stop(origin.elapsed(), &mut out);
+                }
+                r = commands.select_next_some() => match r {
+                    Ok((cmd, _)) => sim.on_command(&cmd, origin.elapsed(), &mut out),
+                    Err(e) => tracing::warn!("cannot read a control command: {e:?}"),
+                },
+                r = beliefs.select_next_some() => match r {
+                    Ok((b, _)) => sim.on_belief(&b),
+                    Err(e) => tracing::warn!("cannot read a belief: {e:?}"),
+                },
+                _ = timer => sim.on_deadline(origin.elapsed(), &mut out),
             }
-            tracing::info!("{}", record.line());
-            records.push(record);
-            episode += 1;
-            if end == EpisodeEnd::Interrupted {
-                tracing::info!("stop requested: episode {} interrupted", episode - 1);
-                break;
-            }
-            if p.episode_gap_ms > 0
-                && !io
-                    .pause(Instant::now() + Duration::from_millis(p.episode_gap_ms))
-                    .await
-            {
-                break;
-            }
+            perform(&mut out, obs_pub, status_pub).await;
         }
-        let wall = started.elapsed().as_secs_f64();
-        // Late beliefs/commands of the last steps.
-        if !io.stopped && p.final_drain_ms > 0 {
-            io.pause(Instant::now() + Duration::from_millis(p.final_drain_ms))
-                .await;
-        }
-        for r in &mut records {
-            if let Some(t) = io.tallies.get(&r.episode_id) {
-                t.apply_to(r);
-            }
-        }
-        if io.stray_commands > 0 {
+        if sim.stray_commands() > 0 {
             tracing::info!(
                 "{} commands for other episodes were ignored",
-                io.stray_commands
+                sim.stray_commands()
             );
         }
-        let summary = Summary::new(p.mode.name(), wall, records);
+        let wall = sim.episodes_ended_at().unwrap_or_else(|| origin.elapsed());
+        let summary = sim.summary(wall.as_secs_f64());
         println!("\n{}", summary.table());
         if !p.summary_json.is_empty() {
             let json = serde_json::to_string_pretty(&summary)?;
@@ -542,16 +250,5 @@ fn run(startup: Startup<SimulatorParams>) -> anyhow::Result<()> {
         // Keep the writers up so reliable readers get the final status.
         smol::Timer::after(Duration::from_millis(p.shutdown_linger_ms)).await;
         Ok(())
-    });
-    startup.rosout.detach();
-    drop(obs_pub);
-    drop(status_pub);
-    drop(cmd_sub);
-    drop(belief_sub);
-    // Node first (its drop signals the still existing spinner), then the
-    // executor with the spinner's endpoints, then the participant.
-    drop(node);
-    drop(executor);
-    drop(context);
-    result
+    })
 }
