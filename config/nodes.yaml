@@ -90,6 +90,9 @@ policy:
     # uniform prior (warned once per episode) and keeps commanding.
     belief_timeout_ms: 250
     max_belief_lag_steps: 10
+    # Wait at most this long for the belief of the observation's own step
+    # before deciding (0 = decide on the latest belief at once).
+    belief_wait_ms: 5
     cola:
       # COLA online adaptation on/off (off = the base policy as trained).
       enabled: true

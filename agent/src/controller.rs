@@ -74,6 +74,16 @@ pub enum Override {
     NonFiniteProbabilities,
     /// The safety shield replaced the proposal.
     Shield(ShieldReason),
+    /// The observation is older than one already decided on (a step of the
+    /// current episode before the latest, or a step of an episode already
+    /// left): BRAKE, and nothing in the controller changes. Raised by the
+    /// node's core, which sees the message order.
+    OutOfOrder {
+        episode: u32,
+        step: u32,
+        latest_episode: u32,
+        latest_step: u32,
+    },
 }
 
 impl Override {
@@ -99,6 +109,16 @@ impl fmt::Display for Override {
                 )
             }
             Override::Shield(r) => write!(f, "{r}"),
+            Override::OutOfOrder {
+                episode,
+                step,
+                latest_episode,
+                latest_step,
+            } => write!(
+                f,
+                "out-of-order observation (episode {episode} step {step}) after episode \
+                 {latest_episode} step {latest_step}; braking, nothing adapted"
+            ),
         }
     }
 }
@@ -191,7 +211,8 @@ impl CarController {
         }
     }
 
-    fn cola_updates(&self) -> u32 {
+    /// COLA updates applied to the actor so far this episode.
+    pub fn cola_updates(&self) -> u32 {
         self.cola()
             .map_or(0, |c| c.stats().updates_applied.min(u32::MAX as u64) as u32)
     }

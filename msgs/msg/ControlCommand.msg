@@ -36,9 +36,11 @@ uint8 OVERRIDE_NON_FINITE_POLICY=2
 uint8 OVERRIDE_SHIELD=3
 uint8 OVERRIDE_ASSUMPTION_VIOLATION=4
 uint8 OVERRIDE_NO_SAFE_ACTION=5
+uint8 OVERRIDE_OUT_OF_ORDER=6
 # OVERRIDE_NONE unless safety_override; SHIELD: the braking envelope refused the
 # proposal; ASSUMPTION_VIOLATION: the pedestrian was seen outside the assumed
-# dynamics bounds; NO_SAFE_ACTION: no action keeps the guarantee any more.
+# dynamics bounds; NO_SAFE_ACTION: no action keeps the guarantee any more;
+# OUT_OF_ORDER: an observation older than one already answered (BRAKE).
 uint8 override_kind
 # The policy's own action before the shield (ACCELERATE, CRUISE or BRAKE; BRAKE when
 # the input gate refused the observation).

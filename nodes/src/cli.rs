@@ -154,10 +154,22 @@ pub fn translate_ros_args<I: IntoIterator<Item = String>>(args: I) -> Result<Vec
     Ok(out)
 }
 
-/// `std::env::args()` through [`translate_ros_args`]; exits with a message
-/// (code 2, as clap does) when the ROS arguments are malformed.
+/// The process arguments through [`translate_ros_args`]; exits with a
+/// message (code 2, as clap does) when an argument is not UTF-8 or the ROS
+/// arguments are malformed.
 pub fn args_os() -> Vec<String> {
-    match translate_ros_args(std::env::args()) {
+    let args = std::env::args_os().enumerate().map(|(i, a)| {
+        a.into_string().map_err(|bad| {
+            format!(
+                "argument {i} ({:?}) is not valid UTF-8; names, paths and values must be",
+                bad.to_string_lossy()
+            )
+        })
+    });
+    match args
+        .collect::<Result<Vec<String>, String>>()
+        .and_then(translate_ros_args)
+    {
         Ok(args) => args,
         Err(e) => {
             eprintln!("error: {e}");

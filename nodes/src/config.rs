@@ -476,6 +476,10 @@ pub struct PolicyParams {
     /// A belief more than this many steps behind the observation (or for
     /// another episode) is stale → uniform prior.
     pub max_belief_lag_steps: u32,
+    /// Before deciding on an observation, wait at most this long for the
+    /// belief of the same step (the inference node computes it from the
+    /// same observation); 0 decides on whatever belief is there.
+    pub belief_wait_ms: u64,
     /// Scenario YAML (observation ranges of the safety gate); empty = SPEC defaults.
     pub scenario_file: String,
     pub qos_depth: usize,
@@ -494,6 +498,7 @@ impl Default for PolicyParams {
             hypotheses: PedModel::ALL.to_vec(),
             belief_timeout_ms: 250,
             max_belief_lag_steps: 10,
+            belief_wait_ms: 5,
             scenario_file: String::new(),
             qos_depth: DEFAULT_QOS_DEPTH,
             cola: ColaParams::default(),
@@ -510,6 +515,13 @@ impl Validate for PolicyParams {
         }
         if self.belief_timeout_ms == 0 {
             return Err("belief_timeout_ms must be at least 1".into());
+        }
+        if self.belief_wait_ms >= self.belief_timeout_ms {
+            return Err(format!(
+                "belief_wait_ms ({}) must be below belief_timeout_ms ({}): a belief waited for \
+                 that long is stale already",
+                self.belief_wait_ms, self.belief_timeout_ms
+            ));
         }
         if self.qos_depth == 0 {
             return Err("qos_depth must be at least 1".into());

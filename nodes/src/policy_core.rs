@@ -15,7 +15,7 @@ use lkmrl_agent::{
     PolicyNet, Role, ShieldReason,
 };
 use lkmrl_msgs::{ControlCommand, Observation as ObservationMsg, PedestrianBelief};
-use lkmrl_sim::{Action, RuleCar};
+use lkmrl_sim::{one_hot, Action, RuleCar};
 use std::time::Duration;
 
 /// Settings of [`PolicyCore`] besides the controller.
@@ -112,6 +112,18 @@ pub enum PolicyEvent {
     },
 }
 
+/// Where an observation stands in the message order.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Arrival {
+    /// The next (or a later) step of the current episode.
+    Next,
+    /// The step decided last.
+    Duplicate,
+    /// An earlier step, or a step of an episode already left.
+    Stale,
+    NewEpisode,
+}
+
 /// One decision with what the node reports about it.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct PolicyDecision {
@@ -134,6 +146,7 @@ pub fn override_kind(reason: Option<&Override>) -> u8 {
         Some(Override::Shield(ShieldReason::NoSafeAction { .. })) => {
             ControlCommand::OVERRIDE_NO_SAFE_ACTION
         }
+        Some(Override::OutOfOrder { .. }) => ControlCommand::OVERRIDE_OUT_OF_ORDER,
     }
 }
 
@@ -193,6 +206,11 @@ pub struct PolicyCounts {
     pub shield_overrides: u64,
     /// Of those, for a pedestrian outside the assumed bounds.
     pub assumption_violations: u64,
+    /// Observations of a step already decided on (answered with the same
+    /// command again; COLA not stepped twice).
+    pub duplicates: u64,
+    /// Observations older than one already decided on (BRAKE, no state change).
+    pub out_of_order: u64,
 }
 
 #[derive(Debug, Clone)]
@@ -203,6 +221,9 @@ struct StoredBelief {
     received: Duration,
 }
 
+/// Episodes left recently; their late observations are out of order.
+const RECENT_EPISODES: usize = 4;
+
 /// Observation + latest belief → command.
 pub struct PolicyCore {
     controller: CarController,
@@ -211,6 +232,10 @@ pub struct PolicyCore {
     cfg: PolicyCoreConfig,
     episode: Option<u32>,
     last_step: Option<u32>,
+    /// The decision of `(episode, last_step)`, answered again on a duplicate.
+    last_decision: Option<PolicyDecision>,
+    /// Ids of the episodes left before the current one (ring).
+    recent: [Option<u32>; RECENT_EPISODES],
     belief: Option<StoredBelief>,
     /// Scratch for mapping a belief message (kept to reuse its capacity).
     mapped: Vec<f32>,
@@ -235,6 +260,8 @@ impl PolicyCore {
             cfg,
             episode: None,
             last_step: None,
+            last_decision: None,
+            recent: [None; RECENT_EPISODES],
             belief: None,
             in_fallback: false,
             fallback_warned: false,
@@ -333,8 +360,13 @@ impl PolicyCore {
     }
 
     fn start_episode(&mut self, episode: u32) {
+        if let Some(previous) = self.episode.filter(|&p| p != episode) {
+            self.recent.rotate_right(1);
+            self.recent[0] = Some(previous);
+        }
         self.episode = Some(episode);
         self.last_step = None;
+        self.last_decision = None;
         self.in_fallback = false;
         self.fallback_warned = false;
         self.recovery_reported = false;
@@ -367,13 +399,53 @@ impl PolicyCore {
         Ok(b.step)
     }
 
-    /// Decides on one observation received at `now`.
-    pub fn decide(&mut self, obs: &ObservationMsg, now: Duration) -> PolicyDecision {
-        let new_episode = self.episode != Some(obs.episode_id)
-            || (obs.step == 0 && self.last_step.is_some_and(|s| s > 0));
-        if new_episode {
-            self.start_episode(obs.episode_id);
+    /// True when the stored belief is of this episode and at least `step`
+    /// (the node waits for it, up to `belief_wait_ms`, before deciding).
+    pub fn has_belief_for(&self, episode: u32, step: u32) -> bool {
+        self.belief
+            .as_ref()
+            .is_some_and(|b| b.episode == episode && b.step >= step)
+    }
+
+    /// Where an observation stands in the message order.
+    fn arrival(&self, obs: &ObservationMsg) -> Arrival {
+        let (e, t) = (obs.episode_id, obs.step);
+        match (self.episode, self.last_step) {
+            (Some(cur), Some(last)) if cur == e => {
+                if t == last {
+                    Arrival::Duplicate
+                } else if t < last && t != 0 {
+                    Arrival::Stale
+                } else if t == 0 && last > 0 {
+                    Arrival::NewEpisode // the same id restarted (a new simulator)
+                } else {
+                    Arrival::Next
+                }
+            }
+            // A step of an episode left recently (not a restart at step 0).
+            _ if t != 0 && self.recent.contains(&Some(e)) => Arrival::Stale,
+            _ => Arrival::NewEpisode,
         }
+    }
+
+    /// Decides on one observation received at `now`. A duplicate gets the
+    /// same command again; an observation older than one already decided on
+    /// gets BRAKE and changes nothing (no COLA step, no reset).
+    pub fn decide(&mut self, obs: &ObservationMsg, now: Duration) -> PolicyDecision {
+        let arrival = self.arrival(obs);
+        match arrival {
+            Arrival::Duplicate => {
+                if let Some(d) = self.last_decision {
+                    self.counts.decisions += 1;
+                    self.counts.duplicates += 1;
+                    return d;
+                }
+            }
+            Arrival::Stale => return self.out_of_order(obs),
+            Arrival::NewEpisode => self.start_episode(obs.episode_id),
+            Arrival::Next => {}
+        }
+        let new_episode = arrival == Arrival::NewEpisode;
         self.last_step = Some(obs.step);
         let values = obs.values();
 
@@ -397,10 +469,40 @@ impl PolicyCore {
         };
         let decision = self.controller.decide(obs.step, &values, belief);
         self.count(obs, &decision);
-        PolicyDecision {
+        let d = PolicyDecision {
             decision,
             belief: belief_use,
             new_episode,
+        };
+        self.last_decision = Some(PolicyDecision {
+            new_episode: false,
+            ..d
+        });
+        d
+    }
+
+    /// BRAKE for an out-of-order observation; no state changes.
+    fn out_of_order(&mut self, obs: &ObservationMsg) -> PolicyDecision {
+        let reason = Override::OutOfOrder {
+            episode: obs.episode_id,
+            step: obs.step,
+            latest_episode: self.episode.unwrap_or(0),
+            latest_step: self.last_step.unwrap_or(0),
+        };
+        self.counts.out_of_order += 1;
+        let decision = CarDecision {
+            action: Action::Decelerate,
+            proposed: None,
+            probs: one_hot(Action::Decelerate),
+            override_reason: Some(reason),
+            plan: None,
+            cola_updates: self.controller.cola_updates(),
+        };
+        self.count(obs, &decision);
+        PolicyDecision {
+            decision,
+            belief: BeliefUse::Prior,
+            new_episode: false,
         }
     }
 

@@ -2,7 +2,7 @@
 //! line, and the end-of-run summary (table and JSON).
 
 use serde::{Deserialize, Serialize};
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, VecDeque};
 use std::fmt::Write as _;
 
 /// Percentile by the nearest-rank method (`q` in [0, 1]); `None` when empty.
@@ -17,17 +17,6 @@ pub fn percentile(values: &[f64], q: f64) -> Option<f64> {
     v.sort_by(|a, b| a.total_cmp(b));
     let rank = (q.clamp(0.0, 1.0) * v.len() as f64).ceil() as usize;
     Some(v[rank.clamp(1, v.len()) - 1])
-}
-
-fn mean(values: impl IntoIterator<Item = f64>) -> Option<f64> {
-    let (mut s, mut n) = (0.0, 0usize);
-    for v in values {
-        if v.is_finite() {
-            s += v;
-            n += 1;
-        }
-    }
-    (n > 0).then(|| s / n as f64)
 }
 
 /// How an episode ended, as the simulator reports it.
@@ -190,63 +179,233 @@ pub struct SummaryRow {
     pub round_trip_p99_us: Option<f64>,
 }
 
-impl SummaryRow {
-    pub fn of(name: &str, eps: &[&EpisodeRecord]) -> SummaryRow {
-        let count = |o: EpisodeOutcome| eps.iter().filter(|e| e.outcome == o).count();
-        let finished = eps
-            .iter()
-            .filter(|e| e.outcome != EpisodeOutcome::Interrupted)
-            .count();
-        let collisions = count(EpisodeOutcome::Collision);
-        let lat: Vec<f64> = eps
-            .iter()
-            .flat_map(|e| e.decision_latency_us.iter().copied())
-            .collect();
-        let rtt: Vec<f64> = eps
-            .iter()
-            .flat_map(|e| e.round_trip_us.iter().copied())
-            .collect();
-        let beliefs: u64 = eps.iter().map(|e| e.beliefs as u64).sum();
-        let correct: u64 = eps.iter().map(|e| e.beliefs_correct as u64).sum();
-        let with_final: Vec<bool> = eps
-            .iter()
-            .filter_map(|e| e.final_belief.as_ref().map(|b| *b == e.pedestrian_model))
-            .collect();
+/// A finite-only running mean.
+#[derive(Debug, Clone, Copy, Default)]
+struct MeanAcc {
+    sum: f64,
+    n: u64,
+}
+
+impl MeanAcc {
+    fn add(&mut self, v: f64) {
+        if v.is_finite() {
+            self.sum += v;
+            self.n += 1;
+        }
+    }
+
+    fn get(&self) -> Option<f64> {
+        (self.n > 0).then(|| self.sum / self.n as f64)
+    }
+}
+
+/// Latency samples kept per summary row. Below this every sample is kept
+/// and percentiles are exact; above it a uniform reservoir sample of this
+/// size is (Algorithm R, fixed seed), so memory stays bounded on endless
+/// runs.
+pub const LATENCY_SAMPLES: usize = 1 << 16;
+
+/// A bounded uniform sample of a stream (deterministic).
+#[derive(Debug, Clone)]
+struct Reservoir {
+    values: Vec<f64>,
+    seen: u64,
+    rng: u64,
+}
+
+impl Default for Reservoir {
+    fn default() -> Self {
+        Self {
+            values: Vec::new(),
+            seen: 0,
+            rng: 0x9E37_79B9_7F4A_7C15,
+        }
+    }
+}
+
+impl Reservoir {
+    fn add(&mut self, v: f64) {
+        if !v.is_finite() {
+            return;
+        }
+        self.seen += 1;
+        if self.values.len() < LATENCY_SAMPLES {
+            self.values.push(v);
+            return;
+        }
+        // splitmix64: a uniform index in [0, seen).
+        self.rng = self.rng.wrapping_add(0x9E37_79B9_7F4A_7C15);
+        let mut z = self.rng;
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        let j = ((z ^ (z >> 31)) % self.seen) as usize;
+        if j < LATENCY_SAMPLES {
+            self.values[j] = v;
+        }
+    }
+}
+
+/// One row of the summary, built one episode at a time in bounded memory.
+#[derive(Debug, Clone, Default)]
+struct RowAccumulator {
+    episodes: usize,
+    collisions: usize,
+    arrivals: usize,
+    timeouts: usize,
+    interrupted: usize,
+    car_return: MeanAcc,
+    time_to_destination: MeanAcc,
+    car_speed: MeanAcc,
+    min_distance: Option<f64>,
+    beliefs: u64,
+    beliefs_correct: u64,
+    with_final_belief: u64,
+    final_belief_correct: u64,
+    cola_updates: MeanAcc,
+    missed_deadlines: u64,
+    safety_overrides: u64,
+    shield_overrides: u64,
+    assumption_violations: u64,
+    belief_fallback_steps: u64,
+    commands: u64,
+    decision_latency: Reservoir,
+    round_trip: Reservoir,
+}
+
+impl RowAccumulator {
+    fn add(&mut self, e: &EpisodeRecord) {
+        self.episodes += 1;
+        match e.outcome {
+            EpisodeOutcome::Collision => self.collisions += 1,
+            EpisodeOutcome::Arrived => self.arrivals += 1,
+            EpisodeOutcome::Timeout => self.timeouts += 1,
+            EpisodeOutcome::Interrupted => self.interrupted += 1,
+            EpisodeOutcome::Running => {}
+        }
+        self.car_return.add(e.car_return);
+        if let Some(t) = e.time_to_destination {
+            self.time_to_destination.add(t);
+        }
+        self.car_speed.add(e.mean_car_speed);
+        if e.min_distance.is_finite() {
+            self.min_distance = Some(
+                self.min_distance
+                    .map_or(e.min_distance, |d| d.min(e.min_distance)),
+            );
+        }
+        self.beliefs += e.beliefs as u64;
+        self.beliefs_correct += e.beliefs_correct as u64;
+        if let Some(b) = &e.final_belief {
+            self.with_final_belief += 1;
+            self.final_belief_correct += u64::from(*b == e.pedestrian_model);
+        }
+        self.cola_updates.add(e.cola_updates as f64);
+        self.missed_deadlines += e.missed_deadlines as u64;
+        self.safety_overrides += e.safety_overrides as u64;
+        self.shield_overrides += e.shield_overrides as u64;
+        self.assumption_violations += e.assumption_violations as u64;
+        self.belief_fallback_steps += e.belief_fallback_steps as u64;
+        self.commands += e.commands as u64;
+        for &v in &e.decision_latency_us {
+            self.decision_latency.add(v);
+        }
+        for &v in &e.round_trip_us {
+            self.round_trip.add(v);
+        }
+    }
+
+    fn row(&self, name: &str) -> SummaryRow {
+        let finished = self.episodes - self.interrupted;
+        let ratio = |a: u64, b: u64| (b > 0).then(|| a as f64 / b as f64);
+        let lat = &self.decision_latency.values;
+        let rtt = &self.round_trip.values;
         SummaryRow {
             pedestrian_model: name.to_string(),
-            episodes: eps.len(),
-            collisions,
-            arrivals: count(EpisodeOutcome::Arrived),
-            timeouts: count(EpisodeOutcome::Timeout),
-            interrupted: count(EpisodeOutcome::Interrupted),
-            collision_rate: if finished > 0 {
-                collisions as f64 / finished as f64
+            episodes: self.episodes,
+            collisions: self.collisions,
+            arrivals: self.arrivals,
+            timeouts: self.timeouts,
+            interrupted: self.interrupted,
+            collision_rate: ratio(self.collisions as u64, finished as u64).unwrap_or(0.0),
+            mean_return: self.car_return.get(),
+            mean_time_to_destination: self.time_to_destination.get(),
+            mean_car_speed: self.car_speed.get(),
+            min_distance: self.min_distance,
+            belief_accuracy: ratio(self.beliefs_correct, self.beliefs),
+            final_belief_accuracy: ratio(self.final_belief_correct, self.with_final_belief),
+            mean_cola_updates: self.cola_updates.get(),
+            missed_deadlines: self.missed_deadlines,
+            safety_overrides: self.safety_overrides,
+            shield_overrides: self.shield_overrides,
+            assumption_violations: self.assumption_violations,
+            belief_fallback_steps: self.belief_fallback_steps,
+            commands: self.commands,
+            decision_latency_p50_us: percentile(lat, 0.5),
+            decision_latency_p99_us: percentile(lat, 0.99),
+            round_trip_p50_us: percentile(rtt, 0.5),
+            round_trip_p99_us: percentile(rtt, 0.99),
+        }
+    }
+}
+
+/// Episode records listed in a summary: the latest ones (every episode of
+/// a run up to this length; the aggregate rows always cover all).
+pub const LISTED_EPISODES: usize = 1000;
+
+/// Builds a [`Summary`] one episode at a time; its memory does not grow
+/// with the number of episodes (runs with `episodes: 0` go on for ever).
+#[derive(Debug, Clone, Default)]
+pub struct SummaryBuilder {
+    rows: BTreeMap<String, RowAccumulator>,
+    total: RowAccumulator,
+    steps: u64,
+    listed: VecDeque<EpisodeRecord>,
+    omitted: u64,
+}
+
+impl SummaryBuilder {
+    pub fn add(&mut self, record: EpisodeRecord) {
+        self.total.add(&record);
+        match self.rows.get_mut(&record.pedestrian_model) {
+            Some(row) => row.add(&record),
+            None => {
+                let mut row = RowAccumulator::default();
+                row.add(&record);
+                self.rows.insert(record.pedestrian_model.clone(), row);
+            }
+        }
+        self.steps += record.steps as u64;
+        if self.listed.len() == LISTED_EPISODES {
+            self.listed.pop_front();
+            self.omitted += 1;
+        }
+        self.listed.push_back(record);
+    }
+
+    /// Latency samples and listed records held (for the memory test).
+    pub fn retained(&self) -> usize {
+        self.rows
+            .values()
+            .chain(std::iter::once(&self.total))
+            .map(|r| r.decision_latency.values.len() + r.round_trip.values.len())
+            .sum::<usize>()
+            + self.listed.len()
+    }
+
+    pub fn summary(&self, mode: &str, wall_time_s: f64) -> Summary {
+        Summary {
+            mode: mode.to_string(),
+            wall_time_s,
+            steps: self.steps,
+            steps_per_second: if wall_time_s > 0.0 {
+                self.steps as f64 / wall_time_s
             } else {
                 0.0
             },
-            mean_return: mean(eps.iter().map(|e| e.car_return)),
-            mean_time_to_destination: mean(eps.iter().filter_map(|e| e.time_to_destination)),
-            mean_car_speed: mean(eps.iter().map(|e| e.mean_car_speed)),
-            min_distance: eps
-                .iter()
-                .map(|e| e.min_distance)
-                .filter(|d| d.is_finite())
-                .reduce(f64::min),
-            belief_accuracy: (beliefs > 0).then(|| correct as f64 / beliefs as f64),
-            final_belief_accuracy: (!with_final.is_empty()).then(|| {
-                with_final.iter().filter(|c| **c).count() as f64 / with_final.len() as f64
-            }),
-            mean_cola_updates: mean(eps.iter().map(|e| e.cola_updates as f64)),
-            missed_deadlines: eps.iter().map(|e| e.missed_deadlines as u64).sum(),
-            safety_overrides: eps.iter().map(|e| e.safety_overrides as u64).sum(),
-            shield_overrides: eps.iter().map(|e| e.shield_overrides as u64).sum(),
-            assumption_violations: eps.iter().map(|e| e.assumption_violations as u64).sum(),
-            belief_fallback_steps: eps.iter().map(|e| e.belief_fallback_steps as u64).sum(),
-            commands: eps.iter().map(|e| e.commands as u64).sum(),
-            decision_latency_p50_us: percentile(&lat, 0.5),
-            decision_latency_p99_us: percentile(&lat, 0.99),
-            round_trip_p50_us: percentile(&rtt, 0.5),
-            round_trip_p99_us: percentile(&rtt, 0.99),
+            rows: self.rows.iter().map(|(name, r)| r.row(name)).collect(),
+            total: self.total.row("all"),
+            episodes: self.listed.iter().cloned().collect(),
+            earlier_episodes_omitted: self.omitted,
         }
     }
 }
@@ -260,35 +419,20 @@ pub struct Summary {
     pub steps_per_second: f64,
     pub rows: Vec<SummaryRow>,
     pub total: SummaryRow,
+    /// The latest [`LISTED_EPISODES`] episodes.
     pub episodes: Vec<EpisodeRecord>,
+    /// Episodes counted in the rows but no longer listed.
+    #[serde(default)]
+    pub earlier_episodes_omitted: u64,
 }
 
 impl Summary {
     pub fn new(mode: &str, wall_time_s: f64, episodes: Vec<EpisodeRecord>) -> Summary {
-        let mut by_model: BTreeMap<&str, Vec<&EpisodeRecord>> = BTreeMap::new();
-        for e in &episodes {
-            by_model.entry(&e.pedestrian_model).or_default().push(e);
+        let mut b = SummaryBuilder::default();
+        for e in episodes {
+            b.add(e);
         }
-        let rows = by_model
-            .iter()
-            .map(|(name, eps)| SummaryRow::of(name, eps))
-            .collect();
-        let all: Vec<&EpisodeRecord> = episodes.iter().collect();
-        let total = SummaryRow::of("all", &all);
-        let steps: u64 = episodes.iter().map(|e| e.steps as u64).sum();
-        Summary {
-            mode: mode.to_string(),
-            wall_time_s,
-            steps,
-            steps_per_second: if wall_time_s > 0.0 {
-                steps as f64 / wall_time_s
-            } else {
-                0.0
-            },
-            rows,
-            total,
-            episodes,
-        }
+        b.summary(mode, wall_time_s)
     }
 
     /// The summary table (plain text, fixed width).

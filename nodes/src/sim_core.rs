@@ -5,7 +5,7 @@
 //! (and tests drive without DDS).
 
 use crate::config::{MixOrder, PedModel, SimMode, SimulatorParams};
-use crate::report::{EpisodeOutcome, EpisodeRecord, Summary};
+use crate::report::{EpisodeOutcome, EpisodeRecord, Summary, SummaryBuilder};
 use lkmrl_agent::{ActionSelection, PolicyAgent, PolicyNet};
 use lkmrl_msgs::{
     ControlCommand, EpisodeStatus, Header, Observation as ObservationMsg, PedestrianBelief, Time,
@@ -15,7 +15,7 @@ use lkmrl_sim::{
     ScenarioConfig, SimRng,
 };
 use rand::{Rng, SeedableRng};
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, VecDeque};
 use std::time::Duration;
 
 /// Which pedestrian model each episode uses.
@@ -431,6 +431,10 @@ enum Phase {
     Done,
 }
 
+/// Closed episodes that still take late beliefs before they are folded into
+/// the summary (a belief later than this is not counted).
+pub const LATE_BELIEF_EPISODES: usize = 2;
+
 /// The whole simulator run as a state machine: [`start`](SimRun::start),
 /// then feed it every received command and belief and every passed
 /// [`deadline`](SimRun::deadline), and publish what it outputs. Time is a
@@ -445,7 +449,11 @@ pub struct SimRun {
     phase: Phase,
     /// Index of the episode in progress (or the next one).
     episode: u32,
-    records: Vec<EpisodeRecord>,
+    /// Episodes closed recently, not yet in the summary: their beliefs may
+    /// still arrive ([`LATE_BELIEF_EPISODES`]).
+    pending: VecDeque<EpisodeRecord>,
+    summary: SummaryBuilder,
+    /// True model of the episodes still taking beliefs.
     truth: BTreeMap<u32, PedModel>,
     tallies: BTreeMap<u32, BeliefTally>,
     stray_commands: u64,
@@ -474,7 +482,8 @@ impl SimRun {
             held: HeldCommand::default(),
             phase: Phase::Idle,
             episode: 0,
-            records: Vec::new(),
+            pending: VecDeque::new(),
+            summary: SummaryBuilder::default(),
             truth: BTreeMap::new(),
             tallies: BTreeMap::new(),
             stray_commands: 0,
@@ -715,7 +724,22 @@ impl SimRun {
             t.apply_to(&mut record);
         }
         out.push(Output::EpisodeDone(record.clone()));
-        self.records.push(record);
+        self.pending.push_back(record);
+        while self.pending.len() > LATE_BELIEF_EPISODES {
+            if let Some(mut r) = self.pending.pop_front() {
+                if let Some(t) = self.tallies.remove(&r.episode_id) {
+                    t.apply_to(&mut r);
+                }
+                self.truth.remove(&r.episode_id);
+                self.summary.add(r);
+            }
+        }
+    }
+
+    /// Entries held for the summary and late beliefs; bounded however many
+    /// episodes run (checked by the memory test).
+    pub fn retained(&self) -> usize {
+        self.pending.len() + self.truth.len() + self.tallies.len() + self.summary.retained()
     }
 
     /// A stop request: an episode in progress ends as interrupted (its
@@ -731,12 +755,14 @@ impl SimRun {
 
     /// The summary so far (late beliefs included).
     pub fn summary(&self, wall_time_s: f64) -> Summary {
-        let mut records = self.records.clone();
-        for r in &mut records {
+        let mut summary = self.summary.clone();
+        for r in &self.pending {
+            let mut r = r.clone();
             if let Some(t) = self.tallies.get(&r.episode_id) {
-                t.apply_to(r);
+                t.apply_to(&mut r);
             }
+            summary.add(r);
         }
-        Summary::new(self.settings.mode.name(), wall_time_s, records)
+        summary.summary(self.settings.mode.name(), wall_time_s)
     }
 }

@@ -128,7 +128,7 @@ fn nan_and_out_of_range_observations_brake_with_a_reason() {
     o.car_action = f32::INFINITY;
     assert!(c.decide(&o, t).safety_override());
     // A pedestrian beyond its bounds is the shield's: an assumption violation.
-    let mut o = obs(0, 3);
+    let mut o = obs(0, 4);
     o.prev_ped_speed = 7.0;
     let d = c.decide(&o, t);
     assert_eq!(d.action(), Action::Decelerate);
@@ -160,10 +160,10 @@ fn nan_and_out_of_range_observations_brake_with_a_reason() {
     assert_eq!(c.counts().shield_overrides, 1);
 
     // A good observation afterwards is decided normally.
-    let d = c.decide(&obs(0, 4), t);
+    let d = c.decide(&obs(0, 5), t);
     assert!(!d.safety_override());
     assert_eq!(d.action(), Action::Accelerate);
-    let cmd = d.to_command(&obs(0, 4));
+    let cmd = d.to_command(&obs(0, 5));
     assert_eq!((cmd.throttle, cmd.brake), (1.0, 0.0));
     assert_eq!(cmd.override_kind, ControlCommand::OVERRIDE_NONE);
     assert_eq!(cmd.proposed_action, ControlCommand::ACCELERATE);
@@ -340,6 +340,77 @@ fn cola_updates_every_window_and_resets_per_episode() {
     c.decide(&obs(1, 1), t);
     c.decide(&obs(1, 2), t);
     assert!(c.decide(&obs(1, 0), t).new_episode);
+}
+
+/// Duplicates are answered again without a second COLA step; older steps
+/// and steps of an episode already left brake and change nothing.
+#[test]
+fn duplicate_and_out_of_order_observations_change_nothing() {
+    let mut c = core(Some(tiny_cola()));
+    let t = Duration::ZERO;
+    for step in 0..3 {
+        c.decide(&obs(5, step), t);
+    }
+    assert_eq!(c.controller().cola_updates(), 1);
+    // Step 2 again, ten times: the same command, still one update.
+    let first = c.decide(&obs(5, 2), t);
+    for _ in 0..10 {
+        let again = c.decide(&obs(5, 2), t);
+        assert_eq!(again, first);
+        assert!(!again.new_episode);
+    }
+    assert_eq!(c.controller().cola_updates(), 1);
+    assert_eq!(c.counts().duplicates, 11);
+    // An earlier step: BRAKE with the reason, no state change.
+    let old = c.decide(&obs(5, 1), t);
+    assert_eq!(old.action(), Action::Decelerate);
+    assert_eq!(
+        old.to_command(&obs(5, 1)).override_kind,
+        ControlCommand::OVERRIDE_OUT_OF_ORDER
+    );
+    assert!(matches!(
+        old.decision.override_reason,
+        Some(Override::OutOfOrder {
+            episode: 5,
+            step: 1,
+            latest_episode: 5,
+            latest_step: 2
+        })
+    ));
+    assert_eq!(c.controller().cola_updates(), 1);
+    // The next step continues the episode: the update count goes on.
+    assert_eq!(c.decide(&obs(5, 3), t).decision.cola_updates, 1);
+    assert_eq!(c.decide(&obs(5, 4), t).decision.cola_updates, 2);
+    // A far-future step of the same episode is the next one it sees.
+    assert!(!c.decide(&obs(5, 400), t).new_episode);
+
+    // Episode 6 starts; late steps of 5 interleaved with it brake and do
+    // not reset 6's adapter.
+    assert!(c.decide(&obs(6, 0), t).new_episode);
+    c.decide(&obs(6, 1), t);
+    c.decide(&obs(6, 2), t);
+    assert_eq!(c.controller().cola_updates(), 1);
+    for late in [401, 402, 403] {
+        let d = c.decide(&obs(5, late), t);
+        assert!(!d.new_episode);
+        assert_eq!(d.action(), Action::Decelerate);
+    }
+    assert_eq!(c.controller().cola_updates(), 1, "episode 6 was not reset");
+    assert_eq!(c.decide(&obs(6, 3), t).decision.cola_updates, 1);
+    assert_eq!(c.decide(&obs(6, 4), t).decision.cola_updates, 2);
+    assert_eq!(c.counts().out_of_order, 4);
+    // A restart at step 0 of an id seen before is a new episode, not stale.
+    assert!(c.decide(&obs(5, 0), t).new_episode);
+}
+
+#[test]
+fn a_belief_is_waited_for_by_step() {
+    let mut c = core(None);
+    let t = Duration::ZERO;
+    assert!(!c.has_belief_for(0, 0));
+    c.on_belief(&belief(0, 3, [0.25; 4]), t).unwrap();
+    assert!(c.has_belief_for(0, 3) && c.has_belief_for(0, 2));
+    assert!(!c.has_belief_for(0, 4) && !c.has_belief_for(1, 0));
 }
 
 #[test]
@@ -687,5 +758,74 @@ mod sim_run {
         let s = run.summary(1.0);
         assert_eq!(s.episodes.len(), 2);
         assert_eq!(s.episodes[1].beliefs, 1);
+    }
+
+    /// `episodes: 0` runs for ever: what the run holds must not grow with
+    /// the episodes (the rows aggregate, the list keeps the latest, late
+    /// beliefs are taken for two episodes). 3000 episodes of about 110
+    /// steps, each answered with a command carrying a latency and a belief.
+    #[test]
+    fn endless_runs_hold_bounded_memory() {
+        use lkmrl_nodes::report::{LATENCY_SAMPLES, LISTED_EPISODES};
+        let mut p = params(SimMode::Lockstep);
+        p.episodes = 0;
+        p.pedestrian_model = PedestrianChoice::Mix;
+        p.mix_models = vec![
+            PedModel::Level0Type1,
+            PedModel::Level0Type2,
+            PedModel::Level0Type3,
+        ];
+        let mut run = SimRun::new(&p, ScenarioConfig::default(), None).unwrap();
+        let mut out = Vec::new();
+        let us = Duration::from_micros;
+        let mut t = 0u64;
+        run.start(us(t), &mut out);
+        let (mut episodes, mut steps, mut episode_steps) = (0u64, 0u64, 0u64);
+        let mut retained_at_1000 = 0;
+        while episodes < 3000 {
+            let last = *observations(&out).last().unwrap();
+            for o in &out {
+                if let Output::EpisodeDone(r) = o {
+                    episodes += 1;
+                    episode_steps += r.steps as u64;
+                }
+            }
+            if episodes == 1000 && retained_at_1000 == 0 {
+                retained_at_1000 = run.retained();
+            }
+            out.clear();
+            run.on_belief(&belief(last.0, last.1, [0.1, 0.1, 0.7, 0.1]));
+            let mut cmd = answer(&last, 1);
+            cmd.decision_latency_us = 10.0 + (steps % 7) as f32;
+            t += 100;
+            steps += 1;
+            run.on_command(&cmd, us(t), &mut out);
+        }
+        let held = run.retained();
+        // Two latency reservoirs per row (3 models + all), the listed
+        // records, and a few episodes still taking beliefs.
+        let bound = 2 * 4 * LATENCY_SAMPLES + LISTED_EPISODES + 16;
+        println!("endless run: {episodes} episodes, {steps} steps, held {retained_at_1000} entries at 1000 episodes, {held} at 3000 (bound {bound})");
+        assert!(held <= bound, "{held} > {bound}");
+        let s = run.summary(1.0);
+        assert_eq!(s.total.episodes as u64, episodes);
+        assert_eq!(s.steps, episode_steps);
+        assert_eq!(s.episodes.len(), LISTED_EPISODES);
+        assert_eq!(
+            s.earlier_episodes_omitted,
+            episodes - LISTED_EPISODES as u64
+        );
+        assert_eq!(s.episodes.last().unwrap().episode_id as u64, episodes - 1);
+        // Every belief names level0_type2, one of the 3 models in the cycle.
+        let acc = s.total.final_belief_accuracy.unwrap();
+        assert!((acc - 1.0 / 3.0).abs() < 1e-9, "{acc}");
+        let row = s
+            .rows
+            .iter()
+            .find(|r| r.pedestrian_model == "level0_type2")
+            .unwrap();
+        assert_eq!(row.belief_accuracy, Some(1.0));
+        let p50 = s.total.decision_latency_p50_us.unwrap();
+        assert!((10.0..=16.0).contains(&p50), "{p50}");
     }
 }

@@ -17,9 +17,10 @@ use lkmrl_nodes::policy_core::{self, PolicyCore, PolicyEvent};
 use lkmrl_nodes::runtime::{self, Startup};
 use lkmrl_nodes::{ros, LkTopic};
 use lkmrl_sim::Action;
+use ros2_client::{MessageInfo, ReadResult};
 use std::pin::pin;
 use std::process::ExitCode;
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 const PROGRAM: &str = "lkmrl-policy";
 
@@ -82,12 +83,29 @@ fn log_events(core: &mut PolicyCore) {
     }
 }
 
+/// Stores a received belief (a malformed one is refused with a warning).
+fn take_belief(
+    core: &mut PolicyCore,
+    r: ReadResult<(PedestrianBelief, MessageInfo)>,
+    origin: Instant,
+) {
+    match r {
+        Ok((b, _)) => {
+            if let Err(e) = core.on_belief(&b, origin.elapsed()) {
+                tracing::warn!("ignoring belief: {e}");
+            }
+        }
+        Err(e) => tracing::warn!("cannot read a belief: {e:?}"),
+    }
+}
+
 fn run(startup: Startup<PolicyParams>) -> anyhow::Result<()> {
     let p = startup.params.clone();
     // Models first: a missing or corrupt file refuses start-up before the
     // node joins the network.
     let mut core = policy_core::build(&p)?;
     let origin = Instant::now();
+    let belief_wait = Duration::from_millis(p.belief_wait_ms);
     let mut handle = startup.create_node()?;
     let node = handle.node_mut();
     let depth = p.qos_depth;
@@ -118,10 +136,17 @@ fn run(startup: Startup<PolicyParams>) -> anyhow::Result<()> {
                             continue;
                         }
                     };
-                    // Take any belief that is already waiting before deciding.
-                    while let Some(Some(Ok((b, _)))) = beliefs.next().now_or_never() {
-                        if let Err(e) = core.on_belief(&b, origin.elapsed()) {
-                            tracing::warn!("ignoring belief: {e}");
+                    // Take any belief that is already waiting, then wait (at
+                    // most belief_wait) for the belief of this very step.
+                    while let Some(Some(r)) = beliefs.next().now_or_never() {
+                        take_belief(core, r, origin);
+                    }
+                    let until = received + belief_wait;
+                    while !core.has_belief_for(obs.episode_id, obs.step) {
+                        let mut timer = FutureExt::fuse(smol::Timer::at(until));
+                        futures::select_biased! {
+                            r = beliefs.select_next_some() => take_belief(core, r, origin),
+                            _ = timer => break,
                         }
                     }
                     let decision = core.decide(&obs, received.duration_since(origin));
@@ -142,16 +167,7 @@ fn run(startup: Startup<PolicyParams>) -> anyhow::Result<()> {
                     decisions += 1;
                     log_events(core);
                 }
-                r = beliefs.select_next_some() => {
-                    match r {
-                        Ok((b, _)) => {
-                            if let Err(e) = core.on_belief(&b, origin.elapsed()) {
-                                tracing::warn!("ignoring belief: {e}");
-                            }
-                        }
-                        Err(e) => tracing::warn!("cannot read a belief: {e:?}"),
-                    }
-                }
+                r = beliefs.select_next_some() => take_belief(core, r, origin),
             }
         }
         let c = core.counts();
