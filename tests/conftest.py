@@ -285,3 +285,91 @@ def ros(domain_id):
     h = Rclpy(domain_id)
     yield h
     h.close()
+
+
+# ----------------------------------------------------- topics and streams
+# Shared by the node tests (test_nodes*.py, test_hostile.py, test_faults.py).
+
+NS = "/lkmrl"
+T_OBS = f"{NS}/observation"
+T_BELIEF = f"{NS}/pedestrian_belief"
+T_CMD = f"{NS}/control_command"
+T_STATUS = f"{NS}/episode_status"
+HYPOTHESES = ["level0_type1", "level0_type2", "level0_type3", "level1"]
+FIELDS = [
+    "car_distance_to_destination",
+    "ped_distance_to_far_curb",
+    "car_speed",
+    "ped_speed",
+    "car_action",
+    "ped_action",
+    "prev_car_distance_to_destination",
+    "prev_ped_distance_to_far_curb",
+    "prev_car_speed",
+    "prev_ped_speed",
+    "prev_car_action",
+    "prev_ped_action",
+]
+
+
+def values_of(msg) -> list[float]:
+    return [getattr(msg, f) for f in FIELDS]
+
+
+def make_obs(episode: int, step: int, values) -> "Observation":
+    from lkmrl_msgs.msg import Observation
+
+    m = Observation()
+    m.header.frame_id = "road"
+    m.episode_id = episode
+    m.step = step
+    for f, v in zip(FIELDS, values):
+        setattr(m, f, float(v))
+    return m
+
+
+@pytest.fixture(scope="session")
+def streams(node_models) -> list[dict]:
+    """One 200-step observation stream per pedestrian model (Rust, sim crate)."""
+    exe = cargo_executable("lkmrl-nodes", example="pedestrian_streams")
+    out = subprocess.run(
+        [str(exe), "--models", ",".join(HYPOTHESES), "--steps", "200", "--seed", "11",
+         "--level1-model", str(node_models / "level1_pedestrian")],
+        check=True, capture_output=True, text=True, timeout=60,
+    ).stdout
+    return [json.loads(line) for line in out.splitlines()]
+
+
+def start_core(node_procs, domain, models, *policy_args: str, inference_args=()):
+    inference = node_procs("lkmrl-inference", domain, *inference_args, models=models)
+    policy = node_procs("lkmrl-policy", domain, *policy_args, models=models)
+    return inference, policy
+
+
+def connect(ros, with_status: bool = False):
+    """rclpy publisher of observations + echo subscriptions."""
+    from lkmrl_msgs.msg import ControlCommand, EpisodeStatus, Observation, PedestrianBelief
+
+    subs = {
+        T_BELIEF: ros.subscribe(PedestrianBelief, T_BELIEF),
+        T_CMD: ros.subscribe(ControlCommand, T_CMD),
+    }
+    if with_status:
+        subs[T_STATUS] = ros.subscribe(EpisodeStatus, T_STATUS)
+    pub = ros.publisher(Observation, T_OBS)
+    return pub, subs
+
+
+def wait_ready(ros, pub, n_obs_readers: int = 2, timeout: float = 20.0) -> None:
+    ros.wait_matched(pub, n_obs_readers, timeout)
+    for topic in (T_BELIEF, T_CMD):
+        ros.wait_for(lambda t=topic: ros.node.count_publishers(t) >= 1, timeout, f"a publisher on {topic}")
+    time.sleep(0.3)  # both directions of every pair matched
+
+
+def publish_stream(ros, pub, items, period: float = 0.003):
+    for episode, step, values in items:
+        pub.publish(make_obs(episode, step, values))
+        time.sleep(period)
+
+

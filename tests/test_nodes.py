@@ -36,88 +36,10 @@ import time
 from pathlib import Path
 
 import pytest
-from conftest import REPO_ROOT, NODE_BINARIES, cargo_executable, release_binary
+from conftest import (HYPOTHESES, NODE_BINARIES, NS, REPO_ROOT, T_BELIEF, T_CMD, T_OBS, T_STATUS, connect, make_obs,
+                      publish_stream, release_binary, start_core, values_of, wait_ready)
 
 from lkmrl_msgs.msg import ControlCommand, EpisodeStatus, Observation, PedestrianBelief
-
-NS = "/lkmrl"
-T_OBS = f"{NS}/observation"
-T_BELIEF = f"{NS}/pedestrian_belief"
-T_CMD = f"{NS}/control_command"
-T_STATUS = f"{NS}/episode_status"
-HYPOTHESES = ["level0_type1", "level0_type2", "level0_type3", "level1"]
-FIELDS = [
-    "car_distance_to_destination",
-    "ped_distance_to_far_curb",
-    "car_speed",
-    "ped_speed",
-    "car_action",
-    "ped_action",
-    "prev_car_distance_to_destination",
-    "prev_ped_distance_to_far_curb",
-    "prev_car_speed",
-    "prev_ped_speed",
-    "prev_car_action",
-    "prev_ped_action",
-]
-
-
-def values_of(msg: Observation) -> list[float]:
-    return [getattr(msg, f) for f in FIELDS]
-
-
-def make_obs(episode: int, step: int, values) -> Observation:
-    m = Observation()
-    m.header.frame_id = "road"
-    m.episode_id = episode
-    m.step = step
-    for f, v in zip(FIELDS, values):
-        setattr(m, f, float(v))
-    return m
-
-
-@pytest.fixture(scope="module")
-def streams(node_models) -> list[dict]:
-    """One 200-step observation stream per pedestrian model (Rust, sim crate)."""
-    exe = cargo_executable("lkmrl-nodes", example="pedestrian_streams")
-    out = subprocess.run(
-        [str(exe), "--models", ",".join(HYPOTHESES), "--steps", "200", "--seed", "11",
-         "--level1-model", str(node_models / "level1_pedestrian")],
-        check=True, capture_output=True, text=True, timeout=60,
-    ).stdout
-    return [json.loads(line) for line in out.splitlines()]
-
-
-def start_core(node_procs, domain, models, *policy_args: str, inference_args=()):
-    inference = node_procs("lkmrl-inference", domain, *inference_args, models=models)
-    policy = node_procs("lkmrl-policy", domain, *policy_args, models=models)
-    return inference, policy
-
-
-def connect(ros, with_status: bool = False):
-    """rclpy publisher of observations + echo subscriptions."""
-    subs = {
-        T_BELIEF: ros.subscribe(PedestrianBelief, T_BELIEF),
-        T_CMD: ros.subscribe(ControlCommand, T_CMD),
-    }
-    if with_status:
-        subs[T_STATUS] = ros.subscribe(EpisodeStatus, T_STATUS)
-    pub = ros.publisher(Observation, T_OBS)
-    return pub, subs
-
-
-def wait_ready(ros, pub, n_obs_readers: int = 2, timeout: float = 20.0) -> None:
-    ros.wait_matched(pub, n_obs_readers, timeout)
-    for topic in (T_BELIEF, T_CMD):
-        ros.wait_for(lambda t=topic: ros.node.count_publishers(t) >= 1, timeout, f"a publisher on {topic}")
-    time.sleep(0.3)  # both directions of every pair matched
-
-
-def publish_stream(ros, pub, items, period: float = 0.003):
-    for episode, step, values in items:
-        pub.publish(make_obs(episode, step, values))
-        time.sleep(period)
-
 
 # ------------------------------------------------------------------ no DDS
 
@@ -223,7 +145,7 @@ def test_graph_nodes_topics_types_parameters(node_procs, ros, domain_id, node_mo
     fut = client.call_async(GetParameters.Request(names=["cola.alpha", "base_policy_model", "cola.window_length"]))
     ros.wait_for(fut.done, 10, "get_parameters reply")
     values = fut.result().values
-    assert values[0].double_value == pytest.approx(1e-3)
+    assert values[0].double_value == pytest.approx(0.01)  # config/nodes.yaml
     assert values[1].string_value.endswith("level1_car")
     assert values[2].integer_value == 10
     client = ros.node.create_client(ListParameters, f"{NS}/inference/list_parameters")
@@ -552,4 +474,4 @@ def test_sigint_delivers_the_final_status(node_procs, ros, domain_id, node_model
     assert last["outcome"] == "interrupted"
     got = [m for m in ros.messages(T_STATUS) if m.episode_id == last["episode_id"]]
     assert got and got[-1].step == last["steps"], (last, [(m.episode_id, m.step) for m in got[-3:]])
-    assert "interrupted" in sim.log()
+    assert "INTERRUPTED" in sim.log()

@@ -703,7 +703,10 @@ fn evaluate_episode(
         let rec_cmd = ep.commands.get(&step);
         // The inference node's belief on this observation (for accuracy,
         // and as the policy's belief when replayed).
-        let (belief, _) = r.inference.on_observation(obs);
+        // Steps come sorted and unique here, so every one gets a belief.
+        let Some(belief) = r.inference.on_observation(obs).0 else {
+            continue;
+        };
         let replayed_belief = reorder(&belief, &hypotheses);
         if o.oracle && truth.is_some() {
             let b = oracle_belief(obs, &hypotheses, truth.unwrap_or(0));

@@ -92,7 +92,7 @@ fn bag_replay_equals_the_policy_nodes_commands_bit_for_bit() {
             let cmd = d.to_command(&msg);
             w.write_msg(t_cmd, t + 500_000, &cmd).unwrap();
             expected.push(cmd);
-            let (belief, _) = inference.on_observation(&msg);
+            let belief = inference.on_observation(&msg).0.unwrap();
             w.write_msg(t_bel, t + 800_000, &belief).unwrap();
             node.on_belief(&belief, clock(t + 800_000)).unwrap();
             let r = env.step(d.action(), ped.act(&o, &mut rng).action);

@@ -231,8 +231,10 @@ fn constants() {
             "OVERRIDE_SHIELD",
             "OVERRIDE_ASSUMPTION_VIOLATION",
             "OVERRIDE_NO_SAFE_ACTION",
+            "OVERRIDE_OUT_OF_ORDER",
         ]
     );
+    assert_eq!(ControlCommand::OVERRIDE_OUT_OF_ORDER, 6u8);
     assert_eq!(ControlCommand::OVERRIDE_NONE, 0u8);
     assert_eq!(ControlCommand::OVERRIDE_SHIELD, 3u8);
     assert_eq!(

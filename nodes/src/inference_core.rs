@@ -1,5 +1,6 @@
 //! The inference node's logic without DDS: the agent crate's belief filter,
-//! reset on every new episode, one belief message per observation.
+//! reset on every new episode, one belief message per observation (in step
+//! order: see [`crate::step_order`]).
 
 use lkmrl_agent::{BeliefConfig, BeliefFilter, BeliefUpdate, Hypothesis, PolicyNet, SkipReason};
 use lkmrl_msgs::{Observation as ObservationMsg, PedestrianBelief};
@@ -7,6 +8,7 @@ use lkmrl_sim::ScenarioConfig;
 
 use crate::config::{InferenceParams, PedModel};
 use crate::models;
+use crate::step_order::{Arrival, StepOrder};
 
 /// Builds the filter over `models` (the level-1 pedestrian needs
 /// `level1_net`).
@@ -43,14 +45,19 @@ pub enum InferenceEvent {
         step: u32,
         reason: String,
     },
+    /// An observation older than one already answered: dropped, no belief.
+    OutOfOrder {
+        episode: u32,
+        step: u32,
+        latest: (u32, u32),
+    },
 }
 
 /// Observation → belief message.
 pub struct InferenceCore {
     filter: BeliefFilter,
     names: Vec<String>,
-    episode: Option<u32>,
-    last_step: Option<u32>,
+    order: StepOrder,
 }
 
 impl InferenceCore {
@@ -59,8 +66,7 @@ impl InferenceCore {
         Self {
             filter,
             names,
-            episode: None,
-            last_step: None,
+            order: StepOrder::default(),
         }
     }
 
@@ -73,34 +79,45 @@ impl InferenceCore {
     }
 
     /// Updates on `obs` and returns the belief to publish (header copied from
-    /// the observation) and what to log.
+    /// the observation) and what to log. A duplicate gets the same belief
+    /// again without a second update; an older observation gets none.
     pub fn on_observation(
         &mut self,
         obs: &ObservationMsg,
-    ) -> (PedestrianBelief, Vec<InferenceEvent>) {
+    ) -> (Option<PedestrianBelief>, Vec<InferenceEvent>) {
         let mut events = Vec::new();
-        let new_episode = self.episode != Some(obs.episode_id)
-            || (obs.step == 0 && self.last_step.is_some_and(|s| s > 0));
-        if new_episode {
-            self.filter.reset();
-            self.episode = Some(obs.episode_id);
-            events.push(InferenceEvent::NewEpisode {
-                episode: obs.episode_id,
-            });
-        }
-        self.last_step = Some(obs.step);
-        let update = self.filter.update(obs.step, &obs.values());
-        let note = match update {
-            BeliefUpdate::Updated => String::new(),
-            BeliefUpdate::Skipped(reason) => {
-                if let SkipReason::NonFinite(e) = reason {
-                    events.push(InferenceEvent::NonFinite {
+        let arrival = self.order.classify(obs.episode_id, obs.step);
+        let note = match arrival {
+            Arrival::Stale => {
+                events.push(InferenceEvent::OutOfOrder {
+                    episode: obs.episode_id,
+                    step: obs.step,
+                    latest: self.order.latest().unwrap_or_default(),
+                });
+                return (None, events);
+            }
+            Arrival::Duplicate => "duplicate observation: belief unchanged".to_string(),
+            Arrival::NewEpisode | Arrival::Next => {
+                if arrival == Arrival::NewEpisode {
+                    self.filter.reset();
+                    events.push(InferenceEvent::NewEpisode {
                         episode: obs.episode_id,
-                        step: obs.step,
-                        reason: e.to_string(),
                     });
                 }
-                format!("update skipped: {reason}")
+                self.order.accept(obs.episode_id, obs.step, arrival);
+                match self.filter.update(obs.step, &obs.values()) {
+                    BeliefUpdate::Updated => String::new(),
+                    BeliefUpdate::Skipped(reason) => {
+                        if let SkipReason::NonFinite(e) = reason {
+                            events.push(InferenceEvent::NonFinite {
+                                episode: obs.episode_id,
+                                step: obs.step,
+                                reason: e.to_string(),
+                            });
+                        }
+                        format!("update skipped: {reason}")
+                    }
+                }
             }
         };
         let (_, most_likely) = self.filter.most_likely();
@@ -116,7 +133,7 @@ impl InferenceCore {
             oracle: self.filter.is_oracle(),
             note,
         };
-        (msg, events)
+        (Some(msg), events)
     }
 }
 

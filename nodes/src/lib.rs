@@ -9,7 +9,8 @@
 //! - [`logging`]: tracing to stdout and `/rosout`; [`shutdown`]: SIGINT/SIGTERM;
 //! - [`runtime`]: start-up of a node binary;
 //! - [`sim_core`], [`inference_core`], [`policy_core`]: the node logic
-//!   without DDS; [`report`]: the simulator's episode lines and summary.
+//!   without DDS; [`step_order`]: duplicate / out-of-order messages;
+//!   [`report`]: the simulator's episode lines and summary.
 //!
 //! The binaries `lkmrl-simulator`, `lkmrl-inference` and `lkmrl-policy` are
 //! thin async loops over these; see `docs/nodes.md`.
@@ -26,5 +27,6 @@ pub mod ros;
 pub mod runtime;
 pub mod shutdown;
 pub mod sim_core;
+pub mod step_order;
 
 pub use ros::{LkTopic, DEFAULT_NAMESPACE};

@@ -149,3 +149,75 @@ pub fn init(default_filter: &str) -> RosoutHandle {
         .try_init();
     handle
 }
+
+/// A rate limit for log lines about bad input: a flood of malformed
+/// messages must not flood the log (or /rosout), but none goes unsaid —
+/// the lines held back are counted and the next line let through says how
+/// many.
+#[derive(Debug, Clone)]
+pub struct LogBudget {
+    per_window: u32,
+    window: std::time::Duration,
+    window_start: Option<std::time::Instant>,
+    used: u32,
+    held_back: u64,
+}
+
+impl LogBudget {
+    /// At most `per_second` lines per second.
+    pub fn per_second(per_second: u32) -> Self {
+        Self {
+            per_window: per_second.max(1),
+            window: std::time::Duration::from_secs(1),
+            window_start: None,
+            used: 0,
+            held_back: 0,
+        }
+    }
+
+    /// `Some(suffix)` when a line may be written now (the suffix names the
+    /// lines held back since the last one, or is empty); `None` to hold it.
+    pub fn allow(&mut self, now: std::time::Instant) -> Option<String> {
+        if self
+            .window_start
+            .is_none_or(|start| now.duration_since(start) >= self.window)
+        {
+            self.window_start = Some(now);
+            self.used = 0;
+        }
+        if self.used >= self.per_window {
+            self.held_back += 1;
+            return None;
+        }
+        self.used += 1;
+        let held = std::mem::take(&mut self.held_back);
+        Some(if held == 0 {
+            String::new()
+        } else {
+            format!(" ({held} similar lines held back before this one)")
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::LogBudget;
+    use std::time::{Duration, Instant};
+
+    #[test]
+    fn budget_holds_back_and_then_says_how_many() {
+        let mut b = LogBudget::per_second(2);
+        let t0 = Instant::now();
+        assert_eq!(b.allow(t0).as_deref(), Some(""));
+        assert_eq!(b.allow(t0).as_deref(), Some(""));
+        for _ in 0..5 {
+            assert!(b.allow(t0 + Duration::from_millis(500)).is_none());
+        }
+        let next = b.allow(t0 + Duration::from_millis(1000)).unwrap();
+        assert!(next.contains("5 similar lines held back"), "{next}");
+        assert_eq!(
+            b.allow(t0 + Duration::from_millis(1001)).as_deref(),
+            Some("")
+        );
+    }
+}

@@ -10,6 +10,7 @@
 
 use crate::config::{model_names, BasePolicy, PolicyParams};
 use crate::models;
+use crate::step_order::{Arrival, StepOrder};
 use lkmrl_agent::{
     CarController, CarDecision, CarPolicy, ColaAdapter, ColaConfig, ControllerConfig, Override,
     PolicyNet, Role, ShieldReason,
@@ -112,18 +113,6 @@ pub enum PolicyEvent {
     },
 }
 
-/// Where an observation stands in the message order.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-enum Arrival {
-    /// The next (or a later) step of the current episode.
-    Next,
-    /// The step decided last.
-    Duplicate,
-    /// An earlier step, or a step of an episode already left.
-    Stale,
-    NewEpisode,
-}
-
 /// One decision with what the node reports about it.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct PolicyDecision {
@@ -221,21 +210,15 @@ struct StoredBelief {
     received: Duration,
 }
 
-/// Episodes left recently; their late observations are out of order.
-const RECENT_EPISODES: usize = 4;
-
 /// Observation + latest belief → command.
 pub struct PolicyCore {
     controller: CarController,
     hypotheses: Vec<String>,
     prior: Vec<f32>,
     cfg: PolicyCoreConfig,
-    episode: Option<u32>,
-    last_step: Option<u32>,
-    /// The decision of `(episode, last_step)`, answered again on a duplicate.
+    order: StepOrder,
+    /// The decision of the latest step, answered again on a duplicate.
     last_decision: Option<PolicyDecision>,
-    /// Ids of the episodes left before the current one (ring).
-    recent: [Option<u32>; RECENT_EPISODES],
     belief: Option<StoredBelief>,
     /// Scratch for mapping a belief message (kept to reuse its capacity).
     mapped: Vec<f32>,
@@ -258,10 +241,8 @@ impl PolicyCore {
             mapped: Vec::with_capacity(hypotheses.len()),
             hypotheses,
             cfg,
-            episode: None,
-            last_step: None,
+            order: StepOrder::default(),
             last_decision: None,
-            recent: [None; RECENT_EPISODES],
             belief: None,
             in_fallback: false,
             fallback_warned: false,
@@ -360,12 +341,6 @@ impl PolicyCore {
     }
 
     fn start_episode(&mut self, episode: u32) {
-        if let Some(previous) = self.episode.filter(|&p| p != episode) {
-            self.recent.rotate_right(1);
-            self.recent[0] = Some(previous);
-        }
-        self.episode = Some(episode);
-        self.last_step = None;
         self.last_decision = None;
         self.in_fallback = false;
         self.fallback_warned = false;
@@ -402,37 +377,30 @@ impl PolicyCore {
     /// True when the stored belief is of this episode and at least `step`
     /// (the node waits for it, up to `belief_wait_ms`, before deciding).
     pub fn has_belief_for(&self, episode: u32, step: u32) -> bool {
-        self.belief
-            .as_ref()
-            .is_some_and(|b| b.episode == episode && b.step >= step)
+        !self.belief_predates_restart(episode, step)
+            && self
+                .belief
+                .as_ref()
+                .is_some_and(|b| b.episode == episode && b.step >= step)
     }
 
-    /// Where an observation stands in the message order.
-    fn arrival(&self, obs: &ObservationMsg) -> Arrival {
-        let (e, t) = (obs.episode_id, obs.step);
-        match (self.episode, self.last_step) {
-            (Some(cur), Some(last)) if cur == e => {
-                if t == last {
-                    Arrival::Duplicate
-                } else if t < last && t != 0 {
-                    Arrival::Stale
-                } else if t == 0 && last > 0 {
-                    Arrival::NewEpisode // the same id restarted (a new simulator)
-                } else {
-                    Arrival::Next
-                }
-            }
-            // A step of an episode left recently (not a restart at step 0).
-            _ if t != 0 && self.recent.contains(&Some(e)) => Arrival::Stale,
-            _ => Arrival::NewEpisode,
-        }
+    /// The stored belief is of an earlier run of this episode id: the
+    /// observation starts the episode at step 0 (a restarted simulator
+    /// reuses its ids) and the belief is for a later step.
+    fn belief_predates_restart(&self, episode: u32, step: u32) -> bool {
+        step == 0
+            && self.order.classify(episode, step) == Arrival::NewEpisode
+            && self
+                .belief
+                .as_ref()
+                .is_some_and(|b| b.episode == episode && b.step > step)
     }
 
     /// Decides on one observation received at `now`. A duplicate gets the
     /// same command again; an observation older than one already decided on
     /// gets BRAKE and changes nothing (no COLA step, no reset).
     pub fn decide(&mut self, obs: &ObservationMsg, now: Duration) -> PolicyDecision {
-        let arrival = self.arrival(obs);
+        let arrival = self.order.classify(obs.episode_id, obs.step);
         match arrival {
             Arrival::Duplicate => {
                 if let Some(d) = self.last_decision {
@@ -442,11 +410,16 @@ impl PolicyCore {
                 }
             }
             Arrival::Stale => return self.out_of_order(obs),
-            Arrival::NewEpisode => self.start_episode(obs.episode_id),
+            Arrival::NewEpisode => {
+                if self.belief_predates_restart(obs.episode_id, obs.step) {
+                    self.belief = None;
+                }
+                self.start_episode(obs.episode_id)
+            }
             Arrival::Next => {}
         }
         let new_episode = arrival == Arrival::NewEpisode;
-        self.last_step = Some(obs.step);
+        self.order.accept(obs.episode_id, obs.step, arrival);
         let values = obs.values();
 
         // Belief: fresh, or the uniform prior (said once per episode).
@@ -483,11 +456,12 @@ impl PolicyCore {
 
     /// BRAKE for an out-of-order observation; no state changes.
     fn out_of_order(&mut self, obs: &ObservationMsg) -> PolicyDecision {
+        let (latest_episode, latest_step) = self.order.latest().unwrap_or_default();
         let reason = Override::OutOfOrder {
             episode: obs.episode_id,
             step: obs.step,
-            latest_episode: self.episode.unwrap_or(0),
-            latest_step: self.last_step.unwrap_or(0),
+            latest_episode,
+            latest_step,
         };
         self.counts.out_of_order += 1;
         let decision = CarDecision {

@@ -92,6 +92,17 @@ pub struct EpisodeRecord {
     /// Commands decided on the uniform prior (stale or missing belief).
     #[serde(default)]
     pub belief_fallback_steps: u32,
+    /// Commands for an earlier step of this episode (arrived after the step
+    /// was decided without them).
+    #[serde(default)]
+    pub late_commands: u32,
+    /// Commands for a step not reached yet (no policy should send one).
+    #[serde(default)]
+    pub early_commands: u32,
+    /// Commands whose action code is none of BRAKE, CRUISE, ACCELERATE
+    /// (never applied).
+    #[serde(default)]
+    pub unknown_actions: u32,
     /// `decision_latency_us` of every command (policy-side).
     #[serde(skip_serializing_if = "Vec::is_empty", default)]
     pub decision_latency_us: Vec<f64>,
@@ -173,6 +184,9 @@ pub struct SummaryRow {
     pub belief_fallback_steps: u64,
     /// Commands received.
     pub commands: u64,
+    pub late_commands: u64,
+    pub early_commands: u64,
+    pub unknown_actions: u64,
     pub decision_latency_p50_us: Option<f64>,
     pub decision_latency_p99_us: Option<f64>,
     pub round_trip_p50_us: Option<f64>,
@@ -268,6 +282,9 @@ struct RowAccumulator {
     assumption_violations: u64,
     belief_fallback_steps: u64,
     commands: u64,
+    late_commands: u64,
+    early_commands: u64,
+    unknown_actions: u64,
     decision_latency: Reservoir,
     round_trip: Reservoir,
 }
@@ -306,6 +323,9 @@ impl RowAccumulator {
         self.assumption_violations += e.assumption_violations as u64;
         self.belief_fallback_steps += e.belief_fallback_steps as u64;
         self.commands += e.commands as u64;
+        self.late_commands += e.late_commands as u64;
+        self.early_commands += e.early_commands as u64;
+        self.unknown_actions += e.unknown_actions as u64;
         for &v in &e.decision_latency_us {
             self.decision_latency.add(v);
         }
@@ -340,6 +360,9 @@ impl RowAccumulator {
             assumption_violations: self.assumption_violations,
             belief_fallback_steps: self.belief_fallback_steps,
             commands: self.commands,
+            late_commands: self.late_commands,
+            early_commands: self.early_commands,
+            unknown_actions: self.unknown_actions,
             decision_latency_p50_us: percentile(lat, 0.5),
             decision_latency_p99_us: percentile(lat, 0.99),
             round_trip_p50_us: percentile(rtt, 0.5),
@@ -406,6 +429,7 @@ impl SummaryBuilder {
             total: self.total.row("all"),
             episodes: self.listed.iter().cloned().collect(),
             earlier_episodes_omitted: self.omitted,
+            other_episode_commands: 0,
         }
     }
 }
@@ -424,6 +448,9 @@ pub struct Summary {
     /// Episodes counted in the rows but no longer listed.
     #[serde(default)]
     pub earlier_episodes_omitted: u64,
+    /// Commands for an episode other than the one running (ignored).
+    #[serde(default)]
+    pub other_episode_commands: u64,
 }
 
 impl Summary {
@@ -525,6 +552,15 @@ impl Summary {
             t.assumption_violations,
             t.safety_overrides - t.shield_overrides.min(t.safety_overrides),
             t.belief_fallback_steps
+        );
+        let _ = write!(
+            s,
+            "\nmissed deadlines {}; stray commands: late {}, early {}, for other episodes {}; unknown action codes {}",
+            t.missed_deadlines,
+            t.late_commands,
+            t.early_commands,
+            self.other_episode_commands,
+            t.unknown_actions
         );
         s
     }

@@ -286,6 +286,9 @@ impl SimCore {
     pub fn note_command(&mut self, cmd: &ControlCommand, round_trip_us: Option<f64>) {
         let r = &mut self.record;
         r.commands += 1;
+        if command_action(cmd).is_none() {
+            r.unknown_actions += 1;
+        }
         r.cola_updates = r.cola_updates.max(cmd.cola_updates);
         if cmd.safety_override {
             r.safety_overrides += 1;
@@ -456,7 +459,7 @@ pub struct SimRun {
     /// True model of the episodes still taking beliefs.
     truth: BTreeMap<u32, PedModel>,
     tallies: BTreeMap<u32, BeliefTally>,
-    stray_commands: u64,
+    other_episode_commands: u64,
     /// When the last episode ended (before the drain).
     episodes_ended_at: Option<Duration>,
 }
@@ -486,7 +489,7 @@ impl SimRun {
             summary: SummaryBuilder::default(),
             truth: BTreeMap::new(),
             tallies: BTreeMap::new(),
-            stray_commands: 0,
+            other_episode_commands: 0,
             episodes_ended_at: None,
         })
     }
@@ -523,8 +526,8 @@ impl SimRun {
     }
 
     /// Commands received for an episode other than the current one.
-    pub fn stray_commands(&self) -> u64 {
-        self.stray_commands
+    pub fn other_episode_commands(&self) -> u64 {
+        self.other_episode_commands
     }
 
     fn more_episodes(&self) -> bool {
@@ -577,10 +580,17 @@ impl SimRun {
         let rtt = (m == CommandMatch::Current).then(|| (now - sent).as_secs_f64() * 1e6);
         match m {
             CommandMatch::OtherEpisode => {
-                self.stray_commands += 1;
+                self.other_episode_commands += 1;
                 return;
             }
-            CommandMatch::Late | CommandMatch::Early => self.sim.note_command(cmd, None),
+            CommandMatch::Late => {
+                self.sim.record.late_commands += 1;
+                self.sim.note_command(cmd, None);
+            }
+            CommandMatch::Early => {
+                self.sim.record.early_commands += 1;
+                self.sim.note_command(cmd, None);
+            }
             CommandMatch::Current => self.sim.note_command(cmd, rtt),
         }
         match self.settings.mode {
@@ -589,10 +599,16 @@ impl SimRun {
             }
             SimMode::Lockstep if m == CommandMatch::Current => {
                 let action = command_action(cmd).unwrap_or_else(|| {
+                    let level = if self.sim.record.unknown_actions <= 1 {
+                        tracing::Level::WARN
+                    } else {
+                        tracing::Level::DEBUG
+                    };
                     out.push(Output::Log(
-                        tracing::Level::WARN,
+                        level,
                         format!(
-                            "episode {} step {step}: command has unknown action code {}; applying {:?}",
+                            "episode {} step {step}: command has unknown action code {}; applying {:?} \
+                             (a missed deadline; further ones this episode at debug level)",
                             self.sim.episode_id, cmd.action, self.settings.default_action
                         ),
                     ));
@@ -763,6 +779,8 @@ impl SimRun {
             }
             summary.add(r);
         }
-        summary.summary(self.settings.mode.name(), wall_time_s)
+        let mut s = summary.summary(self.settings.mode.name(), wall_time_s);
+        s.other_episode_commands = self.other_episode_commands;
+        s
     }
 }

@@ -411,6 +411,17 @@ fn a_belief_is_waited_for_by_step() {
     c.on_belief(&belief(0, 3, [0.25; 4]), t).unwrap();
     assert!(c.has_belief_for(0, 3) && c.has_belief_for(0, 2));
     assert!(!c.has_belief_for(0, 4) && !c.has_belief_for(1, 0));
+    // A simulator restarted with the same episode id: the old run's belief
+    // of step 3 is not the new run's belief of step 0.
+    for step in 0..4 {
+        c.decide(&obs(0, step), t);
+    }
+    assert!(!c.has_belief_for(0, 0));
+    let d = c.decide(&obs(0, 0), t);
+    assert!(d.new_episode);
+    assert_eq!(d.belief, BeliefUse::Prior);
+    c.on_belief(&belief(0, 0, [0.25; 4]), t).unwrap();
+    assert!(c.has_belief_for(0, 0));
 }
 
 #[test]
@@ -522,6 +533,7 @@ fn inference_core_resets_per_episode_and_notes_skips() {
     let filter = build_filter(&PedModel::ALL[..3], None, BeliefConfig::default(), &cfg).unwrap();
     let mut core = InferenceCore::new(filter);
     let (b, events) = core.on_observation(&obs(0, 0));
+    let b = b.unwrap();
     assert_eq!(events, vec![InferenceEvent::NewEpisode { episode: 0 }]);
     assert_eq!(b.hypotheses, names);
     assert!((b.entropy - 3f32.ln()).abs() < 1e-5);
@@ -533,9 +545,33 @@ fn inference_core_resets_per_episode_and_notes_skips() {
         events.as_slice(),
         [InferenceEvent::NonFinite { step: 1, .. }]
     ));
-    assert!(b.note.contains("skipped"));
+    assert!(b.unwrap().note.contains("skipped"));
     let (_, events) = core.on_observation(&obs(1, 0));
     assert_eq!(events, vec![InferenceEvent::NewEpisode { episode: 1 }]);
+    // Duplicates: the same belief, no second update; older steps: none.
+    core.on_observation(&obs(1, 1));
+    let (once, _) = core.on_observation(&obs(1, 2));
+    let updates = core.filter().update_count();
+    let (again, events) = core.on_observation(&obs(1, 2));
+    let (once, again) = (once.unwrap(), again.unwrap());
+    assert!(events.is_empty());
+    assert_eq!(core.filter().update_count(), updates);
+    assert_eq!(again.probabilities, once.probabilities);
+    assert!(again.note.contains("duplicate"), "{}", again.note);
+    let (none, events) = core.on_observation(&obs(1, 1));
+    assert!(none.is_none());
+    assert_eq!(
+        events,
+        vec![InferenceEvent::OutOfOrder {
+            episode: 1,
+            step: 1,
+            latest: (1, 2)
+        }]
+    );
+    // An interleaved step of episode 0 (left) does not reset episode 1.
+    let (none, events) = core.on_observation(&obs(0, 9));
+    assert!(none.is_none() && matches!(events[..], [InferenceEvent::OutOfOrder { .. }]));
+    assert_eq!(core.filter().update_count(), updates);
 }
 
 #[test]
@@ -643,7 +679,7 @@ mod sim_run {
         run.on_command(&answer(&(0, 5), 1), ms(1), &mut out);
         run.on_command(&answer(&(7, 0), 1), ms(1), &mut out);
         assert!(out.is_empty());
-        assert_eq!(run.stray_commands(), 1);
+        assert_eq!(run.other_episode_commands(), 1);
         run.on_command(&answer(&(0, 0), 1), ms(2), &mut out);
         assert_eq!(observations(&out), vec![(0, 1)]);
         assert_eq!(run.deadline(), Some(ms(102)));

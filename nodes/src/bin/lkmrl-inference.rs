@@ -1,7 +1,8 @@
 //! `lkmrl-inference`: observation → pedestrian-type belief, on every
 //! observation (the agent crate's Bayesian filter over the configured
 //! hypotheses; reset on each new episode id). A NaN/inf observation leaves
-//! the belief unchanged (published with a `note`, logged). See docs/nodes.md.
+//! the belief unchanged (published with a `note`, logged); a duplicate gets
+//! the same belief again, an older observation none. See docs/nodes.md.
 
 use clap::Parser;
 use futures::{FutureExt, StreamExt};
@@ -9,10 +10,12 @@ use lkmrl_msgs::{Observation, PedestrianBelief};
 use lkmrl_nodes::cli::{args_os, CommonArgs};
 use lkmrl_nodes::config::{InferenceParams, INFERENCE_NODE};
 use lkmrl_nodes::inference_core::{self, InferenceEvent};
+use lkmrl_nodes::logging::LogBudget;
 use lkmrl_nodes::runtime::{self, Startup};
 use lkmrl_nodes::{ros, LkTopic};
 use std::pin::pin;
 use std::process::ExitCode;
+use std::time::Instant;
 
 const PROGRAM: &str = "lkmrl-inference";
 
@@ -51,6 +54,8 @@ fn run(startup: Startup<InferenceParams>) -> anyhow::Result<()> {
         let mut stop = pin!(shutdown.wait().fuse());
         let mut count: u64 = 0;
         let mut last_episode: Option<u32> = None;
+        // Bad input is logged, but a flood of it only at this rate.
+        let mut bad_input = LogBudget::per_second(5);
         loop {
             futures::select_biased! {
                 _ = stop => break,
@@ -58,13 +63,17 @@ fn run(startup: Startup<InferenceParams>) -> anyhow::Result<()> {
                     let obs = match r {
                         Ok((obs, _)) => obs,
                         Err(e) => {
-                            tracing::warn!("cannot read an observation: {e:?}");
+                            if let Some(more) = bad_input.allow(Instant::now()) {
+                                tracing::warn!("cannot read an observation: {e:?}{more}");
+                            }
                             continue;
                         }
                     };
                     let (belief, events) = core.on_observation(&obs);
-                    ros::publish(belief_pub, LkTopic::PedestrianBelief, belief).await;
-                    count += 1;
+                    if let Some(belief) = belief {
+                        ros::publish(belief_pub, LkTopic::PedestrianBelief, belief).await;
+                        count += 1;
+                    }
                     for event in events {
                         match event {
                             InferenceEvent::NewEpisode { episode } => {
@@ -77,9 +86,21 @@ fn run(startup: Startup<InferenceParams>) -> anyhow::Result<()> {
                                 }
                                 last_episode = Some(episode);
                             }
-                            InferenceEvent::NonFinite { episode, step, reason } => tracing::error!(
-                                "episode {episode} step {step}: {reason}; belief not updated"
-                            ),
+                            InferenceEvent::NonFinite { episode, step, reason } => {
+                                if let Some(more) = bad_input.allow(Instant::now()) {
+                                    tracing::error!(
+                                        "episode {episode} step {step}: {reason}; belief not updated{more}"
+                                    );
+                                }
+                            }
+                            InferenceEvent::OutOfOrder { episode, step, latest: (e, s) } => {
+                                if let Some(more) = bad_input.allow(Instant::now()) {
+                                    tracing::warn!(
+                                        "episode {episode} step {step}: older than episode {e} step {s}, \
+                                         already answered; dropped{more}"
+                                    );
+                                }
+                            }
                         }
                     }
                 }

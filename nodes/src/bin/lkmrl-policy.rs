@@ -13,6 +13,7 @@ use lkmrl_agent::{Override, ShieldReason};
 use lkmrl_msgs::{ControlCommand, Observation, PedestrianBelief};
 use lkmrl_nodes::cli::{args_os, CommonArgs};
 use lkmrl_nodes::config::{PolicyParams, POLICY_NODE};
+use lkmrl_nodes::logging::LogBudget;
 use lkmrl_nodes::policy_core::{self, PolicyCore, PolicyEvent};
 use lkmrl_nodes::runtime::{self, Startup};
 use lkmrl_nodes::{ros, LkTopic};
@@ -46,7 +47,7 @@ fn main() -> ExitCode {
     runtime::main::<PolicyParams>(PROGRAM, &cli.common, POLICY_NODE, run)
 }
 
-fn log_events(core: &mut PolicyCore) {
+fn log_events(core: &mut PolicyCore, bad_input: &mut LogBudget) {
     for event in core.drain_events() {
         match event {
             PolicyEvent::FallbackStarted { episode, step, why } => tracing::warn!(
@@ -76,7 +77,11 @@ fn log_events(core: &mut PolicyCore) {
                 match reason {
                     Override::Shield(ShieldReason::Envelope { .. }) => tracing::info!("{line}"),
                     Override::Shield(_) => tracing::warn!("{line}"),
-                    _ => tracing::error!("{line}"),
+                    _ => {
+                        if let Some(more) = bad_input.allow(Instant::now()) {
+                            tracing::error!("{line}{more}")
+                        }
+                    }
                 }
             }
         }
@@ -88,14 +93,17 @@ fn take_belief(
     core: &mut PolicyCore,
     r: ReadResult<(PedestrianBelief, MessageInfo)>,
     origin: Instant,
+    bad_input: &mut LogBudget,
 ) {
-    match r {
-        Ok((b, _)) => {
-            if let Err(e) = core.on_belief(&b, origin.elapsed()) {
-                tracing::warn!("ignoring belief: {e}");
-            }
-        }
-        Err(e) => tracing::warn!("cannot read a belief: {e:?}"),
+    let problem = match r {
+        Ok((b, _)) => match core.on_belief(&b, origin.elapsed()) {
+            Ok(()) => return,
+            Err(e) => format!("ignoring belief: {e}"),
+        },
+        Err(e) => format!("cannot read a belief: {e:?}"),
+    };
+    if let Some(more) = bad_input.allow(Instant::now()) {
+        tracing::warn!("{problem}{more}");
     }
 }
 
@@ -124,6 +132,8 @@ fn run(startup: Startup<PolicyParams>) -> anyhow::Result<()> {
         let mut stop = pin!(shutdown.wait().fuse());
         let mut decisions: u64 = 0;
         let mut last_episode: Option<u32> = None;
+        // Bad input is logged, but a flood of it only at this rate.
+        let mut bad_input = LogBudget::per_second(5);
         loop {
             futures::select_biased! {
                 _ = stop => break,
@@ -132,20 +142,22 @@ fn run(startup: Startup<PolicyParams>) -> anyhow::Result<()> {
                     let obs = match r {
                         Ok((obs, _info)) => obs,
                         Err(e) => {
-                            tracing::warn!("cannot read an observation: {e:?}");
+                            if let Some(more) = bad_input.allow(Instant::now()) {
+                                tracing::warn!("cannot read an observation: {e:?}{more}");
+                            }
                             continue;
                         }
                     };
                     // Take any belief that is already waiting, then wait (at
                     // most belief_wait) for the belief of this very step.
                     while let Some(Some(r)) = beliefs.next().now_or_never() {
-                        take_belief(core, r, origin);
+                        take_belief(core, r, origin, &mut bad_input);
                     }
                     let until = received + belief_wait;
                     while !core.has_belief_for(obs.episode_id, obs.step) {
                         let mut timer = FutureExt::fuse(smol::Timer::at(until));
                         futures::select_biased! {
-                            r = beliefs.select_next_some() => take_belief(core, r, origin),
+                            r = beliefs.select_next_some() => take_belief(core, r, origin, &mut bad_input),
                             _ = timer => break,
                         }
                     }
@@ -165,9 +177,9 @@ fn run(startup: Startup<PolicyParams>) -> anyhow::Result<()> {
                     cmd.decision_latency_us = received.elapsed().as_secs_f32() * 1e6;
                     ros::publish(cmd_pub, LkTopic::ControlCommand, cmd).await;
                     decisions += 1;
-                    log_events(core);
+                    log_events(core, &mut bad_input);
                 }
-                r = beliefs.select_next_some() => take_belief(core, r, origin),
+                r = beliefs.select_next_some() => take_belief(core, r, origin, &mut bad_input),
             }
         }
         let c = core.counts();

@@ -19,6 +19,7 @@ use futures::{FutureExt, StreamExt};
 use lkmrl_msgs::{ControlCommand, EpisodeStatus, Observation, PedestrianBelief};
 use lkmrl_nodes::cli::{args_os, CommonArgs};
 use lkmrl_nodes::config::{SimMode, SimulatorParams, SIMULATOR_NODE};
+use lkmrl_nodes::logging::LogBudget;
 use lkmrl_nodes::runtime::{self, Startup};
 use lkmrl_nodes::sim_core::{Output, SimRun};
 use lkmrl_nodes::{models, ros, LkTopic};
@@ -210,6 +211,8 @@ fn run(startup: Startup<SimulatorParams>) -> anyhow::Result<()> {
         let mut stop = pin!(shutdown.wait().fuse());
         let origin = Instant::now();
         let mut out = Vec::new();
+        // Bad input is logged, but a flood of it only at this rate.
+        let mut bad_input = LogBudget::per_second(5);
         sim.start(origin.elapsed(), &mut out);
         perform(&mut out, obs_pub, status_pub).await;
         while let Some(deadline) = sim.deadline() {
@@ -221,21 +224,23 @@ fn run(startup: Startup<SimulatorParams>) -> anyhow::Result<()> {
                 }
                 r = commands.select_next_some() => match r {
                     Ok((cmd, _)) => sim.on_command(&cmd, origin.elapsed(), &mut out),
-                    Err(e) => tracing::warn!("cannot read a control command: {e:?}"),
+                    Err(e) => {
+                        if let Some(more) = bad_input.allow(Instant::now()) {
+                            tracing::warn!("cannot read a control command: {e:?}{more}");
+                        }
+                    }
                 },
                 r = beliefs.select_next_some() => match r {
                     Ok((b, _)) => sim.on_belief(&b),
-                    Err(e) => tracing::warn!("cannot read a belief: {e:?}"),
+                    Err(e) => {
+                        if let Some(more) = bad_input.allow(Instant::now()) {
+                            tracing::warn!("cannot read a belief: {e:?}{more}");
+                        }
+                    }
                 },
                 _ = timer => sim.on_deadline(origin.elapsed(), &mut out),
             }
             perform(&mut out, obs_pub, status_pub).await;
-        }
-        if sim.stray_commands() > 0 {
-            tracing::info!(
-                "{} commands for other episodes were ignored",
-                sim.stray_commands()
-            );
         }
         let wall = sim.episodes_ended_at().unwrap_or_else(|| origin.elapsed());
         let summary = sim.summary(wall.as_secs_f64());
