@@ -27,6 +27,32 @@
 //! With more workers the interleaving of their updates depends on thread
 //! timing (inherent to A3C), so runs agree statistically, not bit for bit.
 //! Every episode's seed is still fixed (`derive_seed(seed, worker, k)`).
+//!
+//! Checkpoints and resume (chosen approach: store and re-simulate the
+//! episodes in progress). A checkpoint is the whole [`TrainState`], taken
+//! right after the update during which the episode count crossed a multiple
+//! of `checkpoint_every` (after all of that update's episodes are counted):
+//! parameters, both Adam states, the learning-rate index and plateau state,
+//! the curve and its partial `log_block`, the step counter (so the entropy
+//! schedule `entropy_at(env_steps)` continues where it was), the episode
+//! counters (so the opponent curriculum too), and, per worker, its
+//! environments after its last update as [`SlotRecord`]s: the episode index,
+//! the drawn opponent and the actions the policy proposed so far. The
+//! environment, the shield, the opponents and a slot's random stream are
+//! deterministic functions of the episode seed and those proposals, so a
+//! resume re-simulates each episode in progress (`Slot::replay`) and gets
+//! back the very same environment, shield, random stream and running return,
+//! whatever parameters chose the actions. Every float of the checkpoint
+//! round-trips through JSON exactly (`serde_json`'s `float_roundtrip`).
+//! Hence, with `workers = 1`, a run killed at any point (even with SIGKILL)
+//! and resumed from its last checkpoint ends with the same model, curve and
+//! optimiser state, bit for bit, as the run that was never interrupted (only
+//! wall-clock fields differ); `trainer/tests/resume.rs` checks it with the
+//! real binary. With more workers a resume loses no episode either (each
+//! worker's record and episode counter are published with its own updates),
+//! but the result is only statistically the same, as for any two runs.
+//! The replay relies on the opponents being stateless between episodes
+//! apart from [`Agent::reset`] (all the trainer's opponents are).
 
 use crate::net::{self, TchNorm};
 use anyhow::{Context, Result};
@@ -336,6 +362,12 @@ pub struct TrainState {
     pub curve: Vec<CurveRow>,
     /// Wall time of earlier sessions of this run (resume adds to it).
     pub wall_s_before: f64,
+    /// Per worker: its environments after its last update (the episodes in
+    /// progress, re-simulated on resume). Kept only when checkpointing.
+    #[serde(default)]
+    pub slots: Vec<Vec<SlotRecord>>,
+    /// −∞ until the first plateau block ends (JSON `null`).
+    #[serde(with = "neg_inf_as_null")]
     plateau_best: f32,
     plateau_stall: u32,
     plateau_block: Vec<f32>,
@@ -362,6 +394,7 @@ impl TrainState {
             worker_episodes: vec![0; workers],
             curve: Vec::new(),
             wall_s_before: 0.0,
+            slots: vec![Vec::new(); workers],
             plateau_best: f32::NEG_INFINITY,
             plateau_stall: 0,
             plateau_block: Vec::new(),
@@ -373,6 +406,13 @@ impl TrainState {
 
     fn lr(&self, cfg: &A3cConfig) -> f64 {
         cfg.lr_schedule[self.lr_index.min(cfg.lr_schedule.len() - 1)]
+    }
+
+    /// The run's budget is spent (or it converged).
+    fn is_done(&self, cfg: &A3cConfig) -> bool {
+        self.episodes >= cfg.max_episodes
+            || (cfg.max_env_steps > 0 && self.env_steps >= cfg.max_env_steps)
+            || self.converged
     }
 
     /// Records a finished episode; applies the plateau rule and the curve.
@@ -441,6 +481,39 @@ impl TrainState {
     pub fn policy_net(&self, norm: Normalization) -> PolicyNet {
         PolicyNet::new(self.actor.clone(), self.critic.clone(), norm)
             .expect("parameter vectors have the layout's lengths")
+    }
+}
+
+/// An episode in progress at a checkpoint: enough to re-simulate it exactly
+/// (see the module docs).
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct SlotRecord {
+    /// The worker's episode index k (seed `derive_seed(worker_seed, k)`).
+    pub episode: u64,
+    /// The opponent drawn for it (index into the stage's opponents).
+    pub opponent: usize,
+    /// The actions the policy proposed so far, one digit
+    /// ([`Action::index`]) per step.
+    pub actions: String,
+    /// The learner's return so far: the replay must end on it exactly.
+    pub ret: f32,
+}
+
+/// Serde for an `f32` that may be −∞: JSON has no infinities, so it is
+/// stored as `null`.
+mod neg_inf_as_null {
+    use serde::{Deserialize, Deserializer, Serializer};
+
+    pub fn serialize<S: Serializer>(x: &f32, s: S) -> Result<S::Ok, S::Error> {
+        if x.is_finite() {
+            s.serialize_some(x)
+        } else {
+            s.serialize_none()
+        }
+    }
+
+    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<f32, D::Error> {
+        Ok(Option::<f32>::deserialize(d)?.unwrap_or(f32::NEG_INFINITY))
     }
 }
 
@@ -525,11 +598,13 @@ impl A3cRun<'_> {
             None => init,
         };
         state.worker_episodes.resize(cfg.workers, 0);
+        state.slots.resize(cfg.workers, Vec::new());
         let start_episodes = state.episodes;
         let start_steps = state.env_steps;
         let start_updates = state.updates;
+        // A checkpoint taken by the run's last update resumes as finished.
+        let stop = AtomicBool::new(state.is_done(cfg));
         let shared = Mutex::new(state);
-        let stop = AtomicBool::new(false);
         let start = Instant::now();
         let bar = if self.show_progress {
             let b = ProgressBar::new(cfg.max_episodes);
@@ -547,8 +622,13 @@ impl A3cRun<'_> {
         };
         let bar = Arc::new(bar);
         let errors: Mutex<Vec<anyhow::Error>> = Mutex::new(Vec::new());
+        let workers = if stop.load(Ordering::SeqCst) {
+            0
+        } else {
+            cfg.workers
+        };
         std::thread::scope(|scope| {
-            for w in 0..cfg.workers {
+            for w in 0..workers {
                 let shared = &shared;
                 let stop = &stop;
                 let bar = bar.clone();
@@ -594,99 +674,71 @@ impl A3cRun<'_> {
         let cfg = self.cfg;
         let tnorm = TchNorm::new(&self.norm);
         let worker_seed = derive_seed(self.seed, w as u64);
-        let mut net = shared.lock().unwrap().policy_net(self.norm);
+        // Keep this worker's slot records in the shared state (for the
+        // checkpoints; see the module docs).
+        let record = self.checkpoint.is_some() && cfg.checkpoint_every > 0;
+        let (mut net, mut next_episode, saved, mut lr, mut env_steps, mut episodes) = {
+            let s = shared.lock().unwrap();
+            (
+                s.policy_net(self.norm),
+                s.worker_episodes[w],
+                s.slots[w].clone(),
+                s.lr(cfg),
+                s.env_steps,
+                s.episodes,
+            )
+        };
+        opp.set_curriculum(cfg, episodes);
         let mut slots: Vec<Slot> = Vec::with_capacity(cfg.envs_per_worker);
-        {
-            let mut s = shared.lock().unwrap();
-            opp.set_curriculum(cfg, s.episodes);
-            for _ in 0..cfg.envs_per_worker {
-                let k = s.worker_episodes[w];
-                s.worker_episodes[w] += 1;
-                slots.push(Slot::new(self, worker_seed, k, &mut opp));
+        for i in 0..cfg.envs_per_worker {
+            match saved.get(i) {
+                Some(rec) => slots.push(Slot::replay(self, worker_seed, rec, &mut opp)?),
+                None => {
+                    slots.push(Slot::new(self, worker_seed, next_episode, None, &mut opp));
+                    next_episode += 1;
+                }
             }
         }
         let rows = cfg.n_steps * cfg.envs_per_worker;
         let mut batch = Batch::with_capacity(rows);
         let mut grad_actor = vec![0.0f32; ACTOR_PARAMS];
         let mut grad_critic = vec![0.0f32; CRITIC_PARAMS];
-        let (mut lr, mut env_steps, mut episodes) = {
-            let s = shared.lock().unwrap();
-            (s.lr(cfg), s.env_steps, s.episodes)
-        };
         let mut finished: Vec<FinishedEpisode> = Vec::new();
         while !stop.load(Ordering::Relaxed) {
             batch.clear();
             finished.clear();
             for slot in slots.iter_mut() {
                 let seg_start = batch.len();
-                let mut bootstrap = None;
+                let mut ended = None;
                 for _ in 0..cfg.n_steps {
                     let o = slot.obs;
                     let probs = net.probabilities(&o);
                     let proposed = sample_action(&probs, &mut slot.rng);
-                    let mut mine = proposed;
-                    if let Some(shield) = slot.shield.as_mut() {
-                        let v = shield.filter(&o, proposed);
-                        slot.overrides += u32::from(v.reason.is_some());
-                        mine = v.action;
-                    }
-                    let credited = match cfg.shield_credit {
-                        ShieldCredit::Executed => mine,
-                        ShieldCredit::Proposed => proposed,
-                    };
-                    let theirs = opp.agents[slot.opponent].act(&o, &mut slot.rng).action;
-                    let (car, ped) = match self.learner {
-                        Learner::Car => (mine, theirs),
-                        Learner::Pedestrian => (theirs, mine),
-                    };
-                    let r = slot.env.step(car, ped);
-                    let reward = match self.learner {
-                        Learner::Car => r.car_reward,
-                        Learner::Pedestrian => r.pedestrian_reward,
-                    };
-                    slot.ret += reward;
-                    slot.steps += 1;
-                    batch.push(&o, credited, reward * cfg.reward_scale);
-                    let next = slot.env.observation();
-                    let terminal = match self.learner {
-                        Learner::Car => {
-                            matches!(r.outcome, Some(Outcome::Collision | Outcome::Arrived))
-                        }
-                        Learner::Pedestrian => {
-                            r.outcome == Some(Outcome::Collision) || slot.env.state().ped_crossed
-                        }
-                    };
-                    if terminal {
-                        bootstrap = Some(0.0);
-                        slot.done = Some(r.outcome.unwrap_or(Outcome::Arrived));
+                    let step = slot.step(self, proposed, &mut opp);
+                    batch.push(&o, step.credited, step.reward * cfg.reward_scale);
+                    if step.end.is_some() {
+                        ended = step.end;
                         break;
                     }
-                    if let Some(outcome) = r.outcome {
-                        // Truncated (timeout, or the car left before the
-                        // pedestrian crossed): bootstrap from the critic.
-                        bootstrap = Some(net.value(&next));
-                        slot.done = Some(outcome);
-                        break;
-                    }
-                    slot.obs = next;
                 }
-                let bootstrap = bootstrap.unwrap_or_else(|| net.value(&slot.obs));
+                // Bootstrap from the critic unless the episode terminated;
+                // a truncation (timeout, or the car left before the
+                // pedestrian crossed) bootstraps too.
+                let bootstrap = match ended {
+                    Some(End { terminal: true, .. }) => 0.0,
+                    _ => net.value(&slot.obs),
+                };
                 batch.discount(seg_start, bootstrap, cfg.gamma);
-                if let Some(outcome) = slot.done.take() {
+                if let Some(end) = ended {
                     finished.push(FinishedEpisode {
                         ret: slot.ret,
-                        outcome,
+                        outcome: end.outcome,
                         steps: slot.steps,
                         overrides: slot.overrides,
                     });
-                    let k = {
-                        let mut s = shared.lock().unwrap();
-                        let k = s.worker_episodes[w];
-                        s.worker_episodes[w] += 1;
-                        k
-                    };
                     opp.set_curriculum(cfg, episodes);
-                    *slot = Slot::new(self, worker_seed, k, &mut opp);
+                    *slot = Slot::new(self, worker_seed, next_episode, None, &mut opp);
+                    next_episode += 1;
                 }
             }
 
@@ -711,15 +763,19 @@ impl A3cRun<'_> {
                 s.critic_adam.step(&mut s.critic, &grad_critic, lr, cfg);
                 s.updates += 1;
                 s.env_steps += batch.len() as u64;
-                let wall = start.elapsed().as_secs_f64();
-                for e in &finished {
-                    let before = s.episodes;
-                    s.finish_episode(cfg, e, wall);
-                    if cfg.checkpoint_every > 0
-                        && before / cfg.checkpoint_every != s.episodes / cfg.checkpoint_every
-                    {
-                        checkpoint = Some(s.clone());
+                // This worker's episodes and environments as of this update.
+                s.worker_episodes[w] = next_episode;
+                if record {
+                    let recs = &mut s.slots[w];
+                    recs.resize_with(slots.len(), SlotRecord::default);
+                    for (r, slot) in recs.iter_mut().zip(&slots) {
+                        slot.record_into(r);
                     }
+                }
+                let wall = start.elapsed().as_secs_f64();
+                let before = s.episodes;
+                for e in &finished {
+                    s.finish_episode(cfg, e, wall);
                 }
                 net.actor_params_mut().copy_from_slice(&s.actor);
                 net.critic_params_mut().copy_from_slice(&s.critic);
@@ -737,11 +793,15 @@ impl A3cRun<'_> {
                         ));
                     }
                 }
-                if s.episodes >= cfg.max_episodes
-                    || (cfg.max_env_steps > 0 && s.env_steps >= cfg.max_env_steps)
-                    || s.converged
-                {
+                if s.is_done(cfg) {
                     stop.store(true, Ordering::SeqCst);
+                }
+                // After the whole update, so that its episodes, this
+                // worker's records and the parameters agree.
+                if cfg.checkpoint_every > 0
+                    && before / cfg.checkpoint_every != s.episodes / cfg.checkpoint_every
+                {
+                    checkpoint = Some(s.clone());
                 }
             }
             if let (Some(state), Some(c)) = (checkpoint, &self.checkpoint) {
@@ -769,23 +829,54 @@ struct Slot {
     env: Env,
     obs: Observation,
     rng: SimRng,
+    /// The worker's episode index k.
+    episode: u64,
     opponent: usize,
     shield: Option<Shield>,
     ret: f32,
     steps: u32,
     overrides: u32,
-    done: Option<Outcome>,
+    /// The proposed actions so far (as in [`SlotRecord::actions`]).
+    actions: String,
+}
+
+/// How an episode ended.
+#[derive(Debug, Clone, Copy)]
+struct End {
+    outcome: Outcome,
+    /// Terminated (collision, arrival; the pedestrian's far curb): no
+    /// bootstrap. Otherwise truncated: bootstrap from the critic.
+    terminal: bool,
+}
+
+/// What one environment step gives the learner.
+struct Step {
+    /// The action whose log-probability the gradient uses.
+    credited: Action,
+    /// The learner's (unscaled) reward.
+    reward: f32,
+    end: Option<End>,
 }
 
 impl Slot {
     /// Episode `k` of the worker seeded `worker_seed`: the episode seed fixes
     /// the scenario draw, the opponent draw and the action sampling.
-    fn new(run: &A3cRun<'_>, worker_seed: u64, k: u64, opp: &mut Opponents) -> Self {
+    /// `opponent` replaces the drawn opponent (a replay: the curriculum's
+    /// weights may have changed since; the draw is still made, so the random
+    /// stream is the same).
+    fn new(
+        run: &A3cRun<'_>,
+        worker_seed: u64,
+        k: u64,
+        opponent: Option<usize>,
+        opp: &mut Opponents,
+    ) -> Self {
         let seed = derive_seed(worker_seed, k);
         let mut env = Env::new(run.scenario);
         let obs = env.reset(seed);
         let mut rng = SimRng::seed_from_u64(derive_seed(seed, 1));
-        let opponent = opp.draw(&mut rng);
+        let drawn = opp.draw(&mut rng);
+        let opponent = opponent.unwrap_or(drawn);
         opp.agents[opponent].reset();
         let shield = match (run.learner, &run.cfg.shield) {
             (Learner::Car, Some(c)) => Some(
@@ -797,12 +888,113 @@ impl Slot {
             env,
             obs,
             rng,
+            episode: k,
             opponent,
             shield,
             ret: 0.0,
             steps: 0,
             overrides: 0,
-            done: None,
+            actions: String::new(),
+        }
+    }
+
+    /// The episode of `rec` re-simulated to where it was: the same
+    /// environment, shield, opponent and random stream, bit for bit.
+    fn replay(
+        run: &A3cRun<'_>,
+        worker_seed: u64,
+        rec: &SlotRecord,
+        opp: &mut Opponents,
+    ) -> Result<Self> {
+        anyhow::ensure!(
+            rec.opponent < opp.agents.len(),
+            "checkpointed episode {} has opponent {} of {}",
+            rec.episode,
+            rec.opponent,
+            opp.agents.len()
+        );
+        let mut slot = Self::new(run, worker_seed, rec.episode, Some(rec.opponent), opp);
+        for c in rec.actions.bytes() {
+            let proposed = match c {
+                b'0'..=b'2' => Action::ALL[usize::from(c - b'0')],
+                _ => anyhow::bail!("checkpointed episode {}: bad action {c}", rec.episode),
+            };
+            // The one uniform draw `sample_action` made when the policy
+            // chose `proposed` (whatever its probabilities were).
+            sample_action(&[1.0; 3], &mut slot.rng);
+            let step = slot.step(run, proposed, opp);
+            anyhow::ensure!(
+                step.end.is_none(),
+                "checkpointed episode {} ended during its replay (different scenario or settings?)",
+                rec.episode
+            );
+        }
+        anyhow::ensure!(
+            slot.ret.to_bits() == rec.ret.to_bits(),
+            "checkpointed episode {} replays to return {} instead of {} (different scenario or settings?)",
+            rec.episode,
+            slot.ret,
+            rec.ret
+        );
+        Ok(slot)
+    }
+
+    fn record_into(&self, r: &mut SlotRecord) {
+        r.episode = self.episode;
+        r.opponent = self.opponent;
+        r.actions.clone_from(&self.actions);
+        r.ret = self.ret;
+    }
+
+    /// One step with the learner's `proposed` action (the shield, if any,
+    /// filters it; the opponent acts from the same observation).
+    fn step(&mut self, run: &A3cRun<'_>, proposed: Action, opp: &mut Opponents) -> Step {
+        let o = self.obs;
+        self.actions.push(char::from(b'0' + proposed.index() as u8));
+        let mut mine = proposed;
+        if let Some(shield) = self.shield.as_mut() {
+            let v = shield.filter(&o, proposed);
+            self.overrides += u32::from(v.reason.is_some());
+            mine = v.action;
+        }
+        let credited = match run.cfg.shield_credit {
+            ShieldCredit::Executed => mine,
+            ShieldCredit::Proposed => proposed,
+        };
+        let theirs = opp.agents[self.opponent].act(&o, &mut self.rng).action;
+        let (car, ped) = match run.learner {
+            Learner::Car => (mine, theirs),
+            Learner::Pedestrian => (theirs, mine),
+        };
+        let r = self.env.step(car, ped);
+        let reward = match run.learner {
+            Learner::Car => r.car_reward,
+            Learner::Pedestrian => r.pedestrian_reward,
+        };
+        self.ret += reward;
+        self.steps += 1;
+        self.obs = self.env.observation();
+        let terminal = match run.learner {
+            Learner::Car => matches!(r.outcome, Some(Outcome::Collision | Outcome::Arrived)),
+            Learner::Pedestrian => {
+                r.outcome == Some(Outcome::Collision) || self.env.state().ped_crossed
+            }
+        };
+        let end = if terminal {
+            Some(End {
+                outcome: r.outcome.unwrap_or(Outcome::Arrived),
+                terminal: true,
+            })
+        } else {
+            r.outcome.map(|outcome| End {
+                outcome,
+                terminal: false,
+            })
+        };
+        Step {
+            credited,
+            reward,
+            end,
         }
     }
 }
@@ -950,4 +1142,50 @@ pub fn write_curve_csv(path: &Path, curve: &[CurveRow]) -> Result<()> {
         ));
     }
     std::fs::write(path, out).with_context(|| format!("writing {}", path.display()))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A checkpoint gives back every float bit for bit (a resumed run must
+    /// continue exactly), including the plateau rule's initial −∞.
+    #[test]
+    fn a_checkpoint_round_trips_exactly() {
+        let mut rng = SimRng::seed_from_u64(11);
+        let mut finite_f32 = || loop {
+            let x = f32::from_bits(rng.random::<u32>());
+            if x.is_finite() {
+                return x;
+            }
+        };
+        let actor: Vec<f32> = (0..ACTOR_PARAMS).map(|_| finite_f32()).collect();
+        let critic: Vec<f32> = (0..CRITIC_PARAMS).map(|_| finite_f32()).collect();
+        let mut s = TrainState::new(actor, critic, 1);
+        s.actor_adam.m = (0..ACTOR_PARAMS).map(|_| finite_f32()).collect();
+        s.plateau_block = (0..200_000).map(|_| finite_f32()).collect();
+        s.slots[0].push(SlotRecord {
+            episode: 3,
+            opponent: 2,
+            actions: "0122".into(),
+            ret: finite_f32(),
+        });
+        let back: TrainState = serde_json::from_str(&serde_json::to_string(&s).unwrap()).unwrap();
+        let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+        assert_eq!(back.plateau_best, f32::NEG_INFINITY);
+        assert_eq!(bits(&back.actor), bits(&s.actor));
+        assert_eq!(bits(&back.critic), bits(&s.critic));
+        assert_eq!(bits(&back.actor_adam.m), bits(&s.actor_adam.m));
+        assert_eq!(bits(&back.plateau_block), bits(&s.plateau_block));
+        assert_eq!(back.slots[0][0].ret.to_bits(), s.slots[0][0].ret.to_bits());
+        assert_eq!(back.slots, s.slots);
+        // f64 (curve rows, wall time) too.
+        let mut rng = SimRng::seed_from_u64(12);
+        let xs: Vec<f64> = (0..200_000)
+            .map(|_| f64::from_bits(rng.random::<u64>()))
+            .filter(|x| x.is_finite())
+            .collect();
+        let ys: Vec<f64> = serde_json::from_str(&serde_json::to_string(&xs).unwrap()).unwrap();
+        assert!(xs.iter().zip(&ys).all(|(x, y)| x.to_bits() == y.to_bits()));
+    }
 }

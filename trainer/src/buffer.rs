@@ -29,7 +29,9 @@
 //! window's end unless the episode terminated there. The critic was trained
 //! on rewards × `reward_scale`, so its values are divided by it. β is
 //! `BufferConfig::entropy_coef` (default 0: `J` has no entropy term). No
-//! clipping unless `BufferConfig::clip_norm > 0`.
+//! clipping unless `BufferConfig::clip_norm > 0`. `window_gradient` computes
+//! it (for every window `episode_gradients` collects); the unit test at the
+//! end of this file pins it against a closed form on a hand-made window.
 //!
 //! Why: COLA's step `θ ← θ − (α/D) Σ g` then means "α times the sample mean
 //! of the window's return gradient", independent of the trainer's
@@ -43,7 +45,9 @@ use crate::net::TchNorm;
 use anyhow::{Context, Result};
 use lkmrl_agent::layout::ACTOR_PARAMS;
 use lkmrl_agent::{GradientBuffer, GradientBufferWriter, GradientDtype, PolicyNet, Shield};
-use lkmrl_sim::{derive_seed, sample_action, Agent, Env, Outcome, ScenarioConfig, SimRng};
+use lkmrl_sim::{
+    derive_seed, sample_action, Action, Agent, Env, Observation, Outcome, ScenarioConfig, SimRng,
+};
 use rand::{Rng, SeedableRng};
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
@@ -120,6 +124,52 @@ pub struct BufferSummary {
     pub max_gradient_norm: f32,
 }
 
+/// One step of a window: the observation, the car's executed action and
+/// its **unscaled** reward.
+pub(crate) type WindowStep = (Observation, Action, f32);
+
+/// The stored gradient of one window (the module docs' convention) and its
+/// L2 norm before clipping: `steps` are the window's L steps, `bootstrap`
+/// the base critic's value (in its own units, rewards × `reward_scale`) at
+/// the state after the window, 0 when the episode terminated in it.
+pub(crate) fn window_gradient(
+    base: &PolicyNet,
+    steps: &[WindowStep],
+    bootstrap: f32,
+    cfg: &BufferConfig,
+    a3c: &A3cConfig,
+    norm: &TchNorm,
+) -> Result<(Vec<f32>, f32)> {
+    // The A3C loss is divided by n_steps: n_steps = 1 makes it the sum over
+    // the window. The batch holds scaled rewards (to match the critic); the
+    // gradient is divided by reward_scale afterwards, so the entropy weight
+    // is multiplied by it here to stay β in unscaled units.
+    let scale = a3c.reward_scale;
+    anyhow::ensure!(scale > 0.0, "reward_scale must be positive");
+    let step_cfg = A3cConfig {
+        n_steps: 1,
+        entropy_coef: cfg.entropy_coef * scale,
+        ..a3c.clone()
+    };
+    let mut batch = Batch::with_capacity(steps.len());
+    for (obs, action, reward) in steps {
+        batch.push(obs, *action, reward * scale);
+    }
+    batch.discount(0, bootstrap, a3c.gamma);
+    let mut g = vec![0.0f32; ACTOR_PARAMS];
+    actor_loss_gradient(
+        &batch,
+        base.actor_params(),
+        base.critic_params(),
+        norm,
+        &step_cfg,
+        &mut g,
+    )?;
+    g.iter_mut().for_each(|x| *x /= scale);
+    let norm = clip_global_norm(&mut g, cfg.clip_norm);
+    Ok((g, norm))
+}
+
 /// The windows of one episode of `base` against `ped`.
 #[allow(clippy::too_many_arguments)]
 fn episode_gradients(
@@ -142,20 +192,9 @@ fn episode_gradients(
     ped.reset();
     let mut windows = Vec::new();
     let mut norms = Vec::new();
-    let mut batch = Batch::with_capacity(cfg.window);
-    // n_steps = 1: the A3C loss is divided by n_steps, so this makes it the
-    // sum over the window. The batch holds scaled rewards (to match the
-    // critic); the gradient is divided by reward_scale afterwards, so the
-    // entropy weight is multiplied by it here to stay β in unscaled units.
-    let scale = a3c.reward_scale;
-    anyhow::ensure!(scale > 0.0, "reward_scale must be positive");
-    let step_cfg = A3cConfig {
-        n_steps: 1,
-        entropy_coef: cfg.entropy_coef * scale,
-        ..a3c.clone()
-    };
+    let mut steps: Vec<WindowStep> = Vec::with_capacity(cfg.window);
     let outcome = loop {
-        batch.clear();
+        steps.clear();
         let mut ended = None;
         let mut bootstrap = None;
         for _ in 0..cfg.window {
@@ -166,7 +205,7 @@ fn episode_gradients(
             }
             let p = ped.act(&obs, &mut rng).action;
             let r = env.step(car, p);
-            batch.push(&obs, car, r.car_reward * a3c.reward_scale);
+            steps.push((obs, car, r.car_reward));
             obs = env.observation();
             if let Some(o) = r.outcome {
                 ended = Some(o);
@@ -179,19 +218,9 @@ fn episode_gradients(
             }
         }
         let bootstrap = bootstrap.unwrap_or_else(|| base.value(&obs));
-        batch.discount(0, bootstrap, a3c.gamma);
         if windows.len() < cfg.max_windows {
-            let mut g = vec![0.0f32; ACTOR_PARAMS];
-            actor_loss_gradient(
-                &batch,
-                base.actor_params(),
-                base.critic_params(),
-                norm,
-                &step_cfg,
-                &mut g,
-            )?;
-            g.iter_mut().for_each(|x| *x /= scale);
-            norms.push(clip_global_norm(&mut g, cfg.clip_norm));
+            let (g, n) = window_gradient(base, &steps, bootstrap, cfg, a3c, norm)?;
+            norms.push(n);
             windows.push(g);
         }
         if let Some(o) = ended {
@@ -430,4 +459,203 @@ pub fn build_and_save(
     std::fs::write(&prov, serde_json::to_string_pretty(&info)? + "\n")
         .with_context(|| format!("writing {}", prov.display()))?;
     Ok(summaries)
+}
+
+#[cfg(test)]
+mod tests {
+    //! A hand-computed window pins the stored gradient's convention.
+    //!
+    //! The actor has every weight 0 except the output bias `b`, so its logits
+    //! are `b` in every state and `π = softmax(b)`; the critic likewise has
+    //! only its output bias `c`, so `V(s) = c` (in the critic's units,
+    //! rewards × `reward_scale`). Then the only non-zero gradient is the
+    //! actor's output bias, in closed form:
+    //!
+    //! `∂ℓ_w/∂b_j = Σ_t (π_j − [a_t = j]) Â_t + β Σ_t π_j (log π_j + H(π))`,
+    //!
+    //! with `Â_t = R_t − c/reward_scale`, `R_t = r_t + γ R_{t+1}` on the
+    //! unscaled rewards and `R_L = c/reward_scale` (0 if terminal).
+    use super::*;
+    use lkmrl_agent::layout::{slot, ACTOR_LAYOUT, CRITIC_LAYOUT, CRITIC_PARAMS};
+    use lkmrl_agent::Normalization;
+
+    const BIAS: [f32; 3] = [0.3, -0.2, 0.5];
+    const VALUE: f32 = 0.7;
+
+    fn tiny_net() -> PolicyNet {
+        let mut actor = vec![0.0f32; ACTOR_PARAMS];
+        ACTOR_LAYOUT[slot::OUT_BIAS]
+            .of_mut(&mut actor)
+            .copy_from_slice(&BIAS);
+        let mut critic = vec![0.0f32; CRITIC_PARAMS];
+        CRITIC_LAYOUT[slot::OUT_BIAS].of_mut(&mut critic)[0] = VALUE;
+        PolicyNet::new(actor, critic, Normalization::identity()).unwrap()
+    }
+
+    /// A hand-made window of L = 10 steps (unscaled car rewards).
+    fn window(last_reward: f32) -> Vec<WindowStep> {
+        use Action::{Accelerate as A, Cruise as C, Decelerate as D};
+        let actions = [A, A, C, D, A, C, C, D, A, A];
+        let rewards = [
+            0.05,
+            -0.01,
+            0.2,
+            -0.01,
+            0.0,
+            0.1,
+            -0.3,
+            0.05,
+            0.0,
+            last_reward,
+        ];
+        (0..10)
+            .map(|t| {
+                let obs: Observation = std::array::from_fn(|i| (t * 12 + i) as f32 * 0.1 - 3.0);
+                (obs, actions[t], rewards[t])
+            })
+            .collect()
+    }
+
+    /// The closed form above, in f64.
+    fn by_hand(steps: &[WindowStep], terminal: bool, beta: f64, a3c: &A3cConfig) -> [f64; 3] {
+        let scale = a3c.reward_scale as f64;
+        let z: f64 = BIAS.iter().map(|&b| (b as f64).exp()).sum();
+        let pi: Vec<f64> = BIAS.iter().map(|&b| (b as f64).exp() / z).collect();
+        let h: f64 = -pi.iter().map(|p| p * p.ln()).sum::<f64>();
+        let v = VALUE as f64 / scale;
+        let mut r = if terminal { 0.0 } else { v };
+        let mut g = [0.0f64; 3];
+        for (_, a, reward) in steps.iter().rev() {
+            r = *reward as f64 + a3c.gamma as f64 * r;
+            let adv = r - v;
+            for j in 0..3 {
+                let onehot = f64::from(u8::from(a.index() == j));
+                g[j] += (pi[j] - onehot) * adv + beta * pi[j] * (pi[j].ln() + h);
+            }
+        }
+        g
+    }
+
+    /// The old, wrong convention: the A3C training loss as is (mean over
+    /// the L steps, rewards × reward_scale, the critic's value unscaled).
+    fn old_convention(
+        net: &PolicyNet,
+        steps: &[WindowStep],
+        bootstrap: f32,
+        a3c: &A3cConfig,
+    ) -> Vec<f32> {
+        let cfg = A3cConfig {
+            n_steps: steps.len(),
+            entropy_coef: 0.0,
+            ..a3c.clone()
+        };
+        let mut batch = Batch::with_capacity(steps.len());
+        for (o, a, r) in steps {
+            batch.push(o, *a, r * a3c.reward_scale);
+        }
+        batch.discount(0, bootstrap, a3c.gamma);
+        let mut g = vec![0.0f32; ACTOR_PARAMS];
+        let norm = TchNorm::new(net.normalization());
+        actor_loss_gradient(
+            &batch,
+            net.actor_params(),
+            net.critic_params(),
+            &norm,
+            &cfg,
+            &mut g,
+        )
+        .unwrap();
+        g
+    }
+
+    fn bias_of(g: &[f32]) -> [f32; 3] {
+        ACTOR_LAYOUT[slot::OUT_BIAS].of(g).try_into().unwrap()
+    }
+
+    /// Checks `window_gradient` against the closed form; returns the stored
+    /// output-bias gradient.
+    fn check(terminal: bool, beta: f32, a3c: &A3cConfig) -> [f32; 3] {
+        tch::set_num_threads(1);
+        let net = tiny_net();
+        let norm = TchNorm::new(net.normalization());
+        let cfg = BufferConfig {
+            window: 10,
+            entropy_coef: beta,
+            ..Default::default()
+        };
+        let steps = window(if terminal { 10.0 } else { -0.01 });
+        let bootstrap = if terminal {
+            0.0
+        } else {
+            net.value(&steps[9].0)
+        };
+        assert_eq!(bootstrap, if terminal { 0.0 } else { VALUE });
+        let (g, norm_before) = window_gradient(&net, &steps, bootstrap, &cfg, a3c, &norm).unwrap();
+        let want = by_hand(&steps, terminal, beta as f64, a3c);
+        let got = bias_of(&g);
+        let tol = 1e-5 * want.iter().fold(0.0f64, |m, x| m.max(x.abs()));
+        for j in 0..3 {
+            assert!(
+                (got[j] as f64 - want[j]).abs() <= tol,
+                "bias gradient {j}: stored {} vs hand-computed {}",
+                got[j],
+                want[j]
+            );
+        }
+        // Every other parameter's gradient is exactly 0 (hidden units are 0).
+        let bias = ACTOR_LAYOUT[slot::OUT_BIAS].range();
+        assert!(g
+            .iter()
+            .enumerate()
+            .all(|(i, &x)| bias.contains(&i) || x == 0.0));
+        let l2 = got.iter().map(|x| x * x).sum::<f32>().sqrt();
+        assert!((norm_before - l2).abs() <= 1e-6 * l2);
+        eprintln!(
+            "window gradient ({}, β = {beta}): stored {got:?}, by hand [{:.6}, {:.6}, {:.6}]",
+            if terminal {
+                "terminal"
+            } else {
+                "truncated, bootstrapped"
+            },
+            want[0],
+            want[1],
+            want[2]
+        );
+        got
+    }
+
+    #[test]
+    fn window_gradient_is_the_hand_computed_sum_on_unscaled_rewards() {
+        let a3c = A3cConfig::default(); // reward_scale 0.1, γ 0.99 (the car's)
+        assert_eq!(a3c.reward_scale, 0.1);
+        let got = check(false, 0.0, &a3c);
+        // The old convention is 100× smaller (1/L = 1/10 times 0.1): it
+        // would fail the check above.
+        let net = tiny_net();
+        let steps = window(-0.01);
+        let old = bias_of(&old_convention(&net, &steps, VALUE, &a3c));
+        let want = 10.0 / a3c.reward_scale; // L / reward_scale = 100
+        for j in 0..3 {
+            let ratio = got[j] / old[j];
+            assert!(
+                (ratio - want).abs() <= 1e-3 * want,
+                "component {j}: stored / old convention = {ratio}, expected {want}"
+            );
+            assert!((got[j] - old[j]).abs() > 0.5 * got[j].abs());
+        }
+        eprintln!(
+            "old convention (mean over L, rewards × 0.1): {old:?}; ratio stored / old = {:.4}",
+            got[0] / old[0]
+        );
+        // A terminal window (no bootstrap) with an entropy weight: β is in
+        // unscaled units.
+        check(true, 0.02, &a3c);
+        // The closed form holds whatever reward scale the critic was trained
+        // with (here 1, the pedestrian's: then V = c in unscaled units).
+        let unscaled = A3cConfig {
+            reward_scale: 1.0,
+            ..A3cConfig::default()
+        };
+        check(false, 0.0, &unscaled);
+    }
 }

@@ -80,12 +80,15 @@ pub fn std_ratio(a: &Cell, b: &Cell, seed: u64) -> (f64, f64, f64) {
 
 fn verdict(diff: f64, half: f64, better_if_positive: bool) -> &'static str {
     let signed = if better_if_positive { diff } else { -diff };
-    if !(diff.abs() > half) {
-        "not significant (95% interval contains 0)"
-    } else if signed > 0.0 {
-        "HOLDS"
+    // Written so that a NaN difference is "not significant".
+    if diff.abs() > half {
+        if signed > 0.0 {
+            "HOLDS"
+        } else {
+            "FAILS (significantly the other way)"
+        }
     } else {
-        "FAILS (significantly the other way)"
+        "not significant (95% interval contains 0)"
     }
 }
 
