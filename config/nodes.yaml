@@ -59,6 +59,17 @@ simulator:
     # Keep the writers alive this long before exiting, so reliable readers
     # receive the final episode_status.
     shutdown_linger_ms: 500
+    # After the summary, wait for the next /diagnostics report of the
+    # inference and policy nodes and print it (run_demo.sh turns this on).
+    print_peer_diagnostics: false
+    # The 1 Hz /diagnostics report (diagnostic_msgs/DiagnosticArray): status
+    # names "lkmrl_simulator: episodes" and "...: deadlines" (WARN when a
+    # deadline was missed in the period).
+    diagnostics:
+      # Seconds between two reports.
+      period_s: 1.0
+      # hardware_id of every status; "" = the node's name (/lkmrl/simulator).
+      hardware_id: ""
 
 inference:
   ros__parameters:
@@ -69,6 +80,16 @@ inference:
     switching_prior: 0.01
     # Smallest probability any hypothesis keeps.
     floor: 0.0001
+    # Managed (lifecycle) node: true = configure + activate at start (a
+    # missing model then exits with code 1); false = start unconfigured and
+    # wait for lifecycle_msgs change_state (ros2 lifecycle set ... configure).
+    autostart: true
+    # /diagnostics: "lkmrl_inference: lifecycle" (ERROR unless active),
+    # "...: models" (sha256 of the loaded files; ERROR on a failed
+    # configure), "...: belief" (WARN on invalid observations).
+    diagnostics:
+      period_s: 1.0
+      hardware_id: ""
 
 policy:
   ros__parameters:
@@ -93,6 +114,10 @@ policy:
     # Wait at most this long for the belief of the observation's own step
     # before deciding (0 = decide on the latest belief at once).
     belief_wait_ms: 5
+    # Managed (lifecycle) node: true = configure + activate at start (a
+    # missing model then exits with code 1); false = start unconfigured and
+    # wait for lifecycle_msgs change_state. Not active = no commands.
+    autostart: true
     cola:
       # COLA online adaptation on/off (off = the base policy as trained).
       enabled: true
@@ -128,3 +153,18 @@ policy:
       target_speed: 13.9
       # Margin of its own braking envelope, m.
       margin_m: 0.05
+    # /diagnostics (docs/nodes.md lists every status and key): lifecycle,
+    # models, belief, safety shield, deadlines, decision latency, cola.
+    diagnostics:
+      # Seconds between two reports.
+      period_s: 1.0
+      # hardware_id of every status; "" = the node's name (/lkmrl/policy).
+      hardware_id: ""
+      # WARN "belief" when, in a period with decisions, the newest belief is
+      # older than this or any decision used the uniform fallback prior.
+      belief_stale_warn_ms: 250
+      # A decision (observation in -> command out) slower than this is a
+      # missed deadline: WARN "deadlines". 50 ms = one step at 20 Hz.
+      deadline_ms: 50.0
+      # WARN "decision latency" when the period's p99 exceeds this.
+      latency_p99_warn_ms: 10.0

@@ -1,4 +1,5 @@
-//! CDR bridge for the Python interop tests (tests/test_msgs.py).
+//! CDR bridge for the Python interop tests (tests/test_msgs.py, and
+//! tests/test_lifecycle.py for the upstream diagnostic/lifecycle types).
 //!
 //! Reads one JSON request per line on stdin, writes one JSON answer per line:
 //!
@@ -97,8 +98,7 @@ fn answer(line: &str) -> Result<Value, String> {
             };
         }
         lkmrl_msgs::for_each_message!(add);
-        add!(lkmrl_msgs::Header);
-        add!(lkmrl_msgs::Time);
+        lkmrl_msgs::for_each_upstream_message!(add);
         return Ok(json!({ "types": types }));
     }
     let ty = req["type"].as_str().ok_or("missing type")?;
@@ -110,6 +110,7 @@ fn answer(line: &str) -> Result<Value, String> {
         };
     }
     lkmrl_msgs::for_each_message!(dispatch);
+    lkmrl_msgs::for_each_upstream_message!(dispatch);
     Err(format!("unknown type {ty:?}"))
 }
 

@@ -14,11 +14,20 @@
 //! the 4-byte encapsulation header), the same encoding rustdds/ros2-client and
 //! rclpy (Fast DDS) use. With the `ros2-client` feature each message also
 //! implements `ros2_client::Message`, so it can be published directly.
+//!
+//! Besides our own messages the crate has the upstream types the nodes use,
+//! generated the same way from verbatim copies of their `.msg` files:
+//! `std_msgs/Header`, `builtin_interfaces/Time`, `diagnostic_msgs`
+//! (`DiagnosticArray`, `DiagnosticStatus`, `KeyValue`) and `lifecycle_msgs`
+//! (`State`, `Transition`, `TransitionDescription`, `TransitionEvent`), and
+//! in [`srv`] the `lifecycle_msgs` services.
 
 use byteorder::{BigEndian, LittleEndian};
 use serde::{de::DeserializeOwned, Serialize};
 
 include!(concat!(env!("OUT_DIR"), "/generated.rs"));
+
+pub mod srv;
 
 /// One field of a message, as declared in its .msg file.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

@@ -118,6 +118,76 @@ fn positive(field: &str, v: f64) -> Result<(), String> {
     }
 }
 
+/// `diagnostics.*` of every node: the 1 Hz `/diagnostics` report.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct DiagnosticsParams {
+    /// Seconds between two `diagnostic_msgs/DiagnosticArray` on `/diagnostics`.
+    pub period_s: f64,
+    /// `hardware_id` of every status; empty = the node's fully qualified name.
+    pub hardware_id: String,
+}
+
+impl Default for DiagnosticsParams {
+    fn default() -> Self {
+        Self {
+            period_s: 1.0,
+            hardware_id: String::new(),
+        }
+    }
+}
+
+impl DiagnosticsParams {
+    pub fn validate(&self) -> Result<(), String> {
+        positive("diagnostics.period_s", self.period_s)
+    }
+}
+
+/// `diagnostics.*` of the policy: the common ones and its thresholds.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct PolicyDiagnosticsParams {
+    pub period_s: f64,
+    pub hardware_id: String,
+    /// WARN when, in a period with decisions, the newest belief is older
+    /// than this (or any decision fell back to the uniform prior).
+    pub belief_stale_warn_ms: u64,
+    /// A decision slower than this (observation in → command out) is a
+    /// missed deadline (WARN); 50 ms is one step at 20 Hz.
+    pub deadline_ms: f64,
+    /// WARN when the period's p99 decision latency exceeds this.
+    pub latency_p99_warn_ms: f64,
+}
+
+impl Default for PolicyDiagnosticsParams {
+    fn default() -> Self {
+        let common = DiagnosticsParams::default();
+        Self {
+            period_s: common.period_s,
+            hardware_id: common.hardware_id,
+            belief_stale_warn_ms: 250,
+            deadline_ms: 50.0,
+            latency_p99_warn_ms: 10.0,
+        }
+    }
+}
+
+impl PolicyDiagnosticsParams {
+    /// The settings every node has.
+    pub fn common(&self) -> DiagnosticsParams {
+        DiagnosticsParams {
+            period_s: self.period_s,
+            hardware_id: self.hardware_id.clone(),
+        }
+    }
+
+    pub fn validate(&self) -> Result<(), String> {
+        self.common().validate()?;
+        positive("diagnostics.deadline_ms", self.deadline_ms)?;
+        positive("diagnostics.latency_p99_warn_ms", self.latency_p99_warn_ms)
+    }
+}
+
 /// How the simulator paces steps.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -161,6 +231,15 @@ pub enum DefaultAction {
 }
 
 impl DefaultAction {
+    /// The parameter value (`brake`, ...).
+    pub fn name(self) -> &'static str {
+        match self {
+            DefaultAction::Brake => "brake",
+            DefaultAction::Cruise => "cruise",
+            DefaultAction::Accelerate => "accelerate",
+        }
+    }
+
     pub fn action(self) -> lkmrl_sim::Action {
         match self {
             DefaultAction::Brake => lkmrl_sim::Action::Decelerate,
@@ -220,6 +299,10 @@ pub struct SimulatorParams {
     /// Before exiting: keep the writers alive this long so reliable
     /// readers receive (and acknowledge) the final `episode_status`.
     pub shutdown_linger_ms: u64,
+    /// After the summary, wait for the next `/diagnostics` report of each
+    /// peer (inference, policy) and print it (the demo turns this on).
+    pub print_peer_diagnostics: bool,
+    pub diagnostics: DiagnosticsParams,
 }
 
 impl Default for SimulatorParams {
@@ -246,6 +329,8 @@ impl Default for SimulatorParams {
             summary_json: String::new(),
             final_drain_ms: 300,
             shutdown_linger_ms: 500,
+            print_peer_diagnostics: false,
+            diagnostics: DiagnosticsParams::default(),
         }
     }
 }
@@ -283,7 +368,7 @@ impl Validate for SimulatorParams {
                 self.start_timeout_s
             ));
         }
-        Ok(())
+        self.diagnostics.validate()
     }
 }
 
@@ -302,6 +387,10 @@ pub struct InferenceParams {
     /// Scenario YAML (level-0 type parameters); empty = the SPEC defaults.
     pub scenario_file: String,
     pub qos_depth: usize,
+    /// Configure and activate at start (as Nav2's lifecycle manager would);
+    /// false: start unconfigured and wait for `change_state`.
+    pub autostart: bool,
+    pub diagnostics: DiagnosticsParams,
 }
 
 impl Default for InferenceParams {
@@ -313,6 +402,8 @@ impl Default for InferenceParams {
             floor: 1e-4,
             scenario_file: String::new(),
             qos_depth: DEFAULT_QOS_DEPTH,
+            autostart: true,
+            diagnostics: DiagnosticsParams::default(),
         }
     }
 }
@@ -338,7 +429,7 @@ impl Validate for InferenceParams {
         if self.qos_depth == 0 {
             return Err("qos_depth must be at least 1".into());
         }
-        Ok(())
+        self.diagnostics.validate()
     }
 }
 
@@ -483,9 +574,13 @@ pub struct PolicyParams {
     /// Scenario YAML (observation ranges of the safety gate); empty = SPEC defaults.
     pub scenario_file: String,
     pub qos_depth: usize,
+    /// Configure and activate at start (as Nav2's lifecycle manager would);
+    /// false: start unconfigured and wait for `change_state`.
+    pub autostart: bool,
     pub cola: ColaParams,
     pub safety: SafetyParams,
     pub rule: RuleParams,
+    pub diagnostics: PolicyDiagnosticsParams,
 }
 
 impl Default for PolicyParams {
@@ -501,9 +596,11 @@ impl Default for PolicyParams {
             belief_wait_ms: 5,
             scenario_file: String::new(),
             qos_depth: DEFAULT_QOS_DEPTH,
+            autostart: true,
             cola: ColaParams::default(),
             safety: SafetyParams::default(),
             rule: RuleParams::default(),
+            diagnostics: PolicyDiagnosticsParams::default(),
         }
     }
 }
@@ -547,6 +644,6 @@ impl Validate for PolicyParams {
                 self.rule.margin_m
             ));
         }
-        Ok(())
+        self.diagnostics.validate()
     }
 }

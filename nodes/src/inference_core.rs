@@ -6,6 +6,7 @@ use lkmrl_msgs::{Observation as ObservationMsg, PedestrianBelief};
 use lkmrl_sim::ScenarioConfig;
 
 use crate::config::{InferenceParams, PedModel};
+use crate::lifecycle::{Configured, ModelFile};
 use crate::models;
 
 /// Builds the filter over `models` (the level-1 pedestrian needs
@@ -45,12 +46,22 @@ pub enum InferenceEvent {
     },
 }
 
+/// Counts since start.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct InferenceCounts {
+    pub observations: u64,
+    /// Observations the filter could not use: NaN/inf values or a
+    /// pedestrian action code other than -1, 0, 1.
+    pub invalid_observations: u64,
+}
+
 /// Observation → belief message.
 pub struct InferenceCore {
     filter: BeliefFilter,
     names: Vec<String>,
     episode: Option<u32>,
     last_step: Option<u32>,
+    counts: InferenceCounts,
 }
 
 impl InferenceCore {
@@ -61,7 +72,17 @@ impl InferenceCore {
             names,
             episode: None,
             last_step: None,
+            counts: InferenceCounts::default(),
         }
+    }
+
+    pub fn counts(&self) -> &InferenceCounts {
+        &self.counts
+    }
+
+    /// (episode, step) of the last observation.
+    pub fn position(&self) -> Option<(u32, u32)> {
+        self.episode.zip(self.last_step)
     }
 
     pub fn hypotheses(&self) -> &[String] {
@@ -89,10 +110,17 @@ impl InferenceCore {
             });
         }
         self.last_step = Some(obs.step);
+        self.counts.observations += 1;
         let update = self.filter.update(obs.step, &obs.values());
         let note = match update {
             BeliefUpdate::Updated => String::new(),
             BeliefUpdate::Skipped(reason) => {
+                if matches!(
+                    reason,
+                    SkipReason::NonFinite(_) | SkipReason::InvalidAction(_)
+                ) {
+                    self.counts.invalid_observations += 1;
+                }
                 if let SkipReason::NonFinite(e) = reason {
                     events.push(InferenceEvent::NonFinite {
                         episode: obs.episode_id,
@@ -149,4 +177,24 @@ pub fn build(p: &InferenceParams) -> anyhow::Result<InferenceCore> {
         p.floor
     );
     Ok(InferenceCore::new(filter))
+}
+
+/// The model files `p` makes the inference node load (the level-1
+/// pedestrian when it is a hypothesis).
+pub fn model_files(p: &InferenceParams) -> anyhow::Result<Vec<ModelFile>> {
+    if p.hypotheses.contains(&PedModel::Level1) {
+        models::model_pair_files("level1_pedestrian_model", &p.level1_pedestrian_model)
+    } else {
+        Ok(Vec::new())
+    }
+}
+
+/// The inference node's configure step: [`build`], then the hashes of the
+/// files it loaded.
+pub fn configure(p: &InferenceParams) -> anyhow::Result<Configured<InferenceCore>> {
+    let core = build(p)?;
+    Ok(Configured {
+        core,
+        models: model_files(p)?,
+    })
 }

@@ -9,15 +9,21 @@
 //! - [`logging`]: tracing to stdout and `/rosout`; [`shutdown`]: SIGINT/SIGTERM;
 //! - [`runtime`]: start-up of a node binary;
 //! - [`sim_core`], [`inference_core`], [`policy_core`]: the node logic
-//!   without DDS; [`report`]: the simulator's episode lines and summary.
+//!   without DDS; [`report`]: the simulator's episode lines and summary;
+//! - [`lifecycle`]: the managed-node state machine without DDS, and
+//!   [`managed`]: its lifecycle services and `transition_event` topic;
+//! - [`diagnostics`]: what each node reports on `/diagnostics`, without DDS.
 //!
 //! The binaries `lkmrl-simulator`, `lkmrl-inference` and `lkmrl-policy` are
 //! thin async loops over these; see `docs/nodes.md`.
 
 pub mod cli;
 pub mod config;
+pub mod diagnostics;
 pub mod inference_core;
+pub mod lifecycle;
 pub mod logging;
+pub mod managed;
 pub mod models;
 pub mod params;
 pub mod policy_core;

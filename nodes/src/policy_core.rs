@@ -9,6 +9,7 @@
 //! bag playback the log times), so replays see the same freshness.
 
 use crate::config::{model_names, BasePolicy, PolicyParams};
+use crate::lifecycle::{Configured, ModelFile};
 use crate::models;
 use lkmrl_agent::{
     CarController, CarDecision, CarPolicy, ColaAdapter, ColaConfig, ControllerConfig, Override,
@@ -211,6 +212,16 @@ pub struct PolicyCounts {
     pub duplicates: u64,
     /// Observations older than one already decided on (BRAKE, no state change).
     pub out_of_order: u64,
+    /// COLA updates of the actor, all episodes.
+    pub cola_updates: u64,
+}
+
+/// The newest stored belief: which step it is of and when it arrived.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct BeliefStamp {
+    pub episode: u32,
+    pub step: u32,
+    pub received: Duration,
 }
 
 #[derive(Debug, Clone)]
@@ -244,6 +255,8 @@ pub struct PolicyCore {
     recovery_reported: bool,
     /// Override kinds already logged this episode (bit per `override_kind`).
     overrides_logged: u8,
+    /// COLA updates of the current episode already in `counts`.
+    episode_cola_updates: u32,
     counts: PolicyCounts,
     events: Vec<PolicyEvent>,
 }
@@ -267,6 +280,7 @@ impl PolicyCore {
             fallback_warned: false,
             recovery_reported: false,
             overrides_logged: 0,
+            episode_cola_updates: 0,
             counts: PolicyCounts::default(),
             events: Vec::with_capacity(8),
         }
@@ -286,6 +300,15 @@ impl PolicyCore {
 
     pub fn counts(&self) -> &PolicyCounts {
         &self.counts
+    }
+
+    /// The newest stored belief (for the diagnostics' freshness figures).
+    pub fn last_belief(&self) -> Option<BeliefStamp> {
+        self.belief.as_ref().map(|b| BeliefStamp {
+            episode: b.episode,
+            step: b.step,
+            received: b.received,
+        })
     }
 
     /// Events since the last call (to be logged by the node).
@@ -371,6 +394,7 @@ impl PolicyCore {
         self.fallback_warned = false;
         self.recovery_reported = false;
         self.overrides_logged = 0;
+        self.episode_cola_updates = 0;
         self.controller.begin_episode(episode as u64);
     }
 
@@ -536,6 +560,9 @@ impl PolicyCore {
 
     fn count(&mut self, obs: &ObservationMsg, d: &CarDecision) {
         self.counts.decisions += 1;
+        let new_updates = d.cola_updates.saturating_sub(self.episode_cola_updates);
+        self.counts.cola_updates += u64::from(new_updates);
+        self.episode_cola_updates = self.episode_cola_updates.max(d.cola_updates);
         let Some(reason) = d.override_reason else {
             return;
         };
@@ -621,6 +648,31 @@ pub fn build(p: &PolicyParams) -> anyhow::Result<PolicyCore> {
             max_belief_lag_steps: p.max_belief_lag_steps,
         },
     ))
+}
+
+/// The model files `p` makes the policy load (none for the rule car).
+pub fn model_files(p: &PolicyParams) -> anyhow::Result<Vec<ModelFile>> {
+    if p.base_policy == BasePolicy::Rule {
+        return Ok(Vec::new());
+    }
+    let mut files = models::model_pair_files("base_policy_model", &p.base_policy_model)?;
+    if p.cola.enabled {
+        files.push(models::model_file(
+            "cola.gradient_buffer",
+            std::path::Path::new(&p.cola.gradient_buffer),
+        )?);
+    }
+    Ok(files)
+}
+
+/// The policy node's configure step: [`build`], then the hashes of the
+/// files it loaded.
+pub fn configure(p: &PolicyParams) -> anyhow::Result<Configured<PolicyCore>> {
+    let core = build(p)?;
+    Ok(Configured {
+        core,
+        models: model_files(p)?,
+    })
 }
 
 fn build_cola(p: &PolicyParams, net: &PolicyNet, model: &str) -> anyhow::Result<ColaAdapter> {

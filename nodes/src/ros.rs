@@ -130,6 +130,13 @@ pub fn fully_qualified(namespace: &str, name: &str) -> String {
 /// - KEEP_LAST 10: a consumer that stalls for half a second (10 steps at
 ///   20 Hz) still gets every sample; beyond that the newest win.
 pub fn topic_qos(_topic: LkTopic, depth: usize) -> QosProfile {
+    default_qos(depth)
+}
+
+/// rclpy's default profile (RELIABLE, VOLATILE, KEEP_LAST `depth`): also
+/// the QoS of `/diagnostics`, `<node>/transition_event` and the lifecycle
+/// services, which rclpy/rclcpp clients use with their defaults.
+pub fn default_qos(depth: usize) -> QosProfile {
     QosProfile::publisher_default()
         .reliability(Reliability::Reliable {
             when_full: WhenFull::Wait(Duration::from_millis(100)),
@@ -275,13 +282,59 @@ pub fn create_subscription<M: RosMessage + DeserializeOwned>(
         .map_err(|e| anyhow::anyhow!("cannot create subscription to {}: {e:?}", topic.name()))
 }
 
+fn named_topic<M: RosMessage>(
+    node: &mut Node,
+    namespace: &str,
+    name: &str,
+    qos: &QosProfile,
+) -> anyhow::Result<ros2_client::dds::rustdds::Topic> {
+    let topic_name = Name::new(namespace, name)
+        .map_err(|e| anyhow::anyhow!("bad topic name {namespace:?} / {name:?}: {e}"))?;
+    node.create_topic(&topic_name, MessageTypeName::new(M::PACKAGE, M::NAME), qos)
+        .map_err(|e| anyhow::anyhow!("cannot create topic {namespace}/{name}: {e:?}"))
+}
+
+/// A publisher of `M` on a topic outside the four lkmrl ones, by absolute
+/// namespace and name (`/` + `diagnostics`, `/lkmrl/policy` +
+/// `transition_event`), with [`default_qos`].
+pub fn create_named_publisher<M: RosMessage + Serialize>(
+    node: &mut Node,
+    namespace: &str,
+    name: &str,
+    depth: usize,
+) -> anyhow::Result<Publisher<M>> {
+    let qos = default_qos(depth);
+    let t = named_topic::<M>(node, namespace, name, &qos)?;
+    node.create_publisher(&t, Some(qos))
+        .map_err(|e| anyhow::anyhow!("cannot create publisher on {namespace}/{name}: {e:?}"))
+}
+
+/// A subscription to `M` on a topic outside the four lkmrl ones (see
+/// [`create_named_publisher`]).
+pub fn create_named_subscription<M: RosMessage + DeserializeOwned>(
+    node: &mut Node,
+    namespace: &str,
+    name: &str,
+    depth: usize,
+) -> anyhow::Result<Subscription<M>> {
+    let qos = default_qos(depth);
+    let t = named_topic::<M>(node, namespace, name, &qos)?;
+    node.create_subscription(&t, Some(qos))
+        .map_err(|e| anyhow::anyhow!("cannot create subscription to {namespace}/{name}: {e:?}"))
+}
+
 /// Publishes without blocking the executor (RELIABLE writers may wait for
 /// send-window space). Errors are logged, never fatal.
 pub async fn publish<M: Serialize>(publisher: &Publisher<M>, topic: LkTopic, message: M) -> bool {
+    publish_to(publisher, topic.name(), message).await
+}
+
+/// [`publish`] on any topic (`topic` names it in the log).
+pub async fn publish_to<M: Serialize>(publisher: &Publisher<M>, topic: &str, message: M) -> bool {
     match publisher.async_publish(message).await {
         Ok(()) => true,
         Err(e) => {
-            tracing::warn!(topic = topic.name(), "publish failed: {e}");
+            tracing::warn!(topic, "publish failed: {e}");
             false
         }
     }

@@ -431,6 +431,20 @@ enum Phase {
     Done,
 }
 
+/// Counts of a run so far (for the diagnostics).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct SimProgress {
+    /// Episodes that ended (interrupted ones included).
+    pub episodes_completed: u64,
+    pub collisions: u64,
+    pub arrivals: u64,
+    pub timeouts: u64,
+    /// Missed deadlines of every episode, the running one included.
+    pub missed_deadlines: u64,
+    /// (episode, step, true pedestrian model) while an episode runs.
+    pub current: Option<(u32, u32, PedModel)>,
+}
+
 /// Closed episodes that still take late beliefs before they are folded into
 /// the summary (a belief later than this is not counted).
 pub const LATE_BELIEF_EPISODES: usize = 2;
@@ -459,6 +473,8 @@ pub struct SimRun {
     stray_commands: u64,
     /// When the last episode ended (before the drain).
     episodes_ended_at: Option<Duration>,
+    /// Totals of the closed episodes.
+    closed: SimProgress,
 }
 
 impl SimRun {
@@ -488,6 +504,7 @@ impl SimRun {
             tallies: BTreeMap::new(),
             stray_commands: 0,
             episodes_ended_at: None,
+            closed: SimProgress::default(),
         })
     }
 
@@ -520,6 +537,16 @@ impl SimRun {
 
     pub fn is_done(&self) -> bool {
         self.phase == Phase::Done
+    }
+
+    /// Totals so far, the running episode included.
+    pub fn progress(&self) -> SimProgress {
+        let mut p = self.closed;
+        if let Phase::Stepping { .. } = self.phase {
+            p.missed_deadlines += u64::from(self.sim.missed_deadlines);
+            p.current = Some((self.sim.episode_id, self.sim.step_index(), self.sim.model));
+        }
+        p
     }
 
     /// Commands received for an episode other than the current one.
@@ -720,6 +747,15 @@ impl SimRun {
 
     fn close_record(&mut self, out: &mut Vec<Output>) {
         let mut record = self.sim.finish_record();
+        let c = &mut self.closed;
+        c.episodes_completed += 1;
+        c.missed_deadlines += u64::from(record.missed_deadlines);
+        match record.outcome {
+            EpisodeOutcome::Collision => c.collisions += 1,
+            EpisodeOutcome::Arrived => c.arrivals += 1,
+            EpisodeOutcome::Timeout => c.timeouts += 1,
+            EpisodeOutcome::Running | EpisodeOutcome::Interrupted => {}
+        }
         if let Some(t) = self.tallies.get(&record.episode_id) {
             t.apply_to(&mut record);
         }

@@ -829,3 +829,431 @@ mod sim_run {
         assert!((10.0..=16.0).contains(&p50), "{p50}");
     }
 }
+
+/// The `/diagnostics` reporters fed from the cores (no DDS).
+mod diagnostics {
+    use super::*;
+    use lkmrl_msgs::{DiagnosticArray, DiagnosticStatus};
+    use lkmrl_nodes::config::{DiagnosticsParams, PolicyDiagnosticsParams};
+    use lkmrl_nodes::diagnostics::{
+        render_statuses, InferenceDiagnostics, LatencyWindow, ManagedView, PeerReports,
+        PolicyDiagnostics, Reporter, SimView, SimulatorDiagnostics, ERROR, OK, STALE, WARN,
+    };
+    use lkmrl_nodes::lifecycle::{ModelFile, StateId};
+    use lkmrl_nodes::sim_core::SimProgress;
+
+    fn view(state: StateId) -> ManagedView<'static> {
+        ManagedView {
+            state,
+            configured: !matches!(state, StateId::Unconfigured | StateId::Finalized),
+            autostart: true,
+            last_failure: None,
+            models: &[],
+            ignored_total: 0,
+            output: "commands",
+        }
+    }
+
+    fn find<'a>(statuses: &'a [DiagnosticStatus], name: &str) -> &'a DiagnosticStatus {
+        statuses
+            .iter()
+            .find(|s| s.name == name)
+            .unwrap_or_else(|| panic!("no status {name}: {statuses:?}"))
+    }
+
+    fn value<'a>(s: &'a DiagnosticStatus, key: &str) -> &'a str {
+        s.values
+            .iter()
+            .find(|kv| kv.key == key)
+            .map(|kv| kv.value.as_str())
+            .unwrap_or_else(|| panic!("{}: no key {key}: {:?}", s.name, s.values))
+    }
+
+    /// An observation of a car at `x` (m) doing `v` m/s and a pedestrian at
+    /// `y` walking at `ped_v` (t-1 half consistent).
+    fn scene(episode: u32, step: u32, x: f32, v: f32, y: f32, ped_v: f32) -> ObsMsg {
+        let (px, py) = (x - v * 0.05, y - ped_v * 0.05);
+        let values = [
+            60.0 - x,
+            5.0 - y,
+            v,
+            ped_v,
+            0.0,
+            0.0,
+            60.0 - px,
+            5.0 - py,
+            v,
+            ped_v,
+            0.0,
+            0.0,
+        ];
+        ObsMsg::from_values(Header::default(), episode, step, &values)
+    }
+
+    fn policy_reporter() -> PolicyDiagnostics {
+        PolicyDiagnostics::new("/lkmrl/policy", &PolicyDiagnosticsParams::default())
+    }
+
+    #[test]
+    fn policy_statuses_names_levels_and_keys() {
+        let mut c = core(None);
+        let mut r = policy_reporter();
+        let t0 = Duration::from_secs(10);
+        // Fresh belief, two decisions far from the crossing.
+        c.on_belief(&belief(0, 0, [0.1, 0.7, 0.1, 0.1]), t0)
+            .unwrap();
+        for step in 0..2 {
+            c.decide(&scene(0, step, 2.0, 8.0, -5.0, 0.0), t0);
+            r.record_decision(100.0 + step as f64 * 100.0);
+        }
+        let s = r.report(
+            &view(StateId::Active),
+            Some(&c),
+            t0 + Duration::from_millis(20),
+        );
+        let names: Vec<&str> = s.iter().map(|s| s.name.as_str()).collect();
+        assert_eq!(
+            names,
+            [
+                "lkmrl_policy: lifecycle",
+                "lkmrl_policy: models",
+                "lkmrl_policy: belief",
+                "lkmrl_policy: safety shield",
+                "lkmrl_policy: deadlines",
+                "lkmrl_policy: decision latency",
+                "lkmrl_policy: cola",
+            ]
+        );
+        assert!(s.iter().all(|s| s.hardware_id == "/lkmrl/policy"));
+        assert!(s.iter().all(|s| s.level == OK), "{}", render_statuses(&s));
+        let b = find(&s, "lkmrl_policy: belief");
+        assert_eq!(value(b, "decisions"), "2");
+        assert_eq!(value(b, "fallback_steps"), "0");
+        assert_eq!(value(b, "belief_age_ms"), "20");
+        assert_eq!(value(b, "belief_episode"), "0");
+        let l = find(&s, "lkmrl_policy: decision latency");
+        assert_eq!(value(l, "samples"), "2");
+        assert_eq!(value(l, "p50_us"), "100.0");
+        assert_eq!(value(l, "p99_us"), "200.0");
+        // An empty next period: idle, totals kept, latency window emptied.
+        let s = r.report(
+            &view(StateId::Active),
+            Some(&c),
+            t0 + Duration::from_secs(1),
+        );
+        let b = find(&s, "lkmrl_policy: belief");
+        assert_eq!((b.level, value(b, "decisions")), (OK, "0"));
+        assert!(b.message.starts_with("idle"));
+        assert_eq!(
+            value(find(&s, "lkmrl_policy: decision latency"), "samples"),
+            "0"
+        );
+    }
+
+    #[test]
+    fn stale_belief_warns() {
+        let mut c = core(None);
+        let mut r = policy_reporter();
+        let t0 = Duration::from_secs(10);
+        // No inference node: past max_belief_lag_steps (3) on the fallback.
+        for step in 0..6 {
+            c.decide(&scene(0, step, 2.0, 8.0, -5.0, 0.0), t0);
+        }
+        let s = r.report(&view(StateId::Active), Some(&c), t0);
+        let b = find(&s, "lkmrl_policy: belief");
+        assert_eq!(b.level, WARN);
+        assert_eq!(value(b, "fallback_steps"), "3");
+        assert_eq!(value(b, "fallback_steps_total"), "3");
+        assert_eq!(value(b, "belief_age_ms"), "none");
+        assert_eq!(
+            b.message,
+            "stale belief: 3 of 6 decisions on the uniform prior"
+        );
+        // A fresh belief that is older than belief_stale_warn_ms (250) at the
+        // report, decisions still fresh by the core's 100 ms timeout: WARN.
+        c.on_belief(&belief(0, 6, [0.1, 0.7, 0.1, 0.1]), t0)
+            .unwrap();
+        c.decide(&scene(0, 7, 2.0, 8.0, -5.0, 0.0), t0);
+        let s = r.report(
+            &view(StateId::Active),
+            Some(&c),
+            t0 + Duration::from_millis(300),
+        );
+        let b = find(&s, "lkmrl_policy: belief");
+        assert_eq!((b.level, value(b, "fallback_steps")), (WARN, "0"));
+        assert_eq!(b.message, "stale belief: newest is 300 ms old");
+    }
+
+    #[test]
+    fn shield_overrides_are_counted_and_assumption_violations_warn() {
+        let mut c = core(None);
+        let mut r = policy_reporter();
+        let cfg = ScenarioConfig::default();
+        let lane = cfg.car.lane_center_y;
+        // A pedestrian standing in the lane 12.6 m ahead at 10 m/s: the shield brakes.
+        let o = scene(0, 0, 17.4, 10.0, lane, 0.0);
+        let d = c.decide(&o, Duration::ZERO);
+        assert!(
+            matches!(
+                d.decision.override_reason,
+                Some(Override::Shield(ShieldReason::Envelope { .. }))
+            ),
+            "{:?}",
+            d.decision.override_reason.map(|r| r.to_string())
+        );
+        let s = r.report(&view(StateId::Active), Some(&c), Duration::ZERO);
+        let sh = find(&s, "lkmrl_policy: safety shield");
+        assert_eq!(sh.level, OK, "{}", sh.message);
+        assert_eq!(value(sh, "shield_overrides"), "1");
+        assert_eq!(value(sh, "shield_overrides_total"), "1");
+        assert_eq!(value(sh, "assumption_violations"), "0");
+        assert_eq!(value(sh, "enabled"), "true");
+        assert_eq!(sh.message, "1 shield overrides in the last period");
+        // A pedestrian faster than the assumed 2.5 m/s.
+        c.decide(&scene(1, 0, 1.0, 8.0, -4.0, 3.0), Duration::ZERO);
+        let s = r.report(&view(StateId::Active), Some(&c), Duration::ZERO);
+        let sh = find(&s, "lkmrl_policy: safety shield");
+        assert_eq!(sh.level, WARN);
+        assert!(
+            sh.message.starts_with("assumption violated: 1 commands"),
+            "{}",
+            sh.message
+        );
+        assert_eq!(value(sh, "assumption_violations"), "1");
+        assert_eq!(value(sh, "shield_overrides"), "1");
+        assert_eq!(value(sh, "shield_overrides_total"), "2");
+        // A NaN observation: invalid input, WARN too.
+        let mut bad = scene(1, 1, 0.4, 8.0, -4.0, 0.0);
+        bad.car_speed = f32::NAN;
+        c.decide(&bad, Duration::ZERO);
+        let s = r.report(&view(StateId::Active), Some(&c), Duration::ZERO);
+        let sh = find(&s, "lkmrl_policy: safety shield");
+        assert_eq!((sh.level, value(sh, "invalid_observations")), (WARN, "1"));
+        assert_eq!(value(sh, "shield_overrides"), "0");
+    }
+
+    #[test]
+    fn deadlines_and_latency_thresholds_warn() {
+        let c = core(None);
+        let mut r = policy_reporter();
+        r.record_decision(60_000.0); // over the 50 ms deadline
+        r.record_decision(200.0);
+        let s = r.report(&view(StateId::Active), Some(&c), Duration::ZERO);
+        let d = find(&s, "lkmrl_policy: deadlines");
+        assert_eq!((d.level, value(d, "missed_deadlines")), (WARN, "1"));
+        assert_eq!(value(d, "deadline_ms"), "50");
+        let l = find(&s, "lkmrl_policy: decision latency");
+        assert_eq!(l.level, WARN, "p99 60 ms > 10 ms");
+        assert_eq!(value(l, "max_us"), "60000.0");
+        let s = r.report(&view(StateId::Active), Some(&c), Duration::ZERO);
+        let d = find(&s, "lkmrl_policy: deadlines");
+        assert_eq!((d.level, value(d, "missed_deadlines")), (OK, "0"));
+        assert_eq!(value(d, "missed_deadlines_total"), "1");
+    }
+
+    #[test]
+    fn cola_updates_are_reported() {
+        let mut c = core(Some(tiny_cola()));
+        let mut r = policy_reporter();
+        // L = 2: an update at step 2.
+        for step in 0..3 {
+            c.decide(
+                &scene(0, step, 2.0 + step as f32 * 0.4, 8.0, -5.0, 0.0),
+                Duration::ZERO,
+            );
+        }
+        let s = r.report(&view(StateId::Active), Some(&c), Duration::ZERO);
+        let cola = find(&s, "lkmrl_policy: cola");
+        assert_eq!(value(cola, "enabled"), "true");
+        assert_eq!(value(cola, "updates"), "1");
+        assert_eq!(value(cola, "episode_updates"), "1");
+        // A new episode resets the adapter but the total keeps counting.
+        for step in 0..3 {
+            c.decide(
+                &scene(1, step, 2.0 + step as f32 * 0.4, 8.0, -5.0, 0.0),
+                Duration::ZERO,
+            );
+        }
+        let s = r.report(&view(StateId::Active), Some(&c), Duration::ZERO);
+        let cola = find(&s, "lkmrl_policy: cola");
+        assert_eq!(value(cola, "updates"), "1");
+        assert_eq!(value(cola, "updates_total"), "2");
+    }
+
+    #[test]
+    fn not_active_nodes_are_errors_and_concerns_stale() {
+        let c = core(None);
+        let mut r = policy_reporter();
+        let s = r.report(&view(StateId::Inactive), Some(&c), Duration::ZERO);
+        let l = find(&s, "lkmrl_policy: lifecycle");
+        assert_eq!(l.level, ERROR);
+        assert_eq!(
+            l.message,
+            "inactive, not publishing commands: activate to resume"
+        );
+        assert_eq!(value(l, "state"), "inactive");
+        assert_eq!(value(l, "state_id"), "2");
+        for concern in [
+            "belief",
+            "safety shield",
+            "deadlines",
+            "decision latency",
+            "cola",
+        ] {
+            let st = find(&s, &format!("lkmrl_policy: {concern}"));
+            assert_eq!(
+                (st.level, st.message.as_str()),
+                (STALE, "not evaluated: node inactive")
+            );
+        }
+        // Unconfigured after a failed configure: lifecycle and models ERROR
+        // with the reason; never configured: models WARN.
+        let why = "base policy model file /x.safetensors does not exist";
+        let failed = ManagedView {
+            last_failure: Some(why),
+            ..view(StateId::Unconfigured)
+        };
+        let s = r.report(&failed, None, Duration::ZERO);
+        let l = find(&s, "lkmrl_policy: lifecycle");
+        assert_eq!(l.level, ERROR);
+        assert!(l.message.ends_with(why), "{}", l.message);
+        assert_eq!(value(l, "configure_error"), why);
+        let m = find(&s, "lkmrl_policy: models");
+        assert_eq!(
+            (m.level, m.message.as_str()),
+            (ERROR, &*format!("configure failed: {why}"))
+        );
+        let s = r.report(&view(StateId::Unconfigured), None, Duration::ZERO);
+        assert_eq!(find(&s, "lkmrl_policy: models").level, WARN);
+        assert_eq!(find(&s, "lkmrl_policy: lifecycle").level, ERROR);
+    }
+
+    #[test]
+    fn models_list_files_and_hashes() {
+        let c = core(None);
+        let mut r = PolicyDiagnostics::new(
+            "/car1/policy",
+            &PolicyDiagnosticsParams {
+                hardware_id: "ecu-7".into(),
+                ..PolicyDiagnosticsParams::default()
+            },
+        );
+        let models = [ModelFile {
+            label: "base_policy_model.safetensors".into(),
+            path: "models/level1_car.safetensors".into(),
+            sha256: "00ff".into(),
+        }];
+        let v = ManagedView {
+            models: &models,
+            ..view(StateId::Active)
+        };
+        let s = r.report(&v, Some(&c), Duration::ZERO);
+        let m = find(&s, "car1_policy: models");
+        assert_eq!((m.level, m.hardware_id.as_str()), (OK, "ecu-7"));
+        assert_eq!(m.message, "1 model files loaded");
+        assert_eq!(
+            value(m, "base_policy_model.safetensors"),
+            "models/level1_car.safetensors"
+        );
+        assert_eq!(value(m, "base_policy_model.safetensors.sha256"), "00ff");
+    }
+
+    #[test]
+    fn inference_belief_status() {
+        let cfg = ScenarioConfig::default();
+        let filter =
+            build_filter(&PedModel::ALL[..3], None, BeliefConfig::default(), &cfg).unwrap();
+        let mut core = InferenceCore::new(filter);
+        let mut r = InferenceDiagnostics::new("/lkmrl/inference", &DiagnosticsParams::default());
+        core.on_observation(&obs(0, 0));
+        core.on_observation(&obs(0, 1));
+        let v = ManagedView {
+            output: "beliefs",
+            ..view(StateId::Active)
+        };
+        let s = r.report(&v, Some(&core), Duration::ZERO);
+        assert_eq!(s.len(), 3);
+        let b = find(&s, "lkmrl_inference: belief");
+        assert_eq!(b.level, OK, "{}", b.message);
+        assert_eq!(value(b, "observations"), "2");
+        assert_eq!((value(b, "episode"), value(b, "step")), ("0", "1"));
+        let mut bad = obs(0, 2);
+        bad.ped_speed = f32::NAN;
+        core.on_observation(&bad);
+        let s = r.report(&v, Some(&core), Duration::ZERO);
+        let b = find(&s, "lkmrl_inference: belief");
+        assert_eq!(b.level, WARN);
+        assert_eq!(
+            (value(b, "observations"), value(b, "invalid_observations")),
+            ("1", "1")
+        );
+        assert_eq!(value(b, "observations_total"), "3");
+        let lc = find(&s, "lkmrl_inference: lifecycle");
+        assert_eq!(lc.message, "active: publishing beliefs");
+    }
+
+    #[test]
+    fn simulator_statuses() {
+        let mut r = SimulatorDiagnostics::new("/lkmrl/simulator", &DiagnosticsParams::default());
+        let mut v = SimView {
+            phase: "running",
+            mode: "lockstep",
+            episodes_planned: 4,
+            step_timeout_ms: 200,
+            default_action: "brake",
+            progress: SimProgress {
+                episodes_completed: 1,
+                collisions: 1,
+                missed_deadlines: 2,
+                current: Some((1, 17, PedModel::Level0Type2)),
+                ..SimProgress::default()
+            },
+        };
+        let s = r.report(&v);
+        let e = find(&s, "lkmrl_simulator: episodes");
+        assert_eq!(e.message, "running: 1 of 4 episodes done");
+        assert_eq!((value(e, "episode"), value(e, "step")), ("1", "17"));
+        assert_eq!(value(e, "pedestrian_model"), "level0_type2");
+        assert_eq!(value(e, "collisions"), "1");
+        let d = find(&s, "lkmrl_simulator: deadlines");
+        assert_eq!((d.level, value(d, "missed_deadlines")), (WARN, "2"));
+        v.phase = "finished";
+        let s = r.report(&v);
+        let d = find(&s, "lkmrl_simulator: deadlines");
+        assert_eq!((d.level, value(d, "missed_deadlines_total")), (OK, "2"));
+    }
+
+    #[test]
+    fn latency_window_keeps_the_newest_samples_without_growing() {
+        let mut w = LatencyWindow::new(4);
+        for us in 1..=10 {
+            w.record(us as f64);
+        }
+        let l = w.take().unwrap();
+        assert_eq!(l.count, 10);
+        assert_eq!((l.p50_us, l.max_us), (8.0, 10.0), "samples 7..=10 kept");
+        assert!(w.take().is_none());
+    }
+
+    #[test]
+    fn peer_reports_take_the_first_report_of_each_peer() {
+        let mut r = PolicyDiagnostics::new("/lkmrl/policy", &PolicyDiagnosticsParams::default());
+        let statuses = r.report(&view(StateId::Active), Some(&core(None)), Duration::ZERO);
+        let mut peers = PeerReports::new(vec!["lkmrl_inference".into(), "lkmrl_policy".into()]);
+        peers.offer(&DiagnosticArray {
+            status: statuses,
+            ..DiagnosticArray::default()
+        });
+        assert!(!peers.complete());
+        let text = peers.render();
+        assert!(
+            text.contains("lkmrl_inference: no /diagnostics report received"),
+            "{text}"
+        );
+        assert!(
+            text.contains("[OK   ] lkmrl_policy: safety shield: "),
+            "{text}"
+        );
+        assert!(text.contains("shield_overrides=0"), "{text}");
+    }
+}

@@ -1,18 +1,27 @@
 //! `lkmrl-inference`: observation → pedestrian-type belief, on every
 //! observation (the agent crate's Bayesian filter over the configured
 //! hypotheses; reset on each new episode id). A NaN/inf observation leaves
-//! the belief unchanged (published with a `note`, logged). See docs/nodes.md.
+//! the belief unchanged (published with a `note`, logged).
+//!
+//! A managed (lifecycle) node: configure loads the level-1 pedestrian
+//! model, it publishes beliefs only while active (`autostart`, the default,
+//! configures and activates at start); reports on `/diagnostics` every
+//! `diagnostics.period_s`. See docs/nodes.md.
 
 use clap::Parser;
 use futures::{FutureExt, StreamExt};
 use lkmrl_msgs::{Observation, PedestrianBelief};
 use lkmrl_nodes::cli::{args_os, CommonArgs};
 use lkmrl_nodes::config::{InferenceParams, INFERENCE_NODE};
+use lkmrl_nodes::diagnostics::InferenceDiagnostics;
 use lkmrl_nodes::inference_core::{self, InferenceEvent};
+use lkmrl_nodes::lifecycle::{self, Managed};
+use lkmrl_nodes::managed::{LifecycleServer, ManagedNode};
 use lkmrl_nodes::runtime::{self, Startup};
 use lkmrl_nodes::{ros, LkTopic};
 use std::pin::pin;
 use std::process::ExitCode;
+use std::time::{Duration, Instant};
 
 const PROGRAM: &str = "lkmrl-inference";
 
@@ -21,7 +30,8 @@ const PROGRAM: &str = "lkmrl-inference";
 /// Subscribes `observation`, publishes `pedestrian_belief` (relative to
 /// --namespace). Parameters (see config/nodes.yaml, `--print-params`):
 /// hypotheses, level1_pedestrian_model, switching_prior, floor,
-/// scenario_file, qos_depth.
+/// scenario_file, qos_depth, autostart, diagnostics.{period_s, hardware_id}.
+/// Lifecycle services under the node's name (change_state, get_state, ...).
 #[derive(Debug, Parser)]
 #[command(name = PROGRAM, version)]
 struct Cli {
@@ -36,17 +46,35 @@ fn main() -> ExitCode {
 
 fn run(startup: Startup<InferenceParams>) -> anyhow::Result<()> {
     let p = startup.params.clone();
-    let mut core = inference_core::build(&p)?;
+    let configure_params = p.clone();
+    let mut managed = Managed::new(Box::new(move || {
+        inference_core::configure(&configure_params)
+    }));
+    // With autostart the model loads first: a missing or corrupt file
+    // refuses start-up before the node joins the network.
+    if p.autostart {
+        managed.autostart(lifecycle::now_ns())?;
+    } else {
+        tracing::info!("autostart off: unconfigured until change_state configure, activate");
+    }
+    let origin = Instant::now();
     let mut handle = startup.create_node()?;
     let node = handle.node_mut();
     let obs_sub = ros::create_subscription::<Observation>(node, LkTopic::Observation, p.qos_depth)?;
     let belief_pub =
         ros::create_publisher::<PedestrianBelief>(node, LkTopic::PedestrianBelief, p.qos_depth)?;
+    let lifecycle = LifecycleServer::create(node, &startup.fqn, "beliefs")?;
+    let reporter = InferenceDiagnostics::new(&startup.fqn, &p.diagnostics);
+    let mut mn = ManagedNode::create(node, "beliefs", managed, reporter, p.autostart)?;
+    let period = Duration::from_secs_f64(p.diagnostics.period_s);
     let shutdown = startup.shutdown.clone();
-    let (core_ref, obs_sub_ref, belief_pub_ref) = (&mut core, &obs_sub, &belief_pub);
+    let (mn, lifecycle, obs_sub_ref, belief_pub_ref) = (&mut mn, &lifecycle, &obs_sub, &belief_pub);
 
     handle.run(move |_node| async move {
-        let (core, obs_sub, belief_pub) = (core_ref, obs_sub_ref, belief_pub_ref);
+        let (obs_sub, belief_pub) = (obs_sub_ref, belief_pub_ref);
+        mn.start(lifecycle).await;
+        let mut requests = pin!(lifecycle.requests());
+        let mut ticks = StreamExt::fuse(smol::Timer::interval(period));
         let mut observations = pin!(obs_sub.async_stream());
         let mut stop = pin!(shutdown.wait().fuse());
         let mut count: u64 = 0;
@@ -54,6 +82,12 @@ fn run(startup: Startup<InferenceParams>) -> anyhow::Result<()> {
         loop {
             futures::select_biased! {
                 _ = stop => break,
+                r = requests.select_next_some() => {
+                    if mn.on_request(lifecycle, r).await {
+                        break;
+                    }
+                }
+                _ = ticks.select_next_some() => mn.on_tick(origin.elapsed()).await,
                 r = observations.select_next_some() => {
                     let obs = match r {
                         Ok((obs, _)) => obs,
@@ -61,6 +95,10 @@ fn run(startup: Startup<InferenceParams>) -> anyhow::Result<()> {
                             tracing::warn!("cannot read an observation: {e:?}");
                             continue;
                         }
+                    };
+                    let Some(core) = mn.managed.active_mut() else {
+                        mn.ignore_input("observations");
+                        continue;
                     };
                     let (belief, events) = core.on_observation(&obs);
                     ros::publish(belief_pub, LkTopic::PedestrianBelief, belief).await;
@@ -86,6 +124,7 @@ fn run(startup: Startup<InferenceParams>) -> anyhow::Result<()> {
             }
         }
         tracing::info!("stopping after {count} beliefs");
+        mn.finish(origin.elapsed()).await;
         Ok(())
     })
 }

@@ -5,7 +5,12 @@
 //! action passes the runtime safety shield (docs/safety.md); a non-finite
 //! or out-of-range observation gets BRAKE with `safety_override`; a stale
 //! or missing belief falls back to the uniform prior (warned once per
-//! episode) and the node keeps commanding. See docs/nodes.md.
+//! episode) and the node keeps commanding.
+//!
+//! A managed (lifecycle) node: configure loads the models, it commands only
+//! while active (`autostart`, the default, configures and activates at
+//! start); reports on `/diagnostics` every `diagnostics.period_s`. See
+//! docs/nodes.md.
 
 use clap::Parser;
 use futures::{FutureExt, StreamExt};
@@ -13,6 +18,9 @@ use lkmrl_agent::{Override, ShieldReason};
 use lkmrl_msgs::{ControlCommand, Observation, PedestrianBelief};
 use lkmrl_nodes::cli::{args_os, CommonArgs};
 use lkmrl_nodes::config::{PolicyParams, POLICY_NODE};
+use lkmrl_nodes::diagnostics::PolicyDiagnostics;
+use lkmrl_nodes::lifecycle::{self, Managed};
+use lkmrl_nodes::managed::{LifecycleServer, ManagedNode};
 use lkmrl_nodes::policy_core::{self, PolicyCore, PolicyEvent};
 use lkmrl_nodes::runtime::{self, Startup};
 use lkmrl_nodes::{ros, LkTopic};
@@ -30,10 +38,12 @@ const PROGRAM: &str = "lkmrl-policy";
 /// `control_command` (all relative to --namespace). Parameters (see
 /// config/nodes.yaml, `--print-params`): base_policy, base_policy_model,
 /// action_selection, seed, hypotheses, belief_timeout_ms,
-/// max_belief_lag_steps, scenario_file, qos_depth, cola.{enabled, alpha,
-/// window_length, draws, mix_rule, seed, gradient_buffer},
-/// safety.{enabled, latency_steps, margin_m, tolerance},
-/// rule.{target_speed, margin_m}.
+/// max_belief_lag_steps, belief_wait_ms, scenario_file, qos_depth,
+/// autostart, cola.{enabled, alpha, window_length, draws, mix_rule, seed,
+/// gradient_buffer}, safety.{enabled, latency_steps, margin_m, tolerance},
+/// rule.{target_speed, margin_m}, diagnostics.{period_s, hardware_id,
+/// belief_stale_warn_ms, deadline_ms, latency_p99_warn_ms}. Lifecycle
+/// services under the node's name (change_state, get_state, ...).
 #[derive(Debug, Parser)]
 #[command(name = PROGRAM, version)]
 struct Cli {
@@ -101,9 +111,15 @@ fn take_belief(
 
 fn run(startup: Startup<PolicyParams>) -> anyhow::Result<()> {
     let p = startup.params.clone();
-    // Models first: a missing or corrupt file refuses start-up before the
-    // node joins the network.
-    let mut core = policy_core::build(&p)?;
+    let configure_params = p.clone();
+    let mut managed = Managed::new(Box::new(move || policy_core::configure(&configure_params)));
+    // With autostart the models load first: a missing or corrupt file
+    // refuses start-up before the node joins the network.
+    if p.autostart {
+        managed.autostart(lifecycle::now_ns())?;
+    } else {
+        tracing::info!("autostart off: unconfigured until change_state configure, activate");
+    }
     let origin = Instant::now();
     let belief_wait = Duration::from_millis(p.belief_wait_ms);
     let mut handle = startup.create_node()?;
@@ -113,12 +129,19 @@ fn run(startup: Startup<PolicyParams>) -> anyhow::Result<()> {
     let belief_sub =
         ros::create_subscription::<PedestrianBelief>(node, LkTopic::PedestrianBelief, depth)?;
     let cmd_pub = ros::create_publisher::<ControlCommand>(node, LkTopic::ControlCommand, depth)?;
+    let lifecycle = LifecycleServer::create(node, &startup.fqn, "commands")?;
+    let reporter = PolicyDiagnostics::new(&startup.fqn, &p.diagnostics);
+    let mut mn = ManagedNode::create(node, "commands", managed, reporter, p.autostart)?;
+    let period = Duration::from_secs_f64(p.diagnostics.period_s);
     let shutdown = startup.shutdown.clone();
-    let (core, obs_sub_ref, belief_sub_ref, cmd_pub_ref) =
-        (&mut core, &obs_sub, &belief_sub, &cmd_pub);
+    let (mn, lifecycle, obs_sub_ref, belief_sub_ref, cmd_pub_ref) =
+        (&mut mn, &lifecycle, &obs_sub, &belief_sub, &cmd_pub);
 
     handle.run(move |_node| async move {
         let (obs_sub, belief_sub, cmd_pub) = (obs_sub_ref, belief_sub_ref, cmd_pub_ref);
+        mn.start(lifecycle).await;
+        let mut requests = pin!(lifecycle.requests());
+        let mut ticks = StreamExt::fuse(smol::Timer::interval(period));
         let mut observations = pin!(obs_sub.async_stream());
         let mut beliefs = pin!(belief_sub.async_stream());
         let mut stop = pin!(shutdown.wait().fuse());
@@ -127,6 +150,12 @@ fn run(startup: Startup<PolicyParams>) -> anyhow::Result<()> {
         loop {
             futures::select_biased! {
                 _ = stop => break,
+                r = requests.select_next_some() => {
+                    if mn.on_request(lifecycle, r).await {
+                        break;
+                    }
+                }
+                _ = ticks.select_next_some() => mn.on_tick(origin.elapsed()).await,
                 r = observations.select_next_some() => {
                     let received = Instant::now();
                     let obs = match r {
@@ -135,6 +164,10 @@ fn run(startup: Startup<PolicyParams>) -> anyhow::Result<()> {
                             tracing::warn!("cannot read an observation: {e:?}");
                             continue;
                         }
+                    };
+                    let Some(core) = mn.managed.active_mut() else {
+                        mn.ignore_input("observations");
+                        continue;
                     };
                     // Take any belief that is already waiting, then wait (at
                     // most belief_wait) for the belief of this very step.
@@ -163,22 +196,36 @@ fn run(startup: Startup<PolicyParams>) -> anyhow::Result<()> {
                     }
                     let mut cmd = decision.to_command(&obs);
                     cmd.decision_latency_us = received.elapsed().as_secs_f32() * 1e6;
+                    let latency_us = f64::from(cmd.decision_latency_us);
                     ros::publish(cmd_pub, LkTopic::ControlCommand, cmd).await;
+                    mn.reporter.record_decision(latency_us);
                     decisions += 1;
                     log_events(core);
                 }
-                r = beliefs.select_next_some() => take_belief(core, r, origin),
+                r = beliefs.select_next_some() => match mn.managed.core_mut() {
+                    Some(core) => take_belief(core, r, origin),
+                    None => mn.ignore_input("beliefs"),
+                },
             }
         }
-        let c = core.counts();
-        tracing::info!(
-            "stopping: {decisions} decisions, {} on the fallback prior, {} safety overrides \
-             ({} by the shield, {} assumption violations)",
-            c.fallback_steps,
-            c.safety_overrides,
-            c.shield_overrides,
-            c.assumption_violations
-        );
+        match mn.managed.core() {
+            Some(core) => {
+                let c = core.counts();
+                tracing::info!(
+                    "stopping: {decisions} decisions, {} on the fallback prior, {} safety overrides \
+                     ({} by the shield, {} assumption violations)",
+                    c.fallback_steps,
+                    c.safety_overrides,
+                    c.shield_overrides,
+                    c.assumption_violations
+                );
+            }
+            None => tracing::info!(
+                "stopping ({}): {decisions} decisions",
+                mn.managed.state().label()
+            ),
+        }
+        mn.finish(origin.elapsed()).await;
         Ok(())
     })
 }

@@ -12,17 +12,23 @@
 //! The run itself is `lkmrl_nodes::sim_core::SimRun` (tested without DDS);
 //! this binary waits for its peers, feeds it messages and deadlines and
 //! publishes what it outputs, then prints the per-episode lines and the
-//! summary table (`--summary-json PATH` also writes it). See docs/nodes.md.
+//! summary table (`--summary-json PATH` also writes it), and with
+//! `print_peer_diagnostics` the next `/diagnostics` report of the inference
+//! and policy nodes. An unmanaged node; reports on `/diagnostics` every
+//! `diagnostics.period_s`. See docs/nodes.md.
 
 use clap::Parser;
 use futures::{FutureExt, StreamExt};
-use lkmrl_msgs::{ControlCommand, EpisodeStatus, Observation, PedestrianBelief};
+use lkmrl_msgs::{
+    ControlCommand, DiagnosticArray, EpisodeStatus, Observation, PedestrianBelief, Time,
+};
 use lkmrl_nodes::cli::{args_os, CommonArgs};
-use lkmrl_nodes::config::{SimMode, SimulatorParams, SIMULATOR_NODE};
+use lkmrl_nodes::config::{SimMode, SimulatorParams, INFERENCE_NODE, POLICY_NODE, SIMULATOR_NODE};
+use lkmrl_nodes::diagnostics::{status_prefix, PeerReports, SimView, SimulatorDiagnostics};
 use lkmrl_nodes::runtime::{self, Startup};
-use lkmrl_nodes::sim_core::{Output, SimRun};
-use lkmrl_nodes::{models, ros, LkTopic};
-use ros2_client::{Node, Publisher};
+use lkmrl_nodes::sim_core::{Output, SimProgress, SimRun};
+use lkmrl_nodes::{managed, models, ros, LkTopic};
+use ros2_client::{Node, Publisher, Subscription};
 use std::path::PathBuf;
 use std::pin::pin;
 use std::process::ExitCode;
@@ -39,7 +45,8 @@ const PROGRAM: &str = "lkmrl-simulator";
 /// level1_pedestrian_model, scenario_file, qos_depth, wait_for_subscribers,
 /// wait_for_command_publisher, start_timeout_s, start_delay_ms,
 /// episode_gap_ms, status_period_steps, summary_json, final_drain_ms,
-/// shutdown_linger_ms.
+/// shutdown_linger_ms, print_peer_diagnostics, diagnostics.{period_s,
+/// hardware_id}.
 #[derive(Debug, Parser)]
 #[command(name = PROGRAM, version)]
 struct Cli {
@@ -108,6 +115,66 @@ async fn perform(
     }
 }
 
+/// The simulator's `/diagnostics` reports.
+struct SimDiagnostics<'a> {
+    reporter: SimulatorDiagnostics,
+    publisher: &'a Publisher<DiagnosticArray>,
+    p: &'a SimulatorParams,
+    period: Duration,
+    last: Instant,
+}
+
+impl SimDiagnostics<'_> {
+    /// Publishes a report now.
+    async fn publish(&mut self, phase: &str, progress: SimProgress) {
+        let status = self.reporter.report(&SimView {
+            phase,
+            mode: self.p.mode.name(),
+            episodes_planned: self.p.episodes,
+            step_timeout_ms: self.p.step_timeout_ms,
+            default_action: self.p.default_action.name(),
+            progress,
+        });
+        managed::publish_diagnostics(self.publisher, status).await;
+        self.last = Instant::now();
+    }
+
+    /// Publishes a report when a period has passed since the last one.
+    async fn tick(&mut self, phase: &str, progress: SimProgress) {
+        if self.last.elapsed() >= self.period {
+            self.publish(phase, progress).await;
+        }
+    }
+}
+
+/// After the run: the first `/diagnostics` report of the inference and
+/// policy nodes stamped after `ended` (so its totals include the end),
+/// waiting at most two of our periods plus half a second.
+async fn peer_diagnostics(
+    sub: &Subscription<DiagnosticArray>,
+    namespace: &str,
+    period: Duration,
+    ended: Time,
+) -> String {
+    let expected = [INFERENCE_NODE, POLICY_NODE]
+        .map(|n| status_prefix(&ros::fully_qualified(namespace, n)))
+        .to_vec();
+    let mut peers = PeerReports::new(expected);
+    let mut arrays = pin!(sub.async_stream());
+    let mut timer = FutureExt::fuse(smol::Timer::after(period * 2 + Duration::from_millis(500)));
+    while !peers.complete() {
+        futures::select_biased! {
+            r = arrays.select_next_some() => match r {
+                Ok((a, _)) if a.header.stamp.as_nanos() >= ended.as_nanos() => peers.offer(&a),
+                Ok(_) => {}
+                Err(e) => tracing::warn!("cannot read a diagnostics report: {e:?}"),
+            },
+            _ = timer => break,
+        }
+    }
+    peers.render()
+}
+
 /// Waits until `p.wait_for_subscribers` observation subscribers and (in
 /// lock-step) a command publisher matched. `Ok(false)` when stopped first.
 async fn wait_for_peers(
@@ -115,6 +182,7 @@ async fn wait_for_peers(
     namespace: &str,
     p: &SimulatorParams,
     stop: &lkmrl_nodes::shutdown::Shutdown,
+    diag: &mut SimDiagnostics<'_>,
 ) -> anyhow::Result<bool> {
     let want_cmd = p.mode == SimMode::Lockstep && p.wait_for_command_publisher;
     let obs_topic = LkTopic::Observation.full_name(namespace);
@@ -156,6 +224,7 @@ async fn wait_for_peers(
         if stop.requested() {
             return Ok(false);
         }
+        diag.tick("waiting for peers", SimProgress::default()).await;
         smol::Timer::after(Duration::from_millis(50)).await;
     }
 }
@@ -171,15 +240,36 @@ fn run(startup: Startup<SimulatorParams>) -> anyhow::Result<()> {
     let cmd_sub = ros::create_subscription::<ControlCommand>(node, LkTopic::ControlCommand, depth)?;
     let belief_sub =
         ros::create_subscription::<PedestrianBelief>(node, LkTopic::PedestrianBelief, depth)?;
+    let diag_pub = managed::diagnostics_publisher(node)?;
+    let peer_diag_sub = if p.print_peer_diagnostics {
+        Some(ros::create_named_subscription::<DiagnosticArray>(
+            node,
+            "/",
+            "diagnostics",
+            ros::DEFAULT_QOS_DEPTH,
+        )?)
+    } else {
+        None
+    };
     let shutdown = startup.shutdown.clone();
     let namespace = startup.namespace.clone();
+    let period = Duration::from_secs_f64(p.diagnostics.period_s);
+    let reporter = SimulatorDiagnostics::new(&startup.fqn, &p.diagnostics);
     let (sim, obs_pub, status_pub, cmd_sub, belief_sub, p) =
         (&mut sim, &obs_pub, &status_pub, &cmd_sub, &belief_sub, &p);
+    let (diag_pub, peer_diag_sub) = (&diag_pub, &peer_diag_sub);
 
     handle.run(move |node| async move {
+        let mut diag = SimDiagnostics {
+            reporter,
+            publisher: diag_pub,
+            p,
+            period,
+            last: Instant::now(),
+        };
         if p.wait_for_subscribers > 0 || p.mode == SimMode::Lockstep && p.wait_for_command_publisher
         {
-            if !wait_for_peers(node, &namespace, p, &shutdown).await? {
+            if !wait_for_peers(node, &namespace, p, &shutdown, &mut diag).await? {
                 tracing::info!("stopped before the first episode");
                 return Ok(());
             }
@@ -207,6 +297,7 @@ fn run(startup: Startup<SimulatorParams>) -> anyhow::Result<()> {
         );
         let mut commands = pin!(cmd_sub.async_stream());
         let mut beliefs = pin!(belief_sub.async_stream());
+        let mut ticks = StreamExt::fuse(smol::Timer::interval(period));
         let mut stop = pin!(shutdown.wait().fuse());
         let origin = Instant::now();
         let mut out = Vec::new();
@@ -227,6 +318,7 @@ fn run(startup: Startup<SimulatorParams>) -> anyhow::Result<()> {
                     Ok((b, _)) => sim.on_belief(&b),
                     Err(e) => tracing::warn!("cannot read a belief: {e:?}"),
                 },
+                _ = ticks.select_next_some() => diag.publish("running", sim.progress()).await,
                 _ = timer => sim.on_deadline(origin.elapsed(), &mut out),
             }
             perform(&mut out, obs_pub, status_pub).await;
@@ -237,9 +329,15 @@ fn run(startup: Startup<SimulatorParams>) -> anyhow::Result<()> {
                 sim.stray_commands()
             );
         }
+        let ended = Time::now();
+        diag.publish("finished", sim.progress()).await;
         let wall = sim.episodes_ended_at().unwrap_or_else(|| origin.elapsed());
         let summary = sim.summary(wall.as_secs_f64());
         println!("\n{}", summary.table());
+        if let Some(sub) = peer_diag_sub {
+            let report = peer_diagnostics(sub, &namespace, period, ended).await;
+            println!("/diagnostics of the peers after the run:\n{report}");
+        }
         if !p.summary_json.is_empty() {
             let json = serde_json::to_string_pretty(&summary)?;
             std::fs::write(&p.summary_json, json + "\n").map_err(|e| {
