@@ -160,8 +160,9 @@ policy:
       period_s: 1.0
       # hardware_id of every status; "" = the node's name (/lkmrl/policy).
       hardware_id: ""
-      # WARN "belief" when, in a period with decisions, the newest belief is
-      # older than this or any decision used the uniform fallback prior.
+      # WARN "belief" when, in a period with decisions, the newest belief was
+      # older than this at the last decision, or any decision used the
+      # uniform fallback prior.
       belief_stale_warn_ms: 250
       # A decision (observation in -> command out) slower than this is a
       # missed deadline: WARN "deadlines". 50 ms = one step at 20 Hz.

@@ -11,12 +11,19 @@ packages, so they are started with ExecuteProcess and ROS 2 arguments
     ros2 launch launch_scripts/lkmrl.launch.py                      # all three
     ros2 launch launch_scripts/lkmrl.launch.py with_simulator:=false
     ros2 launch launch_scripts/lkmrl.launch.py params_file:=my.yaml namespace:=/car1 domain_id:=7
+    ros2 launch launch_scripts/lkmrl.launch.py with_simulator:=false autostart:=false
+    ros2 lifecycle set /lkmrl/policy configure && ros2 lifecycle set /lkmrl/policy activate
+
+Inference and policy are managed (lifecycle) nodes: with autostart (the
+default) each configures and activates itself at start, as Nav2's lifecycle
+manager would; with autostart:=false they wait unconfigured for
+`ros2 lifecycle set` (or any lifecycle manager). The simulator is unmanaged.
 
 Arguments: params_file (default config/nodes.yaml), extra_params_file
 (applied after it; default none), namespace (/lkmrl), bin_dir
 (target/release), with_simulator (true), domain_id ('' = $ROS_DOMAIN_ID),
-loopback_only (false), log_level (info). When the simulator finishes its
-episodes the whole launch shuts down.
+loopback_only (false), log_level (info), autostart (true). When the
+simulator finishes its episodes the whole launch shuts down.
 """
 
 import os
@@ -44,6 +51,7 @@ ARGUMENTS = {
     "domain_id": ("", "DDS domain; empty = $ROS_DOMAIN_ID (else 0)"),
     "loopback_only": ("false", "loopback-only DDS participants"),
     "log_level": ("info", "log filter of the nodes' stdout"),
+    "autostart": ("true", "inference + policy configure and activate themselves (false: wait for ros2 lifecycle)"),
 }
 
 
@@ -60,9 +68,9 @@ def _nodes(context, *_args, **_kwargs):
     options = ["--loopback-only"] if _truthy(arg["loopback_only"]) else []
     env = {"ROS_DOMAIN_ID": arg["domain_id"]} if arg["domain_id"] else {}
 
-    def node(binary: str, name: str) -> ExecuteProcess:
+    def node(binary: str, name: str, extra: list[str] = ()) -> ExecuteProcess:
         return ExecuteProcess(
-            cmd=[os.path.join(arg["bin_dir"], binary), *options, *ros_args],
+            cmd=[os.path.join(arg["bin_dir"], binary), *options, *ros_args, *extra],
             cwd=REPO,  # model paths in the parameter file are relative to the repository
             name=name,
             output="screen",
@@ -70,7 +78,8 @@ def _nodes(context, *_args, **_kwargs):
             sigterm_timeout="5",
         )
 
-    actions = [node("lkmrl-inference", "inference"), node("lkmrl-policy", "policy")]
+    managed = ["-p", f"autostart:={'true' if _truthy(arg['autostart']) else 'false'}"]
+    actions = [node("lkmrl-inference", "inference", managed), node("lkmrl-policy", "policy", managed)]
     if _truthy(arg["with_simulator"]):
         simulator = node("lkmrl-simulator", "simulator")
         actions.append(simulator)

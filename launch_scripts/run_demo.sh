@@ -3,7 +3,9 @@
 # policy + the lock-step simulator with the shipped models for a default set
 # of episodes covering every pedestrian type, printing one line per episode
 # and the summary table (collision rate, time to destination, belief
-# accuracy, COLA updates, safety-shield overrides, decision latency p50/p99).
+# accuracy, COLA updates, safety-shield overrides, decision latency p50/p99),
+# then the policy's and the inference node's next /diagnostics report (shield
+# overrides, belief state, models with their SHA-256, latency; docs/nodes.md).
 # Every command passes the runtime safety shield (docs/safety.md).
 #
 # DDS stays on this machine: loopback-only participants on a domain id of
@@ -60,7 +62,7 @@ while [[ $# -gt 0 ]]; do
         --record-bag) record_bag="$2"; shift 2 ;;
         --test-models) force_test_models=1; shift ;;
         --no-build) build=0; shift ;;
-        -h|--help) sed -n '2,26p' "$0" | sed 's/^# \{0,1\}//'; exit 0 ;;
+        -h|--help) sed -n '2,28p' "$0" | sed 's/^# \{0,1\}//'; exit 0 ;;
         *) echo "run_demo.sh: unknown option $1 (see --help)" >&2; exit 2 ;;
     esac
 done
@@ -123,6 +125,7 @@ simulator:
     mix_order: cycle
     seed: $seed
     level1_pedestrian_model: $models/level1_pedestrian
+    print_peer_diagnostics: true
 inference:
   ros__parameters:
     level1_pedestrian_model: $models/level1_pedestrian

@@ -149,8 +149,9 @@ impl DiagnosticsParams {
 pub struct PolicyDiagnosticsParams {
     pub period_s: f64,
     pub hardware_id: String,
-    /// WARN when, in a period with decisions, the newest belief is older
-    /// than this (or any decision fell back to the uniform prior).
+    /// WARN when, in a period with decisions, the newest belief was older
+    /// than this at the last decision (or any decision fell back to the
+    /// uniform prior).
     pub belief_stale_warn_ms: u64,
     /// A decision slower than this (observation in → command out) is a
     /// missed deadline (WARN); 50 ms is one step at 20 Hz.

@@ -317,6 +317,9 @@ pub struct PolicyDiagnostics {
     latency: LatencyWindow,
     missed: u64,
     missed_total: u64,
+    /// When the last decision's observation arrived (the belief's age is
+    /// judged then: an idle tail of the period is no stale belief).
+    last_decision_at: Option<Duration>,
 }
 
 impl PolicyDiagnostics {
@@ -330,11 +333,14 @@ impl PolicyDiagnostics {
             latency: LatencyWindow::new(LATENCY_WINDOW),
             missed: 0,
             missed_total: 0,
+            last_decision_at: None,
         }
     }
 
-    /// One published command's decision latency (hot path: no allocation).
-    pub fn record_decision(&mut self, latency_us: f64) {
+    /// One published command: its decision latency and when its observation
+    /// arrived (the core's time base). Hot path: no allocation.
+    pub fn record_decision(&mut self, latency_us: f64, at: Duration) {
+        self.last_decision_at = Some(at);
         self.latency.record(latency_us);
         if latency_us > self.deadline_us {
             self.missed += 1;
@@ -374,10 +380,13 @@ impl Reporter<PolicyCore> for PolicyDiagnostics {
             }
         };
 
-        // Belief freshness.
+        // Belief freshness: its age now, and at the last decision (judged).
         let stamp = core.last_belief();
-        let age = stamp.map(|b| now.saturating_sub(b.received));
-        let age_ms = age.map_or("none".to_string(), |a| a.as_millis().to_string());
+        let age_now = stamp.map(|b| now.saturating_sub(b.received));
+        let decided_at = self.last_decision_at.unwrap_or(now);
+        let age = stamp.map(|b| decided_at.saturating_sub(b.received));
+        let ms = |a: Option<Duration>| a.map_or("none".to_string(), |a| a.as_millis().to_string());
+        let age_ms = ms(age);
         let (level, message) = if d.decisions == 0 {
             (OK, "idle: no observations in the last period".to_string())
         } else if d.fallback_steps > 0 {
@@ -391,10 +400,11 @@ impl Reporter<PolicyCore> for PolicyDiagnostics {
         } else {
             match age {
                 None => (WARN, "stale belief: no belief received".to_string()),
-                Some(a) if a > self.belief_stale_warn => {
-                    (WARN, format!("stale belief: newest is {age_ms} ms old"))
-                }
-                Some(_) => (OK, format!("fresh: newest belief {age_ms} ms old")),
+                Some(a) if a > self.belief_stale_warn => (
+                    WARN,
+                    format!("stale belief: {age_ms} ms old at the last decision"),
+                ),
+                Some(_) => (OK, format!("fresh: {age_ms} ms old at the last decision")),
             }
         };
         out.push(
@@ -403,7 +413,8 @@ impl Reporter<PolicyCore> for PolicyDiagnostics {
                 .kv("decisions", d.decisions)
                 .kv("fallback_steps", d.fallback_steps)
                 .kv("fallback_steps_total", counts.fallback_steps)
-                .kv("belief_age_ms", &age_ms)
+                .kv("belief_age_ms", ms(age_now))
+                .kv("belief_age_at_last_decision_ms", &age_ms)
                 .kv("belief_episode", opt(stamp.map(|b| b.episode)))
                 .kv("belief_step", opt(stamp.map(|b| b.step)))
                 .kv("belief_stale_warn_ms", self.belief_stale_warn.as_millis())

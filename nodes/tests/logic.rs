@@ -903,8 +903,9 @@ mod diagnostics {
         c.on_belief(&belief(0, 0, [0.1, 0.7, 0.1, 0.1]), t0)
             .unwrap();
         for step in 0..2 {
-            c.decide(&scene(0, step, 2.0, 8.0, -5.0, 0.0), t0);
-            r.record_decision(100.0 + step as f64 * 100.0);
+            let at = t0 + Duration::from_millis(10);
+            c.decide(&scene(0, step, 2.0, 8.0, -5.0, 0.0), at);
+            r.record_decision(100.0 + step as f64 * 100.0, at);
         }
         let s = r.report(
             &view(StateId::Active),
@@ -930,6 +931,8 @@ mod diagnostics {
         assert_eq!(value(b, "decisions"), "2");
         assert_eq!(value(b, "fallback_steps"), "0");
         assert_eq!(value(b, "belief_age_ms"), "20");
+        assert_eq!(value(b, "belief_age_at_last_decision_ms"), "10");
+        assert_eq!(b.message, "fresh: 10 ms old at the last decision");
         assert_eq!(value(b, "belief_episode"), "0");
         let l = find(&s, "lkmrl_policy: decision latency");
         assert_eq!(value(l, "samples"), "2");
@@ -953,7 +956,13 @@ mod diagnostics {
     #[test]
     fn stale_belief_warns() {
         let mut c = core(None);
-        let mut r = policy_reporter();
+        let mut r = PolicyDiagnostics::new(
+            "/lkmrl/policy",
+            &PolicyDiagnosticsParams {
+                belief_stale_warn_ms: 50,
+                ..PolicyDiagnosticsParams::default()
+            },
+        );
         let t0 = Duration::from_secs(10);
         // No inference node: past max_belief_lag_steps (3) on the fallback.
         for step in 0..6 {
@@ -969,19 +978,37 @@ mod diagnostics {
             b.message,
             "stale belief: 3 of 6 decisions on the uniform prior"
         );
-        // A fresh belief that is older than belief_stale_warn_ms (250) at the
-        // report, decisions still fresh by the core's 100 ms timeout: WARN.
+        // Judged at the last decision: a belief 80 ms old then is stale for
+        // belief_stale_warn_ms 50 (though fresh for the core's 100 ms
+        // timeout); an idle tail of the period changes nothing.
         c.on_belief(&belief(0, 6, [0.1, 0.7, 0.1, 0.1]), t0)
             .unwrap();
-        c.decide(&scene(0, 7, 2.0, 8.0, -5.0, 0.0), t0);
+        let at = t0 + Duration::from_millis(80);
+        c.decide(&scene(0, 7, 2.0, 8.0, -5.0, 0.0), at);
+        r.record_decision(100.0, at);
         let s = r.report(
             &view(StateId::Active),
             Some(&c),
-            t0 + Duration::from_millis(300),
+            t0 + Duration::from_millis(900),
         );
         let b = find(&s, "lkmrl_policy: belief");
         assert_eq!((b.level, value(b, "fallback_steps")), (WARN, "0"));
-        assert_eq!(b.message, "stale belief: newest is 300 ms old");
+        assert_eq!(b.message, "stale belief: 80 ms old at the last decision");
+        assert_eq!(value(b, "belief_age_ms"), "900");
+        c.on_belief(&belief(0, 8, [0.1, 0.7, 0.1, 0.1]), at)
+            .unwrap();
+        c.decide(
+            &scene(0, 8, 2.0, 8.0, -5.0, 0.0),
+            at + Duration::from_millis(20),
+        );
+        r.record_decision(100.0, at + Duration::from_millis(20));
+        let s = r.report(
+            &view(StateId::Active),
+            Some(&c),
+            t0 + Duration::from_secs(5),
+        );
+        let b = find(&s, "lkmrl_policy: belief");
+        assert_eq!(b.level, OK, "{}", b.message);
     }
 
     #[test]
@@ -1036,8 +1063,8 @@ mod diagnostics {
     fn deadlines_and_latency_thresholds_warn() {
         let c = core(None);
         let mut r = policy_reporter();
-        r.record_decision(60_000.0); // over the 50 ms deadline
-        r.record_decision(200.0);
+        r.record_decision(60_000.0, Duration::ZERO); // over the 50 ms deadline
+        r.record_decision(200.0, Duration::ZERO);
         let s = r.report(&view(StateId::Active), Some(&c), Duration::ZERO);
         let d = find(&s, "lkmrl_policy: deadlines");
         assert_eq!((d.level, value(d, "missed_deadlines")), (WARN, "1"));

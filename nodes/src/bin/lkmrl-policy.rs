@@ -198,7 +198,7 @@ fn run(startup: Startup<PolicyParams>) -> anyhow::Result<()> {
                     cmd.decision_latency_us = received.elapsed().as_secs_f32() * 1e6;
                     let latency_us = f64::from(cmd.decision_latency_us);
                     ros::publish(cmd_pub, LkTopic::ControlCommand, cmd).await;
-                    mn.reporter.record_decision(latency_us);
+                    mn.reporter.record_decision(latency_us, received.duration_since(origin));
                     decisions += 1;
                     log_events(core);
                 }
