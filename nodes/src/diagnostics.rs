@@ -64,10 +64,6 @@ impl Identity {
         }
     }
 
-    pub fn prefix(&self) -> &str {
-        &self.prefix
-    }
-
     fn status(&self, concern: &str) -> Status {
         Status(DiagnosticStatus {
             level: OK,

@@ -275,12 +275,10 @@ pub struct ManagedNode<C, R> {
 }
 
 impl<C, R: Reporter<C>> ManagedNode<C, R> {
-    /// The diagnostics publisher on `node`; `output` names what the node
-    /// publishes while active (`commands`, `beliefs`), as for its
-    /// [`LifecycleServer`].
+    /// The diagnostics publisher on `node`, for the node `lifecycle` serves.
     pub fn create(
         node: &mut Node,
-        output: &'static str,
+        lifecycle: &LifecycleServer,
         managed: Managed<C>,
         reporter: R,
         autostart: bool,
@@ -290,7 +288,7 @@ impl<C, R: Reporter<C>> ManagedNode<C, R> {
             reporter,
             diagnostics: diagnostics_publisher(node)?,
             autostart,
-            output,
+            output: lifecycle.output,
         })
     }
 

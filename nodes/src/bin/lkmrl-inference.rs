@@ -65,7 +65,7 @@ fn run(startup: Startup<InferenceParams>) -> anyhow::Result<()> {
         ros::create_publisher::<PedestrianBelief>(node, LkTopic::PedestrianBelief, p.qos_depth)?;
     let lifecycle = LifecycleServer::create(node, &startup.fqn, "beliefs")?;
     let reporter = InferenceDiagnostics::new(&startup.fqn, &p.diagnostics);
-    let mut mn = ManagedNode::create(node, "beliefs", managed, reporter, p.autostart)?;
+    let mut mn = ManagedNode::create(node, &lifecycle, managed, reporter, p.autostart)?;
     let period = Duration::from_secs_f64(p.diagnostics.period_s);
     let shutdown = startup.shutdown.clone();
     let (mn, lifecycle, obs_sub_ref, belief_pub_ref) = (&mut mn, &lifecycle, &obs_sub, &belief_pub);

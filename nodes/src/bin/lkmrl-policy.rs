@@ -131,7 +131,7 @@ fn run(startup: Startup<PolicyParams>) -> anyhow::Result<()> {
     let cmd_pub = ros::create_publisher::<ControlCommand>(node, LkTopic::ControlCommand, depth)?;
     let lifecycle = LifecycleServer::create(node, &startup.fqn, "commands")?;
     let reporter = PolicyDiagnostics::new(&startup.fqn, &p.diagnostics);
-    let mut mn = ManagedNode::create(node, "commands", managed, reporter, p.autostart)?;
+    let mut mn = ManagedNode::create(node, &lifecycle, managed, reporter, p.autostart)?;
     let period = Duration::from_secs_f64(p.diagnostics.period_s);
     let shutdown = startup.shutdown.clone();
     let (mn, lifecycle, obs_sub_ref, belief_sub_ref, cmd_pub_ref) =
