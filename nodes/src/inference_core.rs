@@ -7,6 +7,7 @@ use lkmrl_msgs::{Observation as ObservationMsg, PedestrianBelief};
 use lkmrl_sim::ScenarioConfig;
 
 use crate::config::{InferenceParams, PedModel};
+use crate::lifecycle::{Configured, ModelFile};
 use crate::models;
 use crate::step_order::{Arrival, StepOrder};
 
@@ -53,11 +54,21 @@ pub enum InferenceEvent {
     },
 }
 
+/// Counts since start.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct InferenceCounts {
+    pub observations: u64,
+    /// Observations the filter could not use: NaN/inf values or a
+    /// pedestrian action code other than -1, 0, 1.
+    pub invalid_observations: u64,
+}
+
 /// Observation → belief message.
 pub struct InferenceCore {
     filter: BeliefFilter,
     names: Vec<String>,
     order: StepOrder,
+    counts: InferenceCounts,
 }
 
 impl InferenceCore {
@@ -67,7 +78,17 @@ impl InferenceCore {
             filter,
             names,
             order: StepOrder::default(),
+            counts: InferenceCounts::default(),
         }
+    }
+
+    pub fn counts(&self) -> &InferenceCounts {
+        &self.counts
+    }
+
+    /// (episode, step) of the latest observation answered.
+    pub fn position(&self) -> Option<(u32, u32)> {
+        self.order.latest()
     }
 
     pub fn hypotheses(&self) -> &[String] {
@@ -105,9 +126,16 @@ impl InferenceCore {
                     });
                 }
                 self.order.accept(obs.episode_id, obs.step, arrival);
+                self.counts.observations += 1;
                 match self.filter.update(obs.step, &obs.values()) {
                     BeliefUpdate::Updated => String::new(),
                     BeliefUpdate::Skipped(reason) => {
+                        if matches!(
+                            reason,
+                            SkipReason::NonFinite(_) | SkipReason::InvalidAction(_)
+                        ) {
+                            self.counts.invalid_observations += 1;
+                        }
                         if let SkipReason::NonFinite(e) = reason {
                             events.push(InferenceEvent::NonFinite {
                                 episode: obs.episode_id,
@@ -166,4 +194,24 @@ pub fn build(p: &InferenceParams) -> anyhow::Result<InferenceCore> {
         p.floor
     );
     Ok(InferenceCore::new(filter))
+}
+
+/// The model files `p` makes the inference node load (the level-1
+/// pedestrian when it is a hypothesis).
+pub fn model_files(p: &InferenceParams) -> anyhow::Result<Vec<ModelFile>> {
+    if p.hypotheses.contains(&PedModel::Level1) {
+        models::model_pair_files("level1_pedestrian_model", &p.level1_pedestrian_model)
+    } else {
+        Ok(Vec::new())
+    }
+}
+
+/// The inference node's configure step: [`build`], then the hashes of the
+/// files it loaded.
+pub fn configure(p: &InferenceParams) -> anyhow::Result<Configured<InferenceCore>> {
+    let core = build(p)?;
+    Ok(Configured {
+        core,
+        models: model_files(p)?,
+    })
 }
