@@ -634,9 +634,11 @@ impl SimRun {
                     out.push(Output::Log(
                         level,
                         format!(
-                            "episode {} step {step}: command has unknown action code {}; applying {:?} \
+                            "episode {} step {step}: command has unknown action code {}; applying {} \
                              (a missed deadline; further ones this episode at debug level)",
-                            self.sim.episode_id, cmd.action, self.settings.default_action
+                            self.sim.episode_id,
+                            cmd.action,
+                            self.settings.default_action.car_command_name()
                         ),
                     ));
                     self.sim.missed_deadlines += 1;
@@ -672,11 +674,11 @@ impl SimRun {
                     out.push(Output::Log(
                         level,
                         format!(
-                            "episode {} step {step}: no command within {} ms; applying {:?} \
+                            "episode {} step {step}: no command within {} ms; applying {} \
                              (missed deadline; further ones this episode at debug level)",
                             self.sim.episode_id,
                             self.settings.step_timeout.as_millis(),
-                            self.settings.default_action
+                            self.settings.default_action.car_command_name()
                         ),
                     ));
                     self.sim.missed_deadlines += 1;
@@ -689,6 +691,21 @@ impl SimRun {
                             .at_tick(self.sim.episode_id, step, self.settings.default_action);
                     if !on_time {
                         self.sim.missed_deadlines += 1;
+                        let level = if self.sim.missed_deadlines == 1 {
+                            tracing::Level::WARN
+                        } else {
+                            tracing::Level::DEBUG
+                        };
+                        out.push(Output::Log(
+                            level,
+                            format!(
+                                "episode {} step {step}: no command for the step by its tick; \
+                                 applying {} (missed deadline; further ones this episode \
+                                 at debug level, all counted)",
+                                self.sim.episode_id,
+                                action.car_command_name()
+                            ),
+                        ));
                     }
                     self.advance(action, now, out);
                 }

@@ -35,6 +35,16 @@ impl Action {
         (self as i8 + 1) as usize
     }
 
+    /// The car's name of the action, as `ControlCommand` constants spell it:
+    /// BRAKE, CRUISE, ACCELERATE.
+    pub fn car_command_name(self) -> &'static str {
+        match self {
+            Action::Decelerate => "BRAKE",
+            Action::Cruise => "CRUISE",
+            Action::Accelerate => "ACCELERATE",
+        }
+    }
+
     /// Inverse of [`Action::code`]; `None` for any other value.
     pub fn from_code(code: i8) -> Option<Action> {
         match code {

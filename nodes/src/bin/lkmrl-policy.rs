@@ -25,7 +25,6 @@ use lkmrl_nodes::managed::{LifecycleServer, ManagedNode};
 use lkmrl_nodes::policy_core::{self, PolicyCore, PolicyEvent};
 use lkmrl_nodes::runtime::{self, Startup};
 use lkmrl_nodes::{ros, LkTopic};
-use lkmrl_sim::Action;
 use ros2_client::{MessageInfo, ReadResult};
 use std::pin::pin;
 use std::process::ExitCode;
@@ -73,11 +72,7 @@ fn log_events(core: &mut PolicyCore, bad_input: &mut LogBudget) {
                 action,
                 reason,
             } => {
-                let action = match action {
-                    Action::Accelerate => "ACCELERATE",
-                    Action::Cruise => "CRUISE",
-                    Action::Decelerate => "BRAKE",
-                };
+                let action = action.car_command_name();
                 let line = format!(
                     "episode {episode} step {step}: {action} (safety override): {reason} \
                      (later ones of this kind this episode are counted, not logged)"
