@@ -70,7 +70,7 @@ if [[ $build == 1 && -z "${LKMRL_DEMO_INNER:-}" ]]; then
     log "building the node suite (cargo build --release)"
     cargo build --release -q -p lkmrl-nodes --bins
     if [[ -n "$record_bag" ]]; then
-        cargo build --release -q -p lkmrl-bags --bin lkmrl-bag
+        cargo build --release -q -p lkmrl-bag-tool --bin lkmrl-bag
     fi
 fi
 

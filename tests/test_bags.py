@@ -57,7 +57,7 @@ TOPICS = {
 
 @pytest.fixture(scope="session")
 def bag_exe() -> Path:
-    return cargo_executable("lkmrl-bags", bin="lkmrl-bag")
+    return cargo_executable("lkmrl-bag-tool", bin="lkmrl-bag")
 
 
 def run(exe: Path, *args: str | Path, check: bool = True, timeout: float = 300) -> subprocess.CompletedProcess:

@@ -174,45 +174,6 @@ impl QosProfile {
     }
 }
 
-impl QosProfile {
-    /// The rosbag2 form of a ros2-client QoS profile (what a publisher
-    /// built with it offers).
-    pub fn from_ros2_client(q: &ros2_client::QosProfile) -> Self {
-        use ros2_client::qos as r;
-        let time = |d: Option<std::time::Duration>| match d {
-            None => QosTime::INFINITE,
-            Some(d) => QosTime {
-                sec: d.as_secs() as i64,
-                nsec: d.subsec_nanos() as u64,
-            },
-        };
-        let (history, depth) = match q.history {
-            r::History::KeepLast { depth } => (History::KeepLast, depth as u64),
-            r::History::KeepAll => (History::KeepAll, 0),
-        };
-        QosProfile {
-            history,
-            depth,
-            reliability: match q.reliability {
-                r::Reliability::BestEffort => Reliability::BestEffort,
-                r::Reliability::Reliable { .. } => Reliability::Reliable,
-            },
-            durability: match q.durability {
-                r::Durability::Volatile => Durability::Volatile,
-                r::Durability::TransientLocal => Durability::TransientLocal,
-            },
-            deadline: time(q.deadline),
-            lifespan: time(q.lifespan),
-            liveliness: match q.liveliness {
-                r::Liveliness::Automatic => Liveliness::Automatic,
-                r::Liveliness::ManualByTopic => Liveliness::ManualByTopic,
-            },
-            liveliness_lease_duration: time(q.liveliness_lease),
-            avoid_ros_namespace_conventions: false,
-        }
-    }
-}
-
 impl Default for QosProfile {
     fn default() -> Self {
         Self::reliable(10)

@@ -8,10 +8,10 @@
 //! the car's command (t_k + 0.5 ms) from the level-0 car, and the episode
 //! status after the step (t_k + 1 ms).
 
-use crate::error::Result;
-use crate::types::{default_topics, TOPIC_BELIEF, TOPIC_COMMAND, TOPIC_OBSERVATION, TOPIC_STATUS};
-use crate::writer::{BagWriter, TopicId, WriterOptions};
+use crate::topics::{default_topics, topic_name};
+use lkmrl_bags::{BagWriter, Result, TopicId, WriterOptions};
 use lkmrl_msgs::{ControlCommand, EpisodeStatus, Header, Observation, PedestrianBelief, Time};
+use lkmrl_nodes::ros::LkTopic;
 use lkmrl_sim::{
     derive_seed, obs, Action, Agent, Env, Level0Car, Level0Pedestrian, Outcome, PedestrianType,
     ScenarioConfig, SimRng,
@@ -114,12 +114,15 @@ pub fn synthesize(
         .iter()
         .map(|t| w.add_known_topic(&t.name, t.ty, std::slice::from_ref(&t.qos)))
         .collect::<Result<_>>()?;
-    let id_of = |name: &str| ids[topics.iter().position(|t| t.name == name).expect("topic")];
+    let id_of = |t: LkTopic| {
+        let name = topic_name(t);
+        ids[topics.iter().position(|t| t.name == name).expect("topic")]
+    };
     let (t_obs, t_bel, t_cmd, t_sta) = (
-        id_of(TOPIC_OBSERVATION),
-        id_of(TOPIC_BELIEF),
-        id_of(TOPIC_COMMAND),
-        id_of(TOPIC_STATUS),
+        id_of(LkTopic::Observation),
+        id_of(LkTopic::PedestrianBelief),
+        id_of(LkTopic::ControlCommand),
+        id_of(LkTopic::EpisodeStatus),
     );
     let cfg = &opts.scenario;
     // Microsecond resolution: f32 0.05 is not exactly 50 ms.

@@ -7,18 +7,20 @@
 //!
 //! The serialized messages are made once, before timing, and also written
 //! to `DIR/payloads.bin` (N × L bytes, fixed length L) so that
-//! `bags/benches/compare_rosbags.py` times the Python rosbags library on
+//! `bags/storage/benches/compare_rosbags.py` times the Python rosbags library on
 //! exactly the same data in the same job. Timed: `BagWriter::create` to
 //! `finish` (file synced, metadata.yaml written); `BagReader::open` and a
 //! full `for_each_message` pass touching every payload. Best of R runs.
 
-use lkmrl_bags::types::TOPIC_OBSERVATION;
 use lkmrl_bags::{BagReader, BagWriter, ChunkCompression, QosProfile, WriterOptions};
 use lkmrl_msgs::{Header, Observation, Time};
 use std::path::PathBuf;
 use std::time::Instant;
 
 const T0: u64 = 1_700_000_000_000_000_000;
+/// The simulator's observation topic (the node suite's table is
+/// `lkmrl_nodes::ros::LkTopic`; this library knows no topic names).
+const TOPIC_OBSERVATION: &str = "/lkmrl/observation";
 const DT: u64 = 50_000_000;
 
 fn main() {

@@ -6,7 +6,6 @@ mod common;
 
 use common::*;
 use lkmrl_bags::qos::QosProfile;
-use lkmrl_bags::types::{TOPIC_COMMAND, TOPIC_OBSERVATION};
 use lkmrl_bags::{BagReader, BagWriter, ChunkCompression, StorageKind, WriterOptions};
 use lkmrl_msgs::{Header, Observation, RosMessage, Time};
 
@@ -69,9 +68,9 @@ fn typed_messages_roundtrip_every_compression() {
 }
 
 #[test]
-fn synthetic_episodes_and_topic_filter() {
-    let dir = tmp("synth");
-    let bag = synth_bag(&dir, "b", 3, &WriterOptions::default());
+fn recording_shaped_bag_and_topic_filter() {
+    let dir = tmp("episodes");
+    let bag = sample_bag(&dir, "b", 3, &WriterOptions::default());
     let r = BagReader::open(&bag).unwrap();
     assert_eq!(r.connections().len(), 4);
     let per_topic: Vec<u64> = r.connections().iter().map(|c| c.message_count).collect();
@@ -96,7 +95,7 @@ fn synthetic_episodes_and_topic_filter() {
 #[test]
 fn sqlite3_storage_reads_like_mcap() {
     let dir = tmp("sqlite");
-    let src = synth_bag(&dir, "src", 2, &WriterOptions::default());
+    let src = sample_bag(&dir, "src", 2, &WriterOptions::default());
     let r = BagReader::open(&src).unwrap();
     let msgs = r.read_all_sorted(None).unwrap();
 

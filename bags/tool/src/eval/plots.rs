@@ -1,6 +1,6 @@
 //! PNG plots of `lkmrl-bag eval` (plotters, bitmap backend).
 
-use super::{EpisodeEval, StepTrace};
+use super::report::{EpisodeEval, StepTrace};
 use anyhow::{anyhow, Result};
 use plotters::prelude::*;
 use std::path::Path;

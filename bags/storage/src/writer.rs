@@ -31,7 +31,8 @@ use std::io::BufWriter;
 use std::path::{Path, PathBuf};
 
 /// Chunk compression of a new bag.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+#[cfg_attr(feature = "clap", derive(clap::ValueEnum))]
 pub enum ChunkCompression {
     /// Uncompressed chunks.
     None,

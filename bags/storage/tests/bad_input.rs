@@ -6,14 +6,13 @@ mod common;
 use common::*;
 use lkmrl_bags::metadata::QosField;
 use lkmrl_bags::qos::QosProfile;
-use lkmrl_bags::types::TOPIC_OBSERVATION;
 use lkmrl_bags::{BagMetadata, BagReader, BagWriter, WriterOptions};
 use std::collections::BTreeMap;
 use std::path::Path;
 
 fn good_bag(name: &str) -> (std::path::PathBuf, std::path::PathBuf) {
     let dir = tmp(name);
-    let bag = synth_bag(&dir, "bag", 1, &WriterOptions::default());
+    let bag = sample_bag(&dir, "bag", 1, &WriterOptions::default());
     (dir, bag)
 }
 
@@ -270,39 +269,6 @@ fn undecodable_payload_and_writer_misuse() {
     let e = err_text(r.decode::<lkmrl_msgs::Observation>(&r.connections()[0], &m.data, 0));
     assert!(
         e.contains("does not decode") && e.contains(TOPIC_OBSERVATION),
-        "{e}"
-    );
-
-    // Eval: undecodable observations, no observations, missing models.
-    let models = dir.join("models");
-    lkmrl_bags::eval::write_test_models(&models, 3).unwrap();
-    let mut opts = lkmrl_bags::eval::EvalCliOptions {
-        policy: Some(models.join("level1_car").display().to_string()),
-        pedestrian_model: models.join("level1_pedestrian"),
-        cola_buffer: Some(models.join("cola_buffer.safetensors")),
-        cola_draws: Some(10),
-        output: Some(dir.join("eval")),
-        max_plots: 1,
-        ..Default::default()
-    };
-    let e = format!("{:#}", lkmrl_bags::eval::run_cli(&bag, &opts).unwrap_err());
-    assert!(e.contains("does not decode"), "{e}");
-    let empty = dir.join("empty");
-    BagWriter::create(&empty, &WriterOptions::default())
-        .unwrap()
-        .finish()
-        .unwrap();
-    let e = format!(
-        "{:#}",
-        lkmrl_bags::eval::run_cli(&empty, &opts).unwrap_err()
-    );
-    assert!(e.contains("no /lkmrl/observation topic"), "{e}");
-    let good = synth_bag(&dir, "good", 1, &WriterOptions::default());
-    lkmrl_bags::eval::run_cli(&good, &opts).unwrap();
-    opts.policy = Some(dir.join("missing_model").display().to_string());
-    let e = format!("{:#}", lkmrl_bags::eval::run_cli(&good, &opts).unwrap_err());
-    assert!(
-        e.contains("missing_model") && e.contains("does not exist"),
         "{e}"
     );
 }

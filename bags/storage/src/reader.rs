@@ -11,78 +11,22 @@
 //! Messages stream in file order through [`BagReader::for_each_message`]
 //! with a borrowed payload: nothing is allocated per message (the MCAP side
 //! reuses the mcap crate's read and decompression buffers, the sqlite side
-//! borrows the row's blob).
+//! borrows the row's blob). Each storage file is read through the
+//! [`Storage`](crate::storage) trait, implemented by the MCAP storage
+//! (`mcap_storage`) and the sqlite3 storage (`sqlite_storage`).
 
 use crate::error::{BagError, Result};
+use crate::mcap_storage::McapStorage;
 use crate::metadata::BagMetadata;
-use crate::qos::{qos_from_yaml_string, QosProfile};
-use crate::sqlite::SqliteStorage;
+use crate::sqlite_storage::SqliteStorage;
+use crate::storage::{FileSummary, Routing, Storage};
 use lkmrl_msgs::RosMessage;
-use mcap::sans_io::{LinearReadEvent, LinearReader, LinearReaderOptions};
-use mcap::sans_io::{SummaryReadEvent, SummaryReader, SummaryReaderOptions};
 use serde::de::DeserializeOwned;
 use std::fs::File;
-use std::io::{BufReader, Read, Seek};
+use std::io::Read;
 use std::path::{Path, PathBuf};
 
-/// Storage plugin of a bag file.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum StorageKind {
-    Mcap,
-    Sqlite3,
-}
-
-impl StorageKind {
-    /// rosbag2 storage identifier.
-    pub fn identifier(self) -> &'static str {
-        match self {
-            StorageKind::Mcap => "mcap",
-            StorageKind::Sqlite3 => "sqlite3",
-        }
-    }
-}
-
-/// A message definition embedded in the bag.
-#[derive(Debug, Clone, PartialEq, Eq)]
-pub struct SchemaInfo {
-    /// `pkg/msg/Type`.
-    pub name: String,
-    /// `ros2msg`, `ros2idl`, or empty when unknown.
-    pub encoding: String,
-    /// The definition text.
-    pub text: String,
-}
-
-/// One topic of the bag (rosbags calls it a connection).
-#[derive(Debug, Clone, PartialEq)]
-pub struct Connection {
-    /// Position in [`BagReader::connections`].
-    pub index: usize,
-    pub topic: String,
-    /// `pkg/msg/Type`.
-    pub type_name: String,
-    /// `cdr`.
-    pub serialization_format: String,
-    pub offered_qos_profiles: Vec<QosProfile>,
-    pub type_description_hash: String,
-    pub schema: Option<SchemaInfo>,
-    /// Messages on this topic (all files).
-    pub message_count: u64,
-}
-
-/// A message as it is streamed: borrowed payload, valid during the callback.
-#[derive(Debug, Clone, Copy)]
-pub struct MessageRef<'a> {
-    pub connection: &'a Connection,
-    /// Receive time, ns since the epoch (rosbag2's timestamp).
-    pub log_time: u64,
-    /// Publish time, ns (equals `log_time` in sqlite3 storage).
-    pub publish_time: u64,
-    /// Per-channel sequence number (0 in sqlite3 storage).
-    pub sequence: u32,
-    /// CDR payload including the 4-byte encapsulation header.
-    pub data: &'a [u8],
-}
+pub use crate::storage::{Connection, MessageRef, SchemaInfo, StorageKind};
 
 /// An owned copy of a message.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -94,13 +38,14 @@ pub struct OwnedMessage {
     pub data: Vec<u8>,
 }
 
+/// One storage file of an open bag.
 #[derive(Debug)]
-pub(crate) struct StorageFile {
-    pub(crate) path: PathBuf,
-    pub(crate) kind: StorageKind,
+struct StorageFile {
+    path: PathBuf,
+    kind: StorageKind,
     /// storage channel/topic id → connection index.
-    pub(crate) map: Vec<Option<usize>>,
-    pub(crate) size: u64,
+    map: Vec<Option<usize>>,
+    size: u64,
 }
 
 /// An open bag.
@@ -113,27 +58,6 @@ pub struct BagReader {
     start: Option<u64>,
     end: Option<u64>,
     ros_distro: Option<String>,
-}
-
-/// A connection found in one storage file, before merging.
-#[derive(Debug, Clone)]
-pub(crate) struct FileConnection {
-    pub(crate) storage_id: u64,
-    pub(crate) topic: String,
-    pub(crate) type_name: String,
-    pub(crate) encoding: String,
-    pub(crate) qos: Vec<QosProfile>,
-    pub(crate) type_description_hash: String,
-    pub(crate) schema: Option<SchemaInfo>,
-    pub(crate) count: u64,
-}
-
-/// What one storage file holds.
-#[derive(Debug, Clone, Default)]
-pub(crate) struct FileSummary {
-    pub(crate) connections: Vec<FileConnection>,
-    pub(crate) start: Option<u64>,
-    pub(crate) end: Option<u64>,
 }
 
 const MCAP_MAGIC: &[u8] = mcap::MAGIC;
@@ -504,13 +428,17 @@ impl BagReader {
         }
         let mut n = 0u64;
         for file in &self.files {
+            let routing = Routing {
+                map: &file.map,
+                connections: &self.connections,
+                wanted: &wanted,
+            };
             match file.kind {
                 StorageKind::Mcap => {
-                    stream_mcap(file, &self.connections, &wanted, &mut n, &mut f)?;
+                    McapStorage::open(&file.path)?.stream(&routing, &mut n, &mut f)?;
                 }
                 StorageKind::Sqlite3 => {
-                    let storage = SqliteStorage::open(&file.path)?;
-                    storage.stream(&file.map, &self.connections, &wanted, &mut n, &mut f)?;
+                    SqliteStorage::open(&file.path)?.stream(&routing, &mut n, &mut f)?;
                 }
             }
         }
@@ -592,7 +520,7 @@ fn open_storage(path: &Path, kind: StorageKind) -> Result<(StorageFile, FileSumm
         .map_err(|e| BagError::io(path, "cannot stat", e))?
         .len();
     let summary = match kind {
-        StorageKind::Mcap => mcap_summary(path)?,
+        StorageKind::Mcap => McapStorage::open(path)?.summary()?,
         StorageKind::Sqlite3 => SqliteStorage::open(path)?.summary()?,
     };
     Ok((
@@ -604,246 +532,4 @@ fn open_storage(path: &Path, kind: StorageKind) -> Result<(StorageFile, FileSumm
         },
         summary,
     ))
-}
-
-/// Reads the MCAP header record: returns the profile.
-fn mcap_profile(path: &Path) -> Result<String> {
-    let mut f = File::open(path).map_err(|e| BagError::io(path, "cannot open", e))?;
-    let mut buf = [0u8; 8 + 1 + 8 + 4];
-    f.read_exact(&mut buf).map_err(|_| BagError::Truncated {
-        path: path.to_path_buf(),
-        detail: "the file ends inside the MCAP header".into(),
-    })?;
-    if buf[8] != 0x01 {
-        return Err(BagError::other(
-            path,
-            "the first MCAP record is not a Header record",
-        ));
-    }
-    let len = u32::from_le_bytes([buf[17], buf[18], buf[19], buf[20]]) as usize;
-    if len > 4096 {
-        return Err(BagError::other(
-            path,
-            "MCAP header profile is implausibly long",
-        ));
-    }
-    let mut profile = vec![0u8; len];
-    f.read_exact(&mut profile)
-        .map_err(|_| BagError::Truncated {
-            path: path.to_path_buf(),
-            detail: "the file ends inside the MCAP header".into(),
-        })?;
-    Ok(String::from_utf8_lossy(&profile).into_owned())
-}
-
-fn mcap_summary(path: &Path) -> Result<FileSummary> {
-    let profile = mcap_profile(path)?;
-    if profile != "ros2" {
-        return Err(BagError::Profile {
-            path: path.to_path_buf(),
-            profile,
-        });
-    }
-    let mut file = File::open(path).map_err(|e| BagError::io(path, "cannot open", e))?;
-    let size = file
-        .metadata()
-        .map_err(|e| BagError::io(path, "cannot stat", e))?
-        .len();
-    let mut reader = SummaryReader::new_with_options(
-        SummaryReaderOptions::default()
-            .with_file_size(size)
-            .with_record_length_limit(size as usize),
-    );
-    while let Some(event) = reader.next_event() {
-        let event = event.map_err(|e| summary_error(path, e))?;
-        match event {
-            SummaryReadEvent::ReadRequest(n) => {
-                let got = file
-                    .read(reader.insert(n))
-                    .map_err(|e| BagError::io(path, "cannot read", e))?;
-                reader.notify_read(got);
-            }
-            SummaryReadEvent::SeekRequest(to) => {
-                let pos = file
-                    .seek(to)
-                    .map_err(|e| BagError::io(path, "cannot seek", e))?;
-                reader.notify_seeked(pos);
-            }
-        }
-    }
-    let summary = reader.finish();
-    let needs_scan = summary.as_ref().is_none_or(|s| {
-        s.stats.is_none()
-            || (s.channels.is_empty() && s.stats.as_ref().is_some_and(|st| st.message_count > 0))
-    });
-    if needs_scan {
-        return scan_mcap(path);
-    }
-    let summary = summary.expect("checked above");
-    let stats = summary.stats.clone().expect("checked above");
-    let mut channels: Vec<_> = summary.channels.values().cloned().collect();
-    channels.sort_by_key(|c| c.id);
-    let mut out = FileSummary::default();
-    for ch in channels {
-        out.connections.push(file_connection(
-            path,
-            &ch,
-            stats
-                .channel_message_counts
-                .get(&ch.id)
-                .copied()
-                .unwrap_or(0),
-        )?);
-    }
-    if stats.message_count > 0 {
-        out.start = Some(stats.message_start_time);
-        out.end = Some(stats.message_end_time);
-    }
-    Ok(out)
-}
-
-fn summary_error(path: &Path, e: mcap::McapError) -> BagError {
-    match e {
-        mcap::McapError::BadMagic | mcap::McapError::BadFooter | mcap::McapError::UnexpectedEof => {
-            BagError::Truncated {
-                path: path.to_path_buf(),
-                detail: format!(
-                    "no valid footer/end magic ({e}); the recorder was probably killed"
-                ),
-            }
-        }
-        e => BagError::mcap(path, "summary section", e),
-    }
-}
-
-fn file_connection(path: &Path, ch: &mcap::Channel<'_>, count: u64) -> Result<FileConnection> {
-    let Some(schema) = ch.schema.as_ref() else {
-        return Err(BagError::SchemaLess {
-            path: path.to_path_buf(),
-            topic: ch.topic.clone(),
-            channel_id: ch.id,
-        });
-    };
-    let qos = match ch.metadata.get("offered_qos_profiles") {
-        Some(text) => qos_from_yaml_string(text).map_err(|reason| BagError::Other {
-            path: path.to_path_buf(),
-            reason: format!("channel {} ({}): {reason}", ch.id, ch.topic),
-        })?,
-        None => Vec::new(),
-    };
-    Ok(FileConnection {
-        storage_id: ch.id as u64,
-        topic: ch.topic.clone(),
-        type_name: schema.name.clone(),
-        encoding: ch.message_encoding.clone(),
-        qos,
-        type_description_hash: ch
-            .metadata
-            .get("type_description_hash")
-            .cloned()
-            .unwrap_or_default(),
-        schema: Some(SchemaInfo {
-            name: schema.name.clone(),
-            encoding: schema.encoding.clone(),
-            text: String::from_utf8_lossy(&schema.data).into_owned(),
-        }),
-        count,
-    })
-}
-
-/// Collects channels and counts by reading the whole file (a file without
-/// a usable summary section).
-fn scan_mcap(path: &Path) -> Result<FileSummary> {
-    let file = File::open(path).map_err(|e| BagError::io(path, "cannot open", e))?;
-    let mut out = FileSummary::default();
-    let mut counts: std::collections::BTreeMap<u16, u64> = Default::default();
-    let reader = mcap::io::MessageReader::new(BufReader::with_capacity(1 << 20, file));
-    let mut seen: std::collections::BTreeMap<u16, FileConnection> = Default::default();
-    for m in reader {
-        let m = m.map_err(|e| summary_error(path, e))?;
-        *counts.entry(m.channel.id).or_default() += 1;
-        if let std::collections::btree_map::Entry::Vacant(e) = seen.entry(m.channel.id) {
-            e.insert(file_connection(path, &m.channel, 0)?);
-        }
-        out.start = Some(out.start.map_or(m.log_time, |s| s.min(m.log_time)));
-        out.end = Some(out.end.map_or(m.log_time, |s| s.max(m.log_time)));
-    }
-    for (id, mut c) in seen {
-        c.count = counts.get(&id).copied().unwrap_or(0);
-        out.connections.push(c);
-    }
-    Ok(out)
-}
-
-const OP_MESSAGE: u8 = 0x05;
-const OP_DATA_END: u8 = 0x0F;
-const MESSAGE_HEADER_LEN: usize = 2 + 4 + 8 + 8;
-
-fn stream_mcap<E, F>(
-    file: &StorageFile,
-    connections: &[Connection],
-    wanted: &[bool],
-    n: &mut u64,
-    f: &mut F,
-) -> Result<(), E>
-where
-    E: From<BagError>,
-    F: FnMut(MessageRef<'_>) -> Result<(), E>,
-{
-    let path = &file.path;
-    let raw = File::open(path).map_err(|e| BagError::io(path, "cannot open", e))?;
-    let mut src = BufReader::with_capacity(1 << 20, raw);
-    let mut reader = LinearReader::new_with_options(
-        LinearReaderOptions::default().with_record_length_limit(file.size as usize),
-    );
-    while let Some(event) = reader.next_event() {
-        let event = event.map_err(|e| BagError::mcap(path, format!("after {n} messages"), e))?;
-        match event {
-            LinearReadEvent::ReadRequest(want) => {
-                let got = src
-                    .read(reader.insert(want))
-                    .map_err(|e| BagError::io(path, "cannot read", e))?;
-                reader.notify_read(got);
-            }
-            LinearReadEvent::Record { opcode, data } => match opcode {
-                OP_MESSAGE => {
-                    if data.len() < MESSAGE_HEADER_LEN {
-                        return Err(BagError::mcap(
-                            path,
-                            format!("message record after {n} messages is too short"),
-                            mcap::McapError::UnexpectedEoc,
-                        )
-                        .into());
-                    }
-                    let channel_id = u16::from_le_bytes([data[0], data[1]]);
-                    let Some(&Some(ci)) = file.map.get(channel_id as usize) else {
-                        return Err(BagError::mcap(
-                            path,
-                            "message stream",
-                            mcap::McapError::UnknownChannel(0, channel_id),
-                        )
-                        .into());
-                    };
-                    if !wanted[ci] {
-                        continue;
-                    }
-                    let sequence = u32::from_le_bytes(data[2..6].try_into().expect("4 bytes"));
-                    let log_time = u64::from_le_bytes(data[6..14].try_into().expect("8 bytes"));
-                    let publish_time =
-                        u64::from_le_bytes(data[14..22].try_into().expect("8 bytes"));
-                    *n += 1;
-                    f(MessageRef {
-                        connection: &connections[ci],
-                        log_time,
-                        publish_time,
-                        sequence,
-                        data: &data[MESSAGE_HEADER_LEN..],
-                    })?;
-                }
-                OP_DATA_END => break,
-                _ => {}
-            },
-        }
-    }
-    Ok(())
 }

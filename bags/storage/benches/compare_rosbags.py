@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """lkmrl-bags vs rosbags: write and read throughput on the same data, same job.
 
-    ~/.cache/lkmrl/venv/bin/python bags/benches/compare_rosbags.py [--messages N] [--runs R]
+    ~/.cache/lkmrl/venv/bin/python bags/storage/benches/compare_rosbags.py [--messages N] [--runs R]
 
 1. runs `cargo bench -p lkmrl-bags --bench bag_throughput` (release), which
    times our writer/reader and leaves the serialized messages in
@@ -26,7 +26,7 @@ from rosbags.interfaces import Qos, QosDurability, QosHistory, QosLiveliness, Qo
 from rosbags.rosbag2 import CompressionFormat, CompressionMode, Reader, StoragePlugin, Writer
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
-REPO = Path(__file__).resolve().parents[2]
+REPO = Path(__file__).resolve().parents[3]
 T0 = 1_700_000_000_000_000_000
 DT = 50_000_000
 

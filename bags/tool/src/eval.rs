@@ -14,10 +14,15 @@
 //!
 //! Output: `report.md`, `summary.json` and PNG plots in the output folder.
 
-use crate::reader::BagReader;
-use crate::types::{TOPIC_BELIEF, TOPIC_COMMAND, TOPIC_OBSERVATION, TOPIC_STATUS};
+mod plots;
+mod report;
+
+pub use report::{EpisodeEval, EvalReport};
+
+use crate::topics::topic_name;
 use anyhow::{bail, Context as _, Result};
-use lkmrl_agent::{load_model, ModelPaths, PolicyNet, Role};
+use lkmrl_agent::{load_model, ModelPaths};
+use lkmrl_bags::BagReader;
 use lkmrl_msgs::{ControlCommand, EpisodeStatus, Observation, PedestrianBelief, RosMessage};
 use lkmrl_nodes::config::{
     known_pedestrian_models, BasePolicy, InferenceParams, PolicyParams, LEVEL1, POLICY_NODE,
@@ -25,11 +30,11 @@ use lkmrl_nodes::config::{
 use lkmrl_nodes::inference_core::{self, InferenceCore};
 use lkmrl_nodes::params::{self, ParamSources};
 use lkmrl_nodes::policy_core::{self, PolicyCore};
-use lkmrl_sim::{derive_seed, Action, ScenarioConfig, SimRng};
-use rand::SeedableRng;
+use lkmrl_nodes::ros::LkTopic;
+use lkmrl_sim::{Action, ScenarioConfig};
+use report::{markdown, StepTrace};
 use serde::Serialize;
 use std::collections::BTreeMap;
-use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 
@@ -39,7 +44,7 @@ pub fn decode_to_json(type_name: &str, data: &[u8]) -> Option<Result<serde_json:
         let m: T = lkmrl_msgs::from_cdr(data)?;
         Ok(serde_json::to_value(&m)?)
     }
-    match crate::types::normalize_type_name(type_name).as_str() {
+    match lkmrl_bags::types::normalize_type_name(type_name).as_str() {
         t if t == Observation::ROS_TYPE => Some(go::<Observation>(data)),
         t if t == PedestrianBelief::ROS_TYPE => Some(go::<PedestrianBelief>(data)),
         t if t == ControlCommand::ROS_TYPE => Some(go::<ControlCommand>(data)),
@@ -114,96 +119,6 @@ pub enum BeliefSource {
     #[default]
     Replayed,
     Recorded,
-}
-
-/// Per-episode results.
-#[derive(Debug, Clone, Serialize)]
-pub struct EpisodeEval {
-    pub episode_id: u32,
-    pub steps: usize,
-    /// Recorded outcome (`running` when no final status was recorded).
-    pub outcome: String,
-    pub true_model: Option<String>,
-    /// Replayed decisions [brake, cruise, accelerate].
-    pub decisions: [u32; 3],
-    /// Recorded decisions [brake, cruise, accelerate].
-    pub recorded_decisions: [u32; 3],
-    pub commands_compared: u32,
-    /// Fraction of compared steps whose replayed action equals the recorded one.
-    pub agreement: Option<f64>,
-    /// Mean total-variation distance of the action probabilities.
-    pub mean_probability_tv: Option<f64>,
-    pub safety_overrides_recorded: u32,
-    /// Replayed decisions the safety shield overrode.
-    pub shield_overrides: u32,
-    /// Replayed decisions overridden by the shield or the input gate.
-    pub safety_overrides: u32,
-    /// Replayed belief: fraction of steps whose most likely hypothesis is the truth.
-    pub belief_accuracy: Option<f64>,
-    pub final_true_probability: Option<f64>,
-    /// The recorded belief's accuracy (from pedestrian_belief).
-    pub recorded_belief_accuracy: Option<f64>,
-    pub min_clearance_m: f64,
-    /// `min_distance` of the last recorded episode_status (includes the final step).
-    pub recorded_min_distance_m: Option<f64>,
-    pub min_ttc_s: Option<f64>,
-    pub cola_updates: u64,
-    pub recorded_cola_updates: Option<u32>,
-    pub duration_s: f64,
-}
-
-/// The whole evaluation.
-#[derive(Debug, Clone, Serialize)]
-pub struct EvalReport {
-    pub bag: PathBuf,
-    pub output: PathBuf,
-    pub policy: String,
-    pub cola: bool,
-    /// The replay ran with the safety shield (the node's default).
-    pub shield: bool,
-    /// `replayed`, `recorded` or `oracle`.
-    pub belief_source: String,
-    pub hypotheses: Vec<String>,
-    pub episodes: Vec<EpisodeEval>,
-    pub observations: usize,
-    pub overall_agreement: Option<f64>,
-    pub overall_belief_accuracy: Option<f64>,
-    pub min_clearance_m: Option<f64>,
-    pub min_ttc_s: Option<f64>,
-    pub plots: Vec<PathBuf>,
-}
-
-impl std::fmt::Display for EvalReport {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        let pct = |v: Option<f64>| v.map_or("n/a".to_string(), |v| format!("{:.1} %", 100.0 * v));
-        writeln!(
-            f,
-            "evaluated {} episodes ({} observations) of {} with {}{}",
-            self.episodes.len(),
-            self.observations,
-            self.bag.display(),
-            self.policy,
-            if self.cola { " + COLA" } else { "" }
-        )?;
-        writeln!(
-            f,
-            "  agreement with recorded commands: {}",
-            pct(self.overall_agreement)
-        )?;
-        writeln!(
-            f,
-            "  belief accuracy (replayed):       {}",
-            pct(self.overall_belief_accuracy)
-        )?;
-        writeln!(
-            f,
-            "  min clearance: {}   min TTC: {}",
-            self.min_clearance_m
-                .map_or("n/a".into(), |v| format!("{v:.2} m")),
-            self.min_ttc_s.map_or("n/a".into(), |v| format!("{v:.2} s"))
-        )?;
-        write!(f, "  report: {}", self.output.join("report.md").display())
-    }
 }
 
 /// Geometry needed for the safety margins.
@@ -292,19 +207,6 @@ impl Geometry {
         let start = c_in.max(p_in);
         (start <= c_out.min(p_out)).then_some(start)
     }
-}
-
-/// One evaluated step (kept for the plots).
-#[derive(Debug, Clone)]
-pub(crate) struct StepTrace {
-    t: f64,
-    belief: Vec<f32>,
-    recorded_belief: Option<Vec<f32>>,
-    action: i8,
-    recorded_action: Option<i8>,
-    clearance: f32,
-    ttc: Option<f32>,
-    speed: f32,
 }
 
 /// The node cores the replay runs.
@@ -439,9 +341,16 @@ struct Recording {
 
 fn read_recording(bag_path: &Path) -> Result<Recording> {
     let bag = BagReader::open(bag_path)?;
-    if bag.connection(TOPIC_OBSERVATION).is_none() {
+    let [t_obs, t_cmd, t_bel, t_sta] = [
+        LkTopic::Observation,
+        LkTopic::ControlCommand,
+        LkTopic::PedestrianBelief,
+        LkTopic::EpisodeStatus,
+    ]
+    .map(topic_name);
+    if bag.connection(&t_obs).is_none() {
         bail!(
-            "{}: no {TOPIC_OBSERVATION} topic to evaluate (topics: {})",
+            "{}: no {t_obs} topic to evaluate (topics: {})",
             bag_path.display(),
             bag.connections()
                 .iter()
@@ -453,29 +362,29 @@ fn read_recording(bag_path: &Path) -> Result<Recording> {
     let mut episodes: BTreeMap<u32, EpisodeData> = BTreeMap::new();
     let mut beliefs = Vec::new();
     let mut origin = u64::MAX;
-    let topics: Vec<String> = [TOPIC_OBSERVATION, TOPIC_COMMAND, TOPIC_BELIEF, TOPIC_STATUS]
+    let topics: Vec<String> = [&t_obs, &t_cmd, &t_bel, &t_sta]
         .into_iter()
         .filter(|t| bag.connection(t).is_some())
-        .map(str::to_string)
+        .cloned()
         .collect();
     let mut index = 0u64;
     bag.for_each_message::<anyhow::Error, _>(Some(&topics), |m| {
         index += 1;
         origin = origin.min(m.log_time);
         let topic = m.connection.topic.as_str();
-        if topic == TOPIC_OBSERVATION {
+        if topic == t_obs {
             let obs: Observation = bag.decode(m.connection, m.data, index)?;
             let e = episodes.entry(obs.episode_id).or_default();
             e.first_seen = Some(e.first_seen.map_or(m.log_time, |t| t.min(m.log_time)));
             e.observations.insert(obs.step, (m.log_time, obs));
-        } else if topic == TOPIC_COMMAND {
+        } else if topic == t_cmd {
             let c: ControlCommand = bag.decode(m.connection, m.data, index)?;
             episodes
                 .entry(c.episode_id)
                 .or_default()
                 .commands
                 .insert(c.step, (m.log_time, c));
-        } else if topic == TOPIC_BELIEF {
+        } else if topic == t_bel {
             let b: PedestrianBelief = bag.decode(m.connection, m.data, index)?;
             beliefs.push((m.log_time, b.clone()));
             episodes
@@ -483,7 +392,7 @@ fn read_recording(bag_path: &Path) -> Result<Recording> {
                 .or_default()
                 .beliefs
                 .insert(b.step, b);
-        } else if topic == TOPIC_STATUS {
+        } else if topic == t_sta {
             let s: EpisodeStatus = bag.decode(m.connection, m.data, index)?;
             let e = episodes.entry(s.episode_id).or_default();
             if e.last_status.as_ref().is_none_or(|p| p.step <= s.step) {
@@ -573,15 +482,15 @@ pub fn run_cli(bag_path: &Path, o: &EvalCliOptions) -> Result<EvalReport> {
     let mut plots = Vec::new();
     for (id, trace, truth) in traces.iter().take(o.max_plots) {
         let p = out_dir.join(format!("episode_{id:04}_belief.png"));
-        crate::eval::plots::belief_plot(&p, *id, trace, &hypotheses, *truth)?;
+        plots::belief_plot(&p, *id, trace, &hypotheses, *truth)?;
         plots.push(p);
         let p = out_dir.join(format!("episode_{id:04}_safety.png"));
-        crate::eval::plots::safety_plot(&p, *id, trace)?;
+        plots::safety_plot(&p, *id, trace)?;
         plots.push(p);
     }
     if !results.is_empty() {
         let p = out_dir.join("agreement.png");
-        crate::eval::plots::summary_plot(&p, &results)?;
+        plots::summary_plot(&p, &results)?;
         plots.push(p);
     }
 
@@ -820,166 +729,3 @@ fn evaluate_episode(
         commands,
     ))
 }
-
-fn markdown(r: &EvalReport) -> String {
-    let pct = |v: Option<f64>| v.map_or("n/a".to_string(), |v| format!("{:.1} %", 100.0 * v));
-    let num =
-        |v: Option<f64>, unit: &str| v.map_or("n/a".to_string(), |v| format!("{v:.2} {unit}"));
-    let mut s = String::new();
-    let _ = writeln!(s, "# Bag playback evaluation\n");
-    let _ = writeln!(s, "- bag: `{}`", r.bag.display());
-    let _ = writeln!(
-        s,
-        "- policy: `{}`{}",
-        r.policy,
-        if r.cola {
-            " with COLA"
-        } else {
-            " (base, no COLA)"
-        }
-    );
-    let _ = writeln!(s, "- hypotheses: {}", r.hypotheses.join(", "));
-    let _ = writeln!(s, "- belief fed to COLA: {}", r.belief_source);
-    let _ = writeln!(
-        s,
-        "- episodes: {}, observations: {}",
-        r.episodes.len(),
-        r.observations
-    );
-    let _ = writeln!(
-        s,
-        "- agreement with the recorded commands: **{}**",
-        pct(r.overall_agreement)
-    );
-    let _ = writeln!(
-        s,
-        "- belief accuracy (replayed filter, most likely = true model): {}",
-        pct(r.overall_belief_accuracy)
-    );
-    let _ = writeln!(
-        s,
-        "- minimum clearance: {}, minimum time to collision: {}\n",
-        num(r.min_clearance_m, "m"),
-        num(r.min_ttc_s, "s")
-    );
-    let _ = writeln!(s, "Decisions are the replayed policy's greedy actions (B/C/A = brake, cruise, accelerate). \
-        Agreement compares them with the recorded `control_command` of the same step; TV is the mean \
-        total-variation distance between the replayed and recorded action probabilities. Clearance and \
-        TTC come from the observation values and the scenario geometry (TTC: time until the car's passage \
-        of the crossing overlaps the pedestrian's presence in the car's corridor, constant speeds).\n");
-    let _ = writeln!(s, "| episode | steps | outcome | true model | decisions B/C/A | recorded B/C/A | agreement | TV | belief acc. | recorded belief acc. | P(true) at end | min clearance (m) | recorded min distance (m) | min TTC (s) | COLA updates (replay/recorded) |");
-    let _ = writeln!(
-        s,
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"
-    );
-    for e in &r.episodes {
-        let _ = writeln!(
-            s,
-            "| {} | {} | {} | {} | {}/{}/{} | {}/{}/{} | {} | {} | {} | {} | {} | {:.2} | {} | {} | {}/{} |",
-            e.episode_id,
-            e.steps,
-            e.outcome,
-            e.true_model.as_deref().unwrap_or("—"),
-            e.decisions[0],
-            e.decisions[1],
-            e.decisions[2],
-            e.recorded_decisions[0],
-            e.recorded_decisions[1],
-            e.recorded_decisions[2],
-            pct(e.agreement),
-            e.mean_probability_tv.map_or("n/a".into(), |v| format!("{v:.3}")),
-            pct(e.belief_accuracy),
-            pct(e.recorded_belief_accuracy),
-            e.final_true_probability.map_or("n/a".into(), |v| format!("{v:.2}")),
-            e.min_clearance_m,
-            e.recorded_min_distance_m.map_or("—".into(), |v| format!("{v:.2}")),
-            e.min_ttc_s.map_or("—".into(), |v| format!("{v:.2}")),
-            e.cola_updates,
-            e.recorded_cola_updates.map_or("—".into(), |v| v.to_string()),
-        );
-    }
-    if !r.plots.is_empty() {
-        let _ = writeln!(s, "\n## Plots\n");
-        for p in &r.plots {
-            let name = p
-                .file_name()
-                .map(|n| n.to_string_lossy().into_owned())
-                .unwrap_or_default();
-            let _ = writeln!(s, "![{name}]({name})");
-        }
-    }
-    s
-}
-
-/// Writes seeded, untrained test models (car policy, level-1 pedestrian,
-/// COLA buffer) into `dir`, through the agent crate's save functions. For
-/// tests and demos only.
-#[doc(hidden)]
-pub fn write_test_models(dir: &Path, seed: u64) -> Result<()> {
-    use lkmrl_agent::layout::{ACTOR_LAYOUT, ACTOR_PARAMS, CRITIC_LAYOUT, CRITIC_PARAMS};
-    use lkmrl_agent::{save_model, GradientBufferWriter, GradientDtype, ModelMeta, Normalization};
-    use rand::Rng;
-    std::fs::create_dir_all(dir)?;
-    let norm = || {
-        let m = [30.0, 5.0, 8.0, 0.5, 0.0, 0.0];
-        let s = [17.0, 3.0, 4.0, 1.0, 0.8, 0.8];
-        Normalization::new(
-            std::array::from_fn(|i| m[i % 6]),
-            std::array::from_fn(|i| s[i % 6]),
-        )
-        .expect("valid")
-    };
-    let init = |layout: &[lkmrl_agent::layout::ParamTensor], len: usize, rng: &mut SimRng| {
-        let mut p = vec![0.0f32; len];
-        for t in layout {
-            if t.shape().len() == 2 {
-                let b = (6.0 / (t.shape()[0] + t.shape()[1]) as f32).sqrt();
-                for v in t.of_mut(&mut p) {
-                    *v = rng.random_range(-b..b);
-                }
-            }
-        }
-        p
-    };
-    for (i, (name, role, level)) in [
-        ("level1_car", Role::Car, 1u32),
-        ("level1_pedestrian", Role::Pedestrian, 1),
-    ]
-    .into_iter()
-    .enumerate()
-    {
-        let s = derive_seed(seed, i as u64);
-        let mut rng = SimRng::seed_from_u64(s);
-        let actor = init(&ACTOR_LAYOUT, ACTOR_PARAMS, &mut rng);
-        let critic = init(&CRITIC_LAYOUT, CRITIC_PARAMS, &mut rng);
-        let net = PolicyNet::new(actor, critic, norm()).map_err(|e| anyhow::anyhow!("{e}"))?;
-        let mut training = serde_json::Map::new();
-        training.insert(
-            "note".into(),
-            serde_json::json!("untrained TEST model (lkmrl-bags)"),
-        );
-        save_model(
-            dir.join(name),
-            &net,
-            &ModelMeta::new(name, role, level, s, training),
-        )?;
-    }
-    let mut rng = SimRng::seed_from_u64(derive_seed(seed, 100));
-    let mut w = GradientBufferWriter::new(10, GradientDtype::F16, "level1_car")?;
-    for h in ["level0_type1", "level0_type2", "level0_type3", "level1"] {
-        for _ in 0..2 {
-            let windows: Vec<Vec<f32>> = (0..rng.random_range(4..10))
-                .map(|_| {
-                    (0..ACTOR_PARAMS)
-                        .map(|_| rng.random_range(-0.01f32..0.01))
-                        .collect()
-                })
-                .collect();
-            w.add_episode(h, &windows)?;
-        }
-    }
-    w.save(dir.join("cola_buffer.safetensors"))?;
-    Ok(())
-}
-
-pub(crate) mod plots;

@@ -7,7 +7,6 @@
 mod common;
 
 use common::*;
-use lkmrl_bags::types::TOPIC_OBSERVATION;
 use lkmrl_bags::{BagReader, BagWriter, ChunkCompression, WriterOptions};
 use lkmrl_msgs::{Header, Observation, Time};
 use lkmrl_sim::alloc_count::{allocations_in, CountingAllocator};

@@ -5,7 +5,7 @@
 use anyhow::{bail, Context, Result};
 use clap::{Args, Parser, Subcommand};
 use indicatif::{ProgressBar, ProgressStyle};
-use lkmrl_bags::types::{default_topics, resolve_topic};
+use lkmrl_bag_tool::topics::{default_topics, resolve_topic};
 use lkmrl_bags::{BagReader, ChunkCompression, WriterOptions};
 use std::io::Write as _;
 use std::path::PathBuf;
@@ -45,15 +45,6 @@ enum Command {
     /// Print every message as a JSON line (for tests and scripting).
     #[command(hide = true)]
     Dump(DumpArgs),
-    /// Write untrained, seeded test models (car policy, level-1 pedestrian, COLA buffer).
-    #[command(hide = true)]
-    TestModels {
-        /// Output folder.
-        dir: PathBuf,
-        /// Seed.
-        #[arg(long, default_value_t = 7)]
-        seed: u64,
-    },
 }
 
 #[derive(Args, Debug, Clone)]
@@ -179,7 +170,7 @@ struct EvalArgs {
     /// Bag directory, .mcap file or .db3 file with at least /lkmrl/observation.
     bag: PathBuf,
     #[command(flatten)]
-    opts: lkmrl_bags::eval::EvalCliOptions,
+    opts: lkmrl_bag_tool::eval::EvalCliOptions,
 }
 
 #[derive(Args, Debug)]
@@ -254,7 +245,6 @@ fn main() {
         Command::Eval(a) => cmd_eval(*a),
         Command::Synth(a) => cmd_synth(a),
         Command::Dump(a) => cmd_dump(a),
-        Command::TestModels { dir, seed } => lkmrl_bags::eval::write_test_models(&dir, seed),
     };
     if let Err(e) = result {
         eprintln!("lkmrl-bag: error: {e:#}");
@@ -301,7 +291,7 @@ fn cmd_synth(a: SynthArgs) -> Result<()> {
         Some(p) => lkmrl_sim::ScenarioConfig::from_file(p)?,
         None => lkmrl_sim::ScenarioConfig::default(),
     };
-    let opts = lkmrl_bags::synth::SynthOptions {
+    let opts = lkmrl_bag_tool::synth::SynthOptions {
         episodes: a.episodes,
         seed: a.seed,
         start_ns: a.start_ns,
@@ -309,7 +299,7 @@ fn cmd_synth(a: SynthArgs) -> Result<()> {
         ..Default::default()
     };
     let pb = bar(a.episodes as u64, "episodes");
-    let report = lkmrl_bags::synth::synthesize(&a.output, &opts, &a.write.options(), |n| {
+    let report = lkmrl_bag_tool::synth::synthesize(&a.output, &opts, &a.write.options(), |n| {
         pb.set_position(n as u64)
     })?;
     pb.finish_and_clear();
@@ -372,7 +362,7 @@ fn cmd_dump(a: DumpArgs) -> Result<()> {
                 "data": hex(data),
             });
             if a.decode {
-                if let Some(d) = lkmrl_bags::eval::decode_to_json(ty, data) {
+                if let Some(d) = lkmrl_bag_tool::eval::decode_to_json(ty, data) {
                     v["decoded"] = d.with_context(|| format!("message {index} on {topic}"))?;
                 }
             }
@@ -443,7 +433,7 @@ fn cmd_record(a: RecordArgs) -> Result<()> {
         }
     };
     let output = a.output.clone().unwrap_or_else(default_bag_name);
-    let opts = lkmrl_bags::dds::RecordOptions {
+    let opts = lkmrl_bag_tool::record::RecordOptions {
         output,
         topics,
         max_messages: a.max_messages,
@@ -454,7 +444,7 @@ fn cmd_record(a: RecordArgs) -> Result<()> {
         ready_line: a.ready_line,
         writer: a.write.options(),
     };
-    let report = lkmrl_bags::dds::record(&opts)?;
+    let report = lkmrl_bag_tool::record::record(&opts)?;
     println!(
         "recorded {} messages into {}",
         report.messages,
@@ -485,7 +475,7 @@ fn cmd_play(a: PlayArgs) -> Result<()> {
             a.start_offset
         );
     }
-    let opts = lkmrl_bags::dds::PlayOptions {
+    let opts = lkmrl_bag_tool::play::PlayOptions {
         bag: a.bag.clone(),
         rate: a.rate,
         looped: a.loop_,
@@ -495,7 +485,7 @@ fn cmd_play(a: PlayArgs) -> Result<()> {
         domain_id: a.domain_id,
         loopback_only: !a.all_interfaces,
     };
-    let report = lkmrl_bags::dds::play(&opts)?;
+    let report = lkmrl_bag_tool::play::play(&opts)?;
     println!(
         "published {} messages in {:.3} s",
         report.published,
@@ -505,7 +495,7 @@ fn cmd_play(a: PlayArgs) -> Result<()> {
 }
 
 fn cmd_eval(a: EvalArgs) -> Result<()> {
-    let report = lkmrl_bags::eval::run_cli(&a.bag, &a.opts)?;
+    let report = lkmrl_bag_tool::eval::run_cli(&a.bag, &a.opts)?;
     println!("{}", report);
     Ok(())
 }

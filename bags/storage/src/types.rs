@@ -1,9 +1,9 @@
-//! The message types and topics this crate knows: the four `lkmrl_msgs`
-//! messages with their `ros2msg` schemas (from `lkmrl-msgs`, generated from
-//! the .msg files), and the default `/lkmrl` topics with the QoS the nodes
-//! publish with.
+//! The message types this crate knows: the four `lkmrl_msgs` messages with
+//! their `ros2msg` schemas (from `lkmrl-msgs`, generated from the .msg
+//! files), type-name helpers, and CDR helpers. Topic names are not here:
+//! they belong to the node suite (`lkmrl_nodes::ros::LkTopic`; the bag tool,
+//! `lkmrl-bag-tool`, takes them from there).
 
-use crate::qos::QosProfile;
 use lkmrl_msgs::{ControlCommand, EpisodeStatus, Observation, PedestrianBelief, RosMessage};
 
 /// A message type known to this crate.
@@ -62,50 +62,6 @@ pub fn dds_type_name(ros_type: &str) -> Option<String> {
     }
 }
 
-/// Namespace of the node suite's topics.
-pub const NAMESPACE: &str = "/lkmrl";
-/// `/lkmrl/observation`.
-pub const TOPIC_OBSERVATION: &str = "/lkmrl/observation";
-/// `/lkmrl/pedestrian_belief`.
-pub const TOPIC_BELIEF: &str = "/lkmrl/pedestrian_belief";
-/// `/lkmrl/control_command`.
-pub const TOPIC_COMMAND: &str = "/lkmrl/control_command";
-/// `/lkmrl/episode_status`.
-pub const TOPIC_STATUS: &str = "/lkmrl/episode_status";
-
-/// A topic of the node suite: name, type and the QoS its publisher offers.
-#[derive(Debug, Clone, PartialEq)]
-pub struct TopicSpec {
-    pub name: String,
-    pub ty: KnownType,
-    pub qos: QosProfile,
-}
-
-/// The four `/lkmrl` topics (names, types and QoS from `lkmrl-nodes`, the
-/// node suite's own definitions): RELIABLE / VOLATILE / KEEP_LAST 10, which
-/// matches rclpy's defaults.
-pub fn default_topics() -> Vec<TopicSpec> {
-    use lkmrl_nodes::ros::{topic_qos, LkTopic, DEFAULT_NAMESPACE, DEFAULT_QOS_DEPTH};
-    LkTopic::ALL
-        .into_iter()
-        .map(|t| TopicSpec {
-            name: t.full_name(DEFAULT_NAMESPACE),
-            ty: known_type(t.ros_type()).expect("the node suite's types are lkmrl_msgs types"),
-            qos: QosProfile::from_ros2_client(&topic_qos(t, DEFAULT_QOS_DEPTH)),
-        })
-        .collect()
-}
-
-/// Resolves a topic name given on the command line: absolute names stay,
-/// relative names (`observation`) go under [`NAMESPACE`].
-pub fn resolve_topic(name: &str) -> String {
-    if name.starts_with('/') {
-        name.to_string()
-    } else {
-        format!("{NAMESPACE}/{name}")
-    }
-}
-
 /// Length of the CDR message at the start of `data` (encapsulation header
 /// included) for a known type; `None` for other types or undecodable data.
 /// DDS implementations pad payloads to a multiple of 4 bytes (rustdds does
@@ -160,16 +116,8 @@ mod tests {
             known_type("lkmrl_msgs/Observation").unwrap().ros_type,
             Observation::ROS_TYPE
         );
-        assert_eq!(resolve_topic("observation"), TOPIC_OBSERVATION);
         assert!(KNOWN_TYPES
             .iter()
             .all(|t| t.schema.contains("MSG: std_msgs/Header")));
-        let topics = default_topics();
-        let names: Vec<&str> = topics.iter().map(|t| t.name.as_str()).collect();
-        assert_eq!(
-            names,
-            [TOPIC_OBSERVATION, TOPIC_BELIEF, TOPIC_COMMAND, TOPIC_STATUS]
-        );
-        assert!(topics.iter().all(|t| t.qos == QosProfile::reliable(10)));
     }
 }

@@ -2,16 +2,17 @@
 //! the node's own core (`lkmrl_nodes::policy_core`, the agent crate's
 //! decision function with COLA, sampling and the safety shield) is driven
 //! directly with a message stream, the same stream is recorded into a bag,
-//! and `lkmrl_bags::eval::replay_commands` on that bag must give the same
+//! and `lkmrl_bag_tool::eval::replay_commands` on that bag must give the same
 //! commands, bit for bit.
 
 mod common;
 
-use lkmrl_bags::eval::{replay_commands, BeliefSource, EvalCliOptions};
-use lkmrl_bags::types::{default_topics, TOPIC_BELIEF, TOPIC_COMMAND, TOPIC_OBSERVATION};
+use lkmrl_bag_tool::eval::{replay_commands, BeliefSource, EvalCliOptions};
+use lkmrl_bag_tool::topics::{default_topics, topic_name};
 use lkmrl_bags::{BagWriter, WriterOptions};
 use lkmrl_msgs::{Header, Observation, Time};
 use lkmrl_nodes::config::{InferenceParams, PolicyParams};
+use lkmrl_nodes::ros::LkTopic;
 use lkmrl_nodes::{inference_core, policy_core};
 use lkmrl_sim::{
     derive_seed, Agent, Env, Level0Pedestrian, PedestrianType, ScenarioConfig, Script,
@@ -26,7 +27,7 @@ const START: u64 = 1_700_000_000_000_000_000;
 fn bag_replay_equals_the_policy_nodes_commands_bit_for_bit() {
     let dir = common::tmp("replay");
     let models = dir.join("models");
-    lkmrl_bags::eval::write_test_models(&models, 5).unwrap();
+    common::write_test_models(&models, 5).unwrap();
     let model = |name: &str| models.join(name).display().to_string();
     let policy_params = PolicyParams {
         base_policy_model: model("level1_car"),
@@ -53,14 +54,15 @@ fn bag_replay_equals_the_policy_nodes_commands_bit_for_bit() {
     let cfg = ScenarioConfig::default();
     let mut w = BagWriter::create(dir.join("bag"), &WriterOptions::default()).unwrap();
     let topics = default_topics();
-    let mut id = |name: &str| {
+    let mut id = |topic: LkTopic| {
+        let name = topic_name(topic);
         let t = topics.iter().find(|t| t.name == name).unwrap();
         w.add_known_topic(&t.name, t.ty, std::slice::from_ref(&t.qos))
     };
     let (t_obs, t_bel, t_cmd) = (
-        id(TOPIC_OBSERVATION).unwrap(),
-        id(TOPIC_BELIEF).unwrap(),
-        id(TOPIC_COMMAND).unwrap(),
+        id(LkTopic::Observation).unwrap(),
+        id(LkTopic::PedestrianBelief).unwrap(),
+        id(LkTopic::ControlCommand).unwrap(),
     );
     let mut expected = Vec::new();
     let mut overrides = 0;

@@ -7,17 +7,20 @@
 
 use crate::error::{BagError, Result};
 use crate::qos::qos_from_yaml_string;
-use crate::reader::{Connection, FileConnection, FileSummary, MessageRef, SchemaInfo};
+use crate::storage::{
+    FileConnection, FileSummary, MessageRef, Route, Routing, SchemaInfo, Storage,
+};
 use rusqlite::{Connection as Db, OpenFlags};
 use std::path::{Path, PathBuf};
 
+/// An open `.db3` storage file.
 pub(crate) struct SqliteStorage {
     path: PathBuf,
     db: Db,
 }
 
-impl SqliteStorage {
-    pub(crate) fn open(path: &Path) -> Result<Self> {
+impl Storage for SqliteStorage {
+    fn open(path: &Path) -> Result<Self> {
         let db = Db::open_with_flags(
             path,
             OpenFlags::SQLITE_OPEN_READ_ONLY | OpenFlags::SQLITE_OPEN_NO_MUTEX,
@@ -42,40 +45,7 @@ impl SqliteStorage {
         Ok(s)
     }
 
-    fn err(&self, what: &str) -> impl Fn(rusqlite::Error) -> BagError + '_ {
-        let what = what.to_string();
-        move |source| BagError::Sqlite {
-            path: self.path.clone(),
-            what: what.clone(),
-            source,
-        }
-    }
-
-    fn has_table(&self, name: &str) -> Result<bool> {
-        self.db
-            .query_row(
-                "SELECT count(*) FROM sqlite_master WHERE type = 'table' AND name = ?1",
-                [name],
-                |r| r.get::<_, i64>(0),
-            )
-            .map(|n| n > 0)
-            .map_err(self.err("reading the table list"))
-    }
-
-    fn columns(&self, table: &str) -> Result<Vec<String>> {
-        let mut stmt = self
-            .db
-            .prepare(&format!("PRAGMA table_info({table})"))
-            .map_err(self.err("reading the table layout"))?;
-        let cols = stmt
-            .query_map([], |r| r.get::<_, String>(1))
-            .map_err(self.err("reading the table layout"))?
-            .collect::<std::result::Result<Vec<_>, _>>()
-            .map_err(self.err("reading the table layout"))?;
-        Ok(cols)
-    }
-
-    pub(crate) fn summary(&self) -> Result<FileSummary> {
+    fn summary(&mut self) -> Result<FileSummary> {
         let cols = self.columns("topics")?;
         let has = |c: &str| cols.iter().any(|x| x == c);
         let qos_col = if has("offered_qos_profiles") {
@@ -195,14 +165,7 @@ impl SqliteStorage {
         Ok(out)
     }
 
-    pub(crate) fn stream<E, F>(
-        &self,
-        map: &[Option<usize>],
-        connections: &[Connection],
-        wanted: &[bool],
-        n: &mut u64,
-        f: &mut F,
-    ) -> Result<(), E>
+    fn stream<E, F>(&mut self, routing: &Routing<'_>, n: &mut u64, f: &mut F) -> Result<(), E>
     where
         E: From<BagError>,
         F: FnMut(MessageRef<'_>) -> Result<(), E>,
@@ -219,20 +182,24 @@ impl SqliteStorage {
                 .get_ref(2)
                 .and_then(|v| v.as_blob().map_err(Into::into))
                 .map_err(self.err("reading message data"))?;
-            let Some(&Some(ci)) = usize::try_from(topic_id).ok().and_then(|i| map.get(i)) else {
-                return Err(BagError::other(
-                    &self.path,
-                    format!("a message references unknown topic id {topic_id}"),
-                )
-                .into());
+            let route = usize::try_from(topic_id)
+                .map(|i| routing.route(i))
+                .unwrap_or(Route::Unknown);
+            let connection = match route {
+                Route::Deliver(c) => c,
+                Route::Skip => continue,
+                Route::Unknown => {
+                    return Err(BagError::other(
+                        &self.path,
+                        format!("a message references unknown topic id {topic_id}"),
+                    )
+                    .into())
+                }
             };
-            if !wanted[ci] {
-                continue;
-            }
             *n += 1;
             let t = ts.max(0) as u64;
             f(MessageRef {
-                connection: &connections[ci],
+                connection,
                 log_time: t,
                 publish_time: t,
                 sequence: 0,
@@ -240,5 +207,40 @@ impl SqliteStorage {
             })?;
         }
         Ok(())
+    }
+}
+
+impl SqliteStorage {
+    fn err(&self, what: &str) -> impl Fn(rusqlite::Error) -> BagError + '_ {
+        let what = what.to_string();
+        move |source| BagError::Sqlite {
+            path: self.path.clone(),
+            what: what.clone(),
+            source,
+        }
+    }
+
+    fn has_table(&self, name: &str) -> Result<bool> {
+        self.db
+            .query_row(
+                "SELECT count(*) FROM sqlite_master WHERE type = 'table' AND name = ?1",
+                [name],
+                |r| r.get::<_, i64>(0),
+            )
+            .map(|n| n > 0)
+            .map_err(self.err("reading the table list"))
+    }
+
+    fn columns(&self, table: &str) -> Result<Vec<String>> {
+        let mut stmt = self
+            .db
+            .prepare(&format!("PRAGMA table_info({table})"))
+            .map_err(self.err("reading the table layout"))?;
+        let cols = stmt
+            .query_map([], |r| r.get::<_, String>(1))
+            .map_err(self.err("reading the table layout"))?
+            .collect::<std::result::Result<Vec<_>, _>>()
+            .map_err(self.err("reading the table layout"))?;
+        Ok(cols)
     }
 }

@@ -1,0 +1,145 @@
+//! One storage file of a bag, whatever its format: the `Storage` trait
+//! the reader streams through, implemented by the MCAP storage
+//! (`mcap_storage.rs`) and rosbag2's sqlite3 storage (`sqlite_storage.rs`),
+//! and the types they share with the reader
+//! (schemas, connections, per-file summaries, borrowed messages).
+//!
+//! This module depends on neither implementation nor on the reader: they
+//! depend on it.
+
+use crate::error::{BagError, Result};
+use crate::qos::QosProfile;
+use std::path::Path;
+
+/// Storage plugin of a bag file.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum StorageKind {
+    Mcap,
+    Sqlite3,
+}
+
+impl StorageKind {
+    /// rosbag2 storage identifier.
+    pub fn identifier(self) -> &'static str {
+        match self {
+            StorageKind::Mcap => "mcap",
+            StorageKind::Sqlite3 => "sqlite3",
+        }
+    }
+}
+
+/// A message definition embedded in the bag.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct SchemaInfo {
+    /// `pkg/msg/Type`.
+    pub name: String,
+    /// `ros2msg`, `ros2idl`, or empty when unknown.
+    pub encoding: String,
+    /// The definition text.
+    pub text: String,
+}
+
+/// One topic of the bag (rosbags calls it a connection).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Connection {
+    /// Position in `BagReader::connections()`.
+    pub index: usize,
+    pub topic: String,
+    /// `pkg/msg/Type`.
+    pub type_name: String,
+    /// `cdr`.
+    pub serialization_format: String,
+    pub offered_qos_profiles: Vec<QosProfile>,
+    pub type_description_hash: String,
+    pub schema: Option<SchemaInfo>,
+    /// Messages on this topic (all files).
+    pub message_count: u64,
+}
+
+/// A message as it is streamed: borrowed payload, valid during the callback.
+#[derive(Debug, Clone, Copy)]
+pub struct MessageRef<'a> {
+    pub connection: &'a Connection,
+    /// Receive time, ns since the epoch (rosbag2's timestamp).
+    pub log_time: u64,
+    /// Publish time, ns (equals `log_time` in sqlite3 storage).
+    pub publish_time: u64,
+    /// Per-channel sequence number (0 in sqlite3 storage).
+    pub sequence: u32,
+    /// CDR payload including the 4-byte encapsulation header.
+    pub data: &'a [u8],
+}
+
+/// A connection found in one storage file, before merging.
+#[derive(Debug, Clone)]
+pub(crate) struct FileConnection {
+    /// The file's own id of the topic (MCAP channel id, sqlite topic id).
+    pub(crate) storage_id: u64,
+    pub(crate) topic: String,
+    pub(crate) type_name: String,
+    pub(crate) encoding: String,
+    pub(crate) qos: Vec<QosProfile>,
+    pub(crate) type_description_hash: String,
+    pub(crate) schema: Option<SchemaInfo>,
+    pub(crate) count: u64,
+}
+
+/// What one storage file holds.
+#[derive(Debug, Clone, Default)]
+pub(crate) struct FileSummary {
+    pub(crate) connections: Vec<FileConnection>,
+    pub(crate) start: Option<u64>,
+    pub(crate) end: Option<u64>,
+}
+
+/// Where the messages of one storage file go while streaming.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct Routing<'a> {
+    /// The file's storage id → index into `connections` (`None`: an id the
+    /// file's summary did not list).
+    pub(crate) map: &'a [Option<usize>],
+    /// The bag's merged connections.
+    pub(crate) connections: &'a [Connection],
+    /// Per connection: passed to the callback or skipped.
+    pub(crate) wanted: &'a [bool],
+}
+
+/// What to do with a message of a given storage id.
+#[derive(Debug, Clone, Copy)]
+pub(crate) enum Route<'a> {
+    /// Pass it to the callback with this connection.
+    Deliver(&'a Connection),
+    /// A topic that was not asked for.
+    Skip,
+    /// An id the file's summary did not list.
+    Unknown,
+}
+
+impl<'a> Routing<'a> {
+    /// What to do with a message of storage id `id`.
+    #[inline]
+    pub(crate) fn route(&self, id: usize) -> Route<'a> {
+        match self.map.get(id) {
+            Some(&Some(ci)) if self.wanted[ci] => Route::Deliver(&self.connections[ci]),
+            Some(&Some(_)) => Route::Skip,
+            _ => Route::Unknown,
+        }
+    }
+}
+
+/// A storage file format (a rosbag2 storage plugin), as the reader uses it:
+/// open a file, summarise it, stream its messages.
+pub(crate) trait Storage: Sized {
+    /// Opens the storage file at `path` for reading.
+    fn open(path: &Path) -> Result<Self>;
+
+    /// The file's topics (with counts and schemas) and time range.
+    fn summary(&mut self) -> Result<FileSummary>;
+
+    /// Passes every message of a wanted connection, in the file's order, to
+    /// `f` with a borrowed payload, counting them in `n`.
+    fn stream<E, F>(&mut self, routing: &Routing<'_>, n: &mut u64, f: &mut F) -> Result<(), E>
+    where
+        E: From<BagError>,
+        F: FnMut(MessageRef<'_>) -> Result<(), E>;
+}

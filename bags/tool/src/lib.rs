@@ -1,0 +1,19 @@
+//! The `lkmrl-bag` tool over the bag storage library (`lkmrl-bags`):
+//!
+//! - [`record`] and [`play`]: raw-CDR recording and playback over ROS 2,
+//!   on the nodes' plumbing (`lkmrl_nodes::ros`: context, node, topic
+//!   table; `lkmrl_nodes::shutdown`: SIGINT/SIGTERM), with what both share
+//!   in [`dds`];
+//! - [`topics`]: the node suite's topics (from `lkmrl_nodes::ros::LkTopic`);
+//! - [`eval`]: bag playback evaluation through the nodes' decision cores
+//!   (`lkmrl_nodes::policy_core`, `inference_core`);
+//! - [`synth`]: simulator episodes written as a bag, without DDS.
+//!
+//! Reading and writing bags without DDS needs only `lkmrl-bags`.
+
+pub mod dds;
+pub mod eval;
+pub mod play;
+pub mod record;
+pub mod synth;
+pub mod topics;
