@@ -17,38 +17,34 @@ use mcap::sans_io::{LinearReadEvent, LinearReader, LinearReaderOptions};
 use mcap::sans_io::{SummaryReadEvent, SummaryReader, SummaryReaderOptions};
 use std::fs::File;
 use std::io::{BufReader, Read, Seek};
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 /// An open `.mcap` storage file.
-pub(crate) struct McapStorage {
-    path: PathBuf,
+pub(crate) struct McapStorage<'p> {
+    path: &'p Path,
     file: File,
     size: u64,
 }
 
-impl Storage for McapStorage {
-    fn open(path: &Path) -> Result<Self> {
+impl<'p> Storage<'p> for McapStorage<'p> {
+    fn open(path: &'p Path) -> Result<Self> {
         let file = File::open(path).map_err(|e| BagError::io(path, "cannot open", e))?;
         let size = file
             .metadata()
             .map_err(|e| BagError::io(path, "cannot stat", e))?
             .len();
-        Ok(McapStorage {
-            path: path.to_path_buf(),
-            file,
-            size,
-        })
+        Ok(McapStorage { path, file, size })
     }
 
     fn summary(&mut self) -> Result<FileSummary> {
         let header = self.header()?;
         if header.profile != "ros2" {
             return Err(BagError::Profile {
-                path: self.path.clone(),
+                path: self.path.to_path_buf(),
                 profile: header.profile,
             });
         }
-        let path = self.path.as_path();
+        let path = self.path;
         let mut reader = SummaryReader::new_with_options(
             SummaryReaderOptions::default()
                 .with_file_size(self.size)
@@ -110,7 +106,7 @@ impl Storage for McapStorage {
         E: From<BagError>,
         F: FnMut(MessageRef<'_>) -> Result<(), E>,
     {
-        let path = self.path.as_path();
+        let path = self.path;
         self.file
             .rewind()
             .map_err(|e| BagError::io(path, "cannot seek", e))?;
@@ -172,11 +168,11 @@ impl Storage for McapStorage {
     }
 }
 
-impl McapStorage {
+impl McapStorage<'_> {
     /// The Header record (the first record of every MCAP file), parsed by
     /// the mcap crate.
     fn header(&mut self) -> Result<mcap::records::Header> {
-        let path = self.path.as_path();
+        let path = self.path;
         let truncated = || BagError::Truncated {
             path: path.to_path_buf(),
             detail: "the file ends inside the MCAP header".into(),

@@ -11,16 +11,16 @@ use crate::storage::{
     FileConnection, FileSummary, MessageRef, Route, Routing, SchemaInfo, Storage,
 };
 use rusqlite::{Connection as Db, OpenFlags};
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 /// An open `.db3` storage file.
-pub(crate) struct SqliteStorage {
-    path: PathBuf,
+pub(crate) struct SqliteStorage<'p> {
+    path: &'p Path,
     db: Db,
 }
 
-impl Storage for SqliteStorage {
-    fn open(path: &Path) -> Result<Self> {
+impl<'p> Storage<'p> for SqliteStorage<'p> {
+    fn open(path: &'p Path) -> Result<Self> {
         let db = Db::open_with_flags(
             path,
             OpenFlags::SQLITE_OPEN_READ_ONLY | OpenFlags::SQLITE_OPEN_NO_MUTEX,
@@ -30,10 +30,7 @@ impl Storage for SqliteStorage {
             what: "cannot open the database".into(),
             source,
         })?;
-        let s = SqliteStorage {
-            path: path.to_path_buf(),
-            db,
-        };
+        let s = SqliteStorage { path, db };
         for table in ["topics", "messages"] {
             if !s.has_table(table)? {
                 return Err(BagError::NotABag {
@@ -120,12 +117,12 @@ impl Storage for SqliteStorage {
         for (id, name, ty, format, qos_text, hash) in rows {
             if id < 0 {
                 return Err(BagError::other(
-                    &self.path,
+                    self.path,
                     format!("topic {name} has a negative id {id}"),
                 ));
             }
             let qos = qos_from_yaml_string(&qos_text).map_err(|reason| BagError::Other {
-                path: self.path.clone(),
+                path: self.path.to_path_buf(),
                 reason: format!("topic {name}: {reason}"),
             })?;
             let count = counts
@@ -154,7 +151,7 @@ impl Storage for SqliteStorage {
         for (id, _, min, max) in &counts {
             if !out.connections.iter().any(|c| c.storage_id as i64 == *id) {
                 return Err(BagError::other(
-                    &self.path,
+                    self.path,
                     format!("messages reference topic id {id}, which is not in the topics table"),
                 ));
             }
@@ -190,7 +187,7 @@ impl Storage for SqliteStorage {
                 Route::Skip => continue,
                 Route::Unknown => {
                     return Err(BagError::other(
-                        &self.path,
+                        self.path,
                         format!("a message references unknown topic id {topic_id}"),
                     )
                     .into())
@@ -210,11 +207,11 @@ impl Storage for SqliteStorage {
     }
 }
 
-impl SqliteStorage {
+impl SqliteStorage<'_> {
     fn err(&self, what: &str) -> impl Fn(rusqlite::Error) -> BagError + '_ {
         let what = what.to_string();
         move |source| BagError::Sqlite {
-            path: self.path.clone(),
+            path: self.path.to_path_buf(),
             what: what.clone(),
             source,
         }

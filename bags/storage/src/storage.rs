@@ -128,10 +128,11 @@ impl<'a> Routing<'a> {
 }
 
 /// A storage file format (a rosbag2 storage plugin), as the reader uses it:
-/// open a file, summarise it, stream its messages.
-pub(crate) trait Storage: Sized {
+/// open a file, summarise it, stream its messages. An open storage borrows
+/// its path (`'p`): opening one to stream allocates nothing for it.
+pub(crate) trait Storage<'p>: Sized {
     /// Opens the storage file at `path` for reading.
-    fn open(path: &Path) -> Result<Self>;
+    fn open(path: &'p Path) -> Result<Self>;
 
     /// The file's topics (with counts and schemas) and time range.
     fn summary(&mut self) -> Result<FileSummary>;
