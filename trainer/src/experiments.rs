@@ -211,7 +211,7 @@ impl Cell {
                 .collect(),
             arrival_s: recs
                 .iter()
-                .map(|r| (r.outcome == Outcome::Arrived).then(|| r.steps as f64 * dt))
+                .map(|r| (r.outcome == Outcome::Arrived).then_some(r.steps as f64 * dt))
                 .collect(),
             speed_profile: crate::eval::car_speed_profile(recs, scenario.horizon as usize),
         }
@@ -717,7 +717,6 @@ pub fn seed_models(dir: &Path, seeds: &[u64]) -> Vec<SeedModels> {
 /// pedestrian and pedestrians no model was trained on (the greedy
 /// adversary, a uniformly random walker, five scripted behaviours), on
 /// common random numbers. `report::safety` renders it.
-
 pub struct SafetyOptions {
     pub models: PathBuf,
     pub buffer: PathBuf,

@@ -80,7 +80,8 @@ pub fn std_ratio(a: &Cell, b: &Cell, seed: u64) -> (f64, f64, f64) {
 
 fn verdict(diff: f64, half: f64, better_if_positive: bool) -> &'static str {
     let signed = if better_if_positive { diff } else { -diff };
-    if !(diff.abs() > half) {
+    // Not greater (NaN included): not significant.
+    if diff.abs().partial_cmp(&half) != Some(std::cmp::Ordering::Greater) {
         "not significant (95% interval contains 0)"
     } else if signed > 0.0 {
         "HOLDS"
