@@ -101,7 +101,7 @@ impl<'p> Storage<'p> for McapStorage<'p> {
         Ok(out)
     }
 
-    fn stream<E, F>(&mut self, routing: &Routing<'_>, n: &mut u64, f: &mut F) -> Result<(), E>
+    fn stream<E, F>(mut self, routing: &Routing<'_>, n: &mut u64, f: &mut F) -> Result<(), E>
     where
         E: From<BagError>,
         F: FnMut(MessageRef<'_>) -> Result<(), E>,
@@ -110,7 +110,7 @@ impl<'p> Storage<'p> for McapStorage<'p> {
         self.file
             .rewind()
             .map_err(|e| BagError::io(path, "cannot seek", e))?;
-        let mut src = BufReader::with_capacity(1 << 20, &self.file);
+        let mut src = BufReader::with_capacity(1 << 20, self.file);
         let mut reader = LinearReader::new_with_options(
             LinearReaderOptions::default().with_record_length_limit(self.size as usize),
         );

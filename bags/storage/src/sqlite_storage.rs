@@ -162,7 +162,7 @@ impl<'p> Storage<'p> for SqliteStorage<'p> {
         Ok(out)
     }
 
-    fn stream<E, F>(&mut self, routing: &Routing<'_>, n: &mut u64, f: &mut F) -> Result<(), E>
+    fn stream<E, F>(self, routing: &Routing<'_>, n: &mut u64, f: &mut F) -> Result<(), E>
     where
         E: From<BagError>,
         F: FnMut(MessageRef<'_>) -> Result<(), E>,

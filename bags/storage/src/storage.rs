@@ -138,8 +138,9 @@ pub(crate) trait Storage<'p>: Sized {
     fn summary(&mut self) -> Result<FileSummary>;
 
     /// Passes every message of a wanted connection, in the file's order, to
-    /// `f` with a borrowed payload, counting them in `n`.
-    fn stream<E, F>(&mut self, routing: &Routing<'_>, n: &mut u64, f: &mut F) -> Result<(), E>
+    /// `f` with a borrowed payload, counting them in `n`. Consumes the open
+    /// storage (the reader opens a file afresh for every pass).
+    fn stream<E, F>(self, routing: &Routing<'_>, n: &mut u64, f: &mut F) -> Result<(), E>
     where
         E: From<BagError>,
         F: FnMut(MessageRef<'_>) -> Result<(), E>;
