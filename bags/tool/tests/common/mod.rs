@@ -1,7 +1,7 @@
 //! Helpers shared by the integration tests.
 #![allow(dead_code)]
 
-use lkmrl_bags::synth::{synthesize, SynthOptions};
+use lkmrl_bag_tool::synth::{synthesize, SynthOptions};
 use lkmrl_bags::WriterOptions;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicU32, Ordering};
@@ -12,7 +12,7 @@ pub fn tmp(name: &str) -> PathBuf {
     static N: AtomicU32 = AtomicU32::new(0);
     static CLEAN: std::sync::Once = std::sync::Once::new();
     let base = Path::new(env!("CARGO_TARGET_TMPDIR"))
-        .join("lkmrl-bags-tests")
+        .join("lkmrl-bag-tool-tests")
         .join(env!("CARGO_CRATE_NAME"));
     CLEAN.call_once(|| {
         let _ = std::fs::remove_dir_all(&base);
@@ -43,15 +43,6 @@ pub fn synth_bag(dir: &Path, name: &str, episodes: u32, opts: &WriterOptions) ->
     bag
 }
 
-/// The only .mcap file in a bag directory.
-pub fn mcap_file(bag: &Path) -> PathBuf {
-    std::fs::read_dir(bag)
-        .unwrap()
-        .map(|e| e.unwrap().path())
-        .find(|p| p.extension().is_some_and(|x| x == "mcap"))
-        .expect("an .mcap file")
-}
-
 /// Error text of a result that must fail.
 pub fn err_text<T: std::fmt::Debug, E: std::fmt::Display>(r: Result<T, E>) -> String {
     match r {
@@ -59,3 +50,5 @@ pub fn err_text<T: std::fmt::Debug, E: std::fmt::Display>(r: Result<T, E>) -> St
         Err(e) => e.to_string(),
     }
 }
+
+pub use lkmrl_agent::test_support::write_test_models;
