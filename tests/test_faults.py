@@ -317,3 +317,11 @@ def test_set_parameters_is_refused_with_the_reason(node_procs, ros, domain_id, n
     fut = get.call_async(GetParameters.Request(names=["cola.alpha"]))
     ros.wait_for(fut.done, 10, "get_parameters reply")
     assert fut.result().values[0].double_value == 0.01, "unchanged"
+
+
+def test_a_non_utf8_argument_is_refused_with_exit_2():
+    for binary in ("lkmrl-simulator", "lkmrl-inference", "lkmrl-policy"):
+        out = subprocess.run([release_binary(binary), b"--namespace", b"\xff\xfe"], capture_output=True, timeout=20)
+        err = out.stderr.decode(errors="replace")
+        assert out.returncode == 2, (binary, out.returncode, err)
+        assert "is not valid UTF-8" in err and "panicked" not in err, (binary, err)

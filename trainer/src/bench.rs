@@ -1,8 +1,11 @@
 //! Training-throughput benchmark (`lkmrl-train bench`): environment steps/s
 //! and updates/s of the A3C car stage for 1 and 2 workers, plus the cost of
-//! one gradient computation.
+//! one A3C update (compared with PyTorch by `trainer/benches/a3c_update.sh`).
 
-use crate::a3c::{segment_gradients, A3cConfig, A3cRun, Batch, Learner, Opponents, TrainState};
+use crate::a3c::{
+    clip_global_norm, segment_gradients, A3cConfig, A3cRun, Batch, FlatAdam, Learner, Opponents,
+    TrainState,
+};
 use crate::net::{self, TchNorm};
 use crate::pipeline::level0_pedestrians;
 use anyhow::Result;
@@ -22,13 +25,24 @@ pub struct BenchRow {
     pub updates_per_s: f64,
 }
 
-/// µs per `segment_gradients` call on a batch of `rows`.
-pub fn gradient_cost_us(rows: usize, iters: usize) -> Result<f64> {
+/// The cost of one A3C update on a batch of `rows` transitions, in µs:
+/// the gradient alone (`segment_gradients`: tch forward + backward of the
+/// actor and critic losses), and the whole update (gradient, global-norm
+/// clipping, Adam on actor and critic) as the workers apply it.
+#[derive(Debug, Clone, Copy, Serialize)]
+pub struct UpdateCost {
+    pub rows: usize,
+    pub gradient_us: f64,
+    pub update_us: f64,
+}
+
+/// Median of `runs` timings of `iters` updates each on a batch of `rows`.
+pub fn update_cost(rows: usize, iters: usize, runs: usize) -> Result<UpdateCost> {
     tch::set_num_threads(1);
     let scenario = ScenarioConfig::default();
     let norm = net::scenario_normalization(&scenario);
     let tn = TchNorm::new(&norm);
-    let (a, c) = net::init_actor_critic(1, 0.01);
+    let (mut a, mut c) = net::init_actor_critic(1, 0.01);
     let cfg = A3cConfig::default();
     let mut env = Env::new(&scenario);
     let mut batch = Batch::with_capacity(rows);
@@ -40,32 +54,31 @@ pub fn gradient_cost_us(rows: usize, iters: usize) -> Result<f64> {
     }
     batch.discount(0, 0.0, 0.99);
     let (mut ga, mut gc) = (vec![0.0; ACTOR_PARAMS], vec![0.0; CRITIC_PARAMS]);
-    for _ in 0..iters / 10 {
-        segment_gradients(
-            &batch,
-            &a,
-            &c,
-            &tn,
-            &cfg,
-            cfg.entropy_coef,
-            &mut ga,
-            &mut gc,
-        )?;
-    }
-    let t = Instant::now();
-    for _ in 0..iters {
-        segment_gradients(
-            &batch,
-            &a,
-            &c,
-            &tn,
-            &cfg,
-            cfg.entropy_coef,
-            &mut ga,
-            &mut gc,
-        )?;
-    }
-    Ok(t.elapsed().as_secs_f64() * 1e6 / iters as f64)
+    let (mut adam_a, mut adam_c) = (FlatAdam::new(ACTOR_PARAMS), FlatAdam::new(CRITIC_PARAMS));
+    let mut time = |optimise: bool, a: &mut Vec<f32>, c: &mut Vec<f32>| -> Result<f64> {
+        let mut samples = Vec::with_capacity(runs);
+        for _ in 0..runs {
+            let t = Instant::now();
+            for _ in 0..iters {
+                segment_gradients(&batch, a, c, &tn, &cfg, cfg.entropy_coef, &mut ga, &mut gc)?;
+                if optimise {
+                    clip_global_norm(&mut ga, cfg.max_grad_norm);
+                    clip_global_norm(&mut gc, cfg.max_grad_norm);
+                    adam_a.step(a, &ga, 1e-4, &cfg);
+                    adam_c.step(c, &gc, 1e-4, &cfg);
+                }
+            }
+            samples.push(t.elapsed().as_secs_f64() * 1e6 / iters as f64);
+        }
+        samples.sort_by(f64::total_cmp);
+        Ok(samples[samples.len() / 2])
+    };
+    time(true, &mut a, &mut c)?; // warm-up
+    Ok(UpdateCost {
+        rows,
+        gradient_us: time(false, &mut a, &mut c)?,
+        update_us: time(true, &mut a, &mut c)?,
+    })
 }
 
 /// Trains the level-1 car from scratch for `steps` environment steps.

@@ -170,6 +170,12 @@ enum Command {
         /// Environments per worker to try (comma separated).
         #[arg(long, value_delimiter = ',', default_value = "1")]
         envs: Vec<usize>,
+        /// Batch sizes (transitions per update) of the update-cost rows.
+        #[arg(long, value_delimiter = ',', default_value = "10,40,640")]
+        rows: Vec<usize>,
+        /// Only the update cost, as JSON lines (for trainer/benches/a3c_update.sh).
+        #[arg(long)]
+        update_only: bool,
     },
     /// The whole hierarchy: pedestrian, car, its buffer, level2, its buffer, level2 control (existing models are kept unless --fresh).
     All,
@@ -397,12 +403,25 @@ fn main() -> Result<()> {
                 "{collisions} collisions with the shield on: a bug to explain (see the report)"
             );
         }
-        Command::Bench { steps, envs } => {
-            for rows in [10, 40] {
-                println!(
-                    "gradient (fwd+bwd, batch {rows}): {:.1} us",
-                    lkmrl_trainer::bench::gradient_cost_us(rows, 2000)?
-                );
+        Command::Bench {
+            steps,
+            envs,
+            rows,
+            update_only,
+        } => {
+            for r in rows {
+                let u = lkmrl_trainer::bench::update_cost(r, 500, 7)?;
+                if update_only {
+                    println!("{}", serde_json::to_string(&u)?);
+                } else {
+                    println!(
+                        "batch {r}: gradient (fwd+bwd) {:.1} us, whole update (+ clip, Adam) {:.1} us",
+                        u.gradient_us, u.update_us
+                    );
+                }
+            }
+            if update_only {
+                return Ok(());
             }
             println!("| workers | envs/worker | env steps | updates | wall s | env steps/s | updates/s |");
             println!("| --- | --- | --- | --- | --- | --- | --- |");
