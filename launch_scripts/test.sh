@@ -16,8 +16,21 @@ log "building tests and release binaries"
 cargo test --workspace --no-run -q
 cargo build --workspace --release -q --bins
 
+# Corpus, property and fault tests write their totals (cases tried,
+# crashes, counts) here; they are printed at the end.
+export LKMRL_TOTALS_DIR="$LKMRL_ROOT/target/test-totals"
+rm -rf "$LKMRL_TOTALS_DIR"
+mkdir -p "$LKMRL_TOTALS_DIR"
+
 log "Rust tests (loopback-only network namespace)"
 in_loopback_netns cargo test --workspace --offline -q
 
 log "Python harness (rclpy, rosbags) (loopback-only network namespace)"
 in_loopback_netns "$LKMRL_VENV/bin/python" -m pytest -q tests
+
+log "totals of the corpus, property and fault tests"
+for f in "$LKMRL_TOTALS_DIR"/*.txt; do
+  [ -e "$f" ] || continue
+  echo "--- $(basename "$f" .txt)"
+  cat "$f"
+done

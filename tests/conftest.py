@@ -43,6 +43,17 @@ def pytest_sessionstart(session: pytest.Session) -> None:
         pytest.exit(f"rclpy not importable ({e}) with {sys.executable}: {SETUP_HINT}", returncode=4)
 
 
+def report_totals(name: str, text: str) -> None:
+    """Print a test's totals and, when LKMRL_TOTALS_DIR is set (the README's
+    test command sets it and prints every file at its end, since pytest -q
+    hides a passing test's output), write them to <dir>/<name>.txt."""
+    print(f"\n{text}")
+    out = os.environ.get("LKMRL_TOTALS_DIR")
+    if out:
+        Path(out).mkdir(parents=True, exist_ok=True)
+        (Path(out) / f"{name}.txt").write_text(text + "\n")
+
+
 @pytest.fixture(scope="session")
 def repo_root() -> Path:
     return REPO_ROOT

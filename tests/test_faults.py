@@ -23,7 +23,7 @@ import subprocess
 import sys
 import time
 
-from conftest import T_BELIEF, T_CMD, T_OBS, T_STATUS, release_binary
+from conftest import T_BELIEF, T_CMD, T_OBS, T_STATUS, release_binary, report_totals
 
 from lkmrl_msgs.msg import ControlCommand, EpisodeStatus, Observation, PedestrianBelief
 
@@ -112,7 +112,7 @@ def test_lockstep_faults_brake_and_are_counted_exactly(node_procs, ros, domain_i
     t = s["total"]
     got = {"missed": t["missed_deadlines"], "late": t["late_commands"], "early": t["early_commands"],
            "other": s["other_episode_commands"], "unknown": t["unknown_actions"]}
-    print(f"\nlock-step faults: {len(script)} scripted, counted {got}")
+    report_totals("faults_lockstep", f"lock-step faults: {len(script)} scripted, counted {got}")
     assert got == want, (got, want)
     assert "no command within 150 ms; applying BRAKE" in sim.log()
     assert "unknown action code 5" in sim.log()
@@ -158,7 +158,7 @@ def test_sigkill_policy_mid_run_costs_missed_deadlines_only(node_procs, ros, dom
     after = int(re.search(r"stopping: (\d+) decisions", restarted.log()).group(1))
     t = s["total"]
     unanswered = s["steps"] - before - after
-    print(f"\nSIGKILL policy at observation #{killed_at}: {s['steps']} steps, {before} answered before the "
+    report_totals("faults_sigkill_policy", f"SIGKILL policy at observation #{killed_at}: {s['steps']} steps, {before} answered before the "
           f"kill, {after} by the restarted node, {unanswered} unanswered; missed deadlines "
           f"{t['missed_deadlines']}, late commands {t['late_commands']}")
     assert unanswered > 0, "the kill cost no step?"
@@ -182,7 +182,7 @@ def test_sigkill_inference_mid_run_costs_fallback_steps_only(node_procs, ros, do
     cmds = ros.messages(T_CMD)
     fallback = sum(1 for c in cmds if c.belief_fallback)
     t = s["total"]
-    print(f"\nSIGKILL inference: {fallback} decisions on the fallback prior of {len(cmds)}, "
+    report_totals("faults_sigkill_inference", f"SIGKILL inference: {fallback} decisions on the fallback prior of {len(cmds)}, "
           f"missed deadlines {t['missed_deadlines']}")
     assert fallback > 0 and t["belief_fallback_steps"] == fallback
     assert t["missed_deadlines"] == 0, "the policy kept commanding on the prior"
@@ -208,7 +208,7 @@ def test_sigkill_simulator_then_restart_starts_over(node_procs, ros, domain_id, 
     time.sleep(0.3)
     after = ros.messages(T_CMD)[before:]
     first = [c for c in after if c.episode_id == 0]
-    print(f"\nSIGKILL simulator: the first run lost (no summary), the restarted run "
+    report_totals("faults_sigkill_simulator", f"SIGKILL simulator: the first run lost (no summary), the restarted run "
           f"{s['total']['episodes']} episodes, {len(after)} commands, missed {s['total']['missed_deadlines']}")
     # The restarted run reuses episode id 0: the policy starts it afresh
     # (COLA reset, not the old run's belief), and answers every step.
@@ -254,7 +254,7 @@ def test_realtime_with_cpu_hogs_counts_every_missed_deadline(node_procs, ros, do
     skipped = sum(1 for k in applied if k[1] % 10 == 9)
     reported = s["total"]["missed_deadlines"]
     finished = s["total"]["episodes"] - s["total"]["interrupted"]
-    print(f"\nreal time 20 Hz + 2 CPU hogs: {len(applied)} steps checked, {observed_misses} missed "
+    report_totals("faults_realtime", f"real time 20 Hz + 2 CPU hogs: {len(applied)} steps checked, {observed_misses} missed "
           f"({skipped} skipped on purpose), {reported} reported; episodes {s['total']['episodes']}")
     assert observed_misses >= skipped > 0
     # Exact, except that a finished episode's last step shows in no observation.

@@ -25,7 +25,7 @@ import struct
 import time
 
 import pytest
-from conftest import T_BELIEF, T_CMD, T_OBS, make_obs
+from conftest import T_BELIEF, T_CMD, T_OBS, make_obs, report_totals
 
 from lkmrl_msgs.msg import ControlCommand, EpisodeStatus, Observation, PedestrianBelief
 
@@ -218,7 +218,7 @@ def obs_templates(rng, streams) -> list[bytes]:
 
 
 def report(node: str, typed: int, raw: int, checks: int) -> None:
-    print(f"\nhostile corpus, {node}: {typed + raw} cases ({typed} typed via rclpy, {raw} raw CDR), "
+    report_totals(f"hostile_{node.split()[0]}", f"hostile corpus, {node}: {typed + raw} cases ({typed} typed via rclpy, {raw} raw CDR), "
           f"{checks} reference answers checked, crashes: 0")
 
 

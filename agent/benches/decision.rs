@@ -112,24 +112,27 @@ fn cola(c: &mut Criterion) {
     let belief = [0.4, 0.3, 0.2, 0.1];
     let base = random_net(3);
     let mut g = c.benchmark_group("cola/update_d200");
-    // (label, episodes per hypothesis, dtype): "shipped" is a committable
-    // buffer (4 × 10 × 30 windows, 7 MB in f16); "large" has 100 episodes
-    // per hypothesis (72 MB in f16), so draws rarely repeat and miss cache.
+    // (label, episodes per hypothesis, windows, dtype): "shipped_mean" has
+    // the shape of models/cola_buffer.safetensors (mean form: one stored
+    // episode of 60 windows per hypothesis, f32, 1.7 MB); "10_episodes"
+    // a small full-form buffer (7 MB in f16); "100_episodes" a larger one
+    // (72 MB in f16), whose draws rarely repeat and miss cache.
     let cases = [
-        ("shipped_f16", 10, GradientDtype::F16),
-        ("shipped_f32", 10, GradientDtype::F32),
-        ("large_f16", 100, GradientDtype::F16),
+        ("shipped_mean_f32", 1, 60, GradientDtype::F32),
+        ("10_episodes_f16", 10, 30, GradientDtype::F16),
+        ("100_episodes_f16", 100, 30, GradientDtype::F16),
     ];
-    for (label, episodes, dtype) in cases {
-        let buffer = random_buffer(&names, episodes, 30, dtype, 1.0, 4);
+    for (label, episodes, windows, dtype) in cases {
+        let buffer = random_buffer(&names, episodes, windows, dtype, 1.0, 4);
         let mut adapter =
             ColaAdapter::new(base.actor_params(), buffer, &names, ColaConfig::default()).unwrap();
         let mut rng = SimRng::seed_from_u64(5);
         let mut k = 0u32;
+        let last = windows as u32 - 1;
         g.bench_function(label, |b| {
             b.iter(|| {
-                // A step that triggers an update, windows 1..29 in turn.
-                k = k % 29 + 1;
+                // A step that triggers an update, windows 1..last in turn.
+                k = k % last + 1;
                 black_box(adapter.on_step(10 * k, &belief, &mut rng))
             })
         });

@@ -172,3 +172,22 @@ pub enum TestModelError {
     #[error(transparent)]
     Buffer(#[from] GradientBufferError),
 }
+
+/// Prints a test's totals (cases tried, failures, …) and, when
+/// `LKMRL_TOTALS_DIR` is set, also writes them to `<dir>/<name>.txt`: the
+/// README's test command sets it and prints every file at its end, since
+/// the test harness shows nothing of a passing test's output.
+pub fn report_totals(name: &str, text: &str) {
+    println!("{text}");
+    if let Some(dir) = std::env::var_os("LKMRL_TOTALS_DIR") {
+        let dir = std::path::PathBuf::from(dir);
+        let written = std::fs::create_dir_all(&dir)
+            .and_then(|()| std::fs::write(dir.join(format!("{name}.txt")), format!("{text}\n")));
+        if let Err(e) = written {
+            eprintln!(
+                "cannot write the totals of {name} into {}: {e}",
+                dir.display()
+            );
+        }
+    }
+}

@@ -19,7 +19,7 @@
 
 mod common;
 
-use lkmrl_agent::test_support;
+use lkmrl_agent::test_support::{self, report_totals};
 use lkmrl_agent::{
     load_model, ActionSelection, CarController, CarPolicy, ControllerConfig, Override, PolicyNet,
     ShieldConfig, ShieldReason,
@@ -239,18 +239,21 @@ fn the_shielded_car_never_collides_from_admissible_states() {
         t.add(r);
         failures.extend(f.iter().cloned());
     }
-    println!(
-        "shield property: {} start states, {} episodes, {} steps, {} collisions, {} overrides \
+    report_totals(
+        "shield_property",
+        &format!(
+            "shield property: {} start states, {} episodes, {} steps, {} collisions, {} overrides \
          ({:.1}% of steps), {} no-safe-action, {} assumption violations, {} arrivals",
-        START_STATES,
-        t.episodes,
-        t.steps,
-        t.collisions,
-        t.overrides,
-        100.0 * t.overrides as f64 / t.steps as f64,
-        t.no_safe_action,
-        t.violations,
-        t.arrivals
+            START_STATES,
+            t.episodes,
+            t.steps,
+            t.collisions,
+            t.overrides,
+            100.0 * t.overrides as f64 / t.steps as f64,
+            t.no_safe_action,
+            t.violations,
+            t.arrivals
+        ),
     );
     assert_eq!(t.episodes, 3 * START_STATES);
     assert_eq!(t.collisions, 0, "collisions: {failures:#?}");

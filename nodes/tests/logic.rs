@@ -841,7 +841,10 @@ mod sim_run {
         // Two latency reservoirs per row (3 models + all), the listed
         // records, and a few episodes still taking beliefs.
         let bound = 2 * 4 * LATENCY_SAMPLES + LISTED_EPISODES + 16;
-        println!("endless run: {episodes} episodes, {steps} steps, held {retained_at_1000} entries at 1000 episodes, {held} at 3000 (bound {bound})");
+        lkmrl_agent::test_support::report_totals(
+            "endless_run_memory",
+            &format!("endless run: {episodes} episodes, {steps} steps, held {retained_at_1000} entries at 1000 episodes, {held} at 3000 (bound {bound})"),
+        );
         assert!(held <= bound, "{held} > {bound}");
         let s = run.summary(1.0);
         assert_eq!(s.total.episodes as u64, episodes);

@@ -207,7 +207,9 @@ fn sigkill_then_resume_equals_the_uninterrupted_run_bit_for_bit() {
             (f[0], f[3])
         })
         .collect();
-    eprintln!(
+    lkmrl_agent::test_support::report_totals(
+        "trainer_resume",
+        &format!(
         "resume: run A (uninterrupted) {} episodes, {} steps, {} updates, final lr {} in {secs_a:.1} s\n\
          resume: run B killed (SIGKILL) after {secs_b1:.1} s, checkpoints seen (episodes, steps) {seen:?}; \
          resumed at episode {ck_episodes} ({ck_steps} steps) and finished in {secs_b2:.1} s\n\
@@ -225,6 +227,7 @@ fn sigkill_then_resume_equals_the_uninterrupted_run_bit_for_bit() {
         curve_a == curve_b,
         line_a.trim(),
         line_b.trim(),
+        ),
     );
     assert_eq!(info_a, info_b, "episode, step and update counts");
     for (i, (a, b)) in curve_a.iter().zip(&curve_b).enumerate() {
