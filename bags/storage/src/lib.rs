@@ -11,7 +11,8 @@
 //!   through the [`storage`] trait (MCAP: `mcap_storage`, sqlite3:
 //!   `sqlite_storage`);
 //! - [`recover`](recover::recover): salvages a recording killed mid-write;
-//! - [`info`]: the summary `lkmrl-bag info` prints.
+//! - [`info`]: the summary `lkmrl-bag info` prints;
+//! - `test_support` (feature `test-support`): sqlite3 bags for tests.
 //!
 //! Recording and playback over DDS, bag playback evaluation and synthetic
 //! bags are the tool's (`lkmrl-bag-tool`, binary `lkmrl-bag`, in
@@ -27,8 +28,11 @@ pub mod reader;
 pub mod recover;
 mod sqlite_storage;
 pub mod storage;
+#[cfg(feature = "test-support")]
+pub mod test_support;
 pub mod types;
 pub mod writer;
+mod yaml;
 
 pub use error::{BagError, Result};
 pub use metadata::BagMetadata;

@@ -15,8 +15,9 @@ use crate::storage::{
 use mcap::records::{op, Record};
 use mcap::sans_io::{LinearReadEvent, LinearReader, LinearReaderOptions};
 use mcap::sans_io::{SummaryReadEvent, SummaryReader, SummaryReaderOptions};
+use std::collections::btree_map::{BTreeMap, Entry};
 use std::fs::File;
-use std::io::{BufReader, Read, Seek};
+use std::io::{BufReader, Read, Seek, SeekFrom};
 use std::path::Path;
 
 /// An open `.mcap` storage file.
@@ -45,10 +46,11 @@ impl<'p> Storage<'p> for McapStorage<'p> {
             });
         }
         let path = self.path;
+        self.check_summary()?;
         let mut reader = SummaryReader::new_with_options(
             SummaryReaderOptions::default()
                 .with_file_size(self.size)
-                .with_record_length_limit(self.size as usize),
+                .with_record_length_limit(record_length_limit(self.size)),
         );
         while let Some(event) = reader.next_event() {
             let event = event.map_err(|e| summary_error(path, e))?;
@@ -111,8 +113,12 @@ impl<'p> Storage<'p> for McapStorage<'p> {
             .rewind()
             .map_err(|e| BagError::io(path, "cannot seek", e))?;
         let mut src = BufReader::with_capacity(1 << 20, self.file);
+        // Chunk CRCs are checked (rosbag2 writes them): a corrupted chunk is
+        // an error at its end instead of wrong payloads passed on.
         let mut reader = LinearReader::new_with_options(
-            LinearReaderOptions::default().with_record_length_limit(self.size as usize),
+            LinearReaderOptions::default()
+                .with_validate_chunk_crcs(true)
+                .with_record_length_limit(record_length_limit(self.size)),
         );
         while let Some(event) = reader.next_event() {
             let event =
@@ -136,7 +142,7 @@ impl<'p> Storage<'p> for McapStorage<'p> {
                         )
                         .into());
                     };
-                    let connection = match routing.route(header.channel_id as usize) {
+                    let connection = match routing.route(u64::from(header.channel_id)) {
                         Route::Deliver(c) => c,
                         Route::Skip => continue,
                         Route::Unknown => {
@@ -186,16 +192,20 @@ impl McapStorage<'_> {
             LinearReaderOptions::default()
                 .with_emit_chunks(true)
                 .with_skip_end_magic(true)
-                .with_record_length_limit(self.size as usize),
+                .with_record_length_limit(record_length_limit(self.size)),
         );
         loop {
             match reader.next_event() {
                 None | Some(Err(mcap::McapError::UnexpectedEof)) => return Err(truncated()),
+                // Longer than the file: cut inside the header, or a corrupt length.
                 Some(Err(mcap::McapError::RecordTooLarge { len, .. })) => {
-                    return Err(BagError::other(
-                        path,
-                        format!("the MCAP header record is implausibly long ({len} bytes)"),
-                    ))
+                    return Err(BagError::Truncated {
+                        path: path.to_path_buf(),
+                        detail: format!(
+                            "the header record announces {len} bytes, more than the {} of the file; or its length field is corrupt",
+                            self.size
+                        ),
+                    })
                 }
                 Some(Err(e)) => return Err(BagError::mcap(path, "header record", e)),
                 Some(Ok(LinearReadEvent::ReadRequest(want))) => {
@@ -209,6 +219,9 @@ impl McapStorage<'_> {
                     opcode: op::HEADER,
                     data,
                 })) => {
+                    check_record(op::HEADER, data).map_err(|reason| {
+                        BagError::other(path, format!("the MCAP header record: {reason}"))
+                    })?;
                     return match mcap::parse_record(op::HEADER, data) {
                         Ok(Record::Header(h)) => Ok(h),
                         Ok(_) => unreachable!("a header opcode parses as a Header record"),
@@ -224,6 +237,296 @@ impl McapStorage<'_> {
             }
         }
     }
+
+    /// Checks the length fields of the summary section's records (found
+    /// through the footer) with [`check_record`] before the mcap crate's
+    /// summary reader parses them. Whatever else is wrong with the footer
+    /// or the summary (a bad offset, a record running past the end) is
+    /// left to the summary reader to report.
+    fn check_summary(&mut self) -> Result<()> {
+        /// Footer record (opcode, length, 20-byte body) and end magic.
+        const TAIL: u64 = 1 + 8 + 20 + 8;
+        let path = self.path;
+        let Some(tail_at) = self.size.checked_sub(TAIL).filter(|&t| t >= 8) else {
+            return Ok(());
+        };
+        let read_err = |e| BagError::io(path, "cannot read", e);
+        let mut tail = [0u8; TAIL as usize];
+        self.file
+            .seek(SeekFrom::Start(tail_at))
+            .map_err(|e| BagError::io(path, "cannot seek", e))?;
+        self.file.read_exact(&mut tail).map_err(read_err)?;
+        if tail[0] != op::FOOTER || &tail[29..] != mcap::MAGIC {
+            return Ok(());
+        }
+        let summary_start = u64::from_le_bytes(tail[9..17].try_into().expect("8 bytes"));
+        let end = self.size - mcap::MAGIC.len() as u64;
+        if summary_start < 8 || summary_start >= end {
+            return Ok(());
+        }
+        let mut src = BufReader::with_capacity(1 << 16, &mut self.file);
+        src.seek(SeekFrom::Start(summary_start))
+            .map_err(|e| BagError::io(path, "cannot seek", e))?;
+        let (mut pos, mut body) = (summary_start, Vec::new());
+        while pos + 9 <= end {
+            let mut head = [0u8; 9];
+            src.read_exact(&mut head).map_err(read_err)?;
+            let (opcode, len) = (
+                head[0],
+                u64::from_le_bytes(head[1..].try_into().expect("8 bytes")),
+            );
+            let Some(next) = (pos + 9).checked_add(len).filter(|&n| n <= end) else {
+                return Ok(());
+            };
+            if has_length_fields(opcode) {
+                body.resize(len as usize, 0);
+                src.read_exact(&mut body).map_err(read_err)?;
+                check_record(opcode, &body).map_err(|reason| {
+                    BagError::other(
+                        path,
+                        format!(
+                            "MCAP summary section: record 0x{opcode:02x} at offset {pos}: {reason}"
+                        ),
+                    )
+                })?;
+            } else {
+                src.seek_relative(len as i64)
+                    .map_err(|e| BagError::io(path, "cannot seek", e))?;
+            }
+            pos = next;
+        }
+        Ok(())
+    }
+}
+
+/// Whether records of `opcode` hold strings, byte arrays or maps whose
+/// length prefixes [`check_record`] checks.
+fn has_length_fields(opcode: u8) -> bool {
+    matches!(
+        opcode,
+        op::HEADER
+            | op::SCHEMA
+            | op::CHANNEL
+            | op::CHUNK_INDEX
+            | op::ATTACHMENT
+            | op::ATTACHMENT_INDEX
+            | op::METADATA
+            | op::METADATA_INDEX
+    )
+}
+
+/// Checks that every string, byte array and map in a record's body fits
+/// in the body, before the mcap crate parses it: its parser allocates what
+/// a length prefix says (up to 4 GiB for a string) before it finds the
+/// record too short. `Err` names the field that does not fit.
+pub(crate) fn check_record(opcode: u8, body: &[u8]) -> std::result::Result<(), String> {
+    let mut f = Fields { body, pos: 0 };
+    match opcode {
+        op::HEADER => {
+            f.string("profile")?;
+            f.string("library")?;
+        }
+        op::SCHEMA => {
+            f.skip(2, "schema id")?;
+            f.string("schema name")?;
+            f.string("schema encoding")?;
+        }
+        op::CHANNEL => {
+            f.skip(4, "channel and schema ids")?;
+            f.string("topic")?;
+            f.string("message encoding")?;
+            f.string_map("channel metadata")?;
+        }
+        op::CHUNK_INDEX => {
+            f.skip(32, "chunk times and offsets")?;
+            let n = f.len32("message index offsets")?;
+            f.skip(n, "message index offsets")?;
+            f.skip(8, "message index length")?;
+            f.string("compression")?;
+        }
+        op::ATTACHMENT => {
+            f.skip(16, "attachment times")?;
+            f.string("attachment name")?;
+            f.string("media type")?;
+            let n = f.u64("attachment data length")?;
+            f.skip(n, "attachment data")?;
+            f.skip(4, "attachment CRC")?;
+        }
+        op::ATTACHMENT_INDEX => {
+            f.skip(40, "attachment offsets, times and size")?;
+            f.string("attachment name")?;
+            f.string("media type")?;
+        }
+        op::METADATA => {
+            f.string("metadata name")?;
+            f.string_map("metadata")?;
+        }
+        op::METADATA_INDEX => {
+            f.skip(16, "metadata offset and length")?;
+            f.string("metadata name")?;
+        }
+        _ => {}
+    }
+    Ok(())
+}
+
+/// Walks a record body field by field for [`check_record`].
+struct Fields<'a> {
+    body: &'a [u8],
+    pos: usize,
+}
+
+impl Fields<'_> {
+    fn skip(&mut self, n: u64, what: &str) -> std::result::Result<(), String> {
+        let left = self.body.len() - self.pos;
+        match usize::try_from(n) {
+            Ok(n) if n <= left => {
+                self.pos += n;
+                Ok(())
+            }
+            _ => Err(format!(
+                "the {what} ({n} bytes) run past the end of the record ({left} bytes left)"
+            )),
+        }
+    }
+
+    fn bytes<const N: usize>(&mut self, what: &str) -> std::result::Result<[u8; N], String> {
+        let at = self.pos;
+        self.skip(N as u64, what)?;
+        Ok(self.body[at..at + N].try_into().expect("N bytes"))
+    }
+
+    fn len32(&mut self, what: &str) -> std::result::Result<u64, String> {
+        Ok(u32::from_le_bytes(self.bytes(what)?).into())
+    }
+
+    fn u64(&mut self, what: &str) -> std::result::Result<u64, String> {
+        Ok(u64::from_le_bytes(self.bytes(what)?))
+    }
+
+    fn string(&mut self, what: &str) -> std::result::Result<(), String> {
+        let n = self.len32(what)?;
+        self.skip(n, what)
+    }
+
+    fn string_map(&mut self, what: &str) -> std::result::Result<(), String> {
+        let n = self.len32(what)?;
+        let start = self.pos;
+        self.skip(n, what)?;
+        let mut entries = Fields {
+            body: &self.body[..self.pos],
+            pos: start,
+        };
+        while entries.pos < entries.body.len() {
+            entries.string(what)?;
+            entries.string(what)?;
+        }
+        Ok(())
+    }
+}
+
+/// Why [`linear_messages`] stopped before the end of the file.
+#[derive(Debug)]
+pub(crate) enum LinearStop {
+    /// What the mcap crate found wrong.
+    Mcap(mcap::McapError),
+    /// A record whose length fields do not fit ([`check_record`]), or a
+    /// message record shorter than its header.
+    Record(String),
+}
+
+impl std::fmt::Display for LinearStop {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            LinearStop::Mcap(e) => e.fmt(f),
+            LinearStop::Record(r) => f.write_str(r),
+        }
+    }
+}
+
+/// Passes every message of the MCAP file at `path`, in file order up to
+/// the data end record, to `f` with its channel — the mcap crate's
+/// `MessageReader`, except that every record is checked with
+/// [`check_record`] before the crate parses it and no message is copied.
+/// `Ok(Some(stop))`: the file's content stopped the read there (messages
+/// before it were passed); `Err`: reading the file or `f` failed.
+pub(crate) fn linear_messages<E, F>(path: &Path, mut f: F) -> Result<Option<LinearStop>, E>
+where
+    E: From<BagError>,
+    F: FnMut(&mcap::Channel<'static>, &mcap::records::MessageHeader, &[u8]) -> Result<(), E>,
+{
+    let file = File::open(path).map_err(|e| BagError::io(path, "cannot open", e))?;
+    let size = file
+        .metadata()
+        .map_err(|e| BagError::io(path, "cannot stat", e))?
+        .len();
+    let mut src = BufReader::with_capacity(1 << 20, file);
+    let mut reader = LinearReader::new_with_options(
+        LinearReaderOptions::default()
+            .with_skip_end_magic(true)
+            .with_record_length_limit(record_length_limit(size)),
+    );
+    let mut channels = mcap::read::ChannelAccumulator::default();
+    while let Some(event) = reader.next_event() {
+        let (opcode, data) = match event {
+            Err(e) => return Ok(Some(LinearStop::Mcap(e))),
+            Ok(LinearReadEvent::ReadRequest(want)) => {
+                let got = src
+                    .read(reader.insert(want))
+                    .map_err(|e| BagError::io(path, "cannot read", e))?;
+                reader.notify_read(got);
+                continue;
+            }
+            Ok(LinearReadEvent::Record { opcode, data }) => (opcode, data),
+        };
+        match opcode {
+            // The summary after it repeats what was read.
+            op::DATA_END => break,
+            op::MESSAGE => {
+                let Some((header, payload)) = message_record(data) else {
+                    return Ok(Some(LinearStop::Record(
+                        "a message record is shorter than its header".into(),
+                    )));
+                };
+                let Some(channel) = channels.get(header.channel_id) else {
+                    return Ok(Some(LinearStop::Mcap(mcap::McapError::UnknownChannel(
+                        header.sequence,
+                        header.channel_id,
+                    ))));
+                };
+                f(&channel, &header, payload)?;
+            }
+            _ => {
+                if let Err(reason) = check_record(opcode, data) {
+                    return Ok(Some(LinearStop::Record(format!(
+                        "record 0x{opcode:02x}: {reason}"
+                    ))));
+                }
+                let added = match mcap::parse_record(opcode, data) {
+                    Ok(Record::Schema { header, data }) => {
+                        channels.add_schema_from_slice(header, &data)
+                    }
+                    Ok(Record::Channel(c)) => channels.add_channel(c),
+                    Ok(_) => Ok(()),
+                    Err(e) => Err(e),
+                };
+                if let Err(e) = added {
+                    return Ok(Some(LinearStop::Mcap(e)));
+                }
+            }
+        }
+    }
+    Ok(None)
+}
+
+/// The longest record the mcap crate's readers may buffer for a file of
+/// `size` bytes. The crate allocates what a record's (or chunk's) length
+/// field says once it is below this limit, so every reader here sets it to
+/// the file's size: a corrupt length is an error, not an allocation. (A
+/// record inside a compressed chunk can in principle be longer than the
+/// whole file; no rosbag2 recording of our topics comes near.)
+pub(crate) fn record_length_limit(size: u64) -> usize {
+    usize::try_from(size).unwrap_or(usize::MAX)
 }
 
 /// Length of a Message record's fixed part: channel id, sequence, log
@@ -316,23 +619,23 @@ fn file_connection(path: &Path, ch: &mcap::Channel<'_>, count: u64) -> Result<Fi
 /// Collects channels and counts by reading the whole file (a file without
 /// a usable summary section).
 fn scan_mcap(path: &Path) -> Result<FileSummary> {
-    let file = File::open(path).map_err(|e| BagError::io(path, "cannot open", e))?;
     let mut out = FileSummary::default();
-    let mut counts: std::collections::BTreeMap<u16, u64> = Default::default();
-    let reader = mcap::io::MessageReader::new(BufReader::with_capacity(1 << 20, file));
-    let mut seen: std::collections::BTreeMap<u16, FileConnection> = Default::default();
-    for m in reader {
-        let m = m.map_err(|e| summary_error(path, e))?;
-        *counts.entry(m.channel.id).or_default() += 1;
-        if let std::collections::btree_map::Entry::Vacant(e) = seen.entry(m.channel.id) {
-            e.insert(file_connection(path, &m.channel, 0)?);
-        }
+    let mut seen: BTreeMap<u16, FileConnection> = BTreeMap::new();
+    let stop = linear_messages::<BagError, _>(path, |channel, m, _| {
+        let c = match seen.entry(channel.id) {
+            Entry::Vacant(e) => e.insert(file_connection(path, channel, 0)?),
+            Entry::Occupied(e) => e.into_mut(),
+        };
+        c.count += 1;
         out.start = Some(out.start.map_or(m.log_time, |s| s.min(m.log_time)));
         out.end = Some(out.end.map_or(m.log_time, |s| s.max(m.log_time)));
+        Ok(())
+    })?;
+    match stop {
+        None => {}
+        Some(LinearStop::Mcap(e)) => return Err(summary_error(path, e)),
+        Some(LinearStop::Record(reason)) => return Err(BagError::other(path, reason)),
     }
-    for (id, mut c) in seen {
-        c.count = counts.get(&id).copied().unwrap_or(0);
-        out.connections.push(c);
-    }
+    out.connections.extend(seen.into_values());
     Ok(out)
 }

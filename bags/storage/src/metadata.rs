@@ -163,9 +163,9 @@ impl BagMetadata {
 
     /// Parses a metadata.yaml text; `path` only names the file in errors.
     pub fn from_yaml(text: &str, path: &Path) -> Result<Self> {
-        let file: MetadataFile = serde_yaml::from_str(text).map_err(|e| BagError::Metadata {
+        let file: MetadataFile = crate::yaml::parse(text).map_err(|reason| BagError::Metadata {
             path: path.to_path_buf(),
-            reason: e.to_string(),
+            reason,
         })?;
         let m = file.rosbag2_bagfile_information;
         if m.version == 0 || m.version > METADATA_VERSION {
@@ -182,6 +182,18 @@ impl BagMetadata {
 
     /// Reads and parses `path` (a metadata.yaml file).
     pub fn read(path: &Path) -> Result<Self> {
+        let size = std::fs::metadata(path)
+            .map_err(|e| BagError::io(path, "cannot read metadata.yaml", e))?
+            .len();
+        if size > crate::yaml::MAX_BYTES {
+            return Err(BagError::Metadata {
+                path: path.to_path_buf(),
+                reason: format!(
+                    "{size} bytes, more than the {} read",
+                    crate::yaml::MAX_BYTES
+                ),
+            });
+        }
         let text = std::fs::read_to_string(path)
             .map_err(|e| BagError::io(path, "cannot read metadata.yaml", e))?;
         Self::from_yaml(&text, path)

@@ -199,7 +199,7 @@ pub fn qos_from_yaml_string(text: &str) -> Result<Vec<QosProfile>, String> {
         return Ok(Vec::new());
     }
     let value: serde_yaml::Value =
-        serde_yaml::from_str(text).map_err(|e| format!("offered_qos_profiles: {e}"))?;
+        crate::yaml::parse(text).map_err(|e| format!("offered_qos_profiles: {e}"))?;
     match value {
         serde_yaml::Value::Null => Ok(Vec::new()),
         v => serde_yaml::from_value(v).map_err(|e| format!("offered_qos_profiles: {e}")),

@@ -19,7 +19,7 @@ use crate::error::{BagError, Result};
 use crate::mcap_storage::McapStorage;
 use crate::metadata::BagMetadata;
 use crate::sqlite_storage::SqliteStorage;
-use crate::storage::{FileSummary, Routing, Storage};
+use crate::storage::{FileSummary, IdMap, Routing, Storage};
 use lkmrl_msgs::RosMessage;
 use serde::de::DeserializeOwned;
 use std::fs::File;
@@ -44,7 +44,7 @@ struct StorageFile {
     path: PathBuf,
     kind: StorageKind,
     /// storage channel/topic id → connection index.
-    map: Vec<Option<usize>>,
+    map: IdMap,
     size: u64,
 }
 
@@ -63,7 +63,8 @@ pub struct BagReader {
 const MCAP_MAGIC: &[u8] = mcap::MAGIC;
 const SQLITE_MAGIC: &[u8] = b"SQLite format 3\0";
 
-fn sniff(path: &Path) -> Result<Option<StorageKind>> {
+/// The storage kind a file's first bytes show (`None`: neither MCAP nor SQLite).
+pub(crate) fn sniff(path: &Path) -> Result<Option<StorageKind>> {
     let mut f = File::open(path).map_err(|e| BagError::io(path, "cannot open", e))?;
     let mut head = [0u8; 16];
     let mut n = 0;
@@ -239,7 +240,9 @@ impl BagReader {
                 .position(|k| k.topic == c.topic && k.type_name == c.type_name)
             {
                 Some(i) => {
-                    self.connections[i].message_count += c.count;
+                    // Counts are read from the file: added without overflow.
+                    let k = &mut self.connections[i];
+                    k.message_count = k.message_count.saturating_add(c.count);
                     if self.connections[i].schema.is_none() {
                         self.connections[i].schema = c.schema.clone();
                     }
@@ -259,11 +262,15 @@ impl BagReader {
                     self.connections.len() - 1
                 }
             };
-            let id = c.storage_id as usize;
-            if file.map.len() <= id {
-                file.map.resize(id + 1, None);
+            if let Err(first) = file.map.insert(c.storage_id, index) {
+                return Err(BagError::other(
+                    &file.path,
+                    format!(
+                        "topic id {} is listed for two topics ({} and {})",
+                        c.storage_id, self.connections[first].topic, self.connections[index].topic
+                    ),
+                ));
             }
-            file.map[id] = Some(index);
         }
         if let Some(s) = summary.start {
             self.start = Some(self.start.map_or(s, |x| x.min(s)));
@@ -386,9 +393,11 @@ impl BagReader {
         self.ros_distro.as_deref()
     }
 
-    /// Total messages.
+    /// Total messages (as the storage's summary counts them; saturating).
     pub fn message_count(&self) -> u64 {
-        self.connections.iter().map(|c| c.message_count).sum()
+        self.connections
+            .iter()
+            .fold(0u64, |n, c| n.saturating_add(c.message_count))
     }
 
     /// Earliest and latest log time (ns), `None` for an empty bag.
@@ -447,7 +456,10 @@ impl BagReader {
 
     /// All messages of the selected topics, copied, in file order.
     pub fn read_all(&self, topics: Option<&[String]>) -> Result<Vec<OwnedMessage>> {
-        let mut out = Vec::with_capacity(self.message_count() as usize);
+        // The count comes from the file: a hint for the first allocation,
+        // never trusted for its size.
+        const MAX_RESERVE: u64 = 1 << 16;
+        let mut out = Vec::with_capacity(self.message_count().min(MAX_RESERVE) as usize);
         self.for_each_message::<BagError, _>(topics, |m| {
             out.push(OwnedMessage {
                 connection: m.connection.index,
@@ -527,7 +539,7 @@ fn open_storage(path: &Path, kind: StorageKind) -> Result<(StorageFile, FileSumm
         StorageFile {
             path: path.to_path_buf(),
             kind,
-            map: Vec::new(),
+            map: IdMap::default(),
             size,
         },
         summary,

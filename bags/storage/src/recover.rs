@@ -5,13 +5,13 @@
 //! rewritten into a complete file and `metadata.yaml` is regenerated.
 
 use crate::error::{BagError, Result};
+use crate::mcap_storage::linear_messages;
 use crate::metadata::BagMetadata;
 use crate::qos::qos_from_yaml_string;
+use crate::reader::sniff;
+use crate::storage::StorageKind;
 use crate::writer::{BagWriter, TopicId, WriterOptions};
-use mcap::sans_io::LinearReaderOptions;
 use std::collections::HashMap;
-use std::fs::File;
-use std::io::BufReader;
 use std::path::{Path, PathBuf};
 
 /// What [`recover`] did.
@@ -86,6 +86,26 @@ pub fn recover(
             std::io::Error::from(std::io::ErrorKind::NotFound),
         ));
     };
+    // Only MCAP recordings can be salvaged: refuse anything else before
+    // writing (or, in place, renaming) a thing.
+    for path in &inputs {
+        match sniff(path)? {
+            Some(StorageKind::Mcap) => {}
+            Some(StorageKind::Sqlite3) => {
+                return Err(BagError::other(
+                    path,
+                    "sqlite3 storage: recover salvages MCAP recordings only (a .db3 file has no footer to lose; open it as it is)",
+                ))
+            }
+            None => {
+                return Err(BagError::NotABag {
+                    path: path.clone(),
+                    reason: "the file does not start with the MCAP magic bytes: nothing to salvage"
+                        .into(),
+                })
+            }
+        }
+    }
     let in_place = output.is_none() && is_dir;
     let (target, work): (PathBuf, PathBuf) = match output {
         Some(o) => (o.to_path_buf(), o.to_path_buf()),
@@ -117,51 +137,35 @@ pub fn recover(
         ..Default::default()
     };
     for path in &inputs {
-        let file = File::open(path).map_err(|e| BagError::io(path, "cannot open", e))?;
-        let stream = mcap::io::MessageReader::new_with_options(
-            BufReader::with_capacity(1 << 20, file),
-            LinearReaderOptions::default().with_skip_end_magic(true),
-        );
         let mut topics: HashMap<u16, Option<TopicId>> = HashMap::new();
-        for item in stream {
-            let m = match item {
-                Ok(m) => m,
-                Err(e) => {
-                    report.stopped.push(format!(
-                        "{}: stopped after {} messages: {e}",
-                        path.display(),
-                        report.messages
-                    ));
-                    break;
-                }
-            };
-            let id = match topics.get(&m.channel.id) {
+        let salvaged_before = report.messages;
+        let stop = linear_messages::<BagError, _>(path, |channel, m, data| {
+            let id = match topics.get(&channel.id) {
                 Some(id) => *id,
                 None => {
-                    let id = match &m.channel.schema {
+                    let id = match &channel.schema {
                         None => None,
                         Some(schema) => {
-                            let qos = m
-                                .channel
+                            let qos = channel
                                 .metadata
                                 .get("offered_qos_profiles")
                                 .map(|t| qos_from_yaml_string(t).unwrap_or_default())
                                 .unwrap_or_default();
                             Some(writer.add_topic(
-                                &m.channel.topic,
+                                &channel.topic,
                                 &schema.name,
                                 &String::from_utf8_lossy(&schema.data),
                                 &qos,
                             )?)
                         }
                     };
-                    topics.insert(m.channel.id, id);
+                    topics.insert(channel.id, id);
                     id
                 }
             };
             match id {
                 Some(id) => {
-                    writer.write_raw(id, m.log_time, m.publish_time, &m.data)?;
+                    writer.write_raw(id, m.log_time, m.publish_time, data)?;
                     report.messages += 1;
                     if report.messages.is_multiple_of(4096) {
                         progress(report.messages);
@@ -169,6 +173,14 @@ pub fn recover(
                 }
                 None => report.dropped_schemaless += 1,
             }
+            Ok(())
+        })?;
+        if let Some(stop) = stop {
+            report.stopped.push(format!(
+                "{}: stopped after {} messages: {stop}",
+                path.display(),
+                report.messages - salvaged_before
+            ));
         }
     }
     progress(report.messages);

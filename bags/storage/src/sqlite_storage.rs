@@ -11,6 +11,7 @@ use crate::storage::{
     FileConnection, FileSummary, MessageRef, Route, Routing, SchemaInfo, Storage,
 };
 use rusqlite::{Connection as Db, OpenFlags};
+use std::collections::{BTreeMap, BTreeSet};
 use std::path::Path;
 
 /// An open `.db3` storage file.
@@ -74,7 +75,7 @@ impl<'p> Storage<'p> for SqliteStorage<'p> {
             .collect::<std::result::Result<Vec<_>, _>>()
             .map_err(self.err("reading topics"))?;
 
-        let mut definitions = std::collections::BTreeMap::new();
+        let mut definitions = BTreeMap::new();
         if self.has_table("message_definitions")? {
             let mut stmt = self
                 .db
@@ -100,17 +101,20 @@ impl<'p> Storage<'p> for SqliteStorage<'p> {
             .db
             .prepare("SELECT topic_id, count(*), min(timestamp), max(timestamp) FROM messages GROUP BY topic_id")
             .map_err(self.err("counting messages"))?;
+        // topic_id → (count, first timestamp, last timestamp).
         let counts = stmt
             .query_map([], |r| {
                 Ok((
                     r.get::<_, i64>(0)?,
-                    r.get::<_, i64>(1)?,
-                    r.get::<_, i64>(2)?,
-                    r.get::<_, i64>(3)?,
+                    (
+                        r.get::<_, i64>(1)?,
+                        r.get::<_, i64>(2)?,
+                        r.get::<_, i64>(3)?,
+                    ),
                 ))
             })
             .map_err(self.err("counting messages"))?
-            .collect::<std::result::Result<Vec<_>, _>>()
+            .collect::<std::result::Result<BTreeMap<_, _>, _>>()
             .map_err(self.err("counting messages"))?;
 
         let mut out = FileSummary::default();
@@ -125,11 +129,7 @@ impl<'p> Storage<'p> for SqliteStorage<'p> {
                 path: self.path.to_path_buf(),
                 reason: format!("topic {name}: {reason}"),
             })?;
-            let count = counts
-                .iter()
-                .find(|c| c.0 == id)
-                .map(|c| c.1 as u64)
-                .unwrap_or(0);
+            let count = counts.get(&id).map_or(0, |c| c.0.max(0) as u64);
             let schema = definitions.get(&ty).and_then(|(enc, text)| {
                 (!text.is_empty()).then(|| SchemaInfo {
                     name: ty.clone(),
@@ -148,8 +148,9 @@ impl<'p> Storage<'p> for SqliteStorage<'p> {
                 count,
             });
         }
-        for (id, _, min, max) in &counts {
-            if !out.connections.iter().any(|c| c.storage_id as i64 == *id) {
+        let listed: BTreeSet<u64> = out.connections.iter().map(|c| c.storage_id).collect();
+        for (id, (_, min, max)) in &counts {
+            if !u64::try_from(*id).is_ok_and(|id| listed.contains(&id)) {
                 return Err(BagError::other(
                     self.path,
                     format!("messages reference topic id {id}, which is not in the topics table"),
@@ -179,7 +180,7 @@ impl<'p> Storage<'p> for SqliteStorage<'p> {
                 .get_ref(2)
                 .and_then(|v| v.as_blob().map_err(Into::into))
                 .map_err(self.err("reading message data"))?;
-            let route = usize::try_from(topic_id)
+            let route = u64::try_from(topic_id)
                 .map(|i| routing.route(i))
                 .unwrap_or(Route::Unknown);
             let connection = match route {

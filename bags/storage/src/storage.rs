@@ -9,6 +9,7 @@
 
 use crate::error::{BagError, Result};
 use crate::qos::QosProfile;
+use std::collections::btree_map::{BTreeMap, Entry};
 use std::path::Path;
 
 /// Storage plugin of a bag file.
@@ -92,12 +93,72 @@ pub(crate) struct FileSummary {
     pub(crate) end: Option<u64>,
 }
 
+/// A storage file's topic ids (MCAP channel ids, sqlite3 topic ids: numbers
+/// read from the file, so anything up to `u64::MAX`) → index into the bag's
+/// connections. Its size follows the number of topics, never the ids: ids
+/// below [`IdMap::DENSE`] (what writers assign: 0, 1, 2, ... or 1, 2, 3, ...)
+/// index a table (the streaming hot path), larger ones go into a map.
+#[derive(Debug, Clone, Default)]
+pub(crate) struct IdMap {
+    /// `dense[id]` for ids below [`IdMap::DENSE`].
+    dense: Vec<Option<usize>>,
+    /// Larger ids.
+    sparse: BTreeMap<u64, usize>,
+}
+
+impl IdMap {
+    /// Ids below this are looked up in a table (at most this many entries).
+    const DENSE: u64 = 1024;
+
+    /// Maps `id` to connection `index`. A file that lists one id for two
+    /// different connections gets `Err` with the connection it had first.
+    pub(crate) fn insert(&mut self, id: u64, index: usize) -> std::result::Result<(), usize> {
+        let slot = if id < Self::DENSE {
+            let i = id as usize;
+            if self.dense.len() <= i {
+                self.dense.resize(i + 1, None);
+            }
+            &mut self.dense[i]
+        } else {
+            match self.sparse.entry(id) {
+                Entry::Vacant(e) => {
+                    e.insert(index);
+                    return Ok(());
+                }
+                Entry::Occupied(e) => {
+                    return if *e.get() == index {
+                        Ok(())
+                    } else {
+                        Err(*e.get())
+                    }
+                }
+            }
+        };
+        match *slot {
+            Some(old) if old != index => Err(old),
+            _ => {
+                *slot = Some(index);
+                Ok(())
+            }
+        }
+    }
+
+    /// The connection index of `id`, `None` for an id the file did not list.
+    #[inline]
+    pub(crate) fn get(&self, id: u64) -> Option<usize> {
+        if id < Self::DENSE {
+            self.dense.get(id as usize).copied().flatten()
+        } else {
+            self.sparse.get(&id).copied()
+        }
+    }
+}
+
 /// Where the messages of one storage file go while streaming.
 #[derive(Debug, Clone, Copy)]
 pub(crate) struct Routing<'a> {
-    /// The file's storage id → index into `connections` (`None`: an id the
-    /// file's summary did not list).
-    pub(crate) map: &'a [Option<usize>],
+    /// The file's storage ids → index into `connections`.
+    pub(crate) map: &'a IdMap,
     /// The bag's merged connections.
     pub(crate) connections: &'a [Connection],
     /// Per connection: passed to the callback or skipped.
@@ -118,11 +179,11 @@ pub(crate) enum Route<'a> {
 impl<'a> Routing<'a> {
     /// What to do with a message of storage id `id`.
     #[inline]
-    pub(crate) fn route(&self, id: usize) -> Route<'a> {
+    pub(crate) fn route(&self, id: u64) -> Route<'a> {
         match self.map.get(id) {
-            Some(&Some(ci)) if self.wanted[ci] => Route::Deliver(&self.connections[ci]),
-            Some(&Some(_)) => Route::Skip,
-            _ => Route::Unknown,
+            Some(ci) if self.wanted[ci] => Route::Deliver(&self.connections[ci]),
+            Some(_) => Route::Skip,
+            None => Route::Unknown,
         }
     }
 }

@@ -100,47 +100,7 @@ fn sqlite3_storage_reads_like_mcap() {
     let msgs = r.read_all_sorted(None).unwrap();
 
     let bag = dir.join("db");
-    std::fs::create_dir(&bag).unwrap();
-    let db_path = bag.join("db_0.db3");
-    let db = rusqlite::Connection::open(&db_path).unwrap();
-    db.execute_batch(
-        "CREATE TABLE schema(schema_version INTEGER PRIMARY KEY, ros_distro TEXT NOT NULL);
-         INSERT INTO schema VALUES (4, 'rosbags');
-         CREATE TABLE metadata(id INTEGER PRIMARY KEY, metadata_version INTEGER NOT NULL, metadata TEXT NOT NULL);
-         CREATE TABLE topics(id INTEGER PRIMARY KEY, name TEXT NOT NULL, type TEXT NOT NULL,
-           serialization_format TEXT NOT NULL, offered_qos_profiles TEXT NOT NULL, type_description_hash TEXT NOT NULL);
-         CREATE TABLE message_definitions(id INTEGER PRIMARY KEY, topic_type TEXT NOT NULL, encoding TEXT NOT NULL,
-           encoded_message_definition TEXT NOT NULL, type_description_hash TEXT NOT NULL);
-         CREATE TABLE messages(id INTEGER PRIMARY KEY, topic_id INTEGER NOT NULL, timestamp INTEGER NOT NULL, data BLOB NOT NULL);",
-    )
-    .unwrap();
-    for (i, c) in r.connections().iter().enumerate() {
-        db.execute(
-            "INSERT INTO topics VALUES (?1, ?2, ?3, 'cdr', ?4, '')",
-            rusqlite::params![
-                i as i64 + 1,
-                c.topic,
-                c.type_name,
-                lkmrl_bags::qos::qos_to_yaml_string(&c.offered_qos_profiles)
-            ],
-        )
-        .unwrap();
-        db.execute(
-            "INSERT INTO message_definitions VALUES (?1, ?2, 'ros2msg', ?3, '')",
-            rusqlite::params![i as i64 + 1, c.type_name, c.schema.as_ref().unwrap().text],
-        )
-        .unwrap();
-    }
-    db.execute_batch("BEGIN").unwrap();
-    for m in &msgs {
-        db.execute(
-            "INSERT INTO messages(topic_id, timestamp, data) VALUES (?1, ?2, ?3)",
-            rusqlite::params![m.connection as i64 + 1, m.log_time as i64, m.data],
-        )
-        .unwrap();
-    }
-    db.execute_batch("COMMIT").unwrap();
-    drop(db);
+    let db_path = lkmrl_bags::test_support::write_sqlite3_bag(&r, &bag).unwrap();
 
     // Bare file.
     let d = BagReader::open(&db_path).unwrap();
@@ -161,23 +121,6 @@ fn sqlite3_storage_reads_like_mcap() {
     assert!(d.connections()[0].schema.is_some());
 
     // Directory with metadata.yaml.
-    let mut meta = lkmrl_bags::BagMetadata::for_mcap(
-        "db_0.db3",
-        &d.connections()
-            .iter()
-            .map(|c| lkmrl_bags::metadata::TopicStats {
-                name: c.topic.clone(),
-                type_name: c.type_name.clone(),
-                offered_qos_profiles: c.offered_qos_profiles.clone(),
-                type_description_hash: String::new(),
-                message_count: c.message_count,
-            })
-            .collect::<Vec<_>>(),
-        d.time_range().map(|t| t.0),
-        d.time_range().map(|t| t.1),
-    );
-    meta.storage_identifier = "sqlite3".into();
-    meta.write(&bag).unwrap();
     let dd = BagReader::open(&bag).unwrap();
     assert_eq!(dd.read_all(None).unwrap(), back);
 }

@@ -87,6 +87,19 @@ impl<'de> no_key::Decode<'de, RawCdr> for RawDecoder {
     }
 }
 
+/// The CDR body a raw writer sends for `payload` (encapsulation header +
+/// body, as a bag stores it): only CDR little endian can go out raw.
+pub fn publishable(payload: &[u8]) -> Result<&[u8], RawError> {
+    match payload.split_first_chunk::<4>() {
+        Some((h, body)) if h[..2] == lkmrl_msgs::CDR_LE[..2] => Ok(body),
+        Some((h, _)) => Err(RawError(format!(
+            "payload encapsulation {:02x}{:02x} is not CDR little endian; cannot publish it raw",
+            h[0], h[1]
+        ))),
+        None => Err(RawError("payload shorter than its CDR header".into())),
+    }
+}
+
 impl no_key::SerializerAdapter<RawCdr> for RawAdapter {
     type Error = RawError;
 
@@ -95,16 +108,7 @@ impl no_key::SerializerAdapter<RawCdr> for RawAdapter {
     }
 
     fn to_bytes(value: &RawCdr) -> Result<rustdds::bytes::Bytes, RawError> {
-        match value.0.get(..4) {
-            Some(h) if h[..2] == lkmrl_msgs::CDR_LE[..2] => {
-                Ok(rustdds::bytes::Bytes::copy_from_slice(&value.0[4..]))
-            }
-            Some(h) => Err(RawError(format!(
-                "payload encapsulation {:02x}{:02x} is not CDR little endian; cannot publish it raw",
-                h[0], h[1]
-            ))),
-            None => Err(RawError("payload shorter than its CDR header".into())),
-        }
+        publishable(&value.0).map(rustdds::bytes::Bytes::copy_from_slice)
     }
 }
 
@@ -222,9 +226,11 @@ pub fn now_ns() -> u64 {
         .unwrap_or(0)
 }
 
-/// A DDS timestamp (32.32 fixed point seconds) in ns.
+/// A DDS timestamp (32.32 fixed point seconds) in ns (a peer's value:
+/// saturates past year 2554 instead of overflowing).
 pub fn ticks_to_ns(ticks: u64) -> u64 {
     let secs = ticks >> 32;
     let frac = ticks & 0xFFFF_FFFF;
-    secs * 1_000_000_000 + ((frac * 1_000_000_000) >> 32)
+    secs.saturating_mul(1_000_000_000)
+        .saturating_add((frac * 1_000_000_000) >> 32)
 }

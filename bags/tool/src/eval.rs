@@ -79,12 +79,12 @@ pub struct EvalCliOptions {
     /// Evaluate the base policy without COLA adaptation (`cola.enabled:=false`).
     #[arg(long)]
     pub no_cola: bool,
-    /// COLA step size α (`cola.alpha`).
-    #[arg(long)]
+    /// COLA step size α (`cola.alpha`; a finite number).
+    #[arg(long, value_parser = crate::args::finite, allow_negative_numbers = true)]
     pub cola_alpha: Option<f64>,
-    /// COLA draws D per update (`cola.draws`).
-    #[arg(long)]
-    pub cola_draws: Option<usize>,
+    /// COLA draws D per update (`cola.draws`; 1 to 10^6).
+    #[arg(long, value_parser = clap::value_parser!(u64).range(1..=crate::args::MAX_COLA_DRAWS))]
+    pub cola_draws: Option<u64>,
     /// Seed of the action sampling and the COLA draws (`seed`, `cola.seed`).
     #[arg(long)]
     pub seed: Option<u64>,
@@ -599,15 +599,10 @@ fn evaluate_episode(
     let (mut overrides, mut shield_overrides, mut recorded_overrides) = (0u32, 0u32, 0u32);
     let mut min_clear = f64::INFINITY;
     let mut min_ttc: Option<f64> = None;
-    let t0 = ep
-        .observations
-        .values()
-        .next()
-        .map(|(t, _)| *t)
-        .unwrap_or(0);
-    let mut t_last = t0;
+    // Steps in step order; log times (read from the file) need not follow.
+    let t0 = ep.observations.values().map(|(t, _)| *t).min().unwrap_or(0);
+    let t_last = ep.observations.values().map(|(t, _)| *t).max().unwrap_or(0);
     for (&step, (t, obs)) in &ep.observations {
-        t_last = *t;
         let v = obs.values();
         let rec_cmd = ep.commands.get(&step);
         // The inference node's belief on this observation (for accuracy,

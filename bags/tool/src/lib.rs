@@ -7,10 +7,12 @@
 //! - [`topics`]: the node suite's topics (from `lkmrl_nodes::ros::LkTopic`);
 //! - [`eval`]: bag playback evaluation through the nodes' decision cores
 //!   (`lkmrl_nodes::policy_core`, `inference_core`);
-//! - [`synth`]: simulator episodes written as a bag, without DDS.
+//! - [`synth`]: simulator episodes written as a bag, without DDS;
+//! - [`args`]: the command line's value parsers (numbers checked before use).
 //!
 //! Reading and writing bags without DDS needs only `lkmrl-bags`.
 
+pub mod args;
 pub mod dds;
 pub mod eval;
 pub mod play;

@@ -9,7 +9,7 @@
 //! status after the step (t_k + 1 ms).
 
 use crate::topics::{default_topics, topic_name};
-use lkmrl_bags::{BagWriter, Result, TopicId, WriterOptions};
+use lkmrl_bags::{BagError, BagWriter, Result, TopicId, WriterOptions};
 use lkmrl_msgs::{ControlCommand, EpisodeStatus, Header, Observation, PedestrianBelief, Time};
 use lkmrl_nodes::ros::LkTopic;
 use lkmrl_sim::{
@@ -108,6 +108,27 @@ pub fn synthesize(
     wopts: &WriterOptions,
     mut progress: impl FnMut(u32),
 ) -> Result<SynthReport> {
+    let cfg = &opts.scenario;
+    // Microsecond resolution: f32 0.05 is not exactly 50 ms.
+    let dt_ns = ((cfg.dt as f64 * 1e6).round() as u64).checked_mul(1000);
+    // The latest message possible (every episode running to the horizon)
+    // must have a u64 log time.
+    let last_ns = dt_ns.and_then(|dt| {
+        u64::from(opts.episodes)
+            .checked_mul(u64::from(cfg.horizon))?
+            .checked_mul(dt)?
+            .checked_add(1_000_000)?
+            .checked_add(opts.start_ns)
+    });
+    let (Some(dt_ns), Some(_)) = (dt_ns, last_ns) else {
+        return Err(BagError::Other {
+            path: dir.to_path_buf(),
+            reason: format!(
+                "{} episodes of up to {} steps of {} s from start {} ns overflow the log times (u64 ns since the epoch)",
+                opts.episodes, cfg.horizon, cfg.dt, opts.start_ns
+            ),
+        });
+    };
     let mut w = BagWriter::create(dir, wopts)?;
     let topics = default_topics();
     let ids: Vec<TopicId> = topics
@@ -124,9 +145,6 @@ pub fn synthesize(
         id_of(LkTopic::ControlCommand),
         id_of(LkTopic::EpisodeStatus),
     );
-    let cfg = &opts.scenario;
-    // Microsecond resolution: f32 0.05 is not exactly 50 ms.
-    let dt_ns = (cfg.dt as f64 * 1e6).round() as u64 * 1000;
     let mut env = Env::new(cfg);
     let mut car = Level0Car::new(cfg);
     let mut report = SynthReport::default();

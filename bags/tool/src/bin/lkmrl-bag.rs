@@ -2,13 +2,15 @@
 //! the lkmrl topics. `lkmrl-bag --help` and `lkmrl-bag <command> --help`
 //! describe every option; docs/bags.md has examples.
 
-use anyhow::{bail, Context, Result};
+use anyhow::{Context, Result};
 use clap::{Args, Parser, Subcommand};
 use indicatif::{ProgressBar, ProgressStyle};
+use lkmrl_bag_tool::args::{rate, seconds};
 use lkmrl_bag_tool::topics::{default_topics, resolve_topic};
 use lkmrl_bags::{BagReader, ChunkCompression, WriterOptions};
 use std::io::Write as _;
 use std::path::PathBuf;
+use std::time::Duration;
 
 #[derive(Parser, Debug)]
 #[command(
@@ -92,12 +94,12 @@ struct RecordArgs {
     #[arg(long, default_value_t = 0)]
     max_messages: u64,
     /// Stop after this many seconds (0 = until a signal).
-    #[arg(long, default_value_t = 0.0)]
-    duration: f64,
-    /// Flush a chunk to disk at least this often (seconds), so a killed
-    /// recorder loses at most this much (see `recover`).
-    #[arg(long, default_value_t = 1.0)]
-    flush_interval: f64,
+    #[arg(long, default_value = "0", value_parser = seconds, allow_negative_numbers = true)]
+    duration: Duration,
+    /// Flush a chunk to disk at least this often (seconds, at least 0.01), so
+    /// a killed recorder loses at most this much (see `recover`).
+    #[arg(long, default_value = "1", value_parser = seconds, allow_negative_numbers = true)]
+    flush_interval: Duration,
     /// DDS domain (default: $ROS_DOMAIN_ID, else 0).
     #[arg(long)]
     domain_id: Option<u16>,
@@ -128,21 +130,26 @@ struct PlayArgs {
     /// Bag directory, .mcap file or .db3 file.
     bag: PathBuf,
     /// Playback speed factor (2 = twice as fast; 0 = as fast as possible).
-    #[arg(short, long, default_value_t = 1.0)]
+    #[arg(short, long, default_value = "1", value_parser = rate, allow_negative_numbers = true)]
     rate: f64,
     /// Start over at the end, until a signal.
-    #[arg(short, long = "loop")]
+    #[arg(short, long = "loop", conflicts_with = "dry_run")]
     loop_: bool,
     /// Only these topics.
     #[arg(short, long, value_delimiter = ',')]
     topics: Vec<String>,
     /// Skip the first this many seconds of the bag.
-    #[arg(long, default_value_t = 0.0)]
-    start_offset: f64,
+    #[arg(long, default_value = "0", value_parser = seconds, allow_negative_numbers = true)]
+    start_offset: Duration,
     /// Wait up to this many seconds for a subscriber on every played topic before starting
     /// (0 = do not wait).
-    #[arg(long, default_value_t = 5.0)]
-    wait_for_subscribers: f64,
+    #[arg(long, default_value = "5", value_parser = seconds, allow_negative_numbers = true)]
+    wait_for_subscribers: Duration,
+    /// Do everything but publish: read and schedule the bag, check every
+    /// payload as the DDS writer would, print what would be published and
+    /// how long it would take at --rate, without DDS and without waiting.
+    #[arg(long)]
+    dry_run: bool,
     /// DDS domain (default: $ROS_DOMAIN_ID, else 0).
     #[arg(long)]
     domain_id: Option<u16>,
@@ -437,8 +444,8 @@ fn cmd_record(a: RecordArgs) -> Result<()> {
         output,
         topics,
         max_messages: a.max_messages,
-        duration: (a.duration > 0.0).then(|| std::time::Duration::from_secs_f64(a.duration)),
-        flush_interval: std::time::Duration::from_secs_f64(a.flush_interval.max(0.01)),
+        duration: (!a.duration.is_zero()).then_some(a.duration),
+        flush_interval: a.flush_interval.max(Duration::from_millis(10)),
         domain_id: a.domain_id,
         loopback_only: !a.all_interfaces,
         ready_line: a.ready_line,
@@ -466,31 +473,40 @@ fn default_bag_name() -> PathBuf {
 }
 
 fn cmd_play(a: PlayArgs) -> Result<()> {
-    if !(a.rate >= 0.0 && a.rate.is_finite()) {
-        bail!("--rate must be a finite number >= 0, got {}", a.rate);
-    }
-    if a.start_offset < 0.0 || !a.start_offset.is_finite() {
-        bail!(
-            "--start-offset must be >= 0 seconds, got {}",
-            a.start_offset
-        );
-    }
     let opts = lkmrl_bag_tool::play::PlayOptions {
         bag: a.bag.clone(),
         rate: a.rate,
         looped: a.loop_,
         topics: topics_arg(&a.topics),
-        start_offset: std::time::Duration::from_secs_f64(a.start_offset),
-        wait_for_subscribers: std::time::Duration::from_secs_f64(a.wait_for_subscribers.max(0.0)),
+        start_offset: a.start_offset,
+        wait_for_subscribers: a.wait_for_subscribers,
         domain_id: a.domain_id,
         loopback_only: !a.all_interfaces,
+        dry_run: a.dry_run,
     };
     let report = lkmrl_bag_tool::play::play(&opts)?;
-    println!(
-        "published {} messages in {:.3} s",
-        report.published,
-        report.elapsed.as_secs_f64()
-    );
+    if a.dry_run {
+        println!(
+            "dry run: would publish {} messages over {:.3} s at rate {:?}{}",
+            report.published,
+            report.span.as_secs_f64(),
+            a.rate,
+            if report.failed > 0 {
+                format!(" ({} could not be published)", report.failed)
+            } else {
+                String::new()
+            }
+        );
+    } else {
+        println!(
+            "published {} messages in {:.3} s",
+            report.published,
+            report.elapsed.as_secs_f64()
+        );
+    }
+    for (t, n) in &report.per_topic {
+        println!("  {t}: {n}");
+    }
     Ok(())
 }
 

@@ -14,6 +14,36 @@ const COLORS: [RGBColor; 6] = [
     RGBColor(140, 86, 75),
 ];
 
+/// Largest axis end drawn. A corrupt recording can hold a speed of 1e30 or
+/// time stamps decades apart; plotters cannot tick such an f32 axis (it
+/// loops for ever), so axes end at most here and points beyond are drawn
+/// at the edge. Real episodes are far inside (seconds, metres, m/s).
+const AXIS_CAP: f32 = 1e4;
+
+/// The upper end of an axis holding `values`: the largest finite one, at
+/// least `floor`, at most [`AXIS_CAP`].
+fn axis_end(values: impl Iterator<Item = f32>, floor: f32) -> f32 {
+    values
+        .filter(|v| v.is_finite())
+        .fold(floor, f32::max)
+        .min(AXIS_CAP)
+}
+
+/// `v` on an axis `lo..hi`: clamped to it, `None` (not drawn) when not finite.
+fn on_axis(v: f32, lo: f32, hi: f32) -> Option<f32> {
+    v.is_finite().then(|| v.clamp(lo, hi))
+}
+
+/// The time axis' end of an episode's trace.
+fn time_end(trace: &[StepTrace]) -> f32 {
+    axis_end(trace.iter().map(|s| s.t as f32), 0.05)
+}
+
+/// A trace point `(t, y)` on axes `0..t_max` and `lo..hi`.
+fn point(t: f64, y: f32, t_max: f32, lo: f32, hi: f32) -> Option<(f32, f32)> {
+    Some((on_axis(t as f32, 0.0, t_max)?, on_axis(y, lo, hi)?))
+}
+
 fn err<E: std::fmt::Debug>(path: &Path) -> impl Fn(E) -> anyhow::Error + '_ {
     move |e| anyhow!("cannot draw {}: {e:?}", path.display())
 }
@@ -29,7 +59,7 @@ pub(crate) fn belief_plot(
 ) -> Result<()> {
     let root = BitMapBackend::new(path, (900, 480)).into_drawing_area();
     root.fill(&WHITE).map_err(err(path))?;
-    let t_max = trace.last().map_or(1.0, |s| s.t.max(0.05)) as f32;
+    let t_max = time_end(trace);
     let title = match truth {
         Some(t) => format!(
             "episode {id}: belief, lines replayed, dots recorded (true model {})",
@@ -55,7 +85,9 @@ pub(crate) fn belief_plot(
         let width = if truth == Some(h) { 3 } else { 1 };
         chart
             .draw_series(LineSeries::new(
-                trace.iter().map(|s| (s.t as f32, s.belief[h])),
+                trace
+                    .iter()
+                    .filter_map(|s| point(s.t, s.belief[h], t_max, 0.0, 1.02)),
                 color.stroke_width(width),
             ))
             .map_err(err(path))?
@@ -68,7 +100,9 @@ pub(crate) fn belief_plot(
                 .draw_series(
                     trace
                         .iter()
-                        .filter_map(|s| s.recorded_belief.as_ref().map(|b| (s.t as f32, b[h])))
+                        .filter_map(|s| {
+                            point(s.t, *s.recorded_belief.as_ref()?.get(h)?, t_max, 0.0, 1.02)
+                        })
                         .step_by(2)
                         .map(|p| Circle::new(p, 1, color.filled())),
                 )
@@ -92,12 +126,8 @@ pub(crate) fn safety_plot(path: &Path, id: u32, trace: &[StepTrace]) -> Result<(
     let root = BitMapBackend::new(path, (900, 640)).into_drawing_area();
     root.fill(&WHITE).map_err(err(path))?;
     let (upper, lower) = root.split_vertically(420);
-    let t_max = trace.last().map_or(1.0, |s| s.t.max(0.05)) as f32;
-    let y_max = trace
-        .iter()
-        .map(|s| s.clearance.max(s.speed))
-        .fold(1.0f32, f32::max)
-        * 1.05;
+    let t_max = time_end(trace);
+    let y_max = axis_end(trace.iter().flat_map(|s| [s.clearance, s.speed]), 1.0) * 1.05;
     let mut chart = ChartBuilder::on(&upper)
         .caption(format!("episode {id}: safety margins"), ("sans-serif", 20))
         .margin(10)
@@ -112,7 +142,9 @@ pub(crate) fn safety_plot(path: &Path, id: u32, trace: &[StepTrace]) -> Result<(
         .map_err(err(path))?;
     chart
         .draw_series(LineSeries::new(
-            trace.iter().map(|s| (s.t as f32, s.clearance.max(0.0))),
+            trace
+                .iter()
+                .filter_map(|s| point(s.t, s.clearance, t_max, 0.0, y_max)),
             COLORS[0].stroke_width(2),
         ))
         .map_err(err(path))?
@@ -120,7 +152,9 @@ pub(crate) fn safety_plot(path: &Path, id: u32, trace: &[StepTrace]) -> Result<(
         .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], COLORS[0].stroke_width(2)));
     chart
         .draw_series(LineSeries::new(
-            trace.iter().map(|s| (s.t as f32, s.speed)),
+            trace
+                .iter()
+                .filter_map(|s| point(s.t, s.speed, t_max, 0.0, y_max)),
             COLORS[1].stroke_width(1),
         ))
         .map_err(err(path))?
@@ -130,7 +164,7 @@ pub(crate) fn safety_plot(path: &Path, id: u32, trace: &[StepTrace]) -> Result<(
         .draw_series(
             trace
                 .iter()
-                .filter_map(|s| s.ttc.map(|v| (s.t as f32, v.min(y_max))))
+                .filter_map(|s| point(s.t, s.ttc?, t_max, 0.0, y_max))
                 .map(|p| Circle::new(p, 2, COLORS[3].filled())),
         )
         .map_err(err(path))?
@@ -162,7 +196,9 @@ pub(crate) fn safety_plot(path: &Path, id: u32, trace: &[StepTrace]) -> Result<(
         .map_err(err(path))?;
     actions
         .draw_series(LineSeries::new(
-            trace.iter().map(|s| (s.t as f32, s.action as f32 + 0.05)),
+            trace
+                .iter()
+                .filter_map(|s| point(s.t, s.action as f32 + 0.05, t_max, -1.3, 1.3)),
             COLORS[2].stroke_width(2),
         ))
         .map_err(err(path))?
@@ -172,7 +208,7 @@ pub(crate) fn safety_plot(path: &Path, id: u32, trace: &[StepTrace]) -> Result<(
         .draw_series(LineSeries::new(
             trace
                 .iter()
-                .filter_map(|s| s.recorded_action.map(|a| (s.t as f32, a as f32 - 0.05))),
+                .filter_map(|s| point(s.t, s.recorded_action? as f32 - 0.05, t_max, -1.3, 1.3)),
             COLORS[4].stroke_width(1),
         ))
         .map_err(err(path))?

@@ -1,5 +1,5 @@
 //! Helpers shared by the integration tests.
-#![allow(dead_code)]
+#![allow(dead_code, unused_imports)] // each test binary uses a part
 
 use lkmrl_bag_tool::synth::{synthesize, SynthOptions};
 use lkmrl_bags::WriterOptions;
