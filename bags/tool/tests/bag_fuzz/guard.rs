@@ -171,18 +171,20 @@ pub fn sqlite_largest_malloc() -> i64 {
     highwater
 }
 
+/// Per worker: when its current case started, and which it is.
+type Slots = Arc<Mutex<Vec<Option<(Instant, Tag)>>>>;
+
 /// Aborts the process, naming the case, when a worker's case runs longer
 /// than [`CASE_TIME_LIMIT`].
 pub struct Watchdog {
-    slots: Arc<Mutex<Vec<Option<(Instant, Tag)>>>>,
+    slots: Slots,
     done: Arc<AtomicBool>,
     thread: Option<std::thread::JoinHandle<()>>,
 }
 
 impl Watchdog {
     pub fn start(workers: usize) -> Watchdog {
-        let slots: Arc<Mutex<Vec<Option<(Instant, Tag)>>>> =
-            Arc::new(Mutex::new(vec![None; workers]));
+        let slots: Slots = Arc::new(Mutex::new(vec![None; workers]));
         let done = Arc::new(AtomicBool::new(false));
         let thread = {
             let (slots, done) = (Arc::clone(&slots), Arc::clone(&done));

@@ -182,8 +182,11 @@ struct Plan {
 }
 
 fn seed_bags(root: &Path) -> Vec<Seed> {
-    let mut scenario = lkmrl_sim::ScenarioConfig::default();
-    scenario.horizon = 40; // short episodes: small bags, quick cases
+    // Short episodes: small bags, quick cases.
+    let scenario = lkmrl_sim::ScenarioConfig {
+        horizon: 40,
+        ..Default::default()
+    };
     let synth = |name: &str, w: WriterOptions| {
         let dir = root.join(name);
         let r = synthesize(

@@ -1012,7 +1012,7 @@ fn metadata(
                 let prev = format!("*b{}", i - 1);
                 bomb.push_str(&format!(
                     "bomb{i}: &b{i} [{}]\n",
-                    vec![prev.as_str(); 10].join(", ")
+                    [prev.as_str(); 10].join(", ")
                 ));
             }
             (format!("{yaml}{bomb}"), "alias bomb appended".into())
