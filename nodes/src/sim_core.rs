@@ -660,28 +660,37 @@ impl SimRun {
         }
     }
 
+    /// Counts a missed deadline of the current step and logs `message`
+    /// about it: the episode's first at WARN, the others at DEBUG.
+    fn count_missed_deadline(&mut self, message: String, out: &mut Vec<Output>) {
+        self.sim.missed_deadlines += 1;
+        let level = if self.sim.missed_deadlines == 1 {
+            tracing::Level::WARN
+        } else {
+            tracing::Level::DEBUG
+        };
+        out.push(Output::Log(
+            level,
+            format!(
+                "episode {} step {}: {message}",
+                self.sim.episode_id,
+                self.sim.step_index()
+            ),
+        ));
+    }
+
     /// The deadline passed (call when `now >= deadline()`).
     pub fn on_deadline(&mut self, now: Duration, out: &mut Vec<Output>) {
         match self.phase {
             Phase::Stepping { deadline, .. } if now >= deadline => match self.settings.mode {
                 SimMode::Lockstep => {
-                    let step = self.sim.step_index();
-                    let level = if self.sim.missed_deadlines == 0 {
-                        tracing::Level::WARN
-                    } else {
-                        tracing::Level::DEBUG
-                    };
-                    out.push(Output::Log(
-                        level,
-                        format!(
-                            "episode {} step {step}: no command within {} ms; applying {} \
-                             (missed deadline; further ones this episode at debug level)",
-                            self.sim.episode_id,
-                            self.settings.step_timeout.as_millis(),
-                            self.settings.default_action.car_command_name()
-                        ),
-                    ));
-                    self.sim.missed_deadlines += 1;
+                    let message = format!(
+                        "no command within {} ms; applying {} \
+                         (missed deadline; further ones this episode at debug level)",
+                        self.settings.step_timeout.as_millis(),
+                        self.settings.default_action.car_command_name()
+                    );
+                    self.count_missed_deadline(message, out);
                     self.advance(self.settings.default_action, now, out);
                 }
                 SimMode::Realtime => {
@@ -690,22 +699,12 @@ impl SimRun {
                         self.held
                             .at_tick(self.sim.episode_id, step, self.settings.default_action);
                     if !on_time {
-                        self.sim.missed_deadlines += 1;
-                        let level = if self.sim.missed_deadlines == 1 {
-                            tracing::Level::WARN
-                        } else {
-                            tracing::Level::DEBUG
-                        };
-                        out.push(Output::Log(
-                            level,
-                            format!(
-                                "episode {} step {step}: no command for the step by its tick; \
-                                 applying {} (missed deadline; further ones this episode \
-                                 at debug level, all counted)",
-                                self.sim.episode_id,
-                                action.car_command_name()
-                            ),
-                        ));
+                        let message = format!(
+                            "no command for the step by its tick; applying {} (missed \
+                             deadline; further ones this episode at debug level, all counted)",
+                            action.car_command_name()
+                        );
+                        self.count_missed_deadline(message, out);
                     }
                     self.advance(action, now, out);
                 }

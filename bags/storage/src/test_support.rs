@@ -106,3 +106,56 @@ pub fn write_sqlite3_bag(src: &BagReader, dir: &Path) -> Result<PathBuf> {
     meta.write(dir)?;
     Ok(path)
 }
+
+/// A fresh, empty folder `<base>/<name>-<pid>-<n>` for one test; `base`
+/// (a test binary's own folder under `CARGO_TARGET_TMPDIR`) is emptied at
+/// the first call, so folders of earlier runs do not pile up.
+pub fn fresh_dir(base: &Path, name: &str) -> PathBuf {
+    use std::sync::atomic::{AtomicU32, Ordering};
+    static N: AtomicU32 = AtomicU32::new(0);
+    static CLEAN: std::sync::Once = std::sync::Once::new();
+    CLEAN.call_once(|| {
+        let _ = std::fs::remove_dir_all(base);
+    });
+    let dir = base.join(format!(
+        "{name}-{}-{}",
+        std::process::id(),
+        N.fetch_add(1, Ordering::SeqCst)
+    ));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir)
+        .unwrap_or_else(|e| panic!("cannot create {}: {e}", dir.display()));
+    dir
+}
+
+/// The error text of a result that must fail (panics, for a test, on `Ok`).
+pub fn err_text<T: std::fmt::Debug, E: std::fmt::Display>(r: std::result::Result<T, E>) -> String {
+    match r {
+        Ok(v) => panic!("expected an error, got {v:?}"),
+        Err(e) => e.to_string(),
+    }
+}
+
+/// Checks a bag shaped like a node-suite recording (four topics, one
+/// message of each per step) and the reader on it: equal counts per topic,
+/// a topic filter on `command_topic` (the third connection) delivering
+/// only it, log-time order, a missing topic named in the error, and `info`.
+pub fn check_recording_shaped(r: &BagReader, command_topic: &str) {
+    assert_eq!(r.connections().len(), 4);
+    let per_topic: Vec<u64> = r.connections().iter().map(|c| c.message_count).collect();
+    assert!(per_topic.iter().all(|&n| n == per_topic[0] && n > 0));
+    let only = vec![command_topic.to_string()];
+    let n = r
+        .for_each_message::<BagError, _>(Some(&only), |m| {
+            assert_eq!(m.connection.topic, command_topic);
+            Ok(())
+        })
+        .unwrap();
+    assert_eq!(n, per_topic[2]);
+    let sorted = r.read_all_sorted(None).unwrap();
+    assert!(sorted.windows(2).all(|w| w[0].log_time <= w[1].log_time));
+    // Asking for a topic that is not there names it.
+    let e = err_text(r.read_all(Some(&["/nope".to_string()])));
+    assert!(e.contains("/nope") && e.contains("not in the bag"), "{e}");
+    assert!(crate::info::info_text(r, true).contains("Count: "));
+}

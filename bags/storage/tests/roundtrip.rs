@@ -72,23 +72,7 @@ fn recording_shaped_bag_and_topic_filter() {
     let dir = tmp("episodes");
     let bag = sample_bag(&dir, "b", 3, &WriterOptions::default());
     let r = BagReader::open(&bag).unwrap();
-    assert_eq!(r.connections().len(), 4);
-    let per_topic: Vec<u64> = r.connections().iter().map(|c| c.message_count).collect();
-    assert!(per_topic.iter().all(|&n| n == per_topic[0] && n > 0));
-    let only = vec![TOPIC_COMMAND.to_string()];
-    let n = r
-        .for_each_message::<lkmrl_bags::BagError, _>(Some(&only), |m| {
-            assert_eq!(m.connection.topic, TOPIC_COMMAND);
-            Ok(())
-        })
-        .unwrap();
-    assert_eq!(n, per_topic[2]);
-    let sorted = r.read_all_sorted(None).unwrap();
-    assert!(sorted.windows(2).all(|w| w[0].log_time <= w[1].log_time));
-    // Asking for a topic that is not there names it.
-    let e = err_text(r.read_all(Some(&["/nope".to_string()])));
-    assert!(e.contains("/nope") && e.contains("not in the bag"), "{e}");
-    assert!(lkmrl_bags::info::info_text(&r, true).contains("Count: "));
+    lkmrl_bags::test_support::check_recording_shaped(&r, TOPIC_COMMAND);
 }
 
 /// rosbag2 sqlite3 storage, schema version 4 as rosbag2 (and rosbags) write it.

@@ -3,21 +3,28 @@
 //! (`lkmrl-bag synth`).
 //!
 //! Each step k of an episode yields, at `t_k = start + (global step) · dt`:
-//! the observation (t_k), a belief (t_k + 0.2 ms) from a small Bayesian
-//! filter over the three level-0 types and a uniform "level1" hypothesis,
-//! the car's command (t_k + 0.5 ms) from the level-0 car, and the episode
-//! status after the step (t_k + 1 ms).
+//! the observation (t_k); the belief (t_k + 0.2 ms) of the inference
+//! node's core over the three level-0 types and a "level1" hypothesis (no
+//! network here: a uniform model stands for it); the command (t_k + 0.5 ms)
+//! of the policy node's core driving the paper's level-0 car through the
+//! safety shield; and the episode status after the step (t_k + 1 ms).
 
 use crate::topics::{default_topics, topic_name};
+use lkmrl_agent::{
+    BeliefConfig, BeliefFilter, CarController, CarPolicy, ControllerConfig, Hypothesis,
+};
 use lkmrl_bags::{BagError, BagWriter, Result, TopicId, WriterOptions};
-use lkmrl_msgs::{ControlCommand, EpisodeStatus, Header, Observation, PedestrianBelief, Time};
+use lkmrl_msgs::{EpisodeStatus, Header, Observation, Time};
+use lkmrl_nodes::inference_core::InferenceCore;
+use lkmrl_nodes::policy_core::{PolicyCore, PolicyCoreConfig};
 use lkmrl_nodes::ros::LkTopic;
 use lkmrl_sim::{
-    derive_seed, obs, Action, Agent, Env, Level0Car, Level0Pedestrian, Outcome, PedestrianType,
-    ScenarioConfig, SimRng,
+    derive_seed, Agent, Env, Level0Car, Level0Pedestrian, Outcome, PedestrianType, ScenarioConfig,
+    SimRng, UniformPedestrian,
 };
 use rand::SeedableRng;
 use std::path::Path;
+use std::time::Duration;
 
 /// What to synthesise.
 #[derive(Debug, Clone)]
@@ -52,48 +59,10 @@ pub struct SynthReport {
     pub outcomes: Vec<(u32, String, String)>,
 }
 
-const HYPOTHESES: [&str; 4] = ["level0_type1", "level0_type2", "level0_type3", "level1"];
-
-/// A minimal belief filter for synthetic data (the real one is in lkmrl-agent).
-struct MiniBelief {
-    models: Vec<Level0Pedestrian>,
-    p: [f32; 4],
-    updates: u32,
-}
-
-impl MiniBelief {
-    fn new(cfg: &ScenarioConfig) -> Self {
-        MiniBelief {
-            models: PedestrianType::ALL
-                .iter()
-                .map(|t| Level0Pedestrian::new(*t, cfg))
-                .collect(),
-            p: [0.25; 4],
-            updates: 0,
-        }
-    }
-
-    fn update(&mut self, prev: &lkmrl_sim::Observation, now: &lkmrl_sim::Observation) {
-        let Some(a) = Action::from_code_f32(now[obs::PED_ACTION]) else {
-            return;
-        };
-        let mut post = [0f32; 4];
-        for (i, m) in self.models.iter().enumerate() {
-            post[i] = m.probabilities(prev)[a.index()].max(0.02);
-        }
-        post[3] = 1.0 / 3.0;
-        let mut sum = 0.0;
-        for (post, p) in post.iter_mut().zip(&self.p) {
-            // switching prior: 2 % of the mass spread uniformly
-            *post *= 0.98 * p + 0.02 / 4.0;
-            sum += *post;
-        }
-        for (p, post) in self.p.iter_mut().zip(&post) {
-            *p = (post / sum).max(1e-4);
-        }
-        let s: f32 = self.p.iter().sum();
-        self.p.iter_mut().for_each(|x| *x /= s);
-        self.updates += 1;
+fn synth_error(dir: &Path, e: impl std::fmt::Display) -> BagError {
+    BagError::Other {
+        path: dir.to_path_buf(),
+        reason: e.to_string(),
     }
 }
 
@@ -146,7 +115,32 @@ pub fn synthesize(
         id_of(LkTopic::EpisodeStatus),
     );
     let mut env = Env::new(cfg);
-    let mut car = Level0Car::new(cfg);
+    let mut inference = InferenceCore::new(
+        BeliefFilter::new(
+            PedestrianType::ALL
+                .iter()
+                .map(|&t| Hypothesis::level0(t, cfg))
+                .chain([Hypothesis::new("level1", Box::new(UniformPedestrian))])
+                .collect(),
+            BeliefConfig::default(),
+            cfg,
+        )
+        .map_err(|e| synth_error(dir, e))?,
+    );
+    let car = CarController::new(
+        CarPolicy::Scripted(Box::new(Level0Car::new(cfg))),
+        cfg,
+        ControllerConfig::default(),
+    )
+    .map_err(|e| synth_error(dir, e))?;
+    let mut policy = PolicyCore::new(
+        car,
+        inference.hypotheses().to_vec(),
+        PolicyCoreConfig {
+            belief_timeout: Duration::from_secs(1),
+            max_belief_lag_steps: 0,
+        },
+    );
     let mut report = SynthReport::default();
     let mut global_step = 0u64;
     let kinds = if opts.pedestrians.is_empty() {
@@ -159,72 +153,30 @@ pub fn synthesize(
         let mut ped = Level0Pedestrian::new(kind, cfg);
         let seed = derive_seed(opts.seed, ep as u64);
         let mut rng = SimRng::seed_from_u64(derive_seed(seed, u64::MAX));
-        let mut belief = MiniBelief::new(cfg);
         let mut o = env.reset(seed);
-        let mut prev = o;
         let mut step = 0u32;
         let mut min_distance = env.clearance();
         loop {
             let t = opts.start_ns + global_step * dt_ns;
             let header = Header::new(time(t), "road");
-            w.write_msg(
-                t_obs,
-                t,
-                &Observation::from_values(header.clone(), ep, step, &o),
-            )?;
-            if step > 0 {
-                belief.update(&prev, &o);
-            }
-            let (best, _) = belief
-                .p
-                .iter()
-                .enumerate()
-                .fold(
-                    (0, f32::MIN),
-                    |acc, (i, &p)| if p > acc.1 { (i, p) } else { acc },
-                );
-            let entropy: f32 = belief.p.iter().map(|&p| -p * p.ln()).sum();
-            w.write_msg(
-                t_bel,
-                t + 200_000,
-                &PedestrianBelief {
-                    header: header.clone(),
-                    episode_id: ep,
-                    step,
-                    hypotheses: HYPOTHESES.iter().map(|s| s.to_string()).collect(),
-                    probabilities: belief.p.to_vec(),
-                    most_likely: HYPOTHESES[best].to_string(),
-                    entropy,
-                    updates: belief.updates,
-                    oracle: false,
-                    note: String::new(),
-                },
-            )?;
-            let d = car.act(&o, &mut rng);
+            let observation = Observation::from_values(header.clone(), ep, step, &o);
+            w.write_msg(t_obs, t, &observation)?;
+            let (belief, _) = inference.on_observation(&observation);
+            let belief = belief.ok_or_else(|| {
+                synth_error(dir, format!("no belief for episode {ep} step {step}"))
+            })?;
+            w.write_msg(t_bel, t + 200_000, &belief)?;
+            let now = Duration::from_nanos(t);
+            policy
+                .on_belief(&belief, now)
+                .map_err(|e| synth_error(dir, e))?;
+            let d = policy.decide(&observation, now);
+            policy.drain_events();
+            let mut command = d.to_command(&observation);
+            command.decision_latency_us = 40.0;
+            w.write_msg(t_cmd, t + 500_000, &command)?;
             let pd = ped.act(&o, &mut rng);
-            let code = d.action.code();
-            w.write_msg(
-                t_cmd,
-                t + 500_000,
-                &ControlCommand {
-                    header: header.clone(),
-                    episode_id: ep,
-                    step,
-                    action: code,
-                    throttle: if code == 1 { 1.0 } else { 0.0 },
-                    brake: if code == -1 { 1.0 } else { 0.0 },
-                    action_probabilities: d.probs,
-                    cola_updates: 0,
-                    safety_override: false,
-                    override_reason: String::new(),
-                    override_kind: ControlCommand::OVERRIDE_NONE,
-                    proposed_action: code,
-                    belief_fallback: false,
-                    decision_latency_us: 40.0,
-                },
-            )?;
-            let r = env.step(d.action, pd.action);
-            prev = o;
+            let r = env.step(d.action(), pd.action);
             o = env.observation();
             min_distance = min_distance.min(env.clearance().max(0.0));
             step += 1;

@@ -14,24 +14,49 @@ fn synthetic_episodes_and_topic_filter() {
     let dir = tmp("synth");
     let bag = synth_bag(&dir, "b", 3, &WriterOptions::default());
     let r = BagReader::open(&bag).unwrap();
-    assert_eq!(r.connections().len(), 4);
-    let per_topic: Vec<u64> = r.connections().iter().map(|c| c.message_count).collect();
-    assert!(per_topic.iter().all(|&n| n == per_topic[0] && n > 0));
+    lkmrl_bags::test_support::check_recording_shaped(&r, &topic_name(LkTopic::ControlCommand));
+}
+
+/// Synthetic commands come from the policy node's core with the shield: the
+/// level-0 car, which collides unshielded, never does here, and the
+/// shield's overrides are marked in the commands.
+#[test]
+fn synthetic_commands_are_shielded() {
+    let dir = tmp("synth_shield");
+    let bag = dir.join("b");
+    let report = lkmrl_bag_tool::synth::synthesize(
+        &bag,
+        &lkmrl_bag_tool::synth::SynthOptions {
+            episodes: 60,
+            ..Default::default()
+        },
+        &WriterOptions::default(),
+        |_| {},
+    )
+    .unwrap();
+    assert_eq!(report.outcomes.len(), 60);
+    assert!(
+        report.outcomes.iter().all(|(_, _, o)| o != "collision"),
+        "{:?}",
+        report.outcomes
+    );
     let command = topic_name(LkTopic::ControlCommand);
-    let only = vec![command.clone()];
-    let n = r
-        .for_each_message::<lkmrl_bags::BagError, _>(Some(&only), |m| {
-            assert_eq!(m.connection.topic, command);
-            Ok(())
-        })
-        .unwrap();
-    assert_eq!(n, per_topic[2]);
-    let sorted = r.read_all_sorted(None).unwrap();
-    assert!(sorted.windows(2).all(|w| w[0].log_time <= w[1].log_time));
-    // Asking for a topic that is not there names it.
-    let e = err_text(r.read_all(Some(&["/nope".to_string()])));
-    assert!(e.contains("/nope") && e.contains("not in the bag"), "{e}");
-    assert!(lkmrl_bags::info::info_text(&r, true).contains("Count: "));
+    let commands: Vec<lkmrl_msgs::ControlCommand> = BagReader::open(&bag)
+        .unwrap()
+        .read_all(Some(&[command]))
+        .unwrap()
+        .iter()
+        .map(|m| lkmrl_msgs::from_cdr(&m.data).unwrap())
+        .collect();
+    let overridden = commands.iter().filter(|c| c.safety_override).count();
+    assert!(
+        overridden > 0,
+        "no shield override in {} commands",
+        commands.len()
+    );
+    assert!(commands.iter().all(
+        |c| c.safety_override == (c.override_kind != lkmrl_msgs::ControlCommand::OVERRIDE_NONE)
+    ));
 }
 
 #[test]

@@ -1,30 +1,17 @@
 //! Helpers shared by the integration tests.
-#![allow(dead_code)]
+#![allow(dead_code, unused_imports)] // each test binary uses a part
 
 use lkmrl_bags::{BagWriter, QosProfile, WriterOptions};
 use lkmrl_msgs::{ControlCommand, EpisodeStatus, Header, Observation, PedestrianBelief, Time};
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicU32, Ordering};
 
 /// A fresh, empty folder under target/tmp (this test binary's folders of
 /// earlier runs are removed at its first call).
 pub fn tmp(name: &str) -> PathBuf {
-    static N: AtomicU32 = AtomicU32::new(0);
-    static CLEAN: std::sync::Once = std::sync::Once::new();
     let base = Path::new(env!("CARGO_TARGET_TMPDIR"))
         .join("lkmrl-bags-tests")
         .join(env!("CARGO_CRATE_NAME"));
-    CLEAN.call_once(|| {
-        let _ = std::fs::remove_dir_all(&base);
-    });
-    let dir = base.join(format!(
-        "{name}-{}-{}",
-        std::process::id(),
-        N.fetch_add(1, Ordering::SeqCst)
-    ));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
-    dir
+    lkmrl_bags::test_support::fresh_dir(&base, name)
 }
 
 /// The node suite's topics, as the tests write them (the storage library
@@ -139,10 +126,4 @@ pub fn mcap_file(bag: &Path) -> PathBuf {
         .expect("an .mcap file")
 }
 
-/// Error text of a result that must fail.
-pub fn err_text<T: std::fmt::Debug, E: std::fmt::Display>(r: Result<T, E>) -> String {
-    match r {
-        Ok(v) => panic!("expected an error, got {v:?}"),
-        Err(e) => e.to_string(),
-    }
-}
+pub use lkmrl_bags::test_support::err_text;
