@@ -1,5 +1,5 @@
 //! YAML read from bag files (metadata.yaml, `offered_qos_profiles`),
-//! checked before serde_yaml sees it. Its parser takes time quadratic in
+//! checked before serde_yaml sees it. Its parser takes time superlinear in
 //! the nesting depth of flow collections (measured with the release
 //! `lkmrl-bag info`: `[[[…]]]` 20 000 deep in metadata.yaml took 0.58 s,
 //! 100 000 deep 39 s), so a corrupt or hostile file could stall a reader;

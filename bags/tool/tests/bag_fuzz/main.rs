@@ -361,6 +361,14 @@ fn fuzzed_bags_give_clear_errors_or_correct_results() {
                             entry,
                             matches!(&outcomes[entry as usize], Outcome::Ok(n) if *n == seed.messages),
                         ),
+                        Expect::ErrorOrAllMessages(entry) => (
+                            entry,
+                            match &outcomes[entry as usize] {
+                                Outcome::Ok(n) => *n == seed.messages,
+                                Outcome::Err(_) => true,
+                                Outcome::Panic(_) => false,
+                            },
+                        ),
                     };
                     if !ok {
                         failures.push(format!(

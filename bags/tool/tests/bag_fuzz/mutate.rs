@@ -75,6 +75,8 @@ pub enum Expect {
     Error(Entry),
     /// Success with every message of the seed.
     AllMessages(Entry),
+    /// An error, or success with every message of the seed.
+    ErrorOrAllMessages(Entry),
 }
 
 /// A seed bag: a bag directory with its storage file.
@@ -642,7 +644,17 @@ fn mcap_crc(
                 seed.layout.chunk_data[rng.random_range(0..seed.layout.chunk_data.len())];
             let at = rng.random_range(start..stop);
             bytes[at] ^= rng.random_range(1..=255u8);
-            expect.push(Expect::Error(Entry::Play));
+            // The last bytes of a compressed chunk can be the frame's
+            // trailer (lz4 end mark and checksum, zstd checksum), which the
+            // reader skips once the chunk's uncompressed size is reached: the
+            // records are then intact, as their CRC proves, and reading them
+            // all is correct. Anywhere else the change must be an error.
+            let compressed = seed.name != "mcap-none";
+            expect.push(if compressed && at + 8 >= stop {
+                Expect::ErrorOrAllMessages(Entry::Play)
+            } else {
+                Expect::Error(Entry::Play)
+            });
             (
                 at as u64,
                 format!("chunk data byte at {at} (chunk data {start}..{stop}), CRC kept"),
