@@ -147,6 +147,13 @@ policy:
       # Slack of the pedestrian-bounds check (m/s for speeds, m for positions);
       # raise it for noisy perception.
       tolerance: 0.001
+      # A pedestrian hidden behind an occluder may step out at up to this
+      # speed (km/h; Euro NCAP's running adult: 8): the shield keeps room to
+      # stop for such a "phantom" at every occluded edge.
+      phantom_speed_kmh: 8.0
+      # Smallest radius of a hidden pedestrian (m; a child): the first line
+      # past an occluder's end on which one can step out.
+      phantom_min_radius_m: 0.2
     # The rule car (base_policy: rule).
     rule:
       # Speed it drives at when the envelope lets it, m/s.

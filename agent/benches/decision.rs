@@ -8,11 +8,11 @@ use criterion::{criterion_group, criterion_main, Criterion};
 use lkmrl_agent::test_support::{random_buffer, random_net};
 use lkmrl_agent::{
     ActionSelection, BeliefConfig, BeliefFilter, CarController, CarPolicy, ColaAdapter, ColaConfig,
-    ControllerConfig, GradientDtype, PolicyAgent, Shield, ShieldConfig,
+    ControllerConfig, GradientDtype, NoBeliefs, PolicyAgent, Shield, ShieldConfig,
 };
 use lkmrl_sim::{
     run_episode_with, Action, Agent, Env, Level0Car, Level0Pedestrian, Observation, PedestrianType,
-    ScenarioConfig, Script, ScriptedPedestrian, SimRng,
+    ScenarioConfig, SceneView, Script, ScriptedPedestrian, SimRng,
 };
 use rand::SeedableRng;
 use std::hint::black_box;
@@ -38,14 +38,17 @@ fn decision(c: &mut Criterion) {
 fn shield(c: &mut Criterion) {
     let cfg = ScenarioConfig::default();
     let s = Shield::new(&cfg, ShieldConfig::default()).unwrap();
-    let stream: Vec<Observation> = dash_stream(16).into_iter().map(|(_, o)| o).collect();
-    let hard: Vec<Observation> = stream
+    let stream: Vec<SceneView> = dash_stream(16)
+        .into_iter()
+        .map(|(_, o)| SceneView::from_observation(&cfg, &o))
+        .collect();
+    let hard: Vec<SceneView> = stream
         .iter()
-        .copied()
         .filter(|o| {
             let v = s.check(o, Action::Accelerate, &[], None);
             v.reason.is_some() || v.plan == Some(lkmrl_sim::Plan::Clear)
         })
+        .cloned()
         .collect();
     assert!(!hard.is_empty());
     let mut g = c.benchmark_group("shield");
@@ -74,7 +77,10 @@ fn controller(c: &mut Criterion) {
         ControllerConfig::default(),
     )
     .unwrap();
-    let stream = dash_stream(16);
+    let stream: Vec<(u32, SceneView)> = dash_stream(16)
+        .into_iter()
+        .map(|(s, o)| (s, SceneView::from_observation(&cfg, &o)))
+        .collect();
     let mut i = 0;
     c.bench_function("decision/controller_shielded", |b| {
         b.iter(|| {
@@ -83,7 +89,7 @@ fn controller(c: &mut Criterion) {
             if *step == 0 {
                 car.begin_episode(i as u64);
             }
-            black_box(car.decide(*step, black_box(o), &[]))
+            black_box(car.decide(*step, black_box(o), &NoBeliefs))
         })
     });
 }

@@ -15,21 +15,24 @@ use lkmrl_sim::{
 };
 use serde::{Deserialize, Serialize};
 use std::fmt;
+use std::sync::Arc;
 
 /// Name of the level-1 pedestrian hypothesis.
 pub const LEVEL1_HYPOTHESIS: &str = "level1";
 
-/// A likelihood model the filter may believe in.
+/// A likelihood model the filter may believe in (shared by the filters of
+/// every pedestrian track: it is pure).
+#[derive(Clone)]
 pub struct Hypothesis {
     name: String,
-    model: Box<dyn Agent + Send + Sync>,
+    model: Arc<dyn Agent + Send + Sync>,
 }
 
 impl Hypothesis {
     pub fn new(name: impl Into<String>, model: Box<dyn Agent + Send + Sync>) -> Self {
         Self {
             name: name.into(),
-            model,
+            model: Arc::from(model),
         }
     }
 
@@ -158,7 +161,7 @@ const CURB_TOLERANCE: f32 = 1e-4;
 
 /// The filter. Call [`reset`](BeliefFilter::reset) at each episode start
 /// and [`update`](BeliefFilter::update) with every observation.
-#[derive(Debug)]
+#[derive(Debug, Clone)]
 pub struct BeliefFilter {
     hypotheses: Vec<Hypothesis>,
     config: BeliefConfig,

@@ -1,17 +1,26 @@
 //! The car's decision: one function for every path that drives the car —
 //! the policy node, the trainer's evaluations, bag playback and the demo.
 //!
-//! observation → input gate → proposal (network adapted by COLA, or the
-//! rule car) → action selection → safety shield → action.
+//! scene → input gate → proposal (network adapted by COLA, or a scripted
+//! car such as the rule car) → action selection → safety shield → action.
+//!
+//! With several pedestrians the networks (trained on the paper's single
+//! pedestrian) see each one as the paper's pedestrian
+//! ([`SceneView::observation`]); [`Combination`] says how their proposals
+//! make one, and COLA adapts from the belief about the most critical
+//! pedestrian. The shield judges the whole scene. `docs/design.md` has the
+//! measured choice.
 
 use crate::{
-    actor_probabilities, ActionSelection, ColaAdapter, ObservationBounds, ObservationError,
-    PolicyNet, Shield, ShieldConfig, ShieldError, ShieldReason,
+    actor_probabilities, ActionSelection, Beliefs, ColaAdapter, ObservationBounds,
+    ObservationError, PolicyNet, Shield, ShieldConfig, ShieldError, ShieldReason,
 };
 use lkmrl_sim::{
-    derive_seed, one_hot, Action, ActionProbs, Agent, Observation, Plan, ScenarioConfig, SimRng,
+    derive_seed, one_hot, Action, ActionProbs, Envelope, Observation, Plan, ScenarioConfig,
+    SceneCar, SceneView, SimRng,
 };
 use rand::SeedableRng;
+use serde::{Deserialize, Serialize};
 use std::fmt;
 
 /// What proposes the car's action.
@@ -26,7 +35,7 @@ pub enum CarPolicy {
     /// A scripted car from the sim crate: the rule car
     /// ([`lkmrl_sim::RuleCar`]) or the paper's level-0 car. It picks its
     /// own action (the action selection does not apply).
-    Scripted(Box<dyn Agent + Send>),
+    Scripted(Box<dyn SceneCar + Send>),
 }
 
 impl fmt::Debug for CarPolicy {
@@ -41,6 +50,28 @@ impl fmt::Debug for CarPolicy {
     }
 }
 
+/// How a network's proposals for several pedestrians make one action.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Combination {
+    /// Each pedestrian's proposal is drawn; the most cautious one wins
+    /// (BRAKE before CRUISE before ACCELERATE).
+    #[default]
+    MostRestrictive,
+    /// Only the most critical pedestrian's proposal counts (smallest time
+    /// to conflict, see [`CarController::critical`]).
+    MostCritical,
+}
+
+impl Combination {
+    pub fn name(self) -> &'static str {
+        match self {
+            Combination::MostRestrictive => "most_restrictive",
+            Combination::MostCritical => "most_critical",
+        }
+    }
+}
+
 /// Settings of a [`CarController`] besides its policy.
 #[derive(Debug, Clone, PartialEq)]
 pub struct ControllerConfig {
@@ -51,6 +82,8 @@ pub struct ControllerConfig {
     pub cola_seed: u64,
     /// The safety shield; `None` drives unshielded (for comparisons only).
     pub shield: Option<ShieldConfig>,
+    /// How several pedestrians' proposals combine.
+    pub combination: Combination,
 }
 
 impl Default for ControllerConfig {
@@ -60,6 +93,7 @@ impl Default for ControllerConfig {
             seed: 0,
             cola_seed: 0,
             shield: Some(ShieldConfig::default()),
+            combination: Combination::default(),
         }
     }
 }
@@ -92,7 +126,7 @@ impl Override {
         matches!(self, Override::Shield(_))
     }
 
-    /// True when the pedestrian was observed outside the assumed bounds.
+    /// True when a pedestrian was observed outside the assumed bounds.
     pub fn is_assumption_violation(&self) -> bool {
         matches!(self, Override::Shield(ShieldReason::AssumptionViolation(_)))
     }
@@ -131,7 +165,8 @@ pub struct CarDecision {
     /// The policy's choice before the shield (`None`: the input gate
     /// refused the observation and no policy ran).
     pub proposed: Option<Action>,
-    /// The policy's action distribution (one-hot BRAKE when refused).
+    /// The policy's action distribution (one-hot BRAKE when refused; with
+    /// several pedestrians, the one whose proposal won).
     pub probs: ActionProbs,
     /// Why `action` differs from the proposal, if it was replaced.
     pub override_reason: Option<Override>,
@@ -139,19 +174,42 @@ pub struct CarDecision {
     pub plan: Option<Plan>,
     /// COLA updates applied to the actor so far this episode.
     pub cola_updates: u32,
+    /// Track of the most critical pedestrian (the one COLA adapts to).
+    pub critical_track: Option<u32>,
+}
+
+impl CarDecision {
+    /// BRAKE on an observation refused before any policy ran.
+    pub fn refused(reason: Override, cola_updates: u32) -> Self {
+        Self {
+            action: Action::Decelerate,
+            proposed: None,
+            probs: one_hot(Action::Decelerate),
+            override_reason: Some(reason),
+            plan: None,
+            cola_updates,
+            critical_track: None,
+        }
+    }
 }
 
 /// The car's decision core. Call [`begin_episode`](CarController::begin_episode)
 /// at each episode start and [`decide`](CarController::decide) every step.
-/// Allocates nothing per decision.
+/// Allocates nothing per decision (with up to the capacity its scratch was
+/// built with; more pedestrians grow it once).
 #[derive(Debug)]
 pub struct CarController {
     policy: CarPolicy,
     config: ControllerConfig,
+    scenario: ScenarioConfig,
     shield: Option<Shield>,
+    /// Zones and bands for the criticality order (the shield's geometry).
+    envelope: Envelope,
     bounds: ObservationBounds,
     rng: SimRng,
     cola_rng: SimRng,
+    /// Per-pedestrian observations of the current step.
+    observations: Vec<Observation>,
 }
 
 impl CarController {
@@ -165,12 +223,16 @@ impl CarController {
             .clone()
             .map(|c| Shield::new(scenario, c))
             .transpose()?;
+        let margin = config.shield.as_ref().map_or(0.0, |c| c.margin_m);
         Ok(Self {
             policy,
             shield,
+            envelope: Envelope::new(scenario, margin),
             bounds: ObservationBounds::from_scenario(scenario),
             rng: SimRng::seed_from_u64(config.seed),
             cola_rng: SimRng::seed_from_u64(config.cola_seed),
+            scenario: scenario.clone(),
+            observations: Vec::with_capacity(lkmrl_sim::MAX_PEDESTRIANS),
             config,
         })
     }
@@ -181,6 +243,10 @@ impl CarController {
 
     pub fn config(&self) -> &ControllerConfig {
         &self.config
+    }
+
+    pub fn scenario(&self) -> &ScenarioConfig {
+        &self.scenario
     }
 
     pub fn shield(&self) -> Option<&Shield> {
@@ -197,7 +263,7 @@ impl CarController {
 
     /// Episode start: reseeds both generators from `episode`, puts COLA
     /// back to the base actor (a scripted car to its start) and clears the
-    /// shield's held commands.
+    /// shield's held commands and memory.
     pub fn begin_episode(&mut self, episode: u64) {
         self.rng = SimRng::seed_from_u64(derive_seed(self.config.seed, episode));
         self.cola_rng = SimRng::seed_from_u64(derive_seed(self.config.cola_seed, episode));
@@ -217,46 +283,64 @@ impl CarController {
             .map_or(0, |c| c.stats().updates_applied.min(u32::MAX as u64) as u32)
     }
 
-    /// The action for `observation`, the episode's step `step`, with
-    /// `belief` over COLA's hypotheses (ignored without COLA; a belief of
-    /// another length skips this step's COLA update).
-    pub fn decide(&mut self, step: u32, observation: &Observation, belief: &[f32]) -> CarDecision {
-        if let Err(e) = self.bounds.validate(observation) {
+    /// Index (in `view.pedestrians`) of the most critical pedestrian: the
+    /// smallest time to conflict, the later of the car's time to reach the
+    /// pedestrian's conflict zone at its current speed (at least 0.5 m/s)
+    /// and the pedestrian's time to reach the lane band at its top speed;
+    /// pedestrians that can no longer conflict (or walkers beside the lane)
+    /// come last. Ties: the first.
+    pub fn critical(&self, view: &SceneView) -> Option<usize> {
+        let car = self.envelope.car_point(view);
+        let (_, top_speed) = self.envelope.pedestrian_speed_range();
+        let time = |i: usize| -> f32 {
+            let Some(reach) = self.envelope.observed(&view.pedestrians[i]) else {
+                return f32::INFINITY;
+            };
+            if self.envelope.settled(&car, &reach) {
+                return f32::INFINITY;
+            }
+            let (zone_lo, _) = reach.zone();
+            let t_car = (zone_lo - car.x).max(0.0) / car.speed.max(0.5);
+            let t_ped = self.envelope.distance_to_band(&reach) / top_speed;
+            t_car.max(t_ped)
+        };
+        (0..view.pedestrians.len()).min_by(|&a, &b| time(a).total_cmp(&time(b)))
+    }
+
+    /// The action for the episode's step `step` in `view`, with `beliefs`
+    /// over COLA's hypotheses per pedestrian of the view (same order; an
+    /// empty or missing one, or one of another length, skips this step's
+    /// COLA update).
+    pub fn decide(
+        &mut self,
+        step: u32,
+        view: &SceneView,
+        beliefs: &(impl Beliefs + ?Sized),
+    ) -> CarDecision {
+        self.observations.clear();
+        if view.pedestrians.is_empty() {
+            self.observations.push(view.empty_road_observation());
+        }
+        for i in 0..view.pedestrians.len() {
+            self.observations.push(view.observation(&self.scenario, i));
+        }
+        if let Some(e) = self
+            .observations
+            .iter()
+            .find_map(|o| self.bounds.validate(o).err())
+        {
             if let Some(s) = self.shield.as_mut() {
                 s.note_issued(Action::Decelerate);
             }
-            return CarDecision {
-                action: Action::Decelerate,
-                proposed: None,
-                probs: one_hot(Action::Decelerate),
-                override_reason: Some(Override::InvalidObservation(e)),
-                plan: None,
-                cola_updates: self.cola_updates(),
-            };
+            return CarDecision::refused(Override::InvalidObservation(e), self.cola_updates());
         }
-        let (probs, scripted) = match &mut self.policy {
-            CarPolicy::Network { net, cola: None } => (net.probabilities(observation), None),
-            CarPolicy::Network { net, cola: Some(c) } => {
-                if belief.len() == c.hypothesis_count() {
-                    c.on_step(step, belief, &mut self.cola_rng);
-                }
-                let probs = actor_probabilities(c.params(), net.normalization(), observation);
-                (probs, None)
-            }
-            CarPolicy::Scripted(agent) => {
-                let d = agent.act(observation, &mut self.rng);
-                (d.probs, Some(d.action))
-            }
-        };
+        let critical = self.critical(view);
+        let (probs, proposed) = self.propose(step, view, critical, beliefs);
         let finite = probs.iter().all(|p| p.is_finite());
-        let proposed = match scripted {
-            _ if !finite => Action::Decelerate,
-            Some(action) => action,
-            None => self.config.selection.select(&probs, &mut self.rng),
-        };
+        let proposed = if finite { proposed } else { Action::Decelerate };
         let (action, plan, shield_reason) = match self.shield.as_mut() {
             Some(s) => {
-                let v = s.filter(observation, proposed);
+                let v = s.filter(step, view, proposed);
                 (v.action, v.plan, v.reason)
             }
             None => (proposed, None, None),
@@ -273,6 +357,51 @@ impl CarController {
             override_reason,
             plan,
             cola_updates: self.cola_updates(),
+            critical_track: critical.map(|i| view.pedestrians[i].track),
         }
+    }
+
+    /// The policy's distribution and proposal before the shield.
+    fn propose(
+        &mut self,
+        step: u32,
+        view: &SceneView,
+        critical: Option<usize>,
+        beliefs: &(impl Beliefs + ?Sized),
+    ) -> (ActionProbs, Action) {
+        // Observation index of the critical pedestrian (0 on an empty road).
+        let focus = critical.unwrap_or(0);
+        let actor = match &mut self.policy {
+            CarPolicy::Scripted(agent) => {
+                let d = agent.act(view, &mut self.rng);
+                return (d.probs, d.action);
+            }
+            CarPolicy::Network { net, cola: None } => (net.actor_params(), net.normalization()),
+            CarPolicy::Network { net, cola: Some(c) } => {
+                let belief = critical.map_or(&[][..], |i| beliefs.of(i));
+                if belief.len() == c.hypothesis_count() {
+                    c.on_step(step, belief, &mut self.cola_rng);
+                }
+                (c.params(), net.normalization())
+            }
+        };
+        let (params, norm) = actor;
+        let selection = self.config.selection;
+        let candidates: &[Observation] = match self.config.combination {
+            Combination::MostCritical => &self.observations[focus..=focus],
+            Combination::MostRestrictive => &self.observations,
+        };
+        let mut best: Option<(ActionProbs, Action)> = None;
+        for o in candidates {
+            let probs = actor_probabilities(params, norm, o);
+            if !probs.iter().all(|p| p.is_finite()) {
+                return (probs, Action::Decelerate);
+            }
+            let a = selection.select(&probs, &mut self.rng);
+            if best.is_none_or(|(_, b)| a.code() < b.code()) {
+                best = Some((probs, a));
+            }
+        }
+        best.expect("at least one observation")
     }
 }

@@ -30,13 +30,16 @@ pub mod shield;
 mod tensor_file;
 #[cfg(feature = "test-support")]
 pub mod test_support;
+mod track_beliefs;
 
 pub use belief::{
     BeliefConfig, BeliefError, BeliefFilter, BeliefUpdate, Hypothesis, SkipReason,
     LEVEL1_HYPOTHESIS,
 };
 pub use cola::{ColaAdapter, ColaConfig, ColaError, ColaStats, MixRule};
-pub use controller::{CarController, CarDecision, CarPolicy, ControllerConfig, Override};
+pub use controller::{
+    CarController, CarDecision, CarPolicy, Combination, ControllerConfig, Override,
+};
 pub use gradient_buffer::{
     GradientBuffer, GradientBufferError, GradientBufferWriter, GradientDtype, HypothesisGradients,
     GRADIENT_BUFFER_FORMAT, GRADIENT_BUFFER_VERSION,
@@ -54,6 +57,7 @@ pub use observation::{
 pub use online_car::OnlineCar;
 pub use policy::{ActionSelection, PolicyAgent};
 pub use shield::{
-    AssumptionViolation, Shield, ShieldConfig, ShieldError, ShieldReason, ShieldVerdict,
+    AssumptionViolation, Shield, ShieldConfig, ShieldError, ShieldReason, ShieldVerdict, MAX_TRACKS,
 };
 pub use tensor_file::TensorFileError;
+pub use track_beliefs::{Beliefs, NoBeliefs, TrackBeliefs, TrackConfig};

@@ -8,7 +8,7 @@ use lkmrl_agent::test_support;
 use lkmrl_agent::{
     BeliefConfig, BeliefFilter, CarController, CarPolicy, ColaAdapter, ColaConfig, ColaError,
     ControllerConfig, GradientBuffer, GradientBufferError, GradientBufferWriter, GradientDtype,
-    MixRule, OnlineCar,
+    MixRule, OnlineCar, TrackBeliefs, TrackConfig,
 };
 use lkmrl_sim::{
     Action, Agent, Env, Level0Pedestrian, Outcome, PedestrianType, ScenarioConfig, SimRng,
@@ -470,7 +470,10 @@ fn cola_car_runs_in_the_simulator() {
             ..ColaConfig::default()
         };
         let adapter = ColaAdapter::new(net.actor_params(), buffer.clone(), &names, config).unwrap();
-        OnlineCar::new(controller(Some(adapter)), Some(belief))
+        OnlineCar::new(
+            controller(Some(adapter)),
+            Some(TrackBeliefs::new(belief, TrackConfig::default())),
+        )
     };
     let mut ped = Level0Pedestrian::new(PedestrianType::Type2, &cfg);
     let mut base = OnlineCar::new(controller(None), None);
@@ -482,9 +485,9 @@ fn cola_car_runs_in_the_simulator() {
     }
     let mut adapting = make(1.0);
     adapting
-        .filter_mut()
+        .beliefs_mut()
         .unwrap()
-        .set_oracle(Some("level0_type2"))
+        .set_oracle(0, Some("level0_type2"))
         .unwrap();
     let (_, steps, _, _) = drive(&mut adapting, &mut ped, &cfg, 0);
     let adapter = adapting.controller().cola().unwrap();

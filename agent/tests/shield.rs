@@ -5,7 +5,7 @@
 
 use lkmrl_agent::{AssumptionViolation, Shield, ShieldConfig, ShieldReason};
 use lkmrl_sim::{
-    car_step, obs, Action, Env, Observation, Plan, ScenarioConfig, WorldState, OBS_DIM,
+    car_step, obs, Action, Env, Observation, Plan, ScenarioConfig, SceneView, WorldState, OBS_DIM,
 };
 
 const ALL: [Action; 3] = [Action::Decelerate, Action::Cruise, Action::Accelerate];
@@ -46,7 +46,7 @@ fn brakes_on_a_collision_course() {
     // the 0.05 m margin); cruising one more step would end at 27.65 m.
     let o = observe(&cfg, 17.4, 10.0, -1.75, 0.0);
     for proposed in [Action::Accelerate, Action::Cruise] {
-        let v = s.check(&o, proposed, &[], None);
+        let v = s.check(&SceneView::from_observation(&cfg, &o), proposed, &[], None);
         assert_eq!(v.action, Action::Decelerate, "{proposed:?}");
         assert_eq!(
             v.reason,
@@ -57,7 +57,12 @@ fn brakes_on_a_collision_course() {
         );
         assert!(v.reason.unwrap().to_string().starts_with("shield: "));
     }
-    let v = s.check(&o, Action::Decelerate, &[], None);
+    let v = s.check(
+        &SceneView::from_observation(&cfg, &o),
+        Action::Decelerate,
+        &[],
+        None,
+    );
     assert_eq!((v.action, v.reason), (Action::Decelerate, None));
 }
 
@@ -77,7 +82,7 @@ fn passes_the_policy_when_nothing_can_conflict() {
     ];
     for (name, o) in cases {
         for a in ALL {
-            let v = s.check(&o, a, &[], None);
+            let v = s.check(&SceneView::from_observation(&cfg, &o), a, &[], None);
             assert_eq!((v.action, v.reason), (a, None), "{name}: {a:?}");
         }
     }
@@ -101,7 +106,12 @@ fn accelerates_through_when_it_is_too_late_to_stop() {
             && env.admits(&state, Action::Decelerate, &[]).is_none()
         {
             found += 1;
-            let v = s.check(&o, Action::Decelerate, &[], None);
+            let v = s.check(
+                &SceneView::from_observation(&cfg, &o),
+                Action::Decelerate,
+                &[],
+                None,
+            );
             assert_eq!(v.action, Action::Accelerate);
             assert_eq!(
                 v.reason,
@@ -133,11 +143,21 @@ fn pedestrians_outside_the_bounds_are_assumption_violations() {
         o
     };
     assert_eq!(
-        s.check(&with(&|_| {}), Action::Accelerate, &[], None)
-            .reason,
+        s.check(
+            &SceneView::from_observation(&cfg, &with(&|_| {})),
+            Action::Accelerate,
+            &[],
+            None
+        )
+        .reason,
         None
     );
-    let violation = |o: &Observation| match s.check(o, Action::Accelerate, &[], None) {
+    let violation = |o: &Observation| match s.check(
+        &SceneView::from_observation(&cfg, o),
+        Action::Accelerate,
+        &[],
+        None,
+    ) {
         v if v.action == Action::Decelerate => match v.reason {
             Some(ShieldReason::AssumptionViolation(a)) => Some(a),
             _ => None,
@@ -169,7 +189,12 @@ fn pedestrians_outside_the_bounds_are_assumption_violations() {
     // Non-finite values are never trusted.
     for i in 0..OBS_DIM {
         let nan = with(&|o| o[i] = f32::NAN);
-        let v = s.check(&nan, Action::Accelerate, &[], None);
+        let v = s.check(
+            &SceneView::from_observation(&cfg, &nan),
+            Action::Accelerate,
+            &[],
+            None,
+        );
         // The shield reads the current positions and speeds and the
         // pedestrian's t-1 position and speed; the rest is the input gate's.
         let read = [0, 1, 2, 3, obs::PREVIOUS + 1, obs::PREVIOUS + 3];
@@ -218,7 +243,10 @@ fn stopping_is_decided_in_the_simulators_discrete_time() {
         let x = cfg.car.destination_x - o[obs::CAR_DISTANCE];
         for a in [Action::Cruise, Action::Accelerate] {
             let truth = stop_point(x, v, a) < zone_lo;
-            let admitted = s.check(&o, a, &[], None).action == a;
+            let admitted = s
+                .check(&SceneView::from_observation(&cfg, &o), a, &[], None)
+                .action
+                == a;
             assert_eq!(admitted, truth, "x {x}, v {v}, {a:?}");
             agree += 1;
             let (x1, v1) = car_step(&cfg, x, v, a);
@@ -267,7 +295,11 @@ fn latency_makes_the_shield_more_conservative() {
         let admitted: Vec<bool> = shields
             .iter()
             .enumerate()
-            .map(|(k, s)| s.check(&o, a, &held[..k], None).reason.is_none())
+            .map(|(k, s)| {
+                s.check(&SceneView::from_observation(&cfg, &o), a, &held[..k], None)
+                    .reason
+                    .is_none()
+            })
             .collect();
         for k in 1..admitted.len() {
             assert!(

@@ -21,12 +21,12 @@ mod common;
 
 use lkmrl_agent::test_support::{self, report_totals};
 use lkmrl_agent::{
-    load_model, ActionSelection, CarController, CarPolicy, ControllerConfig, Override, PolicyNet,
-    ShieldConfig, ShieldReason,
+    load_model, ActionSelection, CarController, CarPolicy, ControllerConfig, NoBeliefs, Override,
+    PolicyNet, ShieldConfig, ShieldReason,
 };
 use lkmrl_sim::{
-    car_step, derive_seed, Action, Agent, Env, GreedyAdversary, Outcome, ScenarioConfig, Script,
-    ScriptedPedestrian, SimRng, UniformPedestrian, WorldState,
+    car_step, derive_seed, Action, Agent, Env, GreedyAdversary, Outcome, ScenarioConfig, SceneView,
+    Script, ScriptedPedestrian, SimRng, UniformPedestrian, WorldState,
 };
 use rand::{Rng, SeedableRng};
 use std::path::Path;
@@ -152,6 +152,7 @@ fn run_range(cfg: &ScenarioConfig, states: std::ops::Range<u64>) -> (Totals, Vec
         .collect();
     let n = policies.len();
     let mut env = Env::new(cfg);
+    let mut view = SceneView::default();
     let mut totals = Totals::default();
     let mut failures = Vec::new();
     for i in states {
@@ -177,7 +178,8 @@ fn run_range(cfg: &ScenarioConfig, states: std::ops::Range<u64>) -> (Totals, Vec
             let mut o = env.observation();
             let mut step = 0;
             let outcome = loop {
-                let d = car.decide(step, &o, &[]);
+                view.set_from_observation(cfg, &o);
+                let d = car.decide(step, &view, &NoBeliefs);
                 match d.override_reason {
                     Some(Override::Shield(ShieldReason::NoSafeAction { .. })) => {
                         totals.no_safe_action += 1

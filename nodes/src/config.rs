@@ -494,6 +494,10 @@ pub struct SafetyParams {
     pub margin_m: f32,
     /// Slack of the pedestrian bounds check (m/s, m).
     pub tolerance: f32,
+    /// Fastest a hidden pedestrian may step out from behind an occluder, km/h.
+    pub phantom_speed_kmh: f32,
+    /// Smallest radius of a hidden pedestrian, m.
+    pub phantom_min_radius_m: f32,
 }
 
 impl Default for SafetyParams {
@@ -504,6 +508,8 @@ impl Default for SafetyParams {
             latency_steps: d.latency_steps,
             margin_m: d.margin_m,
             tolerance: d.tolerance,
+            phantom_speed_kmh: d.phantom_speed_kmh,
+            phantom_min_radius_m: d.phantom_min_radius_m,
         }
     }
 }
@@ -515,6 +521,8 @@ impl SafetyParams {
             latency_steps: self.latency_steps,
             margin_m: self.margin_m,
             tolerance: self.tolerance,
+            phantom_speed_kmh: self.phantom_speed_kmh,
+            phantom_min_radius_m: self.phantom_min_radius_m,
         })
     }
 }

@@ -17,7 +17,7 @@ use lkmrl_agent::{
     PolicyNet, Role, ShieldReason,
 };
 use lkmrl_msgs::{ControlCommand, Observation as ObservationMsg, PedestrianBelief};
-use lkmrl_sim::{one_hot, Action, RuleCar};
+use lkmrl_sim::{Action, RuleCar, SceneView};
 use std::time::Duration;
 
 /// Settings of [`PolicyCore`] besides the controller.
@@ -242,6 +242,8 @@ pub struct PolicyCore {
     episode_cola_updates: u32,
     counts: PolicyCounts,
     events: Vec<PolicyEvent>,
+    /// The view of the observation being decided (reused).
+    view: SceneView,
 }
 
 impl PolicyCore {
@@ -264,6 +266,7 @@ impl PolicyCore {
             episode_cola_updates: 0,
             counts: PolicyCounts::default(),
             events: Vec::with_capacity(8),
+            view: SceneView::with_capacity(),
         }
     }
 
@@ -464,7 +467,9 @@ impl PolicyCore {
             (BeliefUse::Fresh { .. }, Some(b)) => &b.probs,
             _ => &self.prior,
         };
-        let decision = self.controller.decide(obs.step, &values, belief);
+        self.view
+            .set_from_observation(self.controller.scenario(), &values);
+        let decision = self.controller.decide(obs.step, &self.view, &[belief][..]);
         self.count(obs, &decision);
         let d = PolicyDecision {
             decision,
@@ -488,14 +493,7 @@ impl PolicyCore {
             latest_step,
         };
         self.counts.out_of_order += 1;
-        let decision = CarDecision {
-            action: Action::Decelerate,
-            proposed: None,
-            probs: one_hot(Action::Decelerate),
-            override_reason: Some(reason),
-            plan: None,
-            cola_updates: self.controller.cola_updates(),
-        };
+        let decision = CarDecision::refused(reason, self.controller.cola_updates());
         self.count(obs, &decision);
         PolicyDecision {
             decision,
@@ -612,6 +610,7 @@ pub fn build(p: &PolicyParams) -> anyhow::Result<PolicyCore> {
             seed: p.seed,
             cola_seed: p.cola.seed,
             shield,
+            ..ControllerConfig::default()
         },
     )?;
     Ok(PolicyCore::new(

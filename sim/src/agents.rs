@@ -3,7 +3,8 @@
 //! (in `lkmrl-agent`) implement the same trait.
 
 use crate::{
-    obs, sample_action, Action, ActionProbs, Envelope, Observation, ScenarioConfig, SimRng,
+    obs, sample_action, Action, ActionProbs, Envelope, Observation, PhantomBounds, ReachSet,
+    ScenarioConfig, SceneView, SimRng,
 };
 use serde::{Deserialize, Serialize};
 
@@ -49,6 +50,30 @@ impl<A: Agent + ?Sized> Agent for Box<A> {
     }
     fn act(&mut self, observation: &Observation, rng: &mut SimRng) -> Decision {
         (**self).act(observation, rng)
+    }
+}
+
+/// A car that decides on the whole scene: the scripted cars (the rule car,
+/// the paper's level-0 car). Learned cars decide through
+/// `lkmrl_agent::CarController`, which takes these as base policies too.
+pub trait SceneCar {
+    /// Short stable name, e.g. `rule_car`.
+    fn name(&self) -> &str;
+
+    /// Called at the start of every episode.
+    fn reset(&mut self) {}
+
+    /// This step's action (with its distribution) in `view`.
+    fn act(&mut self, view: &SceneView, rng: &mut SimRng) -> Decision;
+}
+
+/// The deterministic choice `action` as a [`Decision`], drawn like any
+/// other so every car consumes its random stream alike.
+fn scripted(action: Action, rng: &mut SimRng) -> Decision {
+    let probs = one_hot(action);
+    Decision {
+        action: sample_action(&probs, rng),
+        probs,
     }
 }
 
@@ -197,6 +222,16 @@ impl Agent for Level0Car {
     }
 }
 
+impl SceneCar for Level0Car {
+    fn name(&self) -> &str {
+        "level0_car"
+    }
+
+    fn act(&mut self, view: &SceneView, rng: &mut SimRng) -> Decision {
+        scripted(self.hold.action(view.car.speed), rng)
+    }
+}
+
 /// Settings of [`RuleCar`].
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -222,10 +257,15 @@ impl Default for RuleCarConfig {
 /// lane while the car is in the crossing zone), take the envelope's
 /// fallback — BRAKE, or ACCELERATE once committed to clearing the crossing.
 /// Uses the 12 observation values only; deterministic.
+///
+/// Over a scene it keeps every seen pedestrian and every phantom behind
+/// the occluders clear at once, as the shield does (without the shield's
+/// memory of pedestrians no longer seen).
 #[derive(Debug, Clone, PartialEq)]
 pub struct RuleCar {
     hold: HoldSpeed,
     envelope: Envelope,
+    phantoms: PhantomBounds,
 }
 
 impl RuleCar {
@@ -234,30 +274,41 @@ impl RuleCar {
         Self {
             hold: HoldSpeed::new(rule.target_speed, c.acceleration, c.braking, cfg.dt),
             envelope: Envelope::new(cfg, rule.margin),
+            phantoms: PhantomBounds::default(),
         }
     }
 
-    /// The rule's action in `observation`.
-    #[inline]
-    pub fn action(&self, observation: &Observation) -> Action {
-        let state = self.envelope.state(observation);
-        let wanted = self.hold.action(state.car_speed);
-        if self.envelope.admits(&state, wanted, &[]).is_some() {
+    /// With phantoms placed by `bounds` (the shield's, by default its defaults).
+    pub fn with_phantoms(mut self, bounds: PhantomBounds) -> Self {
+        self.phantoms = bounds;
+        self
+    }
+
+    /// The rule's action over a scene.
+    pub fn scene_action(&self, view: &SceneView) -> Action {
+        let car = self.envelope.car_point(view);
+        let wanted = self.hold.action(car.speed);
+        let mut reach = ReachSet::new();
+        if !reach.add_observed(&self.envelope, view) {
+            return Action::Decelerate;
+        }
+        reach.add_phantoms(&self.envelope, view, &self.phantoms);
+        let peds = reach.as_slice();
+        if self.envelope.admits_all(&car, peds, wanted, &[]).is_some() {
             return wanted;
         }
         self.envelope
-            .fallback(&state, &[])
+            .fallback_all(&car, peds, &[])
             .map_or(Action::Decelerate, |(action, _)| action)
     }
 }
 
-impl Agent for RuleCar {
+impl SceneCar for RuleCar {
     fn name(&self) -> &str {
         "rule_car"
     }
 
-    #[inline]
-    fn probabilities(&self, observation: &Observation) -> ActionProbs {
-        one_hot(self.action(observation))
+    fn act(&mut self, view: &SceneView, rng: &mut SimRng) -> Decision {
+        scripted(self.scene_action(view), rng)
     }
 }

@@ -2,7 +2,11 @@
 //! spec's values as defaults. Files are YAML; missing fields take defaults,
 //! unknown fields are refused (a typo must not silently become a default).
 
+use crate::scene::{Curb, Motion, MAX_OCCLUDERS, MAX_PEDESTRIANS};
+use crate::{PedestrianType, Script};
 use serde::{Deserialize, Serialize};
+use std::borrow::Cow;
+use std::fmt;
 use std::path::{Path, PathBuf};
 
 /// Why a scenario configuration was refused.
@@ -18,8 +22,13 @@ pub enum ConfigError {
         origin: String,
         source: serde_yaml::Error,
     },
-    #[error("invalid scenario config: `{field}` {reason}")]
-    Invalid { field: &'static str, reason: String },
+    #[error("invalid scenario config{origin}: `{field}` {reason}")]
+    Invalid {
+        /// `" (file.yaml)"` when the config came from a file, else empty.
+        origin: String,
+        field: Cow<'static, str>,
+        reason: String,
+    },
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -35,6 +44,138 @@ pub struct ScenarioConfig {
     pub level0: Level0Config,
     pub car_reward: CarReward,
     pub pedestrian_reward: PedestrianReward,
+    /// The pedestrians of a scene; empty: the SPEC's one pedestrian,
+    /// crossing from the near curb at `pedestrian.crossing_x` with the
+    /// model the runner gives each episode.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub pedestrians: Vec<PedestrianSpec>,
+    /// Parked vehicles beside the lane that hide pedestrians.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub occluders: Vec<OccluderSpec>,
+}
+
+/// Who a pedestrian of a scene is: its behaviour, by the names used in
+/// configs, messages and reports.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(try_from = "String", into = "String")]
+pub enum PedestrianModel {
+    /// A paper's level-0 type (`level0_type1` .. `level0_type3`).
+    Level0(PedestrianType),
+    /// The trained level-1 pedestrian (`level1`; the runner supplies its network).
+    Level1,
+    /// [`crate::GreedyAdversary`] (`adversary_greedy`).
+    Adversary,
+    /// [`crate::UniformPedestrian`] (`random_uniform`).
+    Uniform,
+    /// A [`Script`] (`scripted_dash`, ...).
+    Script(Script),
+}
+
+impl PedestrianModel {
+    pub fn name(self) -> &'static str {
+        match self {
+            PedestrianModel::Level0(t) => t.name(),
+            PedestrianModel::Level1 => "level1",
+            PedestrianModel::Adversary => "adversary_greedy",
+            PedestrianModel::Uniform => "random_uniform",
+            PedestrianModel::Script(s) => s.name(),
+        }
+    }
+
+    pub fn from_name(name: &str) -> Option<Self> {
+        if let Some(t) = PedestrianType::from_name(name) {
+            return Some(PedestrianModel::Level0(t));
+        }
+        if let Some(s) = Script::ALL.into_iter().find(|s| s.name() == name) {
+            return Some(PedestrianModel::Script(s));
+        }
+        match name {
+            "level1" => Some(PedestrianModel::Level1),
+            "adversary_greedy" => Some(PedestrianModel::Adversary),
+            "random_uniform" => Some(PedestrianModel::Uniform),
+            _ => None,
+        }
+    }
+
+    /// Every model name, for error messages.
+    pub fn names() -> Vec<&'static str> {
+        let mut v: Vec<&'static str> = PedestrianType::ALL.iter().map(|t| t.name()).collect();
+        v.extend(["level1", "adversary_greedy", "random_uniform"]);
+        v.extend(Script::ALL.iter().map(|s| s.name()));
+        v
+    }
+}
+
+impl fmt::Display for PedestrianModel {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl TryFrom<String> for PedestrianModel {
+    type Error = String;
+    fn try_from(name: String) -> Result<Self, String> {
+        Self::from_name(&name).ok_or_else(|| {
+            format!(
+                "unknown pedestrian model `{name}`; known: {}",
+                Self::names().join(", ")
+            )
+        })
+    }
+}
+
+impl From<PedestrianModel> for String {
+    fn from(m: PedestrianModel) -> String {
+        m.name().to_string()
+    }
+}
+
+/// One pedestrian of a scene file.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PedestrianSpec {
+    /// Its behaviour; omitted: the model the runner gives the episode.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub model: Option<PedestrianModel>,
+    /// `{crossing: {x, from: near|far}}` or
+    /// `{along: {x, y, direction: with_traffic|against_traffic}}`.
+    pub motion: Motion,
+    /// Start delay, s; omitted: drawn from `U(0, pedestrian.start_delay_max)`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub start_delay: Option<f32>,
+    /// Disk radius, m; omitted: `pedestrian.radius` (a child is smaller).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub radius: Option<f32>,
+    /// Speed along its line when it starts, m/s; omitted: 0.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub initial_speed: Option<f32>,
+}
+
+impl PedestrianSpec {
+    /// The SPEC's pedestrian: crossing from the near curb at
+    /// `pedestrian.crossing_x`, the runner's model, everything else default.
+    pub fn spec_default(cfg: &ScenarioConfig) -> Self {
+        Self {
+            model: None,
+            motion: Motion::Crossing {
+                x: cfg.pedestrian.crossing_x,
+                from: Curb::Near,
+            },
+            start_delay: None,
+            radius: None,
+            initial_speed: None,
+        }
+    }
+}
+
+/// A parked vehicle beside the lane: an axis-aligned box, m.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct OccluderSpec {
+    pub x_min: f32,
+    pub x_max: f32,
+    pub y_min: f32,
+    pub y_max: f32,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -86,6 +227,9 @@ pub struct PedestrianConfig {
     pub deceleration: f32,
     /// Wait at the curb for `U(0, start_delay_max)` s before leaving; 0 disables.
     pub start_delay_max: f32,
+    /// Slowest speed of a pedestrian walking along the road, m/s (0: walkers
+    /// slow down and stop but never walk backwards).
+    pub along_min_speed: f32,
 }
 
 /// The paper's level-0 agents.
@@ -149,6 +293,8 @@ impl Default for ScenarioConfig {
             level0: Level0Config::default(),
             car_reward: CarReward::default(),
             pedestrian_reward: PedestrianReward::default(),
+            pedestrians: Vec::new(),
+            occluders: Vec::new(),
         }
     }
 }
@@ -189,6 +335,7 @@ impl Default for PedestrianConfig {
             acceleration: 1.0,
             deceleration: 1.0,
             start_delay_max: 1.5,
+            along_min_speed: 0.0,
         }
     }
 }
@@ -238,18 +385,23 @@ impl Default for PedestrianReward {
     }
 }
 
-fn check(ok: bool, field: &'static str, reason: impl Into<String>) -> Result<(), ConfigError> {
+fn check(
+    ok: bool,
+    field: impl Into<Cow<'static, str>>,
+    reason: impl Into<String>,
+) -> Result<(), ConfigError> {
     if ok {
         Ok(())
     } else {
         Err(ConfigError::Invalid {
-            field,
+            origin: String::new(),
+            field: field.into(),
             reason: reason.into(),
         })
     }
 }
 
-fn positive(value: f32, field: &'static str) -> Result<(), ConfigError> {
+fn positive(value: f32, field: impl Into<Cow<'static, str>>) -> Result<(), ConfigError> {
     check(
         value.is_finite() && value > 0.0,
         field,
@@ -257,7 +409,7 @@ fn positive(value: f32, field: &'static str) -> Result<(), ConfigError> {
     )
 }
 
-fn finite(value: f32, field: &'static str) -> Result<(), ConfigError> {
+fn finite(value: f32, field: impl Into<Cow<'static, str>>) -> Result<(), ConfigError> {
     check(
         value.is_finite(),
         field,
@@ -273,7 +425,14 @@ impl ScenarioConfig {
                 origin: origin.to_string(),
                 source,
             })?;
-        cfg.validate()?;
+        cfg.validate().map_err(|e| match e {
+            ConfigError::Invalid { field, reason, .. } => ConfigError::Invalid {
+                origin: format!(" ({origin})"),
+                field,
+                reason,
+            },
+            other => other,
+        })?;
         Ok(cfg)
     }
 
@@ -418,6 +577,156 @@ impl ScenarioConfig {
         ] {
             finite(value, field)?;
         }
+        self.validate_scene()
+    }
+}
+
+impl ScenarioConfig {
+    /// The scene part: counts, each pedestrian's line, delay, radius and
+    /// speed, no pedestrian starting inside the car or an occluder, and
+    /// occluders beside the lane, ahead of the car's start.
+    fn validate_scene(&self) -> Result<(), ConfigError> {
+        let (c, p) = (&self.car, &self.pedestrian);
+        check(
+            self.pedestrians.len() <= MAX_PEDESTRIANS,
+            "pedestrians",
+            format!(
+                "has {} entries; a scene holds at most {MAX_PEDESTRIANS}",
+                self.pedestrians.len()
+            ),
+        )?;
+        check(
+            self.occluders.len() <= MAX_OCCLUDERS,
+            "occluders",
+            format!(
+                "has {} entries; a scene holds at most {MAX_OCCLUDERS}",
+                self.occluders.len()
+            ),
+        )?;
+        finite(p.along_min_speed, "pedestrian.along_min_speed")?;
+        check(
+            (0.0..=p.max_speed).contains(&p.along_min_speed),
+            "pedestrian.along_min_speed",
+            "must be in [0, pedestrian.max_speed]",
+        )?;
+        let lane_lo = c.lane_center_y - 0.5 * c.width;
+        let lane_hi = c.lane_center_y + 0.5 * c.width;
+        let car_front = c.start_x + 0.5 * c.length;
+        for (j, o) in self.occluders.iter().enumerate() {
+            let f = |name: &str| format!("occluders[{j}].{name}");
+            for (v, name) in [
+                (o.x_min, "x_min"),
+                (o.x_max, "x_max"),
+                (o.y_min, "y_min"),
+                (o.y_max, "y_max"),
+            ] {
+                finite(v, f(name))?;
+            }
+            check(o.x_max > o.x_min, f("x_max"), "must exceed x_min")?;
+            check(o.y_max > o.y_min, f("y_max"), "must exceed y_min")?;
+            check(
+                o.y_max <= lane_lo || o.y_min >= lane_hi,
+                f("y_min"),
+                format!(
+                    "box [{}, {}] overlaps the car's path y ∈ [{lane_lo}, {lane_hi}]; occluders stand beside the lane",
+                    o.y_min, o.y_max
+                ),
+            )?;
+            check(
+                o.x_min >= car_front,
+                f("x_min"),
+                format!("must lie ahead of the car's front at the start (x >= {car_front})"),
+            )?;
+        }
+        for (i, spec) in self.pedestrians.iter().enumerate() {
+            self.validate_pedestrian(i, spec)?;
+        }
+        Ok(())
+    }
+
+    fn validate_pedestrian(&self, i: usize, s: &PedestrianSpec) -> Result<(), ConfigError> {
+        let (c, p) = (&self.car, &self.pedestrian);
+        let f = |name: &str| format!("pedestrians[{i}].{name}");
+        let radius = s.radius.unwrap_or(p.radius);
+        if let Some(r) = s.radius {
+            positive(r, f("radius"))?;
+        }
+        if let Some(d) = s.start_delay {
+            finite(d, f("start_delay"))?;
+            check(d >= 0.0, f("start_delay"), format!("must be >= 0, got {d}"))?;
+        }
+        let (min_speed, start) = match s.motion {
+            Motion::Crossing { x, from } => {
+                finite(x, f("motion.crossing.x"))?;
+                check(
+                    x > c.start_x && x < c.destination_x,
+                    f("motion.crossing.x"),
+                    format!(
+                        "{x} must lie between car.start_x and car.destination_x ({}, {})",
+                        c.start_x, c.destination_x
+                    ),
+                )?;
+                let y = match from {
+                    Curb::Near => p.start_y,
+                    Curb::Far => p.goal_y,
+                };
+                if let Some(o) = self
+                    .occluders
+                    .iter()
+                    .position(|o| x >= o.x_min - radius && x <= o.x_max + radius)
+                {
+                    return Err(ConfigError::Invalid {
+                        origin: String::new(),
+                        field: f("motion.crossing.x").into(),
+                        reason: format!(
+                            "the crossing line x = {x} runs through occluders[{o}] (pedestrians walk round parked vehicles, not through them)"
+                        ),
+                    });
+                }
+                (p.min_speed, (x, y))
+            }
+            Motion::Along { x, y, .. } => {
+                finite(x, f("motion.along.x"))?;
+                finite(y, f("motion.along.y"))?;
+                check(
+                    y >= p.start_y && y <= p.goal_y,
+                    f("motion.along.y"),
+                    format!(
+                        "{y} must lie between the curbs (pedestrian.start_y {}, goal_y {})",
+                        p.start_y, p.goal_y
+                    ),
+                )?;
+                if let Some(o) = self
+                    .occluders
+                    .iter()
+                    .position(|o| y >= o.y_min - radius && y <= o.y_max + radius)
+                {
+                    return Err(ConfigError::Invalid {
+                        origin: String::new(),
+                        field: f("motion.along.y").into(),
+                        reason: format!("the walking line y = {y} runs through occluders[{o}]"),
+                    });
+                }
+                (p.along_min_speed, (x, y))
+            }
+        };
+        if let Some(v) = s.initial_speed {
+            finite(v, f("initial_speed"))?;
+            check(
+                v >= min_speed && v <= p.max_speed,
+                f("initial_speed"),
+                format!("{v} m/s is outside [{min_speed}, {}]", p.max_speed),
+            )?;
+        }
+        let gap = crate::clearance_at(self, c.start_x, start.0, start.1, radius);
+        check(
+            gap > 0.0,
+            f("motion"),
+            format!(
+                "starts at ({}, {}), inside the car at its start (clearance {gap} m)",
+                start.0, start.1
+            ),
+        )?;
         Ok(())
     }
 }

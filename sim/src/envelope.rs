@@ -1,51 +1,59 @@
 //! The braking envelope: which car actions keep a collision impossible
-//! against every pedestrian motion the scenario's dynamics allow.
+//! against every pedestrian motion the scenario's dynamics allow — for one
+//! pedestrian or a whole scene at once.
 //!
 //! Everything is computed in the simulator's own discrete time, with the
-//! same semi-implicit Euler step and the same clamps as [`crate::Env::step`]:
+//! same semi-implicit Euler step and the same clamps as [`crate::Scene`]:
 //!
-//! - the **conflict zone** is the set of car-centre positions `x` at which
-//!   the car body, grown by the pedestrian radius and a margin, covers the
-//!   crossing line; the **lane band** is the set of pedestrian positions `y`
-//!   at which the disk, grown by the margin, reaches the car's lane body. A
-//!   collision needs the car in the zone and the pedestrian in the band at
-//!   the same step (the zone × band box contains the disk–rectangle contact
-//!   set, corners included);
-//! - every pedestrian motion within the bounds (speed range, largest
-//!   acceleration and deceleration, curbs, start delay of any length) is
-//!   covered by an interval box `[y_lo, y_hi] × [v_lo, v_hi]` per future
-//!   step, grown with the dynamics' monotone bounds;
+//! - every pedestrian the envelope must keep clear of (an observed one, a
+//!   track no longer seen, a *phantom* that may stand behind an occluder) is
+//!   a [`PedReach`]: an interval box `[lo, hi] × [v_lo, v_hi]` of position
+//!   and speed along its line, grown each future step with the dynamics'
+//!   monotone bounds (speed range, largest acceleration and deceleration,
+//!   curbs, a start delay of any length);
+//! - a *crossing* pedestrian conflicts when the car's centre is in its
+//!   **conflict zone** (the x range where the car body, grown by the
+//!   pedestrian's radius and a margin, covers its line) while the
+//!   pedestrian can be in the **lane band** (the positions at which its
+//!   disk, grown by the margin, reaches the car's lane body); a *walker* in
+//!   the lane conflicts when the car body, grown the same way, can overlap
+//!   it. The zone × band boxes contain the disk–rectangle contact set,
+//!   corners included;
 //! - the car has two **fallback plans**: [`Plan::Stop`] (brake every step)
 //!   and [`Plan::Clear`] (accelerate every step). An action is admitted when,
-//!   applied now and followed by one of the plans, no future step can put
-//!   the car in the zone while the pedestrian can be in the band.
+//!   applied now and followed by one plan, no future step can bring the car
+//!   into conflict with any of the pedestrians: one common plan for all.
 //!
 //! Admission is inductive: if an action is admitted with plan `P`, the
 //! first action of `P` is admitted at the next step (the plan's own tail is
-//! checked already), so a car that only ever takes admitted actions never
-//! collides with a pedestrian that stays within the bounds.
-//! `docs/safety.md` has the full argument.
+//! checked already, and next step's boxes lie inside this step's boxes
+//! advanced by one step), so a car that only ever takes admitted actions
+//! never collides with pedestrians that stay within the bounds.
+//! `docs/safety.md` has the full argument, phantoms included.
 //!
 //! Latency: with a command latency of `k` steps, each of the next `k`
 //! steps may still apply any command issued in the last `k - 1` steps
 //! (`held`, oldest first), the new action, or — from the second step on —
 //! the plan's action; the car's position is then an interval too.
 //!
-//! Nothing here allocates; a check runs a few hundred float operations at
-//! most and usually exits after a handful.
+//! Nothing here allocates; a check steps the car once per future step and
+//! each pedestrian only until its conflict is settled.
 
-use crate::{obs, Action, Observation, ScenarioConfig};
+use crate::visibility::shadow_edge;
+use crate::{
+    obs, Action, Curb, Motion, Observation, Occluder, PedestrianView, ScenarioConfig, SceneView,
+};
 use serde::{Deserialize, Serialize};
 
 /// A fallback the car can always follow to stay clear.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum Plan {
-    /// Brake every step: stop before the conflict zone, or get through it
-    /// while no pedestrian can be in the lane.
+    /// Brake every step: stop before every conflict zone, or get through a
+    /// zone while no pedestrian can be in the lane.
     Stop,
-    /// Accelerate every step: clear the conflict zone before any pedestrian
-    /// can enter the lane.
+    /// Accelerate every step: clear the conflict zones before any
+    /// pedestrian can enter the lane.
     Clear,
 }
 
@@ -62,6 +70,41 @@ impl Plan {
 /// Longest latency (steps) the envelope models.
 pub const MAX_LATENCY_STEPS: usize = 8;
 
+/// Most pedestrians (observed, remembered and phantom) one check holds.
+pub const MAX_REACH: usize = 64;
+
+/// Phantom segments per occluder: crossing lines beyond its far end, at
+/// these offsets (m) past the first line a pedestrian of the phantoms'
+/// smallest radius can cross on; the shadow edge at each segment's first
+/// line stands for the whole segment (the edge only recedes from the lane
+/// further on, and as the car approaches).
+const PHANTOM_SEGMENTS: [f32; 7] = [0.0, 0.5, 1.5, 3.5, 7.5, 15.5, 31.5];
+
+/// Where hidden pedestrians may be and how fast they may come out.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct PhantomBounds {
+    /// Top speed of a pedestrian stepping out from behind an occluder, m/s.
+    pub speed: f32,
+    /// Smallest pedestrian radius, m: the first line past an occluder's end
+    /// a hidden pedestrian can cross on.
+    pub min_radius: f32,
+}
+
+impl PhantomBounds {
+    /// Euro NCAP's running adult (8 km/h) and a child's radius (0.2 m).
+    pub const DEFAULT_SPEED_KMH: f32 = 8.0;
+    pub const DEFAULT_MIN_RADIUS: f32 = 0.2;
+}
+
+impl Default for PhantomBounds {
+    fn default() -> Self {
+        Self {
+            speed: Self::DEFAULT_SPEED_KMH / 3.6,
+            min_radius: Self::DEFAULT_MIN_RADIUS,
+        }
+    }
+}
+
 /// Safety net for the plan loops; every loop ends long before (a stop takes
 /// at most `max_speed / (braking·dt)` steps, a clearance at most the time to
 /// cover the road at full acceleration).
@@ -76,19 +119,23 @@ pub struct Envelope {
     car_braking: f32,
     car_min_speed: f32,
     car_max_speed: f32,
-    zone_lo: f32,
-    zone_hi: f32,
+    half_length: f32,
+    half_width: f32,
+    lane_center_y: f32,
+    margin: f32,
+    /// The SPEC pedestrian: its crossing and radius.
+    crossing_x: f32,
+    radius: f32,
     goal_y: f32,
     start_y: f32,
     ped_acceleration: f32,
     ped_deceleration: f32,
     ped_min_speed: f32,
     ped_max_speed: f32,
-    band_lo: f32,
-    band_hi: f32,
+    along_min_speed: f32,
 }
 
-/// The car and the pedestrian as the envelope sees them.
+/// The car and the SPEC pedestrian as the envelope sees them.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct EnvelopeState {
     pub car_x: f32,
@@ -96,6 +143,154 @@ pub struct EnvelopeState {
     pub ped_y: f32,
     pub ped_speed: f32,
 }
+
+/// The car: centre position and speed.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct CarPoint {
+    pub x: f32,
+    pub speed: f32,
+}
+
+/// Where a pedestrian's conflict with the car lies.
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum Geometry {
+    /// On a crossing: the car's zone, the band and the curbs along its line.
+    Crossing {
+        zone_lo: f32,
+        zone_hi: f32,
+        band_lo: f32,
+        band_hi: f32,
+        start: f32,
+        goal: f32,
+    },
+    /// Walking in the lane along the road: `sign` maps its line position to
+    /// x; the car body grown by `zone_half` must not overlap it.
+    Along { sign: f32, zone_half: f32 },
+}
+
+/// Every state a pedestrian can be in, as a box along its line (see the
+/// module docs).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PedReach {
+    pub lo: f32,
+    pub hi: f32,
+    pub v_lo: f32,
+    pub v_hi: f32,
+    geometry: Geometry,
+}
+
+impl PedReach {
+    /// A box that is a single observed state.
+    fn at(geometry: Geometry, q: f32, v: f32) -> Self {
+        Self {
+            lo: q,
+            hi: q,
+            v_lo: v,
+            v_hi: v,
+            geometry,
+        }
+    }
+
+    /// The x range of the conflict (a crossing's zone; a walker's reach
+    /// grown by the car's half length and its radius), m.
+    pub fn zone(&self) -> (f32, f32) {
+        match self.geometry {
+            Geometry::Crossing {
+                zone_lo, zone_hi, ..
+            } => (zone_lo, zone_hi),
+            Geometry::Along { sign, zone_half } => {
+                let (a, b) = (sign * self.lo, sign * self.hi);
+                (a.min(b) - zone_half, a.max(b) + zone_half)
+            }
+        }
+    }
+
+    /// True for a pedestrian crossing the road.
+    pub fn is_crossing(&self) -> bool {
+        matches!(self.geometry, Geometry::Crossing { .. })
+    }
+}
+
+/// The pedestrians one check keeps clear of, in a fixed array.
+#[derive(Debug, Clone, Copy)]
+pub struct ReachSet {
+    items: [PedReach; MAX_REACH],
+    len: usize,
+    phantoms: usize,
+}
+
+impl Default for ReachSet {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+impl ReachSet {
+    pub fn new() -> Self {
+        Self {
+            items: [PLACEHOLDER; MAX_REACH],
+            len: 0,
+            phantoms: 0,
+        }
+    }
+
+    pub fn as_slice(&self) -> &[PedReach] {
+        &self.items[..self.len]
+    }
+
+    /// The phantoms among them (added last).
+    pub fn phantoms(&self) -> &[PedReach] {
+        &self.items[self.len - self.phantoms..self.len]
+    }
+
+    pub fn len(&self) -> usize {
+        self.len
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len == 0
+    }
+
+    /// Adds one; false when full.
+    pub fn push(&mut self, p: PedReach) -> bool {
+        if self.len == MAX_REACH {
+            return false;
+        }
+        self.items[self.len] = p;
+        self.len += 1;
+        true
+    }
+
+    /// Adds the seen pedestrians of `view` that can conflict; false when full.
+    pub fn add_observed(&mut self, envelope: &Envelope, view: &SceneView) -> bool {
+        view.pedestrians
+            .iter()
+            .filter_map(|p| envelope.observed(p))
+            .all(|r| self.push(r))
+    }
+
+    /// Adds the phantoms of every occluder of `view` (when full, the rest
+    /// are dropped: callers size the set so that it never is).
+    pub fn add_phantoms(&mut self, envelope: &Envelope, view: &SceneView, bounds: &PhantomBounds) {
+        let before = self.len;
+        let car_x = envelope.car_point(view).x;
+        for o in &view.occluders {
+            envelope.phantoms_of(car_x, o, bounds, |p| self.push(p));
+        }
+        self.phantoms = self.len - before;
+    }
+}
+
+const PLACEHOLDER: PedReach = PedReach {
+    lo: 0.0,
+    hi: 0.0,
+    v_lo: 0.0,
+    v_hi: 0.0,
+    geometry: Geometry::Along {
+        sign: 1.0,
+        zone_half: 0.0,
+    },
+};
 
 #[derive(Debug, Clone, Copy)]
 struct CarBox {
@@ -105,21 +300,11 @@ struct CarBox {
     v_hi: f32,
 }
 
-#[derive(Debug, Clone, Copy)]
-struct PedBox {
-    y_lo: f32,
-    y_hi: f32,
-    v_lo: f32,
-    v_hi: f32,
-}
-
 impl Envelope {
-    /// The envelope of `cfg` with `margin` metres added around the zone and
+    /// The envelope of `cfg` with `margin` metres added around the zones and
     /// the band (absorbs float round-off of observed positions).
     pub fn new(cfg: &ScenarioConfig, margin: f32) -> Self {
         let (c, p) = (&cfg.car, &cfg.pedestrian);
-        let zone_half = 0.5 * c.length + p.radius + margin;
-        let band_half = 0.5 * c.width + p.radius + margin;
         Self {
             dt: cfg.dt,
             destination_x: c.destination_x,
@@ -127,27 +312,53 @@ impl Envelope {
             car_braking: c.braking,
             car_min_speed: c.min_speed,
             car_max_speed: c.max_speed,
-            zone_lo: p.crossing_x - zone_half,
-            zone_hi: p.crossing_x + zone_half,
+            half_length: 0.5 * c.length,
+            half_width: 0.5 * c.width,
+            lane_center_y: c.lane_center_y,
+            margin,
+            crossing_x: p.crossing_x,
+            radius: p.radius,
             goal_y: p.goal_y,
             start_y: p.start_y,
             ped_acceleration: p.acceleration,
             ped_deceleration: p.deceleration,
             ped_min_speed: p.min_speed,
             ped_max_speed: p.max_speed,
-            band_lo: c.lane_center_y - band_half,
-            band_hi: c.lane_center_y + band_half,
+            along_min_speed: p.along_min_speed,
         }
     }
 
-    /// Car-centre positions of the conflict zone, `[lo, hi]`.
-    pub fn zone(&self) -> (f32, f32) {
-        (self.zone_lo, self.zone_hi)
+    /// Car-centre positions of the conflict zone of a crossing at `x` by a
+    /// pedestrian of `radius`, `[lo, hi]`.
+    #[inline]
+    pub fn zone_of(&self, x: f32, radius: f32) -> (f32, f32) {
+        let zone_half = self.half_length + radius + self.margin;
+        (x - zone_half, x + zone_half)
     }
 
-    /// Pedestrian positions of the lane band, `[lo, hi]`.
+    /// Pedestrian positions y of the lane band for a pedestrian of `radius`.
+    #[inline]
+    pub fn band_of(&self, radius: f32) -> (f32, f32) {
+        let band_half = self.half_width + radius + self.margin;
+        (
+            self.lane_center_y - band_half,
+            self.lane_center_y + band_half,
+        )
+    }
+
+    /// The SPEC crossing's conflict zone, `[lo, hi]`.
+    pub fn zone(&self) -> (f32, f32) {
+        self.zone_of(self.crossing_x, self.radius)
+    }
+
+    /// The SPEC pedestrian's lane band, `[lo, hi]`.
     pub fn band(&self) -> (f32, f32) {
-        (self.band_lo, self.band_hi)
+        self.band_of(self.radius)
+    }
+
+    /// Phantom and track speeds are checked against these.
+    pub fn pedestrian_speed_range(&self) -> (f32, f32) {
+        (self.ped_min_speed, self.ped_max_speed)
     }
 
     /// Positions and speeds from the current half of an observation.
@@ -161,35 +372,252 @@ impl Envelope {
         }
     }
 
-    /// True once no collision is possible any more: the car is past the
-    /// zone, or the pedestrian has reached the far curb (where the scenario
-    /// keeps it).
+    /// A pedestrian crossing at `x` (`sign` +1 from the near curb, -1 from
+    /// the far one), at `q` along its line with speed `v`.
+    pub fn crossing(&self, x: f32, radius: f32, sign: f32, q: f32, v: f32) -> PedReach {
+        PedReach::at(self.crossing_geometry(x, radius, sign), q, v)
+    }
+
+    /// A phantom: a pedestrian that may stand anywhere on the crossing lines
+    /// `x_lo..=x_hi` at `q` along them (the shadow edge nearest the lane),
+    /// moving towards the lane at any speed up to `max_speed`.
+    pub fn phantom(
+        &self,
+        x_lo: f32,
+        x_hi: f32,
+        radius: f32,
+        sign: f32,
+        q: f32,
+        max_speed: f32,
+    ) -> PedReach {
+        let mut g = self.crossing_geometry(x_lo, radius, sign);
+        if let Geometry::Crossing { zone_hi, .. } = &mut g {
+            *zone_hi = self.zone_of(x_hi, radius).1;
+        }
+        PedReach {
+            lo: q,
+            hi: q,
+            v_lo: self.ped_min_speed,
+            v_hi: max_speed,
+            geometry: g,
+        }
+    }
+
+    fn crossing_geometry(&self, x: f32, radius: f32, sign: f32) -> Geometry {
+        let (zone_lo, zone_hi) = self.zone_of(x, radius);
+        let (b_lo, b_hi) = self.band_of(radius);
+        let (band_lo, band_hi, start, goal) = if sign > 0.0 {
+            (b_lo, b_hi, self.start_y, self.goal_y)
+        } else {
+            (-b_hi, -b_lo, -self.goal_y, -self.start_y)
+        };
+        Geometry::Crossing {
+            zone_lo,
+            zone_hi,
+            band_lo,
+            band_hi,
+            start,
+            goal,
+        }
+    }
+
+    /// A pedestrian walking along the road at lateral `y`, at `q = sign · x`
+    /// with speed `v` along its direction; `None` when it walks beside the
+    /// car's lane (it cannot conflict while it keeps its line).
+    pub fn walker(&self, y: f32, radius: f32, sign: f32, q: f32, v: f32) -> Option<PedReach> {
+        let (b_lo, b_hi) = self.band_of(radius);
+        if !(y >= b_lo && y <= b_hi) {
+            return None;
+        }
+        let zone_half = self.half_length + radius + self.margin;
+        Some(PedReach::at(Geometry::Along { sign, zone_half }, q, v))
+    }
+
+    /// The car of a view: centre position and speed.
+    #[inline]
+    pub fn car_point(&self, view: &SceneView) -> CarPoint {
+        CarPoint {
+            x: self.destination_x - view.car.distance,
+            speed: view.car.speed,
+        }
+    }
+
+    /// A seen pedestrian as a single state (`None` for a walker beside the
+    /// lane, who cannot conflict while it keeps its line).
+    #[inline]
+    pub fn observed(&self, p: &PedestrianView) -> Option<PedReach> {
+        let sign = p.motion.sign();
+        match p.motion {
+            Motion::Crossing { from, .. } => {
+                let goal = match from {
+                    Curb::Near => self.goal_y,
+                    Curb::Far => -self.start_y,
+                };
+                Some(self.crossing(
+                    p.now.line,
+                    p.radius,
+                    sign,
+                    goal - p.now.position,
+                    p.now.speed,
+                ))
+            }
+            Motion::Along { .. } => {
+                self.walker(p.now.line, p.radius, sign, p.now.position, p.now.speed)
+            }
+        }
+    }
+
+    /// How far pedestrian `p` is from the lane band along its line, m (0
+    /// when it can be in it now; a walker in the lane always is).
+    #[inline]
+    pub fn distance_to_band(&self, p: &PedReach) -> f32 {
+        match p.geometry {
+            Geometry::Crossing {
+                band_lo, band_hi, ..
+            } => (band_lo - p.hi).max(p.lo - band_hi).max(0.0),
+            Geometry::Along { .. } => 0.0,
+        }
+    }
+
+    /// True once pedestrian `p` can no longer conflict with the car: the car
+    /// is past its zone for good, or a crossing pedestrian stands on its
+    /// goal curb (where the scenario keeps it).
+    #[inline]
+    pub fn settled(&self, car: &CarPoint, p: &PedReach) -> bool {
+        match p.geometry {
+            Geometry::Crossing { zone_hi, goal, .. } => car.x > zone_hi || p.lo >= goal,
+            Geometry::Along { sign, zone_half } => {
+                let x_hi = if sign > 0.0 { p.hi } else { -p.lo };
+                // A walker towards the car is behind it for good once passed;
+                // one walking with traffic only when the car is faster.
+                car.x > x_hi + zone_half && (sign < 0.0 || car.speed >= self.ped_max_speed)
+            }
+        }
+    }
+
+    /// True once no collision with the SPEC pedestrian is possible any more:
+    /// the car is past the zone, or the pedestrian has reached the far curb.
     #[inline]
     pub fn conflict_over(&self, s: &EnvelopeState) -> bool {
-        s.car_x > self.zone_hi || s.ped_y >= self.goal_y
+        let (car, ped) = self.single(s);
+        self.settled(&car, &ped)
+    }
+
+    fn single(&self, s: &EnvelopeState) -> (CarPoint, PedReach) {
+        (
+            CarPoint {
+                x: s.car_x,
+                speed: s.car_speed,
+            },
+            self.crossing(self.crossing_x, self.radius, 1.0, s.ped_y, s.ped_speed),
+        )
     }
 
     /// The plan under which `action`, applied now (see the module docs for
-    /// `held`), stays conflict-free; `None` when neither plan does.
-    /// [`Plan::Stop`] is tried first.
+    /// `held`), keeps the SPEC pedestrian clear; `None` when neither plan
+    /// does. [`Plan::Stop`] is tried first.
     #[inline]
     pub fn admits(&self, s: &EnvelopeState, action: Action, held: &[Action]) -> Option<Plan> {
-        if self.conflict_over(s) {
-            // Any plan works; report the one the car would fall back to.
+        let (car, ped) = self.single(s);
+        self.admits_all(&car, &[ped], action, held)
+    }
+
+    /// The admitted action to take instead of a refused one (SPEC
+    /// pedestrian): BRAKE when it keeps the stop plan, else ACCELERATE when
+    /// it keeps the clear plan. `None` when no action is admitted.
+    pub fn fallback(&self, s: &EnvelopeState, held: &[Action]) -> Option<(Action, Plan)> {
+        let (car, ped) = self.single(s);
+        self.fallback_all(&car, &[ped], held)
+    }
+
+    /// The plan under which `action`, applied now, keeps every pedestrian
+    /// of `peds` clear at once; `None` when neither plan does. Pedestrians
+    /// already [`settled`](Envelope::settled) are skipped; with none left
+    /// any plan works and [`Plan::Stop`] is reported.
+    #[inline]
+    pub fn admits_all(
+        &self,
+        car: &CarPoint,
+        peds: &[PedReach],
+        action: Action,
+        held: &[Action],
+    ) -> Option<Plan> {
+        let mut open = [PLACEHOLDER; MAX_REACH];
+        let mut n = 0;
+        for p in peds.iter().take(MAX_REACH) {
+            if !self.settled(car, p) {
+                open[n] = *p;
+                n += 1;
+            }
+        }
+        if n == 0 {
             return Some(Plan::Stop);
         }
         [Plan::Stop, Plan::Clear]
             .into_iter()
-            .find(|&plan| self.plan_is_safe(s, action, held, plan))
+            .find(|&plan| self.plan_is_safe(car, &open[..n], action, held, plan))
     }
 
-    /// The admitted action to take instead of a refused one: BRAKE when it
-    /// keeps the stop plan, else ACCELERATE when it keeps the clear plan.
-    /// `None` when no action is admitted (the invariant was already lost).
-    pub fn fallback(&self, s: &EnvelopeState, held: &[Action]) -> Option<(Action, Plan)> {
+    /// [`fallback`](Envelope::fallback) for a whole scene.
+    pub fn fallback_all(
+        &self,
+        car: &CarPoint,
+        peds: &[PedReach],
+        held: &[Action],
+    ) -> Option<(Action, Plan)> {
         [Action::Decelerate, Action::Accelerate]
             .into_iter()
-            .find_map(|a| self.admits(s, a, held).map(|plan| (a, plan)))
+            .find_map(|a| self.admits_all(car, peds, a, held).map(|plan| (a, plan)))
+    }
+
+    /// The phantoms behind occluder `o` seen from the car at `car_x`: on
+    /// the crossing lines beyond its far end that its shadow hides from the
+    /// car's front, a pedestrian at the shadow's edge nearest the lane,
+    /// walking towards the lane at up to `bounds.speed`. `push` takes each
+    /// and returns false when it can take no more.
+    pub fn phantoms_of(
+        &self,
+        car_x: f32,
+        o: &Occluder,
+        bounds: &PhantomBounds,
+        mut push: impl FnMut(PedReach) -> bool,
+    ) {
+        let front = (car_x + self.half_length, self.lane_center_y);
+        let first = o.x_max + bounds.min_radius;
+        let last = self.destination_x + self.half_length + self.radius;
+        let below = o.y_max <= self.lane_center_y;
+        for w in PHANTOM_SEGMENTS.windows(2) {
+            let (x_lo, x_hi) = (first + w[0], (first + w[1]).min(last));
+            if x_lo > last {
+                break;
+            }
+            let Some(edge) = shadow_edge(front, o, x_lo) else {
+                break;
+            };
+            // A hidden pedestrian stands beyond the edge, on the strip
+            // between the curbs; it walks towards the lane.
+            let (sign, q) = if below {
+                if edge < self.start_y {
+                    break;
+                }
+                (1.0, edge)
+            } else {
+                if edge > self.goal_y {
+                    break;
+                }
+                (-1.0, -edge)
+            };
+            if !push(self.phantom(x_lo, x_hi, self.radius, sign, q, bounds.speed)) {
+                return;
+            }
+        }
+    }
+
+    /// Advances a box by one step of every admissible motion (a track that
+    /// is no longer seen).
+    #[inline]
+    pub fn advance(&self, p: &mut PedReach) {
+        *p = self.step_ped(*p);
     }
 
     #[inline]
@@ -225,49 +653,93 @@ impl Envelope {
         (lo, hi)
     }
 
-    fn plan_is_safe(&self, s: &EnvelopeState, action: Action, held: &[Action], plan: Plan) -> bool {
+    /// Steps the car and every open pedestrian together; a pedestrian is
+    /// closed once the car is past its zone for good, or (braking) when the
+    /// car will stop before it. Any step with the car in a conflict of a
+    /// pedestrian that can be there fails the plan.
+    fn plan_is_safe(
+        &self,
+        start: &CarPoint,
+        peds: &[PedReach],
+        action: Action,
+        held: &[Action],
+        plan: Plan,
+    ) -> bool {
         let mut car = CarBox {
-            x_lo: s.car_x,
-            x_hi: s.car_x,
-            v_lo: s.car_speed,
-            v_hi: s.car_speed,
+            x_lo: start.x,
+            x_hi: start.x,
+            v_lo: start.speed,
+            v_hi: start.speed,
         };
-        let mut ped = PedBox {
-            y_lo: s.ped_y,
-            y_hi: s.ped_y,
-            v_lo: s.ped_speed,
-            v_hi: s.ped_speed,
-        };
+        let mut open = [PLACEHOLDER; MAX_REACH];
+        let mut n = peds.len().min(MAX_REACH);
+        open[..n].copy_from_slice(&peds[..n]);
         // After step `held.len()` only the plan's action is applied.
         let committed = held.len();
         let stops = self.car_min_speed <= 0.0;
         for i in 0..MAX_PLAN_STEPS as usize {
             let (a_lo, a_hi) = self.accel_range(i, action, held, plan);
             car = self.step_car(car, a_lo, a_hi);
-            ped = self.step_ped(ped);
-            let car_in_zone = car.x_hi >= self.zone_lo && car.x_lo <= self.zone_hi;
-            let ped_in_band = ped.y_lo <= self.band_hi && ped.y_hi >= self.band_lo;
-            if car_in_zone && ped_in_band {
-                return false;
-            }
-            if car.x_lo > self.zone_hi {
-                return true;
-            }
-            if plan == Plan::Stop && i >= committed && stops {
-                // From here on the car only brakes. Continuous braking from
-                // the farthest state bounds the discrete stop point from
-                // above (the speed drops before each move).
-                if car.x_hi + car.v_hi * car.v_hi / (2.0 * self.car_braking) < self.zone_lo {
-                    return true;
-                }
-                if car.v_hi <= self.car_min_speed {
-                    // Stopped at or in the zone: the pedestrian can always
-                    // get to the band eventually.
+            let braking_only = plan == Plan::Stop && i >= committed && stops;
+            // Continuous braking from the farthest state bounds the discrete
+            // stop point from above (the speed drops before each move).
+            let stop_x = car.x_hi + car.v_hi * car.v_hi / (2.0 * self.car_braking);
+            let mut k = 0;
+            while k < n {
+                let p = self.step_ped(open[k]);
+                if self.in_conflict(&car, &p) {
                     return false;
                 }
+                let (zone_lo, zone_hi) = p.zone();
+                let closed = match p.geometry {
+                    Geometry::Crossing { .. } => {
+                        car.x_lo > zone_hi || (braking_only && stop_x < zone_lo)
+                    }
+                    Geometry::Along { sign, .. } => {
+                        (car.x_lo > zone_hi && (sign < 0.0 || car.v_lo >= self.ped_max_speed))
+                            || (braking_only && sign > 0.0 && stop_x < zone_lo)
+                    }
+                };
+                if closed {
+                    n -= 1;
+                    open[k] = open[n];
+                } else {
+                    open[k] = p;
+                    k += 1;
+                }
+            }
+            if n == 0 {
+                return true;
+            }
+            if braking_only && car.v_hi <= self.car_min_speed {
+                // Stopped at or in a zone: a pedestrian can always get to
+                // the band eventually.
+                return false;
             }
         }
         false
+    }
+
+    /// Can the car (box) be in conflict with pedestrian `p` at this step?
+    #[inline]
+    fn in_conflict(&self, car: &CarBox, p: &PedReach) -> bool {
+        match p.geometry {
+            Geometry::Crossing {
+                zone_lo,
+                zone_hi,
+                band_lo,
+                band_hi,
+                ..
+            } => {
+                let car_in_zone = car.x_hi >= zone_lo && car.x_lo <= zone_hi;
+                let ped_in_band = p.lo <= band_hi && p.hi >= band_lo;
+                car_in_zone && ped_in_band
+            }
+            Geometry::Along { .. } => {
+                let (lo, hi) = p.zone();
+                car.x_hi >= lo && car.x_lo <= hi
+            }
+        }
     }
 
     #[inline]
@@ -285,34 +757,39 @@ impl Envelope {
 
     /// One step of every admissible pedestrian motion from the box `p`.
     #[inline]
-    fn step_ped(&self, p: PedBox) -> PedBox {
+    fn step_ped(&self, p: PedReach) -> PedReach {
         let dt = self.dt;
-        let mut v_lo =
-            (p.v_lo - self.ped_deceleration * dt).clamp(self.ped_min_speed, self.ped_max_speed);
-        let mut v_hi =
-            (p.v_hi + self.ped_acceleration * dt).clamp(self.ped_min_speed, self.ped_max_speed);
-        let mut y_lo = p.y_lo + v_lo * dt;
-        let mut y_hi = p.y_hi + v_hi * dt;
-        // Curbs: a pedestrian reaching either one stands there at speed 0.
-        if y_lo <= self.start_y {
-            y_lo = self.start_y;
-            v_lo = v_lo.min(0.0);
-            v_hi = v_hi.max(0.0);
-            if y_hi <= self.start_y {
-                y_hi = self.start_y;
-                (v_lo, v_hi) = (0.0, 0.0);
+        let min_speed = match p.geometry {
+            Geometry::Crossing { .. } => self.ped_min_speed,
+            Geometry::Along { .. } => self.along_min_speed,
+        };
+        let mut v_lo = (p.v_lo - self.ped_deceleration * dt).clamp(min_speed, self.ped_max_speed);
+        let mut v_hi = (p.v_hi + self.ped_acceleration * dt).clamp(min_speed, self.ped_max_speed);
+        let mut lo = p.lo + v_lo * dt;
+        let mut hi = p.hi + v_hi * dt;
+        if let Geometry::Crossing { start, goal, .. } = p.geometry {
+            // Curbs: a pedestrian reaching either one stands there at speed 0.
+            if lo <= start {
+                lo = start;
+                v_lo = v_lo.min(0.0);
+                v_hi = v_hi.max(0.0);
+                if hi <= start {
+                    hi = start;
+                    (v_lo, v_hi) = (0.0, 0.0);
+                }
+            }
+            if hi >= goal {
+                hi = goal;
+                v_lo = v_lo.min(0.0);
+                v_hi = v_hi.max(0.0);
             }
         }
-        if y_hi >= self.goal_y {
-            y_hi = self.goal_y;
-            v_lo = v_lo.min(0.0);
-            v_hi = v_hi.max(0.0);
-        }
-        PedBox {
-            y_lo,
-            y_hi,
+        PedReach {
+            lo,
+            hi,
             v_lo,
             v_hi,
+            geometry: p.geometry,
         }
     }
 }

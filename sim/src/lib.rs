@@ -25,22 +25,38 @@ mod config;
 mod env;
 mod envelope;
 mod runner;
+pub mod scene;
 mod seed;
+pub mod view;
+pub mod visibility;
 
 pub use action::{sample_action, Action, ActionProbs, ACTION_COUNT};
 pub use adversary::{GreedyAdversary, Script, ScriptedPedestrian, UniformPedestrian};
 pub use agents::{
     one_hot, Agent, Decision, Level0Car, Level0Pedestrian, PedestrianType, RuleCar, RuleCarConfig,
+    SceneCar,
 };
 pub use batch::{BatchEnv, BatchStep};
 pub use config::{
-    CarConfig, CarReward, ConfigError, Level0Config, PedestrianConfig, PedestrianReward,
-    RoadConfig, ScenarioConfig, Type1Probabilities,
+    CarConfig, CarReward, ConfigError, Level0Config, OccluderSpec, PedestrianConfig,
+    PedestrianModel, PedestrianReward, PedestrianSpec, RoadConfig, ScenarioConfig,
+    Type1Probabilities,
 };
 pub use env::{
-    car_step, clearance, obs, pedestrian_step, Env, Observation, Outcome, StepResult, WorldState,
-    OBS_DIM,
+    car_step, clearance, clearance_at, obs, pedestrian_acceleration, pedestrian_step,
+    pedestrian_step_between, Env, Observation, Outcome, StepResult, WorldState, OBS_DIM,
 };
-pub use envelope::{Envelope, EnvelopeState, Plan, MAX_LATENCY_STEPS};
+pub use envelope::{
+    CarPoint, Envelope, EnvelopeState, PedReach, PhantomBounds, Plan, ReachSet, MAX_LATENCY_STEPS,
+    MAX_REACH,
+};
 pub use runner::{run_episode, run_episode_with, EpisodeSummary, StepRecord};
+pub use scene::{
+    CarState, Curb, Direction, Motion, Occluder, PedestrianState, Scene, ScenePedestrian,
+    MAX_OCCLUDERS, MAX_PEDESTRIANS,
+};
 pub use seed::{derive_seed, SimRng};
+pub use view::{
+    CarView, PedestrianSample, PedestrianView, SceneSnapshot, SceneTracker, SceneView,
+    SnapshotPedestrian,
+};

@@ -953,7 +953,7 @@ impl Slot {
         self.actions.push(char::from(b'0' + proposed.index() as u8));
         let mut mine = proposed;
         if let Some(shield) = self.shield.as_mut() {
-            let v = shield.filter(&o, proposed);
+            let v = shield.filter_observation(self.env.steps(), &o, proposed);
             self.overrides += u32::from(v.reason.is_some());
             mine = v.action;
         }

@@ -201,7 +201,7 @@ fn episode_gradients(
             let probs = base.probabilities(&obs);
             let mut car = sample_action(&probs, &mut rng);
             if let Some(s) = shield.as_mut() {
-                car = s.filter(&obs, car).action;
+                car = s.filter_observation(env.steps(), &obs, car).action;
             }
             let p = ped.act(&obs, &mut rng).action;
             let r = env.step(car, p);

@@ -12,7 +12,7 @@ use anyhow::{Context, Result};
 use lkmrl_agent::{
     ActionSelection, BeliefConfig, BeliefFilter, CarController, CarPolicy, ColaAdapter, ColaConfig,
     ControllerConfig, GradientBuffer, OnlineCar, PolicyAgent, PolicyNet, ShieldConfig,
-    LEVEL1_HYPOTHESIS,
+    TrackBeliefs, TrackConfig, LEVEL1_HYPOTHESIS,
 };
 use lkmrl_sim::{
     derive_seed, Agent, Env, GreedyAdversary, Level0Car, Level0Pedestrian, Observation, Outcome,
@@ -110,7 +110,7 @@ impl CarCell {
                     &names,
                     config.clone(),
                 )?;
-                filter = Some(f);
+                filter = Some(TrackBeliefs::new(f, TrackConfig::default()));
                 CarPolicy::Network {
                     net: (**net).clone(),
                     cola: Some(adapter),
@@ -125,6 +125,7 @@ impl CarCell {
                 seed: 0,
                 cola_seed: 1,
                 shield: self.shield.clone(),
+                ..ControllerConfig::default()
             },
         )?;
         Ok(OnlineCar::new(controller, filter))
@@ -248,9 +249,10 @@ fn run_one(
     };
     let (truth, ped) = &mut peds[which];
     let mut ped_rng = SimRng::seed_from_u64(derive_seed(seed, u64::MAX));
-    if let Some(f) = car.filter_mut() {
-        let name = f.index_of(truth).is_some().then_some(truth.as_str());
-        f.set_oracle(if oracle { name } else { None })
+    if let Some(b) = car.beliefs_mut() {
+        let known = b.names().any(|n| n == truth);
+        let name = known.then_some(truth.as_str());
+        b.set_oracle(0, if oracle { name } else { None })
             .context("oracle type")?;
     }
     car.begin_episode(seed);
@@ -278,7 +280,7 @@ fn run_one(
             rec.overrides += 1;
             rec.violations += u32::from(reason.is_assumption_violation());
         }
-        if let Some(f) = car.filter() {
+        if let Some(f) = car.beliefs().and_then(|b| b.filter_of(0)) {
             let t = f.index_of(truth);
             rec.belief_steps += 1;
             rec.belief_correct += u32::from(t == Some(argmax(f.probabilities())));
