@@ -513,13 +513,17 @@ impl Shield {
         self.last_step = Some(step);
         let car = self.car(view);
         for t in &mut self.tracks {
-            if !view.pedestrians.iter().any(|p| p.track == t.id) {
+            let in_view = view.pedestrians.iter().any(|p| p.track == t.id);
+            // An unseen track's box, grown to now (also when it is seen
+            // again now: the sighting must lie inside it).
+            if !t.seen || !in_view {
                 for _ in 0..elapsed.min(10_000) {
                     self.envelope.advance(&mut t.reach);
                 }
-                t.seen = false;
             }
+            t.seen &= in_view;
         }
+        let mut violation = None;
         for p in &view.pedestrians {
             let Some(now) = self.envelope.observed(p) else {
                 continue;
@@ -529,7 +533,7 @@ impl Shield {
                     let tol = self.config.tolerance;
                     let inside = now.lo >= t.reach.lo - tol && now.lo <= t.reach.hi + tol;
                     if !(t.seen || inside) {
-                        return Err(AssumptionViolation::Reappeared {
+                        violation.get_or_insert(AssumptionViolation::Reappeared {
                             track: p.track,
                             position: now.lo,
                             lo: t.reach.lo,
@@ -543,17 +547,18 @@ impl Shield {
                     let max = self.phantoms.speed + self.ped_most_up + self.config.tolerance;
                     let can_conflict = !self.envelope.settled(&car, &now);
                     if !first_step && can_conflict && p.motion.is_crossing() && p.now.speed > max {
-                        return Err(AssumptionViolation::Emerged {
+                        violation.get_or_insert(AssumptionViolation::Emerged {
                             track: p.track,
                             speed: p.now.speed,
                             max: self.phantoms.speed,
                         });
                     }
                     if self.tracks.len() == MAX_TRACKS {
-                        return Err(AssumptionViolation::TooMany {
+                        violation.get_or_insert(AssumptionViolation::TooMany {
                             seen: view.pedestrians.len(),
                             capacity: MAX_TRACKS,
                         });
+                        continue;
                     }
                     self.tracks.push(Track {
                         id: p.track,
@@ -566,7 +571,7 @@ impl Shield {
         let envelope = &self.envelope;
         self.tracks
             .retain(|t| t.seen || !envelope.settled(&car, &t.reach));
-        Ok(())
+        violation.map_or(Ok(()), Err)
     }
 
     /// The observed state against the bounds: the car's state; per seen

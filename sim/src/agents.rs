@@ -195,6 +195,39 @@ impl Agent for Level0Pedestrian {
     }
 }
 
+/// A pedestrian that walks at a set speed along its line: accelerates to
+/// it and holds it (started at it, it keeps it). Used for the protocol
+/// tests' pedestrians and for hidden pedestrians stepping out.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Walker {
+    hold: HoldSpeed,
+    name: String,
+}
+
+impl Walker {
+    /// Walks at `speed` m/s.
+    pub fn new(speed: f32, cfg: &ScenarioConfig) -> Self {
+        let p = &cfg.pedestrian;
+        Self {
+            hold: HoldSpeed::new(speed, p.acceleration, p.deceleration, cfg.dt),
+            name: crate::PedestrianModel::walk(speed * 3.6)
+                .name()
+                .into_owned(),
+        }
+    }
+}
+
+impl Agent for Walker {
+    fn name(&self) -> &str {
+        &self.name
+    }
+
+    #[inline]
+    fn probabilities(&self, observation: &Observation) -> ActionProbs {
+        one_hot(self.hold.action(observation[obs::PED_SPEED]))
+    }
+}
+
 /// The level-0 car: accelerates to the configured speed (10 m/s) and
 /// cruises, ignoring the pedestrian.
 #[derive(Debug, Clone, PartialEq)]

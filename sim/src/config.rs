@@ -69,20 +69,41 @@ pub enum PedestrianModel {
     Uniform,
     /// A [`Script`] (`scripted_dash`, ...).
     Script(Script),
+    /// Walks at a set speed: accelerates to it and holds it
+    /// ([`crate::Walker`]; `walk_8kmh`, `walk_4.5kmh`), in tenths of km/h.
+    Walk { tenths_kmh: u16 },
 }
 
 impl PedestrianModel {
-    pub fn name(self) -> &'static str {
+    /// The walker at `kmh` (rounded to 0.1 km/h).
+    pub fn walk(kmh: f32) -> Self {
+        PedestrianModel::Walk {
+            tenths_kmh: (kmh * 10.0).round().clamp(0.0, f32::from(u16::MAX)) as u16,
+        }
+    }
+
+    pub fn name(self) -> Cow<'static, str> {
         match self {
-            PedestrianModel::Level0(t) => t.name(),
-            PedestrianModel::Level1 => "level1",
-            PedestrianModel::Adversary => "adversary_greedy",
-            PedestrianModel::Uniform => "random_uniform",
-            PedestrianModel::Script(s) => s.name(),
+            PedestrianModel::Level0(t) => t.name().into(),
+            PedestrianModel::Level1 => "level1".into(),
+            PedestrianModel::Adversary => "adversary_greedy".into(),
+            PedestrianModel::Uniform => "random_uniform".into(),
+            PedestrianModel::Script(s) => s.name().into(),
+            PedestrianModel::Walk { tenths_kmh } => {
+                let kmh = f32::from(tenths_kmh) / 10.0;
+                format!("walk_{kmh}kmh").into()
+            }
         }
     }
 
     pub fn from_name(name: &str) -> Option<Self> {
+        if let Some(kmh) = name
+            .strip_prefix("walk_")
+            .and_then(|r| r.strip_suffix("kmh"))
+            .and_then(|v| v.parse::<f32>().ok())
+        {
+            return (kmh.is_finite() && kmh > 0.0).then(|| Self::walk(kmh));
+        }
         if let Some(t) = PedestrianType::from_name(name) {
             return Some(PedestrianModel::Level0(t));
         }
@@ -102,13 +123,32 @@ impl PedestrianModel {
         let mut v: Vec<&'static str> = PedestrianType::ALL.iter().map(|t| t.name()).collect();
         v.extend(["level1", "adversary_greedy", "random_uniform"]);
         v.extend(Script::ALL.iter().map(|s| s.name()));
+        v.push("walk_<km/h>kmh");
         v
+    }
+
+    /// The agent of this model; `None` for [`PedestrianModel::Level1`],
+    /// whose network the caller supplies.
+    pub fn agent(self, cfg: &ScenarioConfig) -> Option<Box<dyn crate::Agent + Send>> {
+        use crate::{
+            GreedyAdversary, Level0Pedestrian, ScriptedPedestrian, UniformPedestrian, Walker,
+        };
+        Some(match self {
+            PedestrianModel::Level0(t) => Box::new(Level0Pedestrian::new(t, cfg)),
+            PedestrianModel::Level1 => return None,
+            PedestrianModel::Adversary => Box::new(GreedyAdversary::new(cfg)),
+            PedestrianModel::Uniform => Box::new(UniformPedestrian),
+            PedestrianModel::Script(s) => Box::new(ScriptedPedestrian::new(s, cfg)),
+            PedestrianModel::Walk { tenths_kmh } => {
+                Box::new(Walker::new(f32::from(tenths_kmh) / 36.0, cfg))
+            }
+        })
     }
 }
 
 impl fmt::Display for PedestrianModel {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.write_str(self.name())
+        f.write_str(&self.name())
     }
 }
 
@@ -126,7 +166,7 @@ impl TryFrom<String> for PedestrianModel {
 
 impl From<PedestrianModel> for String {
     fn from(m: PedestrianModel) -> String {
-        m.name().to_string()
+        m.name().into_owned()
     }
 }
 

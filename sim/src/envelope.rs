@@ -77,8 +77,9 @@ pub const MAX_REACH: usize = 64;
 /// these offsets (m) past the first line a pedestrian of the phantoms'
 /// smallest radius can cross on; the shadow edge at each segment's first
 /// line stands for the whole segment (the edge only recedes from the lane
-/// further on, and as the car approaches).
-const PHANTOM_SEGMENTS: [f32; 7] = [0.0, 0.5, 1.5, 3.5, 7.5, 15.5, 31.5];
+/// further on, and as the car approaches); the last segment reaches the
+/// end of the car's path.
+const PHANTOM_SEGMENTS: [f32; 7] = [0.0, 0.5, 1.5, 3.5, 7.5, 15.5, f32::INFINITY];
 
 /// Where hidden pedestrians may be and how fast they may come out.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -378,21 +379,29 @@ impl Envelope {
         PedReach::at(self.crossing_geometry(x, radius, sign), q, v)
     }
 
-    /// A phantom: a pedestrian that may stand anywhere on the crossing lines
+    /// A phantom: a pedestrian of any radius from `min_radius` to the
+    /// scenario's that may stand anywhere on the crossing lines
     /// `x_lo..=x_hi` at `q` along them (the shadow edge nearest the lane),
-    /// moving towards the lane at any speed up to `max_speed`.
+    /// moving towards the lane at any speed up to `max_speed`. The lines
+    /// start `min_radius` past an occluder, so a larger pedestrian's line
+    /// lies further on by as much as its zone grows: the zone's near end is
+    /// the smallest pedestrian's, its far end and the band the largest's.
     pub fn phantom(
         &self,
         x_lo: f32,
         x_hi: f32,
-        radius: f32,
+        min_radius: f32,
         sign: f32,
         q: f32,
         max_speed: f32,
     ) -> PedReach {
-        let mut g = self.crossing_geometry(x_lo, radius, sign);
-        if let Geometry::Crossing { zone_hi, .. } = &mut g {
-            *zone_hi = self.zone_of(x_hi, radius).1;
+        let mut g = self.crossing_geometry(x_lo, self.radius, sign);
+        if let Geometry::Crossing {
+            zone_lo, zone_hi, ..
+        } = &mut g
+        {
+            *zone_lo = self.zone_of(x_lo, min_radius.min(self.radius)).0;
+            *zone_hi = self.zone_of(x_hi, self.radius).1;
         }
         PedReach {
             lo: q,
@@ -607,7 +616,7 @@ impl Envelope {
                 }
                 (-1.0, -edge)
             };
-            if !push(self.phantom(x_lo, x_hi, self.radius, sign, q, bounds.speed)) {
+            if !push(self.phantom(x_lo, x_hi, bounds.min_radius, sign, q, bounds.speed)) {
                 return;
             }
         }

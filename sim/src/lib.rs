@@ -27,6 +27,7 @@ mod envelope;
 mod runner;
 pub mod scene;
 mod seed;
+pub mod street;
 pub mod view;
 pub mod visibility;
 
@@ -34,7 +35,7 @@ pub use action::{sample_action, Action, ActionProbs, ACTION_COUNT};
 pub use adversary::{GreedyAdversary, Script, ScriptedPedestrian, UniformPedestrian};
 pub use agents::{
     one_hot, Agent, Decision, Level0Car, Level0Pedestrian, PedestrianType, RuleCar, RuleCarConfig,
-    SceneCar,
+    SceneCar, Walker,
 };
 pub use batch::{BatchEnv, BatchStep};
 pub use config::{

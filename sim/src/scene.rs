@@ -321,11 +321,18 @@ impl Scene {
                 Some(d) => d,
                 None => delay_max * rng.random::<f32>(),
             };
+            let wait_steps = (delay_s / dt).round() as u32;
             *s = PedestrianState {
                 q: p.start_q(),
-                speed: p.initial_speed,
+                // Standing while it waits; walking at its initial speed
+                // from when it starts.
+                speed: if wait_steps == 0 {
+                    p.initial_speed
+                } else {
+                    0.0
+                },
                 action: Action::Cruise,
-                wait_steps: (delay_s / dt).round() as u32,
+                wait_steps,
                 done: false,
             };
         }
@@ -597,6 +604,9 @@ pub fn step_pedestrian(
     action: Action,
 ) -> bool {
     if s.wait_steps > 0 || s.done {
+        if s.wait_steps == 1 {
+            s.speed = p.initial_speed;
+        }
         s.wait_steps = s.wait_steps.saturating_sub(1);
         s.action = Action::Cruise;
         return false;
