@@ -376,3 +376,21 @@ fn the_shielded_car_never_collides_in_random_streets() {
         &failures[..failures.len().min(10)]
     );
 }
+
+/// Streets that once reported a pedestrian who had reached the far curb
+/// unseen as "reappeared" (its box had grown past the curb into an
+/// inverted interval); kept as a fast regression check.
+#[test]
+fn a_pedestrian_who_arrived_unseen_reappears_on_the_curb() {
+    let base = ScenarioConfig::default();
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../models");
+    let (level1, _) = load_model(dir.join("level1_pedestrian")).unwrap();
+    let policies = base_policies();
+    let mut totals = Totals::default();
+    let mut failures = Vec::new();
+    for i in [3787, 12147, 17027, 29196, 32383, 42358, 72319, 73113, 90940] {
+        play(i, &base, &policies, &level1, &mut totals, &mut failures);
+    }
+    assert_eq!(totals.scenes, 9);
+    assert!(failures.is_empty(), "{failures:#?}");
+}

@@ -791,6 +791,12 @@ impl Envelope {
                 hi = goal;
                 v_lo = v_lo.min(0.0);
                 v_hi = v_hi.max(0.0);
+                // Everyone has arrived: the box is the far curb, not an
+                // inverted interval past it.
+                if lo >= goal {
+                    lo = goal;
+                    (v_lo, v_hi) = (0.0, 0.0);
+                }
             }
         }
         PedReach {
