@@ -240,7 +240,10 @@ mod tests {
     #[test]
     fn wilson_interval_matches_published_values() {
         let (lo, hi) = wilson95(81, 263);
-        assert!(close(lo, 0.2553, 5e-5) && close(hi, 0.3662, 5e-5), "{lo} {hi}");
+        assert!(
+            close(lo, 0.2553, 5e-5) && close(hi, 0.3662, 5e-5),
+            "{lo} {hi}"
+        );
         let (lo, hi) = wilson95(0, 10);
         assert_eq!(lo, 0.0);
         assert!(close(hi, 0.2775, 5e-5), "{hi}");

@@ -7,7 +7,6 @@
 //! streams are separate and fixed by the episode seed), split over two
 //! threads; results do not depend on the split.
 
-use crate::plot::{self, Bar, BarPanel, Panel, Series};
 use anyhow::{Context, Result};
 use lkmrl_agent::{
     ActionSelection, BeliefConfig, BeliefFilter, CarController, CarPolicy, ColaAdapter, ColaConfig,
@@ -19,10 +18,10 @@ use lkmrl_sim::{
     PedestrianType, RuleCar, RuleCarConfig, ScenarioConfig, Script, ScriptedPedestrian, SimRng,
     UniformPedestrian,
 };
+use lkmrl_stats::{Proportion, Summary};
 use rand::{Rng, SeedableRng};
 use serde::Serialize;
 use std::fmt::Write as _;
-use std::path::Path;
 use std::sync::Arc;
 
 /// What proposes the car's actions in a cell.
@@ -70,6 +69,11 @@ impl CarCell {
 
     pub fn unshielded(mut self) -> Self {
         self.shield = None;
+        self
+    }
+
+    pub fn with_shield(mut self, shield: ShieldConfig) -> Self {
+        self.shield = Some(shield);
         self
     }
 
@@ -349,20 +353,6 @@ pub fn run_cell(
     Ok(all.into_iter().map(|e| e.1).collect())
 }
 
-/// 95 % Wilson score interval of `k` successes in `n`.
-pub fn wilson(k: usize, n: usize) -> (f64, f64) {
-    if n == 0 {
-        return (0.0, 1.0);
-    }
-    let z = 1.959_964f64;
-    let n = n as f64;
-    let p = k as f64 / n;
-    let d = 1.0 + z * z / n;
-    let c = (p + z * z / (2.0 * n)) / d;
-    let h = z * (p * (1.0 - p) / n + z * z / (4.0 * n * n)).sqrt() / d;
-    ((c - h).max(0.0), (c + h).min(1.0))
-}
-
 /// The reported figures of one cell.
 #[derive(Debug, Clone, Serialize)]
 pub struct CellStats {
@@ -370,8 +360,9 @@ pub struct CellStats {
     pub pedestrian: String,
     pub episodes: usize,
     pub mean_reward: f64,
+    /// Sample standard deviation of the episode rewards (`lkmrl_stats`).
     pub std_reward: f64,
-    /// Half-width of the 95 % normal interval of the mean reward.
+    /// Half-width of the 95 % interval of the mean reward (`lkmrl_stats`).
     pub mean_reward_ci: f64,
     pub collisions: usize,
     pub collision_rate: f64,
@@ -395,30 +386,16 @@ pub struct CellStats {
 }
 
 pub fn stats(car: &str, ped: &str, recs: &[EpisodeRecord], dt: f32) -> CellStats {
-    let n = recs.len().max(1) as f64;
-    let mean = recs.iter().map(|r| r.ret as f64).sum::<f64>() / n;
-    let var = recs
-        .iter()
-        .map(|r| (r.ret as f64 - mean).powi(2))
-        .sum::<f64>()
-        / (n - 1.0).max(1.0);
-    let collisions = recs
-        .iter()
-        .filter(|r| r.outcome == Outcome::Collision)
-        .count();
-    let arrived: Vec<f64> = recs
-        .iter()
-        .filter(|r| r.outcome == Outcome::Arrived)
-        .map(|r| r.steps as f64 * dt as f64)
-        .collect();
-    let (tt, tt_ci) = if arrived.is_empty() {
-        (None, None)
-    } else {
-        let m = arrived.iter().sum::<f64>() / arrived.len() as f64;
-        let v = arrived.iter().map(|t| (t - m).powi(2)).sum::<f64>()
-            / (arrived.len() as f64 - 1.0).max(1.0);
-        (Some(m), Some(1.96 * (v / arrived.len() as f64).sqrt()))
-    };
+    let n = recs.len() as f64;
+    let returns = Summary::of(recs.iter().map(|r| f64::from(r.ret)));
+    let collisions = Proportion::new(
+        recs.iter()
+            .filter(|r| r.outcome == Outcome::Collision)
+            .count() as u64,
+        recs.len() as u64,
+    );
+    let arrived = recs.iter().filter(|r| r.outcome == Outcome::Arrived);
+    let time = Summary::of(arrived.clone().map(|r| f64::from(r.steps) * f64::from(dt)));
     let steps: u64 = recs.iter().map(|r| r.steps as u64).sum();
     let overrides: u64 = recs.iter().map(|r| r.overrides as u64).sum();
     let bsteps: u64 = recs.iter().map(|r| r.belief_steps as u64).sum();
@@ -428,16 +405,16 @@ pub fn stats(car: &str, ped: &str, recs: &[EpisodeRecord], dt: f32) -> CellStats
         car: car.into(),
         pedestrian: ped.into(),
         episodes: recs.len(),
-        mean_reward: mean,
-        std_reward: var.sqrt(),
-        mean_reward_ci: 1.96 * (var / n).sqrt(),
-        collisions,
-        collision_rate: collisions as f64 / n,
-        collision_ci: wilson(collisions, recs.len()),
-        arrival_rate: arrived.len() as f64 / n,
-        mean_step_speed: recs.iter().map(|r| r.mean_speed as f64).sum::<f64>() / n,
-        time_to_destination: tt,
-        time_to_destination_ci: tt_ci,
+        mean_reward: returns.mean,
+        std_reward: returns.std,
+        mean_reward_ci: returns.half_width,
+        collisions: collisions.k as usize,
+        collision_rate: collisions.rate(),
+        collision_ci: collisions.wilson95(),
+        arrival_rate: time.n as f64 / n,
+        mean_step_speed: lkmrl_stats::mean(recs.iter().map(|r| f64::from(r.mean_speed))),
+        time_to_destination: (time.n > 0).then_some(time.mean),
+        time_to_destination_ci: (time.n > 0).then_some(time.half_width),
         override_rate: overrides as f64 / steps.max(1) as f64,
         violations: recs.iter().map(|r| r.violations as u64).sum(),
         min_clearance: recs
@@ -459,33 +436,6 @@ pub fn car_speed_profile(recs: &[EpisodeRecord], horizon: usize) -> Vec<f64> {
         }
     }
     sum.iter().map(|s| s / recs.len().max(1) as f64).collect()
-}
-
-/// Mean and std of the pedestrian's speed at each step over the episodes
-/// still running (steps where fewer than `min_running` run are cut).
-pub fn ped_speed_profile(
-    recs: &[EpisodeRecord],
-    horizon: usize,
-    min_running: usize,
-) -> Vec<(f64, f64, f64)> {
-    let mut out = Vec::new();
-    for t in 0..horizon {
-        let vals: Vec<f64> = recs
-            .iter()
-            .filter_map(|r| r.ped_speed.get(t).map(|v| *v as f64))
-            .collect();
-        if vals.len() < min_running.max(1) {
-            break;
-        }
-        let m = vals.iter().sum::<f64>() / vals.len() as f64;
-        let s = (vals.iter().map(|v| (v - m).powi(2)).sum::<f64>() / vals.len() as f64).sqrt();
-        out.push((t as f64, m, s));
-    }
-    out
-}
-
-pub fn fmt_opt(v: Option<f64>, digits: usize) -> String {
-    v.map_or("—".into(), |x| format!("{x:.digits$}"))
 }
 
 fn pct(v: Option<f64>) -> String {
@@ -522,125 +472,4 @@ pub fn table(cells: &[CellStats]) -> String {
         );
     }
     s
-}
-
-/// Reward and collision bars per pedestrian group, one series per car.
-pub fn plot_bars(
-    path: &Path,
-    title: &str,
-    groups: &[String],
-    cars: &[String],
-    cells: &[CellStats],
-) -> Result<()> {
-    let find = |car: &str, ped: &str| cells.iter().find(|c| c.car == car && c.pedestrian == ped);
-    let series = |f: &dyn Fn(&CellStats) -> Bar| -> Vec<(String, Vec<Bar>)> {
-        cars.iter()
-            .map(|car| {
-                (
-                    car.clone(),
-                    groups
-                        .iter()
-                        .map(|g| {
-                            find(car, g).map(f).unwrap_or(Bar {
-                                value: 0.0,
-                                lo: 0.0,
-                                hi: 0.0,
-                            })
-                        })
-                        .collect(),
-                )
-            })
-            .collect()
-    };
-    let t1 = format!("{title}: episode reward (mean ± std)");
-    let t2 = format!("{title}: collision rate (95% Wilson)");
-    plot::bar_panels(
-        path,
-        &[
-            BarPanel {
-                title: &t1,
-                y_label: "reward",
-                groups: groups.to_vec(),
-                series: series(&|c| Bar {
-                    value: c.mean_reward,
-                    lo: c.mean_reward - c.std_reward,
-                    hi: c.mean_reward + c.std_reward,
-                }),
-            },
-            BarPanel {
-                title: &t2,
-                y_label: "collision rate",
-                groups: groups.to_vec(),
-                series: series(&|c| Bar {
-                    value: c.collision_rate,
-                    lo: c.collision_ci.0,
-                    hi: c.collision_ci.1,
-                }),
-            },
-        ],
-    )
-}
-
-/// Named speed profiles of one panel.
-pub type SpeedLines = Vec<(String, Vec<f64>)>;
-
-/// Step-speed curves: one panel per group, one line per car.
-pub fn plot_speed(path: &Path, panels: &[(String, SpeedLines)], dt: f32) -> Result<()> {
-    let titles: Vec<String> = panels
-        .iter()
-        .map(|p| format!("mean step speed of the car vs {}", p.0))
-        .collect();
-    let ps: Vec<Panel<'_>> = panels
-        .iter()
-        .zip(&titles)
-        .map(|((_, lines), title)| Panel {
-            title,
-            x_label: "time s",
-            y_label: "car speed m/s",
-            series: lines
-                .iter()
-                .map(|(name, prof)| Series {
-                    name: name.clone(),
-                    points: prof
-                        .iter()
-                        .enumerate()
-                        .map(|(t, v)| (t as f64 * dt as f64, *v))
-                        .collect(),
-                    band: None,
-                })
-                .collect(),
-        })
-        .collect();
-    plot::line_panels(path, 900, &ps)
-}
-
-/// Pedestrian speed profiles (mean ± std), one line per (label, records).
-pub fn plot_ped_speed(
-    path: &Path,
-    title: &str,
-    lines: &[(String, &[EpisodeRecord])],
-    dt: f32,
-    horizon: usize,
-) -> Result<()> {
-    let series = lines
-        .iter()
-        .map(|(name, recs)| {
-            let prof = ped_speed_profile(recs, horizon, recs.len() / 10);
-            Series {
-                name: name.clone(),
-                points: prof.iter().map(|p| (p.0 * dt as f64, p.1)).collect(),
-                band: Some(prof.iter().map(|p| p.2).collect()),
-            }
-        })
-        .collect();
-    plot::line_panels(
-        path,
-        900,
-        &[Panel {
-            title,
-            x_label: "time s",
-            y_label: "pedestrian speed m/s (mean ± std)",
-            series,
-        }],
-    )
 }

@@ -15,7 +15,7 @@ use crate::pipeline::{
     LEVEL2_CONTROL_CAR,
 };
 use anyhow::{Context, Result};
-use lkmrl_agent::{ActionSelection, ColaConfig, GradientBuffer, PolicyNet};
+use lkmrl_agent::{ActionSelection, ColaConfig, GradientBuffer, PolicyNet, ShieldConfig};
 use lkmrl_sim::{Outcome, PedestrianType, RuleCarConfig, ScenarioConfig, Script};
 use serde::Serialize;
 use std::collections::BTreeMap;
@@ -281,7 +281,7 @@ pub struct Setup {
     pub alphas: Vec<f32>,
     /// Candidate target speeds of the rule car for validation.
     pub rule_speeds: Vec<f32>,
-    /// The default safety shield of every shielded cell.
+    /// Progress bars on the terminal.
     pub progress: bool,
 }
 
@@ -328,16 +328,18 @@ struct Runner<'a> {
 
 impl<'a> Runner<'a> {
     fn new(setup: &'a Setup, cells: usize, what: &str) -> Self {
-        let bar = if setup.progress {
-            indicatif::ProgressBar::new(cells as u64).with_style(
-                indicatif::ProgressStyle::with_template(
-                    "{prefix:>12} {bar:40} {pos}/{len} cells [{elapsed_precise}] {msg}",
-                )
-                .expect("valid template"),
-            )
+        let target = if setup.progress {
+            indicatif::ProgressDrawTarget::stderr()
         } else {
-            indicatif::ProgressBar::hidden()
+            indicatif::ProgressDrawTarget::hidden()
         };
+        // A hidden bar still counts (`run_plan` checks the count).
+        let bar = indicatif::ProgressBar::with_draw_target(Some(cells as u64), target).with_style(
+            indicatif::ProgressStyle::with_template(
+                "{prefix:>12} {bar:40} {pos}/{len} cells [{elapsed_precise}] {msg}",
+            )
+            .expect("valid template"),
+        );
         bar.set_prefix(what.to_owned());
         Self { setup, bar }
     }
@@ -367,6 +369,19 @@ impl<'a> Runner<'a> {
         let recs = run_cell(&car, ped, &self.setup.scenario, episodes, seed, true)?;
         self.bar.inc(1);
         Ok(Cell::new(label, &ped.label(), &recs, &self.setup.scenario))
+    }
+}
+
+impl Runner<'_> {
+    /// Checks that the bar counted what was run (its length is computed
+    /// before the cells run).
+    fn finish(self, what: &str) -> Result<()> {
+        let (ran, counted) = (self.bar.position(), self.bar.length().unwrap_or(0));
+        anyhow::ensure!(
+            ran == counted,
+            "{what}: {ran} cells run of {counted} counted"
+        );
+        Ok(())
     }
 }
 
@@ -434,6 +449,7 @@ fn car_spec(
 /// The validation phase: the rule car's grid, α per mode, sampled vs
 /// greedy, and the seed to ship.
 pub fn tune(setup: &Setup) -> Result<Tuning> {
+    anyhow::ensure!(!setup.seeds.is_empty(), "no training seeds to validate on");
     let p = &setup.protocol;
     let (vs, ve) = (p.validation_seed, p.validation_episodes);
     let n_seeds = setup.seeds.len();
@@ -555,6 +571,7 @@ pub fn tune(setup: &Setup) -> Result<Tuning> {
         .filter(|r| r.model == Model::Level1)
         .max_by(|a, b| a.sampled.mean_reward.total_cmp(&b.sampled.mean_reward))
         .map_or(setup.seeds[0].seed, |r| r.seed);
+    run.finish("validation")?;
     Ok(Tuning {
         rule,
         alpha_level1: best_alpha(Model::Level1),
@@ -567,136 +584,169 @@ pub fn tune(setup: &Setup) -> Result<Tuning> {
     })
 }
 
-/// The test phase of mode 1 (level-1 car vs level-0 pedestrians) and mode 2
-/// (cars of every level vs the level-1 pedestrian), and the buffer checks
-/// (controls, full vs mean) on the shipped seed's models.
-pub fn test(setup: &Setup, t: &Tuning) -> Result<Results> {
-    let p = &setup.protocol;
-    let (ts, te) = (p.test_seed, p.episodes);
-    let mut results = Results::default();
+/// The buffer checks of mode 1 (the shipped seed's level-1 car with COLA
+/// from other buffer forms than the shipped mean form).
+pub const BUFFER_CHECKS: [BufferKind; 3] =
+    [BufferKind::Pooled, BufferKind::Shuffled, BufferKind::Full];
+
+/// One test cell to run: its key and COLA's α for it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Job {
+    pub key: Key,
+    pub alpha: f32,
+}
+
+/// The cells of the test phase, in the order they run: mode 1 (level-1 car
+/// vs level-0 pedestrians) and mode 2 (cars of every level vs the level-1
+/// pedestrian) per seed, and the buffer checks on the shipped seed's models.
+pub fn test_plan(setup: &Setup, t: &Tuning) -> Vec<Job> {
     let dep = t.greedy;
-    let n_seeds = setup.seeds.len();
-    let mode1_fixed = Ped::MODE1.len() * 3;
-    let mode1_per_seed = Ped::MODE1.len() * (4 + 2 + 1);
-    let mode2_per_seed = 2 * 4 + 2 + 1;
-    let checks = 4;
-    let run = Runner::new(
-        setup,
-        mode1_fixed + n_seeds * (mode1_per_seed + mode2_per_seed) + checks,
-        "test",
-    );
-    let mut put = |key: Key, label: String, spec: CarSpec, ped: &PedSpec| -> Result<()> {
-        let cell = run.cell(&label, spec, &key, ped, te, ts)?;
-        results.cells.insert(key, cell);
-        Ok(())
-    };
+    let mut jobs = Vec::new();
+    let mut put =
+        |car: Car, seed: Option<u64>, ped: Ped, shield: bool, greedy: bool, alpha: f32| {
+            jobs.push(Job {
+                key: Key {
+                    car,
+                    seed,
+                    ped,
+                    shield,
+                    greedy,
+                },
+                alpha,
+            })
+        };
     // Mode 1 references (no training seed): rule (shielded), level-0 car
     // with and without the shield.
     for ped in Ped::MODE1 {
-        let pspec = ped_spec(ped, None)?;
         for (car, shield) in [(Car::Rule, true), (Car::Level0, true), (Car::Level0, false)] {
-            let key = Key {
-                car,
-                seed: None,
-                ped,
-                shield,
-                greedy: dep,
-            };
-            put(key, car.label(), car_spec(car, None, &t.rule, 0.0)?, &pspec)?;
+            put(car, None, ped, shield, dep, 0.0);
         }
     }
-    for seed in &setup.seeds {
-        let mut buffers = vec![
-            (Model::Level1, BufferKind::Mean),
-            (Model::Level2, BufferKind::Mean),
-        ];
-        let shipped = seed.seed == t.shipped_seed;
-        if shipped {
-            buffers.extend([
-                (Model::Level1, BufferKind::Pooled),
-                (Model::Level1, BufferKind::Shuffled),
-                (Model::Level1, BufferKind::Full),
-            ]);
-        }
-        let l = load(seed, &buffers)?;
-        let cola = |model: Model, belief: Belief, buffer: BufferKind| Car::Cola {
-            model,
-            belief,
-            buffer,
-        };
+    let cola = |model: Model, belief: Belief, buffer: BufferKind| Car::Cola {
+        model,
+        belief,
+        buffer,
+    };
+    for seed in setup.seeds.iter().map(|s| Some(s.seed)) {
         // Mode 1.
         for ped in Ped::MODE1 {
-            let pspec = ped_spec(ped, Some(&l))?;
-            let mut cells: Vec<(Car, bool, bool)> = Vec::new();
             for car in [
                 Car::Learned(Model::Level1),
                 cola(Model::Level1, Belief::Inferred, BufferKind::Mean),
             ] {
-                for shield in [true, false] {
-                    cells.push((car, shield, dep));
-                }
-                cells.push((car, true, !dep));
+                put(car, seed, ped, true, dep, t.alpha_level1);
+                put(car, seed, ped, false, dep, t.alpha_level1);
+                put(car, seed, ped, true, !dep, t.alpha_level1);
             }
-            cells.push((
-                cola(Model::Level1, Belief::Oracle, BufferKind::Mean),
-                true,
-                dep,
-            ));
-            for (car, shield, greedy) in cells {
-                let key = Key {
-                    car,
-                    seed: Some(seed.seed),
-                    ped,
-                    shield,
-                    greedy,
-                };
-                let spec = car_spec(car, Some(&l), &t.rule, t.alpha_level1)?;
-                put(key, car.label(), spec, &pspec)?;
-            }
+            let oracle = cola(Model::Level1, Belief::Oracle, BufferKind::Mean);
+            put(oracle, seed, ped, true, dep, t.alpha_level1);
         }
         // Mode 2: every car against this seed's level-1 pedestrian.
-        let pspec = ped_spec(Ped::Level1, Some(&l))?;
-        let mut cells: Vec<(Car, bool, bool)> = Vec::new();
+        let l2 = t.alpha_level2;
         for car in [
             Car::Level0,
             Car::Learned(Model::Level1),
             Car::Learned(Model::Level2),
             cola(Model::Level2, Belief::Inferred, BufferKind::Mean),
         ] {
-            cells.push((car, true, dep));
-            cells.push((car, false, dep));
+            put(car, seed, Ped::Level1, true, dep, l2);
+            put(car, seed, Ped::Level1, false, dep, l2);
         }
-        cells.push((Car::Rule, true, dep));
-        cells.push((Car::Learned(Model::Level2), true, !dep));
-        cells.push((Car::Learned(Model::Control), true, dep));
-        for (car, shield, greedy) in cells {
-            let key = Key {
-                car,
-                seed: Some(seed.seed),
-                ped: Ped::Level1,
-                shield,
-                greedy,
-            };
-            let spec = car_spec(car, Some(&l), &t.rule, t.alpha_level2)?;
-            put(key, car.label(), spec, &pspec)?;
-        }
+        put(Car::Rule, seed, Ped::Level1, true, dep, l2);
+        put(
+            Car::Learned(Model::Level2),
+            seed,
+            Ped::Level1,
+            true,
+            !dep,
+            l2,
+        );
+        put(
+            Car::Learned(Model::Control),
+            seed,
+            Ped::Level1,
+            true,
+            dep,
+            l2,
+        );
         // Buffer checks on the shipped seed: the mixture, shielded.
-        if shipped {
-            for buffer in [BufferKind::Pooled, BufferKind::Shuffled, BufferKind::Full] {
+        if seed == Some(t.shipped_seed) {
+            for buffer in BUFFER_CHECKS {
                 let car = cola(Model::Level1, Belief::Inferred, buffer);
-                let key = Key {
-                    car,
-                    seed: Some(seed.seed),
-                    ped: Ped::Mixture,
-                    shield: true,
-                    greedy: dep,
-                };
-                let spec = car_spec(car, Some(&l), &t.rule, t.alpha_level1)?;
-                put(key, car.label(), spec, &ped_spec(Ped::Mixture, Some(&l))?)?;
+                put(car, seed, Ped::Mixture, true, dep, t.alpha_level1);
             }
         }
     }
+    jobs
+}
+
+/// The COLA buffers the jobs of `seed` read.
+fn buffers_of(jobs: &[Job], seed: u64) -> Vec<(Model, BufferKind)> {
+    let mut out: Vec<(Model, BufferKind)> = Vec::new();
+    for j in jobs.iter().filter(|j| j.key.seed == Some(seed)) {
+        if let Car::Cola { model, buffer, .. } = j.key.car {
+            if !out.contains(&(model, buffer)) {
+                out.push((model, buffer));
+            }
+        }
+    }
+    out
+}
+
+/// Runs every job of `plan` with `run_job`, one progress step each; the
+/// results by key (a key twice is a bug of the plan).
+fn run_plan(
+    setup: &Setup,
+    what: &str,
+    plan: &[Job],
+    mut run_job: impl FnMut(&Runner<'_>, &Job) -> Result<Cell>,
+) -> Result<Results> {
+    let run = Runner::new(setup, plan.len(), what);
+    let mut results = Results::default();
+    for job in plan {
+        let cell = run_job(&run, job)?;
+        anyhow::ensure!(
+            results.cells.insert(job.key, cell).is_none(),
+            "the {what} plan has {:?} twice",
+            job.key
+        );
+    }
+    run.finish(what)?;
     Ok(results)
+}
+
+/// The test phase ([`test_plan`]) on the test episode seeds.
+pub fn test(setup: &Setup, t: &Tuning) -> Result<Results> {
+    let p = &setup.protocol;
+    let plan = test_plan(setup, t);
+    // The seeds' models, loaded when the plan reaches them.
+    let mut loaded: Option<(u64, Loaded)> = None;
+    run_plan(setup, "test", &plan, |run, job| {
+        let l = match job.key.seed {
+            None => None,
+            Some(seed) => {
+                if loaded.as_ref().is_none_or(|(s, _)| *s != seed) {
+                    let models = setup
+                        .seeds
+                        .iter()
+                        .find(|m| m.seed == seed)
+                        .context("a seed of the plan")?;
+                    loaded = Some((seed, load(models, &buffers_of(&plan, seed))?));
+                }
+                loaded.as_ref().map(|(_, l)| l)
+            }
+        };
+        let spec = car_spec(job.key.car, l, &t.rule, job.alpha)?;
+        let ped = ped_spec(job.key.ped, l)?;
+        run.cell(
+            &job.key.car.label(),
+            spec,
+            &job.key,
+            &ped,
+            p.episodes,
+            p.test_seed,
+        )
+    })
 }
 
 /// The seeds' model directories under `dir` (`seed<N>/`).
@@ -728,20 +778,12 @@ pub struct SafetyOptions {
     pub rule: RuleCarConfig,
     /// COLA's α.
     pub alpha: f32,
+    /// The shield of the shielded cells.
+    pub shield: ShieldConfig,
+    /// How every car picks its action.
+    pub selection: ActionSelection,
     /// The command line, for the report.
     pub command: String,
-}
-
-/// Mean of `a − b` over paired episodes, with its 95 % half-width.
-fn paired_diff(a: &[f64], b: &[f64]) -> (f64, f64) {
-    let n = a.len().min(b.len());
-    if n < 2 {
-        return (f64::NAN, f64::NAN);
-    }
-    let d: Vec<f64> = a.iter().zip(b).map(|(x, y)| x - y).collect();
-    let m = d.iter().sum::<f64>() / n as f64;
-    let v = d.iter().map(|x| (x - m).powi(2)).sum::<f64>() / (n as f64 - 1.0);
-    (m, 1.96 * (v / n as f64).sqrt())
 }
 
 /// One car against one pedestrian, shielded and (for the learned and the
@@ -750,7 +792,8 @@ fn paired_diff(a: &[f64], b: &[f64]) -> (f64, f64) {
 pub struct SafetyRow {
     pub shielded: CellStats,
     pub unshielded: Option<CellStats>,
-    /// Shielded − unshielded return, paired per episode.
+    /// Shielded − unshielded return, paired per episode: the mean and the
+    /// half-width of its 95 % interval.
     pub return_diff: Option<(f64, f64)>,
 }
 
@@ -761,6 +804,11 @@ fn returns(recs: &[EpisodeRecord]) -> Vec<f64> {
 /// The cars of the experiment (shielded), and whether to run each
 /// unshielded too (the rule car is built on the envelope itself).
 fn safety_cars(o: &SafetyOptions) -> Result<Vec<(CarCell, bool)>> {
+    let cell = |label: &str, spec: CarSpec| {
+        CarCell::new(label, spec)
+            .with_shield(o.shield.clone())
+            .with_selection(o.selection)
+    };
     let (car1, _) = load_net(&o.models.join(LEVEL1_CAR))?;
     let (car2, _) = load_net(&o.models.join(LEVEL2_CAR))?;
     let (ped1, _) = load_net(&o.models.join(LEVEL1_PEDESTRIAN))?;
@@ -769,20 +817,17 @@ fn safety_cars(o: &SafetyOptions) -> Result<Vec<(CarCell, bool)>> {
             .with_context(|| format!("loading {}", o.buffer.display()))?,
     );
     Ok(vec![
+        (cell("rule car", CarSpec::Rule(o.rule.clone())), false),
+        (cell("level-0 car", CarSpec::Level0), true),
         (
-            CarCell::new("rule car", CarSpec::Rule(o.rule.clone())),
-            false,
-        ),
-        (CarCell::new("level-0 car", CarSpec::Level0), true),
-        (
-            CarCell::new(
+            cell(
                 "level-1 car (A3C)",
                 CarSpec::Network(Box::new(car1.clone())),
             ),
             true,
         ),
         (
-            CarCell::new(
+            cell(
                 "level-1 car + COLA (inferred)",
                 CarSpec::Cola {
                     net: Box::new(car1),
@@ -797,10 +842,7 @@ fn safety_cars(o: &SafetyOptions) -> Result<Vec<(CarCell, bool)>> {
             ),
             true,
         ),
-        (
-            CarCell::new("level-2 car", CarSpec::Network(Box::new(car2))),
-            true,
-        ),
+        (cell("level-2 car", CarSpec::Network(Box::new(car2))), true),
     ])
 }
 
@@ -842,7 +884,10 @@ pub fn safety(o: &SafetyOptions, scenario: &ScenarioConfig) -> Result<Vec<Safety
                 bar.inc(1);
                 (
                     Some(stats(&car.label, &ped.label(), &free, scenario.dt)),
-                    Some(paired_diff(&returns(&recs), &returns(&free))),
+                    Some({
+                        let d = lkmrl_stats::paired_difference(&returns(&recs), &returns(&free))?;
+                        (d.mean, d.half_width)
+                    }),
                 )
             } else {
                 (None, None)
@@ -861,4 +906,151 @@ pub fn safety(o: &SafetyOptions, scenario: &ScenarioConfig) -> Result<Vec<Safety
 /// Collisions of shielded cells, for the command's exit status.
 pub fn shielded_collisions(rows: &[SafetyRow]) -> usize {
     rows.iter().map(|r| r.shielded.collisions).sum()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn setup(seeds: &[u64]) -> Setup {
+        Setup {
+            scenario: ScenarioConfig::default(),
+            seeds: seed_models(Path::new("no-such-dir"), seeds),
+            protocol: Protocol::default(),
+            alphas: vec![0.01],
+            rule_speeds: vec![12.0],
+            progress: false,
+        }
+    }
+
+    fn tuning(shipped_seed: u64) -> Tuning {
+        Tuning {
+            rule: RuleCarConfig::default(),
+            alpha_level1: 0.01,
+            alpha_level2: 0.001,
+            greedy: false,
+            shipped_seed,
+            rule_grid: Vec::new(),
+            alpha_sweep: Vec::new(),
+            selection: Vec::new(),
+        }
+    }
+
+    /// The test plan holds each cell once (its progress bar counts the
+    /// plan, so the count is the cells run: the bar used to count 4 buffer
+    /// checks for the 3 it ran), the buffer checks only on the shipped
+    /// seed, and every cell the reports compare.
+    #[test]
+    fn the_test_plan_runs_each_cell_once_with_the_buffer_checks_on_the_shipped_seed() {
+        let plan = test_plan(&setup(&[1, 2, 3]), &tuning(2));
+        let keys: std::collections::BTreeSet<Key> = plan.iter().map(|j| j.key).collect();
+        assert_eq!(keys.len(), plan.len(), "a cell twice");
+        let checks: Vec<(Option<u64>, BufferKind)> = plan
+            .iter()
+            .filter_map(|j| match j.key.car {
+                Car::Cola { buffer, .. } if buffer != BufferKind::Mean => {
+                    Some((j.key.seed, buffer))
+                }
+                _ => None,
+            })
+            .collect();
+        assert_eq!(
+            checks,
+            BUFFER_CHECKS.map(|b| (Some(2), b)).to_vec(),
+            "the buffer checks, on the shipped seed only"
+        );
+        // The references once, the seeded cells per seed.
+        let per_seed = |s: u64| plan.iter().filter(|j| j.key.seed == Some(s)).count();
+        assert_eq!(
+            plan.iter().filter(|j| j.key.seed.is_none()).count(),
+            3 * Ped::MODE1.len()
+        );
+        assert_eq!(per_seed(1), per_seed(3));
+        assert_eq!(per_seed(2), per_seed(1) + BUFFER_CHECKS.len());
+        // What mode 1's and mode 2's main claims compare is there.
+        let has = |car: Car, seed: Option<u64>, ped: Ped, shield: bool| {
+            keys.contains(&Key {
+                car,
+                seed,
+                ped,
+                shield,
+                greedy: false,
+            })
+        };
+        let cola1 = Car::Cola {
+            model: Model::Level1,
+            belief: Belief::Inferred,
+            buffer: BufferKind::Mean,
+        };
+        for s in [1, 2, 3].map(Some) {
+            assert!(
+                has(cola1, s, Ped::Mixture, true)
+                    && has(Car::Learned(Model::Level1), s, Ped::Mixture, false)
+            );
+            assert!(
+                has(Car::Learned(Model::Level2), s, Ped::Level1, true)
+                    && has(Car::Rule, s, Ped::Level1, true)
+            );
+            assert!(has(Car::Learned(Model::Control), s, Ped::Level1, true));
+        }
+        assert!(
+            has(Car::Rule, None, Ped::Mixture, true) && has(Car::Level0, None, Ped::Mixture, false)
+        );
+        // α follows the mode.
+        for j in &plan {
+            let want = match j.key.ped {
+                Ped::Level1 => 0.001,
+                _ => 0.01,
+            };
+            if j.key.seed.is_some() {
+                assert_eq!(j.alpha, want, "{:?}", j.key);
+            }
+        }
+        assert_eq!(
+            buffers_of(&plan, 2),
+            vec![
+                (Model::Level1, BufferKind::Mean),
+                (Model::Level2, BufferKind::Mean),
+                (Model::Level1, BufferKind::Pooled),
+                (Model::Level1, BufferKind::Shuffled),
+                (Model::Level1, BufferKind::Full),
+            ]
+        );
+        assert_eq!(buffers_of(&plan, 1).len(), 2);
+    }
+
+    /// `run_plan` counts every job on its bar and refuses a plan with a
+    /// cell twice.
+    #[test]
+    fn run_plan_counts_the_cells_it_runs_and_refuses_a_duplicate() {
+        let s = setup(&[1]);
+        let mut plan = test_plan(&s, &tuning(1));
+        let cell = || Cell {
+            stats: stats("c", "p", &[], 0.05),
+            returns: Vec::new(),
+            collided: Vec::new(),
+            arrival_s: Vec::new(),
+            speed_profile: Vec::new(),
+        };
+        let mut ran = 0;
+        let r = run_plan(&s, "test", &plan, |run, _| {
+            ran += 1;
+            run.bar.inc(1);
+            Ok(cell())
+        })
+        .unwrap();
+        assert_eq!((ran, r.cells.len()), (plan.len(), plan.len()));
+        plan.push(plan[5]);
+        let e = run_plan(&s, "test", &plan, |run, _| {
+            run.bar.inc(1);
+            Ok(cell())
+        })
+        .err()
+        .unwrap();
+        assert!(e.to_string().starts_with("the test plan has Key"), "{e}");
+        let e = run_plan(&s, "test", &plan[..3], |_, _| Ok(cell()))
+            .err()
+            .unwrap();
+        assert_eq!(e.to_string(), "test: 0 cells run of 3 counted");
+    }
 }

@@ -13,6 +13,7 @@
 pub mod a3c;
 pub mod bench;
 pub mod buffer;
+pub mod commands;
 pub mod config;
 pub mod eval;
 pub mod experiments;

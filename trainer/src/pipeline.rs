@@ -2,14 +2,14 @@
 //! against fixed opponents and writes it in the agent crate's model format,
 //! with its training curve (CSV + PNG).
 
+use crate::a3c::curve::{plot_curve, read_curve_csv, write_curve_csv, CurveInfo};
 use crate::a3c::{
-    write_curve_csv, A3cConfig, A3cRun, Checkpointing, CurveRow, Learner, Opponents,
-    OptimizerState, RunStats, TrainState,
+    A3cConfig, A3cRun, Checkpointing, CurveRow, Learner, Opponents, OptimizerState, RunStats,
+    TrainState,
 };
 use crate::buffer::BufferKind;
 use crate::config::TrainConfig;
 use crate::net;
-use crate::plot::{self, Panel, Series};
 use anyhow::{Context, Result};
 use lkmrl_agent::{
     load_model, save_model, ActionSelection, ModelMeta, PolicyAgent, PolicyNet, Role,
@@ -163,11 +163,16 @@ fn run_stage(
     let (state, stats) = run.train(state, opponents)?;
 
     let csv_name = format!("{}.curve.csv", spec.name);
-    write_curve_csv(&opts.out_dir.join(&csv_name), &state.curve)?;
+    let csv = opts.out_dir.join(&csv_name);
+    write_curve_csv(&csv, &state.curve)?;
     plot_curve(
         &opts.out_dir.join(format!("{}.curve.png", spec.name)),
-        spec.name,
-        &state.curve,
+        &CurveInfo {
+            name: spec.name,
+            learner: spec.learner,
+            shielded: spec.learner == Learner::Car && spec.a3c.shield.is_some(),
+        },
+        &read_curve_csv(&csv)?,
     )?;
 
     let mut training = Map::new();
@@ -178,7 +183,7 @@ fn run_stage(
     training.insert("env_steps".into(), json!(state.env_steps));
     training.insert("updates".into(), json!(state.updates));
     training.insert("wall_s".into(), json!(state.wall_s_before));
-    training.insert("final_lr".into(), json!(state.lr_index_value(spec.a3c)));
+    training.insert("final_lr".into(), json!(state.lr(spec.a3c)));
     training.insert("converged".into(), json!(state.converged));
     training.insert("scenario".into(), serde_json::to_value(scenario)?);
     training.insert("trainer_version".into(), json!(env!("CARGO_PKG_VERSION")));
@@ -204,15 +209,8 @@ fn run_stage(
         stats,
         final_row: state.curve.last().cloned(),
         converged: state.converged,
-        lr: state.lr_index_value(spec.a3c),
+        lr: state.lr(spec.a3c),
     })
-}
-
-impl TrainState {
-    /// The learning rate the run ended with.
-    pub fn lr_index_value(&self, cfg: &A3cConfig) -> f64 {
-        cfg.lr_schedule[self.lr_index.min(cfg.lr_schedule.len() - 1)]
-    }
 }
 
 /// Level-1 pedestrian vs the level-0 car (pedestrian reward).
@@ -338,56 +336,37 @@ pub fn train_level2(
     )
 }
 
-/// The training-curve PNG of one model.
-pub fn plot_curve(path: &Path, name: &str, curve: &[CurveRow]) -> Result<()> {
-    let x = |r: &CurveRow| r.episodes as f64;
-    let title_ret = format!("{name}: mean episode return (± std) per block");
-    let panels = [
-        Panel {
-            title: &title_ret,
-            x_label: "episodes",
-            y_label: "return",
-            series: vec![Series {
-                name: "mean return".into(),
-                points: curve.iter().map(|r| (x(r), r.mean_return as f64)).collect(),
-                band: Some(curve.iter().map(|r| r.std_return as f64).collect()),
-            }],
+/// Redraws `<model>.curve.png` from a trained model's stored curve
+/// (`<model>.curve.csv`, named in its sidecar) without training: the
+/// learner from the sidecar's role, the shield from its A3C configuration.
+/// Returns the PNG's path.
+pub fn replot_curve(model: &Path) -> Result<PathBuf> {
+    let (_, meta) = load_net(model)?;
+    let dir = model.parent().unwrap_or(Path::new("."));
+    let csv =
+        dir.join(meta.curve.as_deref().with_context(|| {
+            format!("{}: the sidecar names no training curve", model.display())
+        })?);
+    let a3c: A3cConfig =
+        serde_json::from_value(meta.training.get("a3c").cloned().with_context(|| {
+            format!("{}: no A3C configuration in the sidecar", model.display())
+        })?)
+        .with_context(|| format!("{}: the sidecar's A3C configuration", model.display()))?;
+    let learner = match meta.role {
+        Role::Car => Learner::Car,
+        Role::Pedestrian => Learner::Pedestrian,
+    };
+    let png = dir.join(format!("{}.curve.png", meta.name));
+    plot_curve(
+        &png,
+        &CurveInfo {
+            name: &meta.name,
+            learner,
+            shielded: learner == Learner::Car && a3c.shield.is_some(),
         },
-        Panel {
-            title: "outcomes per block",
-            x_label: "episodes",
-            y_label: "rate",
-            series: vec![
-                Series {
-                    name: "collision".into(),
-                    points: curve
-                        .iter()
-                        .map(|r| (x(r), r.collision_rate as f64))
-                        .collect(),
-                    band: None,
-                },
-                Series {
-                    name: "arrival".into(),
-                    points: curve
-                        .iter()
-                        .map(|r| (x(r), r.arrival_rate as f64))
-                        .collect(),
-                    band: None,
-                },
-            ],
-        },
-        Panel {
-            title: "learning rate (log10)",
-            x_label: "episodes",
-            y_label: "log10 lr",
-            series: vec![Series {
-                name: String::new(),
-                points: curve.iter().map(|r| (x(r), r.lr.log10())).collect(),
-                band: None,
-            }],
-        },
-    ];
-    plot::line_panels(path, 900, &panels)
+        &read_curve_csv(&csv)?,
+    )?;
+    Ok(png)
 }
 
 /// The hypotheses of the COLA buffer: the three level-0 types and, when its
@@ -455,4 +434,166 @@ pub fn build_buffer(
         kinds,
         progress,
     )
+}
+
+/// One stage of the level-k hierarchy (`lkmrl-train all` runs
+/// [`HIERARCHY`] in order).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Stage {
+    /// Level-1 pedestrian vs the level-0 car.
+    Pedestrian,
+    /// Level-1 car (vanilla A3C) vs the level-0 mixture.
+    Car,
+    /// The COLA buffer of the level-`level` car.
+    Buffer { level: u32 },
+    /// The level-1 car fine-tuned vs the level-1 pedestrian.
+    Level2,
+    /// The same fine-tune vs the level-0 mixture (the control).
+    Level2Control,
+}
+
+/// The whole hierarchy, each stage after the stages whose outputs it reads.
+pub const HIERARCHY: [Stage; 6] = [
+    Stage::Pedestrian,
+    Stage::Car,
+    Stage::Buffer { level: 1 },
+    Stage::Level2,
+    Stage::Buffer { level: 2 },
+    Stage::Level2Control,
+];
+
+impl Stage {
+    /// The file stem the stage writes into the models folder.
+    pub fn output(self) -> &'static str {
+        match self {
+            Stage::Pedestrian => LEVEL1_PEDESTRIAN,
+            Stage::Car => LEVEL1_CAR,
+            Stage::Buffer { level: 1 } => COLA_BUFFER,
+            Stage::Buffer { .. } => COLA_BUFFER_LEVEL2,
+            Stage::Level2 => LEVEL2_CAR,
+            Stage::Level2Control => LEVEL2_CONTROL_CAR,
+        }
+    }
+
+    /// The stems of the models the stage reads.
+    pub fn inputs(self) -> &'static [&'static str] {
+        match self {
+            Stage::Pedestrian | Stage::Car => &[],
+            Stage::Buffer { level: 1 } => &[LEVEL1_CAR, LEVEL1_PEDESTRIAN],
+            Stage::Buffer { .. } => &[LEVEL2_CAR, LEVEL1_PEDESTRIAN],
+            Stage::Level2 | Stage::Level2Control => &[LEVEL1_CAR, LEVEL1_PEDESTRIAN],
+        }
+    }
+
+    /// The file whose presence means the stage is done.
+    pub fn output_file(self, models: &Path) -> PathBuf {
+        let stem = models.join(self.output());
+        match self {
+            Stage::Buffer { .. } => stem.with_extension("safetensors"),
+            _ => stem.with_extension("json"),
+        }
+    }
+
+    /// Runs the stage with `cfg` into `opts.out_dir`; returns its report
+    /// lines.
+    pub fn run(
+        self,
+        cfg: &TrainConfig,
+        scenario: &ScenarioConfig,
+        opts: &StageOptions,
+    ) -> Result<String> {
+        let model = |name: &str| opts.out_dir.join(name);
+        Ok(match self {
+            Stage::Pedestrian => train_pedestrian(cfg, scenario, opts)?.line(),
+            Stage::Car => train_car(cfg, scenario, opts)?.line(),
+            Stage::Level2 | Stage::Level2Control => train_level2(
+                cfg,
+                scenario,
+                &model(LEVEL1_CAR),
+                &model(LEVEL1_PEDESTRIAN),
+                opts,
+                self == Stage::Level2Control,
+            )?
+            .line(),
+            Stage::Buffer { level } => {
+                let file = self.output_file(&opts.out_dir);
+                let summaries = build_buffer(
+                    cfg,
+                    scenario,
+                    level,
+                    &model(self.inputs()[0]),
+                    Some(&model(LEVEL1_PEDESTRIAN)),
+                    &file,
+                    &[],
+                    opts.progress,
+                )?;
+                buffer_report(&summaries, &file)
+            }
+        })
+    }
+}
+
+/// What `lkmrl-train buffer` prints: the file's size and each hypothesis'
+/// figures.
+pub fn buffer_report(summaries: &[crate::buffer::BufferSummary], file: &Path) -> String {
+    use std::fmt::Write as _;
+    let size = std::fs::metadata(file).map(|m| m.len()).unwrap_or(0);
+    let mut s = format!("{}: {:.2} MB\n", file.display(), size as f64 / 1e6);
+    for b in summaries {
+        let _ = writeln!(
+            s,
+            "  {}: {} episodes, {} windows, mean return {:.2}, collisions {:.0}%, |g| mean {:.3} max {:.3}",
+            b.hypothesis,
+            b.episodes,
+            b.windows,
+            b.mean_return,
+            100.0 * b.collision_rate,
+            b.mean_gradient_norm,
+            b.max_gradient_norm
+        );
+    }
+    s.trim_end().to_string()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Every stage comes after the stages that write what it reads, and no
+    /// two stages write the same file.
+    #[test]
+    fn the_hierarchy_runs_each_stage_after_its_inputs() {
+        let mut written: Vec<&str> = Vec::new();
+        for stage in HIERARCHY {
+            for input in stage.inputs() {
+                assert!(
+                    written.contains(input),
+                    "{stage:?} reads {input} before any stage writes it"
+                );
+            }
+            assert!(!written.contains(&stage.output()), "{stage:?} twice");
+            written.push(stage.output());
+        }
+        assert_eq!(
+            written,
+            [
+                LEVEL1_PEDESTRIAN,
+                LEVEL1_CAR,
+                COLA_BUFFER,
+                LEVEL2_CAR,
+                COLA_BUFFER_LEVEL2,
+                LEVEL2_CONTROL_CAR
+            ]
+        );
+    }
+
+    #[test]
+    fn a_stage_is_done_when_its_file_exists() {
+        let m = Path::new("m");
+        assert_eq!(Stage::Car.output_file(m), Path::new("m/level1_car.json"));
+        assert_eq!(
+            Stage::Buffer { level: 2 }.output_file(m),
+            Path::new("m/cola_buffer_level2.safetensors")
+        );
+    }
 }

@@ -49,10 +49,20 @@ pub struct Series {
     pub band: Option<Vec<f64>>,
 }
 
+/// How an axis' tick labels print.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum AxisFormat {
+    /// Whole numbers (counts such as episodes: `50000`, not `50000.0`).
+    Integer,
+    /// plotters' default.
+    Decimal,
+}
+
 /// One panel of lines.
 pub struct Panel<'a> {
     pub title: &'a str,
     pub x_label: &'a str,
+    pub x_format: AxisFormat,
     pub y_label: &'a str,
     pub series: Vec<Series>,
 }
@@ -85,12 +95,13 @@ pub fn line_panels(path: &Path, width: u32, panels: &[Panel<'_>]) -> Result<()> 
             .y_label_area_size(56)
             .build_cartesian_2d(x0..x1, y0..y1)
             .map_err(err)?;
-        chart
-            .configure_mesh()
-            .x_desc(panel.x_label)
-            .y_desc(panel.y_label)
-            .draw()
-            .map_err(err)?;
+        let integer = |x: &f64| format!("{x:.0}");
+        let mut mesh = chart.configure_mesh();
+        mesh.x_desc(panel.x_label).y_desc(panel.y_label);
+        if panel.x_format == AxisFormat::Integer {
+            mesh.x_label_formatter(&integer);
+        }
+        mesh.draw().map_err(err)?;
         for (i, s) in panel.series.iter().enumerate() {
             let c = color(i);
             if let Some(band) = &s.band {

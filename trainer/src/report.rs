@@ -2,13 +2,15 @@
 //! markdown reports and PNG plots of `docs/results/`: no experiment runs
 //! here, and every number comes from a [`Results`] cell or the [`Tuning`].
 
-use crate::eval::{wilson, CellStats};
+use crate::eval::CellStats;
 use crate::experiments::{
     Belief, Car, Cell, Key, Model, Ped, Protocol, Results, SafetyOptions, SafetyRow, Tuning,
 };
-use crate::plot::{self, Bar, BarPanel, Panel, Series};
+use crate::plot::{self, AxisFormat, Bar, BarPanel, Panel, Series};
 use anyhow::Result;
+use lkmrl_agent::ActionSelection;
 use lkmrl_sim::{derive_seed, SimRng};
+use lkmrl_stats::{paired_difference, sample_std, wilson95 as wilson, Summary};
 use rand::{Rng, SeedableRng};
 use std::fmt::Write as _;
 use std::path::Path;
@@ -16,51 +18,27 @@ use std::path::Path;
 /// A paired comparison of two cells played on the same episodes.
 #[derive(Debug, Clone, Copy)]
 pub struct Paired {
-    /// Mean of `a − b` over episodes, and its 95 % half-width.
-    pub ret: (f64, f64),
-    /// Collision rate `a − b` (paired), and its 95 % half-width.
-    pub collisions: (f64, f64),
+    /// Return `a − b` per episode.
+    pub ret: Summary,
+    /// Collision (1 or 0) `a − b` per episode: the difference of the
+    /// collision rates.
+    pub collisions: Summary,
 }
 
-fn mean_half(d: &[f64]) -> (f64, f64) {
-    let n = d.len();
-    if n < 2 {
-        return (f64::NAN, f64::NAN);
-    }
-    let m = d.iter().sum::<f64>() / n as f64;
-    let v = d.iter().map(|x| (x - m).powi(2)).sum::<f64>() / (n as f64 - 1.0);
-    (m, 1.96 * (v / n as f64).sqrt())
-}
-
-pub fn paired(a: &Cell, b: &Cell) -> Paired {
-    let d: Vec<f64> = a
-        .returns
-        .iter()
-        .zip(&b.returns)
-        .map(|(x, y)| x - y)
-        .collect();
-    let c: Vec<f64> = a
-        .collided
-        .iter()
-        .zip(&b.collided)
-        .map(|(x, y)| f64::from(u8::from(*x)) - f64::from(u8::from(*y)))
-        .collect();
-    Paired {
-        ret: mean_half(&d),
-        collisions: mean_half(&c),
-    }
-}
-
-fn std(v: &[f64]) -> f64 {
-    let n = v.len().max(2) as f64;
-    let m = v.iter().sum::<f64>() / v.len().max(1) as f64;
-    (v.iter().map(|x| (x - m).powi(2)).sum::<f64>() / (n - 1.0)).sqrt()
+pub fn paired(a: &Cell, b: &Cell) -> Result<Paired> {
+    let collided =
+        |c: &Cell| -> Vec<f64> { c.collided.iter().map(|&x| f64::from(u8::from(x))).collect() };
+    Ok(Paired {
+        ret: paired_difference(&a.returns, &b.returns)?,
+        collisions: paired_difference(&collided(a), &collided(b))?,
+    })
 }
 
 /// `std(a) / std(b)` of the episode returns with a 95 % percentile
 /// bootstrap interval (episodes resampled in pairs, 2000 resamples).
 pub fn std_ratio(a: &Cell, b: &Cell, seed: u64) -> (f64, f64, f64) {
     let n = a.returns.len().min(b.returns.len());
+    let std = |v: &[f64]| sample_std(v.iter().copied());
     let ratio = std(&a.returns[..n]) / std(&b.returns[..n]);
     let mut rng = SimRng::seed_from_u64(derive_seed(seed, 0x5_7d));
     let mut rs: Vec<f64> = (0..2000)
@@ -78,17 +56,40 @@ pub fn std_ratio(a: &Cell, b: &Cell, seed: u64) -> (f64, f64, f64) {
     )
 }
 
-fn verdict(diff: f64, half: f64, better_if_positive: bool) -> &'static str {
-    let signed = if better_if_positive { diff } else { -diff };
-    // Written so that a NaN difference is "not significant".
-    if diff.abs() > half {
-        if signed > 0.0 {
-            "HOLDS"
-        } else {
-            "FAILS (significantly the other way)"
-        }
+/// The verdict on a claim "the difference is positive".
+fn verdict(d: &Summary) -> &'static str {
+    // An undefined (NaN) interval is "not significant".
+    if d.above_zero() {
+        "HOLDS"
+    } else if d.below_zero() {
+        "FAILS (significantly the other way)"
     } else {
         "not significant (95% interval contains 0)"
+    }
+}
+
+/// A claim of a report: car `a` (with or without the shield) has a higher
+/// return than car `b` against `ped`.
+struct Claim<'t> {
+    a: Car,
+    a_shield: bool,
+    b: Car,
+    b_shield: bool,
+    ped: Ped,
+    text: &'t str,
+}
+
+impl<'t> Claim<'t> {
+    /// Both cars with the same shield setting.
+    fn new(a: Car, b: Car, ped: Ped, shield: bool, text: &'t str) -> Self {
+        Self {
+            a,
+            a_shield: shield,
+            b,
+            b_shield: shield,
+            ped,
+            text,
+        }
     }
 }
 
@@ -172,6 +173,9 @@ pub struct Context<'a> {
     pub seconds: f64,
     /// The scenario's time step, s.
     pub dt: f32,
+    /// Episodes per hypothesis of the COLA buffers (the training
+    /// configuration's `buffer.episodes`).
+    pub buffer_episodes: usize,
 }
 
 impl Context<'_> {
@@ -224,7 +228,7 @@ impl Context<'_> {
             let Some(o) = over_seeds(&cells) else {
                 continue;
             };
-            let (lo, hi) = wilson(o.collisions, o.episodes);
+            let (lo, hi) = wilson(o.collisions as u64, o.episodes as u64);
             let _ = writeln!(
                 s,
                 "| {} | {} | {} | {:.2} [{:.2}, {:.2}] | {} / {} = {:.2}% [{:.2}, {:.2}] | {} | {} |",
@@ -278,82 +282,50 @@ impl Context<'_> {
         cell_table(&table)
     }
 
-    /// Paired `a − b` per seed, on the same episodes (both with `shield`).
-    fn paired_lines(
-        &self,
-        a: Car,
-        b: Car,
-        ped: Ped,
-        shield: bool,
-        claim: &str,
-        better_if_positive: bool,
-    ) -> String {
-        self.paired_lines_shields(a, shield, b, shield, ped, claim, better_if_positive)
-    }
-
-    /// Paired `a − b` per seed; each car with its own shield setting.
-    #[allow(clippy::too_many_arguments)]
-    fn paired_lines_shields(
-        &self,
-        a: Car,
-        a_shield: bool,
-        b: Car,
-        b_shield: bool,
-        ped: Ped,
-        claim: &str,
-        better_if_positive: bool,
-    ) -> String {
-        let shield = a_shield;
+    /// A claim "`a` beats `b`", checked per seed on the same episodes (the
+    /// paired difference of the returns, `a − b`).
+    fn claim_lines(&self, c: &Claim<'_>) -> Result<String> {
         let mut s = String::new();
         let dep = self.dep();
-        let mut diffs = Vec::new();
+        let (mut better, mut seeds) = (0, 0);
         for &seed in self.seeds {
             let key = |car: Car, shield: bool| {
-                let seeded = matches!(ped, Ped::Level1) || car.learned();
-                self.key(car, seeded.then_some(seed), ped, shield, dep)
+                let seeded = matches!(c.ped, Ped::Level1) || car.learned();
+                self.key(car, seeded.then_some(seed), c.ped, shield, dep)
             };
             let (Some(ca), Some(cb)) = (
-                self.results.get(&key(a, a_shield)),
-                self.results.get(&key(b, b_shield)),
+                self.results.get(&key(c.a, c.a_shield)),
+                self.results.get(&key(c.b, c.b_shield)),
             ) else {
                 continue;
             };
-            let p = paired(ca, cb);
-            diffs.push(p.ret.0);
+            let p = paired(ca, cb)?;
+            seeds += 1;
+            better += usize::from(p.ret.mean > 0.0);
             let _ = writeln!(
                 s,
                 "  - seed {seed}: {:.3} vs {:.3}, paired difference {:+.3} ± {:.3} → **{}**; collisions {:+.2} ± {:.2} points",
                 ca.stats.mean_reward,
                 cb.stats.mean_reward,
-                p.ret.0,
-                p.ret.1,
-                verdict(p.ret.0, p.ret.1, better_if_positive),
-                100.0 * p.collisions.0,
-                100.0 * p.collisions.1,
+                p.ret.mean,
+                p.ret.half_width,
+                verdict(&p.ret),
+                100.0 * p.collisions.mean,
+                100.0 * p.collisions.half_width,
             );
         }
-        let holds = diffs
-            .iter()
-            .filter(|d| {
-                if better_if_positive {
-                    **d > 0.0
-                } else {
-                    **d < 0.0
-                }
-            })
-            .count();
         let on = |b: bool| if b { "on" } else { "off" };
-        let shields = if a_shield == b_shield {
-            format!("shield {}", on(shield))
+        let shields = if c.a_shield == c.b_shield {
+            format!("shield {}", on(c.a_shield))
         } else {
-            format!("shield {} vs {}", on(a_shield), on(b_shield))
+            format!("shield {} vs {}", on(c.a_shield), on(c.b_shield))
         };
-        format!(
-            "- {claim} ({}, {shields}, {} actions): better in {holds} of {} seeds\n{s}",
-            ped.label(),
+        Ok(format!(
+            "- {} ({}, {shields}, {} actions): better in {better} of {seeds} seeds\n{s}",
+            c.text,
+            c.ped.label(),
             self.selection_name(dep),
-            diffs.len()
-        )
+        ))
     }
 
     fn std_ratio_lines(&self, a: Car, b: Car, ped: Ped) -> String {
@@ -444,26 +416,24 @@ pub fn mode1(ctx: &Context<'_>, out: &Path) -> Result<String> {
     let _ = write!(
         md,
         "{}",
-        ctx.paired_lines(
+        ctx.claim_lines(&Claim::new(
             a3c,
             Car::Rule,
             Ped::Mixture,
             true,
-            "level-1 car ≥ rule car",
-            true
-        )
+            "level-1 car ≥ rule car"
+        ))?
     );
     let _ = write!(
         md,
         "{}",
-        ctx.paired_lines(
+        ctx.claim_lines(&Claim::new(
             inferred,
             Car::Rule,
             Ped::Mixture,
             true,
-            "level-1 car + COLA ≥ rule car",
-            true
-        )
+            "level-1 car + COLA ≥ rule car"
+        ))?
     );
     let _ = writeln!(
         md,
@@ -472,27 +442,25 @@ pub fn mode1(ctx: &Context<'_>, out: &Path) -> Result<String> {
     let _ = write!(
         md,
         "{}",
-        ctx.paired_lines_shields(
-            a3c,
-            false,
-            Car::Rule,
-            true,
-            Ped::Mixture,
-            "level-1 car without the shield vs the (shielded) rule car",
-            true
-        )
+        ctx.claim_lines(&Claim {
+            a: a3c,
+            a_shield: false,
+            b: Car::Rule,
+            b_shield: true,
+            ped: Ped::Mixture,
+            text: "level-1 car without the shield vs the (shielded) rule car",
+        })?
     );
     let _ = write!(
         md,
         "{}",
-        ctx.paired_lines(
+        ctx.claim_lines(&Claim::new(
             a3c,
             Car::Level0,
             Ped::Mixture,
             false,
-            "level-1 car vs the level-0 car, both without the shield",
-            true
-        )
+            "level-1 car vs the level-0 car, both without the shield"
+        ))?
     );
     for ped in Ped::MODE1 {
         let _ = writeln!(md, "\n## {} (test seeds)\n", ped.label());
@@ -508,27 +476,25 @@ pub fn mode1(ctx: &Context<'_>, out: &Path) -> Result<String> {
         let _ = write!(
             md,
             "{}",
-            ctx.paired_lines(
+            ctx.claim_lines(&Claim::new(
                 inferred,
                 a3c,
                 ped,
                 true,
-                "higher return with COLA (inferred belief)",
-                true
-            )
+                "higher return with COLA (inferred belief)"
+            ))?
         );
     }
     let _ = write!(
         md,
         "{}",
-        ctx.paired_lines(
+        ctx.claim_lines(&Claim::new(
             oracle,
             a3c,
             Ped::Mixture,
             true,
-            "higher return with COLA (oracle belief, the paper's setting)",
-            true
-        )
+            "higher return with COLA (oracle belief, the paper's setting)"
+        ))?
     );
     let _ = writeln!(md, "- lower variance with COLA (std of the episode returns, COLA / A3C, mixture, 95% bootstrap interval):");
     let _ = write!(md, "{}", ctx.std_ratio_lines(inferred, a3c, Ped::Mixture));
@@ -536,7 +502,7 @@ pub fn mode1(ctx: &Context<'_>, out: &Path) -> Result<String> {
         md,
         "- lower collision rate: with the shield both are 0 (tables above); without it see the \"off\" rows.\n"
     );
-    buffer_checks(&mut md, ctx);
+    buffer_checks(&mut md, ctx)?;
     validation_section(&mut md, ctx, Model::Level1);
     let _ = writeln!(md, "## Every test cell (episode intervals)\n");
     let _ = writeln!(md, "{}", ctx.per_seed_table(&Ped::MODE1, &rows));
@@ -556,7 +522,7 @@ pub fn mode1(ctx: &Context<'_>, out: &Path) -> Result<String> {
     Ok(md)
 }
 
-fn buffer_checks(md: &mut String, ctx: &Context<'_>) {
+fn buffer_checks(md: &mut String, ctx: &Context<'_>) -> Result<()> {
     use crate::buffer::BufferKind;
     let dep = ctx.dep();
     let seed = ctx.tuning.shipped_seed;
@@ -572,7 +538,7 @@ fn buffer_checks(md: &mut String, ctx: &Context<'_>) {
         greedy: dep,
     };
     let Some(mean) = ctx.results.get(&k(BufferKind::Mean)) else {
-        return;
+        return Ok(());
     };
     let a3c = ctx.results.get(&Key {
         car: Car::Learned(Model::Level1),
@@ -582,7 +548,7 @@ fn buffer_checks(md: &mut String, ctx: &Context<'_>) {
         md,
         "## Is it the type information? Buffer controls (seed {seed}, mixture, shield on)\n"
     );
-    let _ = writeln!(md, "The shipped buffer is the **mean** form: per (hypothesis, window) the mean gradient over 1000 episodes, so COLA's D draws of a hypothesis read that mean — the exact expected step of the full buffer, without the noise of drawing single episodes. **full**: every (episode, window) gradient, the paper's form (not shipped: ~1 GB). **pooled**: every hypothesis holds the mean over all hypotheses (type ignored). **shuffled-label**: each episode credited to a random hypothesis. Differences are paired against the mean buffer, on the same episodes.\n");
+    let _ = writeln!(md, "The shipped buffer is the **mean** form: per (hypothesis, window) the mean gradient over {} episodes, so COLA's D draws of a hypothesis read that mean — the exact expected step of the full buffer, without the noise of drawing single episodes. **full**: every (episode, window) gradient, the paper's form (not shipped). **pooled**: every hypothesis holds the mean over all hypotheses (type ignored). **shuffled-label**: each episode credited to a random hypothesis. Differences are paired against the mean buffer, on the same episodes.\n", ctx.buffer_episodes);
     let _ = writeln!(md, "| buffer | mean return | collisions | paired difference to the mean buffer (±95%) |\n| --- | --- | --- | --- |");
     let _ = writeln!(
         md,
@@ -593,7 +559,7 @@ fn buffer_checks(md: &mut String, ctx: &Context<'_>) {
     );
     for b in [BufferKind::Full, BufferKind::Pooled, BufferKind::Shuffled] {
         if let Some(c) = ctx.results.get(&k(b)) {
-            let p = paired(c, mean);
+            let p = paired(c, mean)?;
             let _ = writeln!(
                 md,
                 "| {} | {:.2} ± {:.2} | {} | {:+.3} ± {:.3} (collisions {:+.2} ± {:.2} points) |",
@@ -601,26 +567,27 @@ fn buffer_checks(md: &mut String, ctx: &Context<'_>) {
                 c.stats.mean_reward,
                 c.stats.mean_reward_ci,
                 rate(&c.stats),
-                p.ret.0,
-                p.ret.1,
-                100.0 * p.collisions.0,
-                100.0 * p.collisions.1
+                p.ret.mean,
+                p.ret.half_width,
+                100.0 * p.collisions.mean,
+                100.0 * p.collisions.half_width
             );
         }
     }
     if let Some(a) = a3c {
-        let p = paired(mean, a);
+        let p = paired(mean, a)?;
         let _ = writeln!(
             md,
             "| (no COLA: the A3C car) | {:.2} ± {:.2} | {} | {:+.3} ± {:.3} (mean buffer − A3C) |",
             a.stats.mean_reward,
             a.stats.mean_reward_ci,
             rate(&a.stats),
-            p.ret.0,
-            p.ret.1
+            p.ret.mean,
+            p.ret.half_width
         );
     }
     let _ = writeln!(md);
+    Ok(())
 }
 
 fn validation_section(md: &mut String, ctx: &Context<'_>, model: Model) {
@@ -708,14 +675,13 @@ pub fn mode2(ctx: &Context<'_>, out: &Path) -> Result<String> {
     let _ = write!(
         md,
         "{}",
-        ctx.paired_lines(
+        ctx.claim_lines(&Claim::new(
             l2,
             Car::Level0,
             Ped::Level1,
             true,
-            "level-2 car ≥ level-0 car",
-            true
-        )
+            "level-2 car ≥ level-0 car"
+        ))?
     );
     let cells = ctx.cells(l2, Ped::Level1, true, dep);
     let collisions: usize = cells.iter().map(|c| c.stats.collisions).sum();
@@ -724,14 +690,13 @@ pub fn mode2(ctx: &Context<'_>, out: &Path) -> Result<String> {
     let _ = write!(
         md,
         "{}",
-        ctx.paired_lines(
+        ctx.claim_lines(&Claim::new(
             l2,
             Car::Level0,
             Ped::Level1,
             false,
-            "the same without the shield",
-            true
-        )
+            "the same without the shield"
+        ))?
     );
     let _ = writeln!(md, "\n## Level-1 pedestrian (test seeds)\n");
     let _ = writeln!(md, "{}", ctx.seeds_table(Ped::Level1, &rows));
@@ -741,39 +706,36 @@ pub fn mode2(ctx: &Context<'_>, out: &Path) -> Result<String> {
     let _ = write!(
         md,
         "{}",
-        ctx.paired_lines(
+        ctx.claim_lines(&Claim::new(
             l2,
             l1,
             Ped::Level1,
             true,
-            "the level-2 car beats the level-1 car",
-            true
-        )
+            "the level-2 car beats the level-1 car"
+        ))?
     );
-    let _ = write!(md, "{}", ctx.paired_lines(l2, control, Ped::Level1, true, "training against the level-1 pedestrian beats the same fine-tune against level 0 (control)", true));
+    let _ = write!(md, "{}", ctx.claim_lines(&Claim::new(l2, control, Ped::Level1, true, "training against the level-1 pedestrian beats the same fine-tune against level 0 (control)"))?);
     let _ = write!(
         md,
         "{}",
-        ctx.paired_lines(
+        ctx.claim_lines(&Claim::new(
             l2c,
             l2,
             Ped::Level1,
             true,
-            "the level-2 meta car (COLA) beats the level-2 car",
-            true
-        )
+            "the level-2 meta car (COLA) beats the level-2 car"
+        ))?
     );
     let _ = write!(
         md,
         "{}",
-        ctx.paired_lines(
+        ctx.claim_lines(&Claim::new(
             l2,
             Car::Rule,
             Ped::Level1,
             true,
-            "the level-2 car vs the rule car",
-            true
-        )
+            "the level-2 car vs the rule car"
+        ))?
     );
     let _ = writeln!(
         md,
@@ -829,7 +791,7 @@ fn plot_mode(
                         lo: o.min,
                         hi: o.max,
                     });
-                    let (lo, hi) = wilson(o.collisions, o.episodes);
+                    let (lo, hi) = wilson(o.collisions as u64, o.episodes as u64);
                     cb.push(Bar {
                         value: o.collisions as f64 / o.episodes.max(1) as f64,
                         lo,
@@ -883,6 +845,7 @@ fn plot_mode(
         .map(|(&ped, title)| Panel {
             title,
             x_label: "time s",
+            x_format: AxisFormat::Decimal,
             y_label: "car speed m/s",
             series: cars
                 .iter()
@@ -933,17 +896,28 @@ pub fn safety(o: &SafetyOptions, rows: &[SafetyRow], seconds: f64) -> Result<Str
         "Generated by `{}` ({} episodes per cell, episode seeds from seed {}, {:.0} s). \
          Every cell of a pedestrian plays the same episodes (common random numbers), so \
          shielded and unshielded are paired per episode. The shield's guarantee, \
-         assumptions and parameters: [`docs/safety.md`](../safety.md). Defaults: latency 1 \
-         step, margin 0.05 m; actions sampled (as trained).\n",
-        o.command, o.episodes, o.seed, seconds
+         assumptions and parameters: [`docs/safety.md`](../safety.md). Shield settings: \
+         latency {} step{}, margin {} m, tolerance {}; actions {}.\n",
+        o.command,
+        o.episodes,
+        o.seed,
+        seconds,
+        o.shield.latency_steps,
+        if o.shield.latency_steps == 1 { "" } else { "s" },
+        o.shield.margin_m,
+        o.shield.tolerance,
+        match o.selection {
+            ActionSelection::Sample => "sampled (as trained)",
+            ActionSelection::Greedy => "greedy",
+        },
     );
     let _ = writeln!(
         md,
         "**Shielded: {total} collisions in {episodes} episodes** (95% Wilson upper bound \
          {:.4}% over all shielded episodes).\n",
-        100.0 * wilson(total, episodes).1
+        100.0 * wilson(total as u64, episodes as u64).1
     );
-    let _ = writeln!(md, "Columns: collision rate with its 95% Wilson interval; overrides = share of the car's decisions the shield (or the input gate) replaced; return = mean episode return; Δ return = shielded − unshielded, paired per episode, ± 95%; time to destination over arrived episodes (arrival rate). The rule car is the braking envelope itself plus a target speed ({} m/s), so it has no unshielded row. Pedestrians: the paper's level-0 types 1–3, the trained level-1 pedestrian, and pedestrians no model was trained on: `adversary_greedy` (each step the action that brings it closest to the car), `random_uniform` (each action 1/3), and five scripts (`sim/src/adversary.rs`).\n", o.rule.target_speed);
+    let _ = writeln!(md, "Columns: collision rate with its 95% Wilson interval; overrides = share of the car's decisions the shield (or the input gate) replaced; return = mean episode return; Δ return = shielded − unshielded, paired per episode, ± 95%; time to destination over arrived episodes (arrival rate). The rule car is the braking envelope itself plus a target speed ({} m/s), so it has no unshielded row. Pedestrians: the paper's level-0 types 1–3, the trained level-1 pedestrian, and pedestrians no model was trained on: `adversary_greedy` (each step the action that brings it closest to the car), `random_uniform` (each action 1/3), and {} scripts (`sim/src/adversary.rs`).\n", o.rule.target_speed, lkmrl_sim::Script::ALL.len());
     let _ = writeln!(md, "| car | pedestrian | shielded collisions | unshielded collisions | overrides | return shielded | return unshielded | Δ return (±95%) | time to destination s shielded | unshielded | min clearance m shielded |");
     let _ = writeln!(
         md,
