@@ -19,6 +19,7 @@ use std::collections::btree_map::{BTreeMap, Entry};
 use std::fs::File;
 use std::io::{BufReader, Read, Seek, SeekFrom};
 use std::path::Path;
+use std::sync::Arc;
 
 /// An open `.mcap` storage file.
 pub(crate) struct McapStorage<'p> {
@@ -55,13 +56,7 @@ impl<'p> Storage<'p> for McapStorage<'p> {
         while let Some(event) = reader.next_event() {
             let event = event.map_err(|e| summary_error(path, e))?;
             match event {
-                SummaryReadEvent::ReadRequest(n) => {
-                    let got = self
-                        .file
-                        .read(reader.insert(n))
-                        .map_err(|e| BagError::io(path, "cannot read", e))?;
-                    reader.notify_read(got);
-                }
+                SummaryReadEvent::ReadRequest(n) => feed(path, &mut self.file, &mut reader, n)?,
                 SummaryReadEvent::SeekRequest(to) => {
                     let pos = self
                         .file
@@ -103,74 +98,44 @@ impl<'p> Storage<'p> for McapStorage<'p> {
         Ok(out)
     }
 
-    fn stream<E, F>(mut self, routing: &Routing<'_>, n: &mut u64, f: &mut F) -> Result<(), E>
+    fn stream<E, F>(self, routing: &Routing<'_>, n: &mut u64, f: &mut F) -> Result<(), E>
     where
         E: From<BagError>,
         F: FnMut(MessageRef<'_>) -> Result<(), E>,
     {
         let path = self.path;
-        self.file
-            .rewind()
-            .map_err(|e| BagError::io(path, "cannot seek", e))?;
-        let mut src = BufReader::with_capacity(1 << 20, self.file);
-        // Chunk CRCs are checked (rosbag2 writes them): a corrupted chunk is
-        // an error at its end instead of wrong payloads passed on.
-        let mut reader = LinearReader::new_with_options(
-            LinearReaderOptions::default()
-                .with_validate_chunk_crcs(true)
-                .with_record_length_limit(record_length_limit(self.size)),
-        );
-        while let Some(event) = reader.next_event() {
-            let event =
-                event.map_err(|e| BagError::mcap(path, format!("after {n} messages"), e))?;
-            match event {
-                LinearReadEvent::ReadRequest(want) => {
-                    let got = src
-                        .read(reader.insert(want))
-                        .map_err(|e| BagError::io(path, "cannot read", e))?;
-                    reader.notify_read(got);
-                }
-                LinearReadEvent::Record {
-                    opcode: op::MESSAGE,
-                    data,
-                } => {
-                    let Some((header, data)) = message_record(data) else {
-                        return Err(BagError::mcap(
-                            path,
-                            format!("message record after {n} messages is too short"),
-                            mcap::McapError::UnexpectedEoc,
-                        )
-                        .into());
-                    };
-                    let connection = match routing.route(u64::from(header.channel_id)) {
-                        Route::Deliver(c) => c,
-                        Route::Skip => continue,
-                        Route::Unknown => {
-                            return Err(BagError::mcap(
-                                path,
-                                "message stream",
-                                mcap::McapError::UnknownChannel(0, header.channel_id),
-                            )
-                            .into())
-                        }
-                    };
-                    *n += 1;
-                    f(MessageRef {
-                        connection,
-                        log_time: header.log_time,
-                        publish_time: header.publish_time,
-                        sequence: header.sequence,
-                        data,
-                    })?;
-                }
-                LinearReadEvent::Record {
-                    opcode: op::DATA_END,
-                    ..
-                } => break,
-                LinearReadEvent::Record { .. } => {}
+        let stop = linear_pass(path, self.file, self.size, |_, header, data| {
+            let connection = match routing.route(u64::from(header.channel_id)) {
+                Route::Deliver(c) => c,
+                Route::Skip => return Ok(()),
+                // Defined in the data section but not in the summary.
+                Route::Unknown => return Err(BagError::mcap(
+                    path,
+                    format!(
+                        "message stream, after {n} messages, a channel the summary does not list"
+                    ),
+                    mcap::McapError::UnknownChannel(header.sequence, header.channel_id),
+                )
+                .into()),
+            };
+            *n += 1;
+            f(MessageRef {
+                connection,
+                log_time: header.log_time,
+                publish_time: header.publish_time,
+                sequence: header.sequence,
+                data,
+            })
+        })?;
+        match stop {
+            None => Ok(()),
+            Some(LinearStop::Mcap(e)) => {
+                Err(BagError::mcap(path, format!("after {n} messages"), e).into())
+            }
+            Some(LinearStop::Record(reason)) => {
+                Err(BagError::other(path, format!("after {n} messages: {reason}")).into())
             }
         }
-        Ok(())
     }
 }
 
@@ -209,11 +174,7 @@ impl McapStorage<'_> {
                 }
                 Some(Err(e)) => return Err(BagError::mcap(path, "header record", e)),
                 Some(Ok(LinearReadEvent::ReadRequest(want))) => {
-                    let got = self
-                        .file
-                        .read(reader.insert(want))
-                        .map_err(|e| BagError::io(path, "cannot read", e))?;
-                    reader.notify_read(got);
+                    feed(path, &mut self.file, &mut reader, want)?
                 }
                 Some(Ok(LinearReadEvent::Record {
                     opcode: op::HEADER,
@@ -425,10 +386,46 @@ impl Fields<'_> {
     }
 }
 
-/// Why [`linear_messages`] stopped before the end of the file.
+/// The mcap crate's two sans-io readers ask for bytes the same way.
+trait SansIoRead {
+    fn insert(&mut self, n: usize) -> &mut [u8];
+    fn notify_read(&mut self, n: usize);
+}
+
+impl SansIoRead for LinearReader {
+    fn insert(&mut self, n: usize) -> &mut [u8] {
+        LinearReader::insert(self, n)
+    }
+    fn notify_read(&mut self, n: usize) {
+        LinearReader::notify_read(self, n)
+    }
+}
+
+impl SansIoRead for SummaryReader {
+    fn insert(&mut self, n: usize) -> &mut [u8] {
+        SummaryReader::insert(self, n)
+    }
+    fn notify_read(&mut self, n: usize) {
+        SummaryReader::notify_read(self, n)
+    }
+}
+
+/// The read pump of every reader here: answers one read request of
+/// `reader` (`want` bytes) from `src`.
+#[inline]
+fn feed(path: &Path, src: &mut impl Read, reader: &mut impl SansIoRead, want: usize) -> Result<()> {
+    let got = src
+        .read(reader.insert(want))
+        .map_err(|e| BagError::io(path, "cannot read", e))?;
+    reader.notify_read(got);
+    Ok(())
+}
+
+/// Why [`linear_pass`] stopped before the end of the data section.
 #[derive(Debug)]
 pub(crate) enum LinearStop {
-    /// What the mcap crate found wrong.
+    /// What the mcap crate found wrong (a chunk CRC mismatch, a cut file,
+    /// a message of a channel not defined before it, ...).
     Mcap(mcap::McapError),
     /// A record whose length fields do not fit ([`check_record`]), or a
     /// message record shorter than its header.
@@ -444,13 +441,119 @@ impl std::fmt::Display for LinearStop {
     }
 }
 
-/// Passes every message of the MCAP file at `path`, in file order up to
-/// the data end record, to `f` with its channel — the mcap crate's
-/// `MessageReader`, except that every record is checked with
-/// [`check_record`] before the crate parses it and no message is copied.
-/// `Ok(Some(stop))`: the file's content stopped the read there (messages
-/// before it were passed); `Err`: reading the file or `f` failed.
-pub(crate) fn linear_messages<E, F>(path: &Path, mut f: F) -> Result<Option<LinearStop>, E>
+/// The channels (and their schemas) defined so far in a linear pass.
+struct Channels {
+    records: mcap::read::ChannelAccumulator<'static>,
+    /// By channel id: the per-message lookup.
+    by_id: Vec<Option<Arc<mcap::Channel<'static>>>>,
+}
+
+impl Channels {
+    fn new() -> Self {
+        Self {
+            records: mcap::read::ChannelAccumulator::default(),
+            by_id: vec![None; usize::from(u16::MAX) + 1],
+        }
+    }
+
+    /// Parses a Schema or Channel record (checked already) into the table.
+    fn add(&mut self, opcode: u8, data: &[u8]) -> std::result::Result<(), mcap::McapError> {
+        match mcap::parse_record(opcode, data)? {
+            Record::Schema { header, data } => self.records.add_schema_from_slice(header, &data),
+            Record::Channel(c) => {
+                let id = c.id;
+                self.records.add_channel(c)?;
+                self.by_id[usize::from(id)] = self.records.get(id);
+                Ok(())
+            }
+            _ => Ok(()),
+        }
+    }
+}
+
+/// The one linear read of an MCAP file, for the reader's message stream,
+/// for a file without a usable summary and for `recover`: every message in
+/// file order up to the data end record, passed to `f` with its channel,
+/// its header and the borrowed payload — the mcap
+/// crate's `MessageReader` without its copies. The checks, the same for
+/// all three:
+///
+/// - chunk CRCs are verified where the file has them (rosbag2 writes
+///   them): a corrupted chunk is an error at its end;
+/// - every other record is checked with [`check_record`] before the mcap
+///   crate parses it, and Schema and Channel records are parsed;
+/// - a message's channel must be defined before it; a message record must
+///   hold its header;
+/// - no record may be longer than the file ([`record_length_limit`]).
+///
+/// The end magic is not required (`recover` reads files that lack it; the
+/// reader has checked the footer when it read the summary). `Ok(Some(stop))`:
+/// the file's content stopped the read there (the messages before it were
+/// passed); `Err`: reading the file or `f` failed.
+pub(crate) fn linear_pass<E, F>(
+    path: &Path,
+    mut file: File,
+    size: u64,
+    mut f: F,
+) -> Result<Option<LinearStop>, E>
+where
+    E: From<BagError>,
+    F: FnMut(&mcap::Channel<'static>, &mcap::records::MessageHeader, &[u8]) -> Result<(), E>,
+{
+    file.rewind()
+        .map_err(|e| BagError::io(path, "cannot seek", e))?;
+    let mut src = BufReader::with_capacity(1 << 20, file);
+    let mut reader = LinearReader::new_with_options(
+        LinearReaderOptions::default()
+            .with_skip_end_magic(true)
+            .with_validate_chunk_crcs(true)
+            .with_record_length_limit(record_length_limit(size)),
+    );
+    let mut channels = Channels::new();
+    while let Some(event) = reader.next_event() {
+        let (opcode, data) = match event {
+            Err(e) => return Ok(Some(LinearStop::Mcap(e))),
+            Ok(LinearReadEvent::ReadRequest(want)) => {
+                feed(path, &mut src, &mut reader, want)?;
+                continue;
+            }
+            Ok(LinearReadEvent::Record { opcode, data }) => (opcode, data),
+        };
+        match opcode {
+            op::MESSAGE => {
+                let Some((header, payload)) = message_record(data) else {
+                    return Ok(Some(LinearStop::Record(
+                        "a message record is shorter than its header".into(),
+                    )));
+                };
+                let Some(channel) = &channels.by_id[usize::from(header.channel_id)] else {
+                    return Ok(Some(LinearStop::Mcap(mcap::McapError::UnknownChannel(
+                        header.sequence,
+                        header.channel_id,
+                    ))));
+                };
+                f(channel, &header, payload)?;
+            }
+            // The summary after it repeats what was read.
+            op::DATA_END => break,
+            _ => {
+                if let Err(reason) = check_record(opcode, data) {
+                    return Ok(Some(LinearStop::Record(format!(
+                        "record 0x{opcode:02x}: {reason}"
+                    ))));
+                }
+                if let Err(e) = channels.add(opcode, data) {
+                    return Ok(Some(LinearStop::Mcap(e)));
+                }
+            }
+        }
+    }
+    Ok(None)
+}
+
+/// Every message of the MCAP file at `path` with its channel
+/// ([`linear_pass`] of the file).
+pub(crate) fn linear_messages<E, F>(path: &Path, f: F) -> Result<Option<LinearStop>, E>
 where
     E: From<BagError>,
     F: FnMut(&mcap::Channel<'static>, &mcap::records::MessageHeader, &[u8]) -> Result<(), E>,
@@ -460,63 +563,7 @@ where
         .metadata()
         .map_err(|e| BagError::io(path, "cannot stat", e))?
         .len();
-    let mut src = BufReader::with_capacity(1 << 20, file);
-    let mut reader = LinearReader::new_with_options(
-        LinearReaderOptions::default()
-            .with_skip_end_magic(true)
-            .with_record_length_limit(record_length_limit(size)),
-    );
-    let mut channels = mcap::read::ChannelAccumulator::default();
-    while let Some(event) = reader.next_event() {
-        let (opcode, data) = match event {
-            Err(e) => return Ok(Some(LinearStop::Mcap(e))),
-            Ok(LinearReadEvent::ReadRequest(want)) => {
-                let got = src
-                    .read(reader.insert(want))
-                    .map_err(|e| BagError::io(path, "cannot read", e))?;
-                reader.notify_read(got);
-                continue;
-            }
-            Ok(LinearReadEvent::Record { opcode, data }) => (opcode, data),
-        };
-        match opcode {
-            // The summary after it repeats what was read.
-            op::DATA_END => break,
-            op::MESSAGE => {
-                let Some((header, payload)) = message_record(data) else {
-                    return Ok(Some(LinearStop::Record(
-                        "a message record is shorter than its header".into(),
-                    )));
-                };
-                let Some(channel) = channels.get(header.channel_id) else {
-                    return Ok(Some(LinearStop::Mcap(mcap::McapError::UnknownChannel(
-                        header.sequence,
-                        header.channel_id,
-                    ))));
-                };
-                f(&channel, &header, payload)?;
-            }
-            _ => {
-                if let Err(reason) = check_record(opcode, data) {
-                    return Ok(Some(LinearStop::Record(format!(
-                        "record 0x{opcode:02x}: {reason}"
-                    ))));
-                }
-                let added = match mcap::parse_record(opcode, data) {
-                    Ok(Record::Schema { header, data }) => {
-                        channels.add_schema_from_slice(header, &data)
-                    }
-                    Ok(Record::Channel(c)) => channels.add_channel(c),
-                    Ok(_) => Ok(()),
-                    Err(e) => Err(e),
-                };
-                if let Err(e) = added {
-                    return Ok(Some(LinearStop::Mcap(e)));
-                }
-            }
-        }
-    }
-    Ok(None)
+    linear_pass(path, file, size, f)
 }
 
 /// The longest record the mcap crate's readers may buffer for a file of

@@ -5,7 +5,11 @@
 use crate::error::{BagError, Result};
 use crate::metadata::{BagMetadata, TopicStats};
 use crate::qos::qos_to_yaml_string;
+use crate::qos::QosProfile;
 use crate::reader::BagReader;
+use lkmrl_msgs::{ControlCommand, EpisodeStatus, Observation, PedestrianBelief, RosMessage};
+use serde::de::DeserializeOwned;
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 /// rosbag2's sqlite3 schema, version 4 (what rosbag2 since Iron and rosbags
@@ -136,26 +140,140 @@ pub fn err_text<T: std::fmt::Debug, E: std::fmt::Display>(r: std::result::Result
     }
 }
 
-/// Checks a bag shaped like a node-suite recording (four topics, one
-/// message of each per step) and the reader on it: equal counts per topic,
-/// a topic filter on `command_topic` (the third connection) delivering
-/// only it, log-time order, a missing topic named in the error, and `info`.
-pub fn check_recording_shaped(r: &BagReader, command_topic: &str) {
-    assert_eq!(r.connections().len(), 4);
-    let per_topic: Vec<u64> = r.connections().iter().map(|c| c.message_count).collect();
-    assert!(per_topic.iter().all(|&n| n == per_topic[0] && n > 0));
-    let only = vec![command_topic.to_string()];
+/// The four topics of a node-suite recording.
+#[derive(Debug, Clone, Copy)]
+pub struct RecordingTopics<'a> {
+    pub observation: &'a str,
+    pub belief: &'a str,
+    pub command: &'a str,
+    pub status: &'a str,
+}
+
+/// Messages of one topic by (episode, step), each key once.
+fn by_step<T: RosMessage + DeserializeOwned>(
+    r: &BagReader,
+    topic: &str,
+    key: impl Fn(&T) -> (u32, u32),
+) -> BTreeMap<(u32, u32), (u64, T)> {
+    let c = r
+        .connection(topic)
+        .unwrap_or_else(|| panic!("no {topic} topic"));
+    assert_eq!(c.type_name, T::ROS_TYPE, "{topic}");
+    assert_eq!(
+        c.schema.as_ref().map(|s| s.text.as_str()),
+        Some(T::SCHEMA),
+        "{topic}: the type's own schema"
+    );
+    assert_eq!(
+        c.offered_qos_profiles,
+        vec![QosProfile::reliable(10)],
+        "{topic}"
+    );
+    let mut out = BTreeMap::new();
+    let only = vec![topic.to_string()];
     let n = r
         .for_each_message::<BagError, _>(Some(&only), |m| {
-            assert_eq!(m.connection.topic, command_topic);
+            assert_eq!(
+                m.connection.topic, topic,
+                "the filter delivers only {topic}"
+            );
+            let msg: T = r.decode(m.connection, m.data, 0)?;
+            let k = key(&msg);
+            assert!(
+                out.insert(k, (m.log_time, msg)).is_none(),
+                "{topic}: {k:?} twice"
+            );
             Ok(())
         })
         .unwrap();
-    assert_eq!(n, per_topic[2]);
+    assert_eq!(n, c.message_count, "{topic}: the summary's count");
+    out
+}
+
+/// Checks a bag shaped like a node-suite recording of `episodes` episodes
+/// (what `lkmrl-bag synth` and the storage tests' sample bag write) and
+/// the reader on it:
+///
+/// - exactly the four topics, each with its type, that type's schema and
+///   the nodes' QoS (RELIABLE / VOLATILE / KEEP_LAST 10);
+/// - every message decodes as its topic's type; per episode an
+///   observation, a belief and a command for each step `0..n` and a status
+///   after each step (`1..=n`), each exactly once, in log-time order within
+///   the step; every status but the episode's last says RUNNING;
+/// - a topic filter delivers exactly that topic's messages, as many as the
+///   summary counts; `message_count` and `time_range` agree with them;
+///   `read_all_sorted` is in log-time order;
+/// - a missing topic is named in the error; `info` lists every topic with
+///   its type and count.
+pub fn check_recording_shaped(r: &BagReader, t: &RecordingTopics<'_>, episodes: u32) {
+    let mut names: Vec<&str> = r.connections().iter().map(|c| c.topic.as_str()).collect();
+    names.sort_unstable();
+    let mut want = vec![t.observation, t.belief, t.command, t.status];
+    want.sort_unstable();
+    assert_eq!(names, want);
+    let obs = by_step::<Observation>(r, t.observation, |m| (m.episode_id, m.step));
+    let beliefs = by_step::<PedestrianBelief>(r, t.belief, |m| (m.episode_id, m.step));
+    let commands = by_step::<ControlCommand>(r, t.command, |m| (m.episode_id, m.step));
+    let statuses = by_step::<EpisodeStatus>(r, t.status, |m| (m.episode_id, m.step));
+    let keys: Vec<(u32, u32)> = obs.keys().copied().collect();
+    assert!(beliefs.keys().eq(keys.iter()), "a belief per observation");
+    assert!(commands.keys().eq(keys.iter()), "a command per observation");
+    assert!(
+        statuses.keys().eq(keys
+            .iter()
+            .map(|(e, s)| (*e, s + 1))
+            .collect::<Vec<_>>()
+            .iter()),
+        "a status after every step"
+    );
+    let ids: std::collections::BTreeSet<u32> = keys.iter().map(|k| k.0).collect();
+    assert_eq!(ids, (0..episodes).collect(), "episode ids");
+    for id in 0..episodes {
+        let steps: Vec<u32> = keys.iter().filter(|k| k.0 == id).map(|k| k.1).collect();
+        assert_eq!(
+            steps,
+            (0..steps.len() as u32).collect::<Vec<_>>(),
+            "episode {id}: steps from 0"
+        );
+        let last = steps.len() as u32;
+        for (&(_, s), (_, st)) in statuses.range((id, 1)..=(id, last)) {
+            assert_eq!(
+                st.outcome == EpisodeStatus::RUNNING,
+                s < last,
+                "episode {id} step {s}: {}",
+                st.outcome
+            );
+        }
+    }
+    for k in &keys {
+        let times = [
+            obs[k].0,
+            beliefs[k].0,
+            commands[k].0,
+            statuses[&(k.0, k.1 + 1)].0,
+        ];
+        assert!(times.windows(2).all(|w| w[0] <= w[1]), "{k:?}: {times:?}");
+    }
+    let total = (obs.len() + beliefs.len() + commands.len() + statuses.len()) as u64;
+    assert_eq!(r.message_count(), total);
     let sorted = r.read_all_sorted(None).unwrap();
+    assert_eq!(sorted.len() as u64, total);
     assert!(sorted.windows(2).all(|w| w[0].log_time <= w[1].log_time));
+    assert_eq!(
+        r.time_range(),
+        Some((sorted[0].log_time, sorted[sorted.len() - 1].log_time))
+    );
     // Asking for a topic that is not there names it.
     let e = err_text(r.read_all(Some(&["/nope".to_string()])));
     assert!(e.contains("/nope") && e.contains("not in the bag"), "{e}");
-    assert!(crate::info::info_text(r, true).contains("Count: "));
+    let info = crate::info::info_text(r, true);
+    for (topic, ty, n) in [
+        (t.observation, Observation::ROS_TYPE, obs.len()),
+        (t.belief, PedestrianBelief::ROS_TYPE, beliefs.len()),
+        (t.command, ControlCommand::ROS_TYPE, commands.len()),
+        (t.status, EpisodeStatus::ROS_TYPE, statuses.len()),
+    ] {
+        let line = format!("Topic: {topic} | Type: {ty} | Count: {n} | Serialization Format: cdr");
+        assert!(info.contains(&line), "{line} in\n{info}");
+    }
 }

@@ -72,7 +72,7 @@ fn recording_shaped_bag_and_topic_filter() {
     let dir = tmp("episodes");
     let bag = sample_bag(&dir, "b", 3, &WriterOptions::default());
     let r = BagReader::open(&bag).unwrap();
-    lkmrl_bags::test_support::check_recording_shaped(&r, TOPIC_COMMAND);
+    lkmrl_bags::test_support::check_recording_shaped(&r, &TOPICS, 3);
 }
 
 /// rosbag2 sqlite3 storage, schema version 4 as rosbag2 (and rosbags) write it.

@@ -21,7 +21,7 @@ pub use report::{EpisodeEval, EvalReport};
 
 use crate::topics::topic_name;
 use anyhow::{bail, Context as _, Result};
-use lkmrl_agent::{load_model, ModelPaths};
+use lkmrl_agent::ModelPaths;
 use lkmrl_bags::BagReader;
 use lkmrl_msgs::{ControlCommand, EpisodeStatus, Observation, PedestrianBelief, RosMessage};
 use lkmrl_nodes::config::{
@@ -29,9 +29,12 @@ use lkmrl_nodes::config::{
 };
 use lkmrl_nodes::inference_core::{self, InferenceCore};
 use lkmrl_nodes::params::{self, ParamSources};
+use lkmrl_nodes::policy_core::PolicyDecision;
 use lkmrl_nodes::policy_core::{self, PolicyCore};
 use lkmrl_nodes::ros::LkTopic;
-use lkmrl_sim::{Action, ScenarioConfig};
+use lkmrl_sim::obs;
+use lkmrl_sim::{Action, Envelope, Observation as SimObservation, ScenarioConfig};
+use lkmrl_stats::Proportion;
 use report::{markdown, StepTrace};
 use serde::Serialize;
 use std::collections::BTreeMap;
@@ -121,86 +124,71 @@ pub enum BeliefSource {
     Recorded,
 }
 
-/// Geometry needed for the safety margins.
+/// The scenario geometry of the safety margins: positions and speeds from
+/// an observation ([`Envelope::state`], the sim's `obs::*` indices), the
+/// conflict zone and the lane band of the braking envelope without margin
+/// (where the car body, grown by the pedestrian's radius, covers the
+/// crossing line; where the pedestrian's disk reaches the car's lane).
 #[derive(Debug, Clone)]
 struct Geometry {
     scenario: ScenarioConfig,
-    destination_x: f32,
-    goal_y: f32,
-    crossing_x: f32,
-    lane_center_y: f32,
-    half_length: f32,
-    half_width: f32,
-    radius: f32,
+    envelope: Envelope,
 }
 
 impl Geometry {
     fn new(cfg: &ScenarioConfig) -> Self {
         Geometry {
             scenario: cfg.clone(),
-            destination_x: cfg.car.destination_x,
-            goal_y: cfg.pedestrian.goal_y,
-            crossing_x: cfg.pedestrian.crossing_x,
-            lane_center_y: cfg.car.lane_center_y,
-            half_length: 0.5 * cfg.car.length,
-            half_width: 0.5 * cfg.car.width,
-            radius: cfg.pedestrian.radius,
+            envelope: Envelope::new(cfg, 0.0),
         }
     }
 
     /// Clearance (m) between the pedestrian disk and the car rectangle, as
-    /// the simulator computes it, from `d_c` and `d_p`.
-    fn clearance(&self, v: &[f32; 12]) -> f32 {
-        lkmrl_sim::clearance(
-            &self.scenario,
-            self.destination_x - v[0],
-            self.goal_y - v[1],
-        )
+    /// the simulator computes it.
+    fn clearance(&self, v: &SimObservation) -> f32 {
+        let s = self.envelope.state(v);
+        lkmrl_sim::clearance(&self.scenario, s.car_x, s.ped_y)
     }
 
-    /// Time to collision (s) at constant speeds: when the car's passage of
-    /// the crossing line overlaps the pedestrian's presence in the car's
-    /// corridor, the time until the conflict starts; `None` otherwise.
-    fn ttc(&self, v: &[f32; 12]) -> Option<f32> {
-        let car_x = self.destination_x - v[0];
-        let ped_y = self.goal_y - v[1];
-        let (vc, vp) = (v[2].max(0.0), v[3]);
-        // Car: front reaches the disk, back leaves it.
-        let front_gap = self.crossing_x - self.radius - (car_x + self.half_length);
-        let back_gap = self.crossing_x + self.radius - (car_x - self.half_length);
-        if back_gap < 0.0 {
+    /// Time to collision (s) at constant speeds: when the car's passage
+    /// through the conflict zone overlaps the pedestrian's presence in the
+    /// lane band, the time until both are in; `None` otherwise.
+    fn ttc(&self, v: &SimObservation) -> Option<f32> {
+        let s = self.envelope.state(v);
+        let (zone_lo, zone_hi) = self.envelope.zone();
+        let (band_lo, band_hi) = self.envelope.band();
+        let (vc, vp) = (s.car_speed.max(0.0), s.ped_speed);
+        if s.car_x > zone_hi {
             return None; // already past
         }
-        let (c_in, c_out) = if front_gap <= 0.0 {
+        let (c_in, c_out) = if s.car_x >= zone_lo {
             (
                 0.0,
                 if vc > 0.0 {
-                    back_gap / vc
+                    (zone_hi - s.car_x) / vc
                 } else {
                     f32::INFINITY
                 },
             )
         } else if vc > 0.0 {
-            (front_gap / vc, back_gap / vc)
+            ((zone_lo - s.car_x) / vc, (zone_hi - s.car_x) / vc)
         } else {
             return None;
         };
-        // Pedestrian: inside the corridor [lo, hi].
-        let lo = self.lane_center_y - self.half_width - self.radius;
-        let hi = self.lane_center_y + self.half_width + self.radius;
-        let (p_in, p_out) = if ped_y >= lo && ped_y <= hi {
+        let y = s.ped_y;
+        let (p_in, p_out) = if (band_lo..=band_hi).contains(&y) {
             let out = if vp > 0.0 {
-                (hi - ped_y) / vp
+                (band_hi - y) / vp
             } else if vp < 0.0 {
-                (ped_y - lo) / -vp
+                (y - band_lo) / -vp
             } else {
                 f32::INFINITY
             };
             (0.0, out)
-        } else if ped_y < lo && vp > 0.0 {
-            ((lo - ped_y) / vp, (hi - ped_y) / vp)
-        } else if ped_y > hi && vp < 0.0 {
-            ((ped_y - hi) / -vp, (ped_y - lo) / -vp)
+        } else if y < band_lo && vp > 0.0 {
+            ((band_lo - y) / vp, (band_hi - y) / vp)
+        } else if y > band_hi && vp < 0.0 {
+            ((y - band_hi) / -vp, (y - band_lo) / -vp)
         } else {
             return None;
         };
@@ -305,18 +293,29 @@ fn build_replay(o: &EvalCliOptions) -> Result<Replay> {
                     );
                 }
             }
-            load_model(&p.base_policy_model)
-                .with_context(|| format!("cannot load policy {}", p.base_policy_model))?
-                .1
-                .name
+            model_name(&paths.sidecar)?
         }
     };
     Ok(Replay {
+        // The policy core loads (and checks) the model: the one load.
         policy: policy_core::build(&p)?,
         inference: inference_core::build(&i)?,
         name,
         shield: p.safety.enabled,
     })
+}
+
+/// The model name in a sidecar (its `name`), without loading the model.
+fn model_name(sidecar: &Path) -> Result<String> {
+    #[derive(serde::Deserialize)]
+    struct Named {
+        name: String,
+    }
+    let text = std::fs::read_to_string(sidecar)
+        .with_context(|| format!("cannot read {}", sidecar.display()))?;
+    let named: Named = serde_json::from_str(&text)
+        .with_context(|| format!("cannot read the model name in {}", sidecar.display()))?;
+    Ok(named.name)
 }
 
 #[derive(Default)]
@@ -494,13 +493,18 @@ pub fn run_cli(bag_path: &Path, o: &EvalCliOptions) -> Result<EvalReport> {
         plots.push(p);
     }
 
-    let weighted = |get: &dyn Fn(&EpisodeEval) -> Option<(f64, f64)>| -> Option<f64> {
-        let (num, den) = results
+    let pooled = |get: &dyn Fn(&EpisodeEval) -> Proportion| {
+        results
             .iter()
-            .filter_map(get)
-            .fold((0.0, 0.0), |a, (v, w)| (a.0 + v * w, a.1 + w));
-        (den > 0.0).then(|| num / den)
+            .map(get)
+            .fold(Proportion::default(), Proportion::pooled)
     };
+    let agreement =
+        pooled(&|e| Proportion::new(e.commands_agreeing.into(), e.commands_compared.into()));
+    let accuracy =
+        pooled(&|e| Proportion::new(e.belief_correct_steps.into(), e.belief_steps.into()));
+    let rate = |p: Proportion| (p.n > 0).then(|| p.rate());
+    let interval = |p: Proportion| (p.n > 0).then(|| p.wilson95());
     let report = EvalReport {
         bag: bag_path.to_path_buf(),
         output: out_dir.clone(),
@@ -519,8 +523,10 @@ pub fn run_cli(bag_path: &Path, o: &EvalCliOptions) -> Result<EvalReport> {
         },
         hypotheses: hypotheses.clone(),
         observations,
-        overall_agreement: weighted(&|e| e.agreement.map(|a| (a, e.commands_compared as f64))),
-        overall_belief_accuracy: weighted(&|e| e.belief_accuracy.map(|a| (a, e.steps as f64))),
+        overall_agreement: rate(agreement),
+        overall_agreement_ci: interval(agreement),
+        overall_belief_accuracy: rate(accuracy),
+        overall_belief_accuracy_ci: interval(accuracy),
         min_clearance_m: results.iter().map(|e| e.min_clearance_m).reduce(f64::min),
         min_ttc_s: results.iter().filter_map(|e| e.min_ttc_s).reduce(f64::min),
         episodes: results,
@@ -575,6 +581,217 @@ fn oracle_belief(obs: &Observation, hypotheses: &[String], truth: usize) -> Pede
     }
 }
 
+/// One step of the replay: the observation, the belief the inference
+/// core gave for it and the policy core's decision.
+struct ReplayedStep<'a> {
+    step: u32,
+    obs: &'a Observation,
+    /// The replayed belief, in the policy's hypotheses order.
+    belief: Vec<f32>,
+    decision: PolicyDecision,
+    command: ControlCommand,
+}
+
+/// Replays an episode's observations in step order through the inference
+/// and the policy core, feeding the policy the belief `o` asks for: the
+/// oracle's (the true model, one-hot), the replayed one, or the recorded
+/// messages in the order the policy node received them.
+fn replay_episode(
+    ep: &EpisodeData,
+    rec: &Recording,
+    feed: &mut BeliefFeed,
+    r: &mut Replay,
+    o: &EvalCliOptions,
+    truth: Option<usize>,
+    mut on_step: impl FnMut(ReplayedStep<'_>),
+) -> Result<()> {
+    let hypotheses = r.policy.hypotheses().to_vec();
+    let clock = |t: u64| Duration::from_nanos(t.saturating_sub(rec.origin));
+    for (&step, (t, obs)) in &ep.observations {
+        // Steps come sorted and unique here, so every one gets a belief.
+        let Some(belief) = r.inference.on_observation(obs).0 else {
+            continue;
+        };
+        match (truth.filter(|_| o.oracle), o.belief_source) {
+            (Some(tr), _) => r
+                .policy
+                .on_belief(&oracle_belief(obs, &hypotheses, tr), clock(*t))?,
+            (None, BeliefSource::Replayed) => r.policy.on_belief(&belief, clock(*t))?,
+            (None, BeliefSource::Recorded) => {
+                // Everything the policy node had received when it answered
+                // (its command's log time), in arrival order.
+                let answered = ep.commands.get(&step).map_or(*t, |(tc, _)| *tc);
+                while let Some((tb, b)) = rec.beliefs.get(feed.next) {
+                    if *tb > answered {
+                        break;
+                    }
+                    // A malformed recorded belief is refused as the node did.
+                    let _ = r.policy.on_belief(b, clock(*tb));
+                    feed.next += 1;
+                }
+            }
+        }
+        let decision = r.policy.decide(obs, clock(*t));
+        on_step(ReplayedStep {
+            step,
+            obs,
+            belief: reorder(&belief, &hypotheses),
+            command: decision.to_command(obs),
+            decision,
+        });
+    }
+    Ok(())
+}
+
+/// The statistics of one episode's replay against its recording.
+#[derive(Default)]
+struct EpisodeStats {
+    decisions: [u32; 3],
+    recorded: [u32; 3],
+    /// Replayed action = recorded action, over the steps with a command.
+    agreement: Proportion,
+    /// Total-variation distance of the action probabilities per compared step.
+    tv: Vec<f64>,
+    /// Most likely replayed hypothesis = the truth, over the steps.
+    belief_correct: Proportion,
+    /// Most likely recorded hypothesis = the truth, over recorded beliefs.
+    recorded_belief_correct: Proportion,
+    overrides: u32,
+    shield_overrides: u32,
+    recorded_overrides: u32,
+    min_clearance: f64,
+    min_ttc: Option<f64>,
+    /// The true model's replayed probability at the last step.
+    final_true: Option<f64>,
+    cola_updates: u64,
+}
+
+impl EpisodeStats {
+    fn new() -> Self {
+        Self {
+            min_clearance: f64::INFINITY,
+            ..Self::default()
+        }
+    }
+
+    fn add(
+        &mut self,
+        s: &ReplayedStep<'_>,
+        ep: &EpisodeData,
+        truth: Option<usize>,
+        hypotheses: &[String],
+        g: &Geometry,
+    ) {
+        let action = s.decision.action();
+        self.decisions[action.index()] += 1;
+        self.overrides += u32::from(s.decision.safety_override());
+        self.shield_overrides += u32::from(
+            s.decision
+                .decision
+                .override_reason
+                .is_some_and(|r| r.is_shield()),
+        );
+        if let Some((_, c)) = ep.commands.get(&s.step) {
+            let same = Action::from_code(c.action).inspect(|ra| self.recorded[ra.index()] += 1)
+                == Some(action);
+            self.agreement = self.agreement.pooled(Proportion::new(u64::from(same), 1));
+            self.recorded_overrides += u32::from(c.safety_override);
+            let tv: f32 = (0..3)
+                .map(|i| (s.command.action_probabilities[i] - c.action_probabilities[i]).abs())
+                .sum::<f32>()
+                * 0.5;
+            self.tv.push(f64::from(tv));
+        }
+        if let Some(tr) = truth {
+            let correct = argmax(&s.belief) == tr;
+            self.belief_correct = self
+                .belief_correct
+                .pooled(Proportion::new(u64::from(correct), 1));
+            self.final_true = Some(f64::from(s.belief[tr]));
+            if let Some(b) = ep.beliefs.get(&s.step) {
+                let correct = b.most_likely == hypotheses[tr];
+                self.recorded_belief_correct = self
+                    .recorded_belief_correct
+                    .pooled(Proportion::new(u64::from(correct), 1));
+            }
+        }
+        let v = s.obs.values();
+        self.min_clearance = self.min_clearance.min(f64::from(g.clearance(&v)));
+        if let Some(x) = g.ttc(&v) {
+            self.min_ttc = Some(self.min_ttc.map_or(f64::from(x), |m| m.min(f64::from(x))));
+        }
+        self.cola_updates = u64::from(s.command.cola_updates);
+    }
+
+    fn finish(
+        self,
+        id: u32,
+        ep: &EpisodeData,
+        steps: usize,
+        true_model: Option<String>,
+        sim_duration_s: f64,
+    ) -> EpisodeEval {
+        let rate = |p: Proportion| (p.n > 0).then(|| p.rate());
+        let status = ep.last_status.as_ref();
+        let outcome = match status.map(|s| s.outcome) {
+            Some(EpisodeStatus::COLLISION) => "collision",
+            Some(EpisodeStatus::ARRIVED) => "arrived",
+            Some(EpisodeStatus::TIMEOUT) => "timeout",
+            Some(_) | None => "running",
+        };
+        let (first, last) = (
+            ep.observations.values().map(|(t, _)| *t).min().unwrap_or(0),
+            ep.observations.values().map(|(t, _)| *t).max().unwrap_or(0),
+        );
+        EpisodeEval {
+            episode_id: id,
+            steps,
+            outcome: outcome.to_string(),
+            true_model,
+            decisions: self.decisions,
+            recorded_decisions: self.recorded,
+            commands_compared: self.agreement.n as u32,
+            commands_agreeing: self.agreement.k as u32,
+            agreement: rate(self.agreement),
+            mean_probability_tv: (!self.tv.is_empty())
+                .then(|| lkmrl_stats::mean(self.tv.iter().copied())),
+            safety_overrides_recorded: self.recorded_overrides,
+            shield_overrides: self.shield_overrides,
+            safety_overrides: self.overrides,
+            belief_accuracy: rate(self.belief_correct),
+            belief_steps: self.belief_correct.n as u32,
+            belief_correct_steps: self.belief_correct.k as u32,
+            final_true_probability: self.final_true,
+            recorded_belief_accuracy: rate(self.recorded_belief_correct),
+            min_clearance_m: self.min_clearance,
+            min_ttc_s: self.min_ttc,
+            cola_updates: self.cola_updates,
+            recorded_cola_updates: ep.commands.values().last().map(|(_, c)| c.cola_updates),
+            recorded_min_distance_m: status.map(|s| s.min_distance as f64),
+            duration_s: (last - first) as f64 / 1e9,
+            sim_duration_s,
+        }
+    }
+}
+
+/// A replayed step as the plots draw it, at simulation time `step × dt`
+/// since the episode's start (in lock-step the log time is wall time).
+fn trace(s: &ReplayedStep<'_>, ep: &EpisodeData, g: &Geometry, hypotheses: &[String]) -> StepTrace {
+    let v = s.obs.values();
+    StepTrace {
+        t: f64::from(s.step) * f64::from(g.scenario.dt),
+        belief: s.belief.clone(),
+        recorded_belief: ep.beliefs.get(&s.step).map(|b| reorder(b, hypotheses)),
+        action: s.decision.action().code(),
+        recorded_action: ep.commands.get(&s.step).map(|(_, c)| c.action),
+        clearance: g.clearance(&v),
+        ttc: g.ttc(&v),
+        speed: v[obs::CAR_SPEED],
+    }
+}
+
+/// One episode: the replay, its statistics, the plots' trace and the
+/// replayed commands.
 fn evaluate_episode(
     id: u32,
     ep: &EpisodeData,
@@ -589,141 +806,15 @@ fn evaluate_episode(
     let truth = true_model
         .as_ref()
         .and_then(|m| hypotheses.iter().position(|h| h == m));
-    let clock = |t: u64| Duration::from_nanos(t.saturating_sub(rec.origin));
-    let mut trace = Vec::with_capacity(ep.observations.len());
+    let mut stats = EpisodeStats::new();
+    let mut traces = Vec::with_capacity(ep.observations.len());
     let mut commands = Vec::with_capacity(ep.observations.len());
-    let mut decisions = [0u32; 3];
-    let mut recorded = [0u32; 3];
-    let (mut compared, mut agree, mut tv_sum) = (0u32, 0u32, 0.0f64);
-    let (mut correct, mut rec_correct, mut rec_n) = (0usize, 0usize, 0usize);
-    let (mut overrides, mut shield_overrides, mut recorded_overrides) = (0u32, 0u32, 0u32);
-    let mut min_clear = f64::INFINITY;
-    let mut min_ttc: Option<f64> = None;
-    // Steps in step order; log times (read from the file) need not follow.
-    let t0 = ep.observations.values().map(|(t, _)| *t).min().unwrap_or(0);
-    let t_last = ep.observations.values().map(|(t, _)| *t).max().unwrap_or(0);
-    for (&step, (t, obs)) in &ep.observations {
-        let v = obs.values();
-        let rec_cmd = ep.commands.get(&step);
-        // The inference node's belief on this observation (for accuracy,
-        // and as the policy's belief when replayed).
-        // Steps come sorted and unique here, so every one gets a belief.
-        let Some(belief) = r.inference.on_observation(obs).0 else {
-            continue;
-        };
-        let replayed_belief = reorder(&belief, &hypotheses);
-        if o.oracle && truth.is_some() {
-            let b = oracle_belief(obs, &hypotheses, truth.unwrap_or(0));
-            r.policy.on_belief(&b, clock(*t))?;
-        } else {
-            match o.belief_source {
-                BeliefSource::Replayed => r.policy.on_belief(&belief, clock(*t))?,
-                BeliefSource::Recorded => {
-                    // Everything the policy node had received when it
-                    // answered (its command's log time), in arrival order.
-                    let answered = rec_cmd.map_or(*t, |(tc, _)| *tc);
-                    while let Some((tb, b)) = rec.beliefs.get(feed.next) {
-                        if *tb > answered {
-                            break;
-                        }
-                        // A malformed recorded belief is refused as the node did.
-                        let _ = r.policy.on_belief(b, clock(*tb));
-                        feed.next += 1;
-                    }
-                }
-            }
-        }
-        let d = r.policy.decide(obs, clock(*t));
-        let cmd = d.to_command(obs);
-        let action = d.action();
-        decisions[action.index()] += 1;
-        if d.safety_override() {
-            overrides += 1;
-        }
-        if d.decision.override_reason.is_some_and(|r| r.is_shield()) {
-            shield_overrides += 1;
-        }
-        if let Some((_, c)) = rec_cmd {
-            compared += 1;
-            if let Some(ra) = Action::from_code(c.action) {
-                recorded[ra.index()] += 1;
-                if ra == action {
-                    agree += 1;
-                }
-            }
-            if c.safety_override {
-                recorded_overrides += 1;
-            }
-            let tv: f32 = (0..3)
-                .map(|i| (cmd.action_probabilities[i] - c.action_probabilities[i]).abs())
-                .sum::<f32>()
-                * 0.5;
-            tv_sum += tv as f64;
-        }
-        if let Some(tr) = truth {
-            if argmax(&replayed_belief) == tr {
-                correct += 1;
-            }
-        }
-        let rec_belief = ep.beliefs.get(&step).map(|b| reorder(b, &hypotheses));
-        if let (Some(tr), Some(b)) = (truth, ep.beliefs.get(&step)) {
-            rec_n += 1;
-            if b.most_likely == hypotheses[tr] {
-                rec_correct += 1;
-            }
-        }
-        let clearance = g.clearance(&v);
-        let ttc = g.ttc(&v);
-        min_clear = min_clear.min(clearance as f64);
-        if let Some(x) = ttc {
-            min_ttc = Some(min_ttc.map_or(x as f64, |m: f64| m.min(x as f64)));
-        }
-        trace.push(StepTrace {
-            t: (*t - t0) as f64 / 1e9,
-            belief: replayed_belief,
-            recorded_belief: rec_belief,
-            action: action.code(),
-            recorded_action: rec_cmd.map(|(_, c)| c.action),
-            clearance,
-            ttc,
-            speed: v[2],
-        });
-        commands.push(cmd);
-    }
-    let steps = ep.observations.len();
-    let status = ep.last_status.as_ref();
-    let outcome = match status.map(|s| s.outcome) {
-        Some(EpisodeStatus::COLLISION) => "collision",
-        Some(EpisodeStatus::ARRIVED) => "arrived",
-        Some(EpisodeStatus::TIMEOUT) => "timeout",
-        Some(_) | None => "running",
-    };
-    let final_true = truth.and_then(|t| trace.last().map(|s| s.belief[t] as f64));
-    Ok((
-        EpisodeEval {
-            episode_id: id,
-            steps,
-            outcome: outcome.to_string(),
-            true_model,
-            decisions,
-            recorded_decisions: recorded,
-            commands_compared: compared,
-            agreement: (compared > 0).then(|| agree as f64 / compared as f64),
-            mean_probability_tv: (compared > 0).then(|| tv_sum / compared as f64),
-            safety_overrides_recorded: recorded_overrides,
-            shield_overrides,
-            safety_overrides: overrides,
-            belief_accuracy: truth.map(|_| correct as f64 / steps.max(1) as f64),
-            final_true_probability: final_true,
-            recorded_belief_accuracy: (rec_n > 0).then(|| rec_correct as f64 / rec_n as f64),
-            min_clearance_m: min_clear,
-            min_ttc_s: min_ttc,
-            cola_updates: commands.last().map_or(0, |c| c.cola_updates as u64),
-            recorded_cola_updates: ep.commands.values().last().map(|(_, c)| c.cola_updates),
-            recorded_min_distance_m: ep.last_status.as_ref().map(|s| s.min_distance as f64),
-            duration_s: (t_last - t0) as f64 / 1e9,
-        },
-        trace,
-        commands,
-    ))
+    replay_episode(ep, rec, feed, r, o, truth, |s| {
+        stats.add(&s, ep, truth, &hypotheses, g);
+        traces.push(trace(&s, ep, g, &hypotheses));
+        commands.push(s.command);
+    })?;
+    let sim_duration_s = traces.last().map_or(0.0, |t| t.t);
+    let eval = stats.finish(id, ep, ep.observations.len(), true_model, sim_duration_s);
+    Ok((eval, traces, commands))
 }

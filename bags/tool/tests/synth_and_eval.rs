@@ -14,7 +14,20 @@ fn synthetic_episodes_and_topic_filter() {
     let dir = tmp("synth");
     let bag = synth_bag(&dir, "b", 3, &WriterOptions::default());
     let r = BagReader::open(&bag).unwrap();
-    lkmrl_bags::test_support::check_recording_shaped(&r, &topic_name(LkTopic::ControlCommand));
+    let [observation, belief, command, status] = [
+        LkTopic::Observation,
+        LkTopic::PedestrianBelief,
+        LkTopic::ControlCommand,
+        LkTopic::EpisodeStatus,
+    ]
+    .map(topic_name);
+    let topics = lkmrl_bags::test_support::RecordingTopics {
+        observation: &observation,
+        belief: &belief,
+        command: &command,
+        status: &status,
+    };
+    lkmrl_bags::test_support::check_recording_shaped(&r, &topics, 3);
 }
 
 /// Synthetic commands come from the policy node's core with the shield: the

@@ -21,6 +21,13 @@ pub const TOPIC_OBSERVATION: &str = "/lkmrl/observation";
 pub const TOPIC_BELIEF: &str = "/lkmrl/pedestrian_belief";
 pub const TOPIC_COMMAND: &str = "/lkmrl/control_command";
 pub const TOPIC_STATUS: &str = "/lkmrl/episode_status";
+pub const TOPICS: lkmrl_bags::test_support::RecordingTopics<'static> =
+    lkmrl_bags::test_support::RecordingTopics {
+        observation: TOPIC_OBSERVATION,
+        belief: TOPIC_BELIEF,
+        command: TOPIC_COMMAND,
+        status: TOPIC_STATUS,
+    };
 
 /// Steps of each episode of [`sample_bag`].
 pub const STEPS: u32 = 120;

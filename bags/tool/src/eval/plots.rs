@@ -76,7 +76,7 @@ pub(crate) fn belief_plot(
         .map_err(err(path))?;
     chart
         .configure_mesh()
-        .x_desc("time since episode start (s)")
+        .x_desc("simulation time since episode start (s)")
         .y_desc("probability")
         .draw()
         .map_err(err(path))?;
@@ -190,7 +190,7 @@ pub(crate) fn safety_plot(path: &Path, id: u32, trace: &[StepTrace]) -> Result<(
         .map_err(err(path))?;
     actions
         .configure_mesh()
-        .x_desc("time since episode start (s)")
+        .x_desc("simulation time since episode start (s)")
         .y_labels(3)
         .draw()
         .map_err(err(path))?;

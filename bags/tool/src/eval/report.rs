@@ -19,7 +19,9 @@ pub struct EpisodeEval {
     /// Recorded decisions [brake, cruise, accelerate].
     pub recorded_decisions: [u32; 3],
     pub commands_compared: u32,
-    /// Fraction of compared steps whose replayed action equals the recorded one.
+    /// Compared steps whose replayed action equals the recorded one.
+    pub commands_agreeing: u32,
+    /// `commands_agreeing / commands_compared`.
     pub agreement: Option<f64>,
     /// Mean total-variation distance of the action probabilities.
     pub mean_probability_tv: Option<f64>,
@@ -28,7 +30,11 @@ pub struct EpisodeEval {
     pub shield_overrides: u32,
     /// Replayed decisions overridden by the shield or the input gate.
     pub safety_overrides: u32,
-    /// Replayed belief: fraction of steps whose most likely hypothesis is the truth.
+    /// Steps with a replayed belief and a known true model.
+    pub belief_steps: u32,
+    /// Of those, steps whose most likely replayed hypothesis is the truth.
+    pub belief_correct_steps: u32,
+    /// `belief_correct_steps / belief_steps`.
     pub belief_accuracy: Option<f64>,
     pub final_true_probability: Option<f64>,
     /// The recorded belief's accuracy (from pedestrian_belief).
@@ -39,7 +45,11 @@ pub struct EpisodeEval {
     pub min_ttc_s: Option<f64>,
     pub cola_updates: u64,
     pub recorded_cola_updates: Option<u32>,
+    /// Log time from the first to the last observation, s (wall time in a
+    /// lock-step recording).
     pub duration_s: f64,
+    /// Simulation time of the last observation, `step × dt`, s.
+    pub sim_duration_s: f64,
 }
 
 /// The whole evaluation.
@@ -56,8 +66,14 @@ pub struct EvalReport {
     pub hypotheses: Vec<String>,
     pub episodes: Vec<EpisodeEval>,
     pub observations: usize,
+    /// Agreeing steps over compared steps, all episodes pooled, with its
+    /// 95 % Wilson interval.
     pub overall_agreement: Option<f64>,
+    pub overall_agreement_ci: Option<(f64, f64)>,
+    /// Correct steps over steps with a known truth, pooled, with its 95 %
+    /// Wilson interval.
     pub overall_belief_accuracy: Option<f64>,
+    pub overall_belief_accuracy_ci: Option<(f64, f64)>,
     pub min_clearance_m: Option<f64>,
     pub min_ttc_s: Option<f64>,
     pub plots: Vec<PathBuf>,
@@ -65,7 +81,6 @@ pub struct EvalReport {
 
 impl std::fmt::Display for EvalReport {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        let pct = |v: Option<f64>| v.map_or("n/a".to_string(), |v| format!("{:.1} %", 100.0 * v));
         writeln!(
             f,
             "evaluated {} episodes ({} observations) of {} with {}{}",
@@ -78,12 +93,15 @@ impl std::fmt::Display for EvalReport {
         writeln!(
             f,
             "  agreement with recorded commands: {}",
-            pct(self.overall_agreement)
+            pct_ci(self.overall_agreement, self.overall_agreement_ci)
         )?;
         writeln!(
             f,
             "  belief accuracy (replayed):       {}",
-            pct(self.overall_belief_accuracy)
+            pct_ci(
+                self.overall_belief_accuracy,
+                self.overall_belief_accuracy_ci
+            )
         )?;
         writeln!(
             f,
@@ -96,7 +114,19 @@ impl std::fmt::Display for EvalReport {
     }
 }
 
-/// One evaluated step (kept for the plots).
+/// A share in percent with its 95 % Wilson interval, e.g.
+/// `97.5 % [96.9, 98.0]`.
+fn pct_ci(v: Option<f64>, ci: Option<(f64, f64)>) -> String {
+    match (v, ci) {
+        (Some(v), Some((lo, hi))) => {
+            format!("{:.1} % [{:.1}, {:.1}]", 100.0 * v, 100.0 * lo, 100.0 * hi)
+        }
+        _ => "n/a".to_string(),
+    }
+}
+
+/// One evaluated step (kept for the plots), at simulation time `t` (s
+/// since the episode's start).
 #[derive(Debug, Clone)]
 pub(crate) struct StepTrace {
     pub(crate) t: f64,
@@ -138,12 +168,12 @@ pub(crate) fn markdown(r: &EvalReport) -> String {
     let _ = writeln!(
         s,
         "- agreement with the recorded commands: **{}**",
-        pct(r.overall_agreement)
+        pct_ci(r.overall_agreement, r.overall_agreement_ci)
     );
     let _ = writeln!(
         s,
         "- belief accuracy (replayed filter, most likely = true model): {}",
-        pct(r.overall_belief_accuracy)
+        pct_ci(r.overall_belief_accuracy, r.overall_belief_accuracy_ci)
     );
     let _ = writeln!(
         s,
