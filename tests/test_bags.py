@@ -22,9 +22,11 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import struct
 import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -41,6 +43,7 @@ from rosbags.interfaces import (
     QosTime,
 )
 from rosbags.rosbag2 import CompressionFormat, CompressionMode, Reader, StoragePlugin, Writer
+from rosbags.interfaces import MessageDefinitionFormat
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
 MSG_DIR = REPO_ROOT / "msgs" / "msg"
@@ -76,6 +79,51 @@ def dump(exe: Path, bag: Path, *extra: str) -> list[dict]:
 
 def info(exe: Path, bag: Path) -> dict:
     return json.loads(run(exe, "info", "--json", bag).stdout)
+
+
+ROS_SHARE = Path(sys.prefix) / "share"  # the ROS 2 wheels' interface files
+PRIMITIVES = {"bool", "byte", "char", "float32", "float64", "int8", "uint8", "int16", "uint16",
+              "int32", "uint32", "int64", "uint64", "string", "wstring", "time", "duration"}
+
+
+def msg_text(pkg: str, name: str) -> str:
+    path = MSG_DIR / f"{name}.msg" if pkg == "lkmrl_msgs" else ROS_SHARE / pkg / "msg" / f"{name}.msg"
+    return path.read_text()
+
+
+def msg_dependencies(pkg: str, text: str) -> list[tuple[str, str]]:
+    """The message types a .msg text's fields use, sorted (rosbag2's std::set)."""
+    deps = set()
+    for line in text.splitlines():
+        words = line.split("#", 1)[0].split()
+        if len(words) < 2 or "=" in words[1]:  # blank, or a constant
+            continue
+        base = re.split(r"[\[<]", words[0], maxsplit=1)[0]
+        if base in PRIMITIVES:
+            continue
+        if "/" in base:
+            deps.add(tuple(base.split("/")))
+        else:
+            deps.add(("std_msgs", base) if base == "Header" else (pkg, base))
+    return sorted(deps)
+
+
+def rosbag2_msgdef(ros_type: str) -> str:
+    """The `ros2msg` text rosbag2's LocalMessageDefinitionSource embeds for a
+    type: its .msg text, then depth-first each new dependency after a line
+    of 80 `=` and `MSG: pkg/Name`."""
+    seen: set[tuple[str, str]] = set()
+
+    def text_of(pkg: str, name: str) -> str:
+        out = msg_text(pkg, name)
+        for dep in msg_dependencies(pkg, msg_text(pkg, name)):
+            if dep not in seen:
+                seen.add(dep)
+                out += "\n" + "=" * 80 + f"\nMSG: {dep[0]}/{dep[1]}\n" + text_of(*dep)
+        return out
+
+    pkg, _, name = ros_type.split("/")
+    return text_of(pkg, name)
 
 
 def lkmrl_typestore():
@@ -144,7 +192,9 @@ def our_bag(bag_exe: Path, tmp_path_factory) -> Path:
 def test_our_bag_opens_in_rosbags_reader(bag_exe: Path, our_bag: Path) -> None:
     summary = info(bag_exe, our_bag)
     counts = {t["topic"]: t["count"] for t in summary["topics"]}
-    assert set(counts) == set(TOPICS) and all(n > 0 for n in counts.values())
+    # One message of each topic per step (synth writes the status after it).
+    steps = counts["/lkmrl/observation"]
+    assert counts == {t: steps for t in TOPICS} and steps >= 4 * 10, counts
     mcap_file = next(our_bag.glob("*.mcap"))
     for path in (our_bag, mcap_file):
         with Reader(path) as reader:
@@ -160,9 +210,12 @@ def test_our_bag_opens_in_rosbags_reader(bag_exe: Path, our_bag: Path) -> None:
                 assert qos[0].reliability == QosReliability.RELIABLE
                 assert qos[0].durability == QosDurability.VOLATILE
                 assert qos[0].history == QosHistory.KEEP_LAST and qos[0].depth == 10
-                assert c.msgdef.data.startswith(f"# ") or c.msgdef.data
-                assert "MSG: std_msgs/Header" in c.msgdef.data
-            assert reader.duration > 0
+                # The definition rosbag2 embeds, built here from the .msg
+                # files (ours, and the ROS 2 wheels' std_msgs/builtin_interfaces).
+                assert c.msgdef.format == MessageDefinitionFormat.MSG, c.topic
+                assert c.msgdef.data == rosbag2_msgdef(c.msgtype), c.topic
+            # rosbags' end time is the last log time + 1 ns.
+            assert (reader.start_time, reader.duration) == (summary["start_ns"], summary["duration_ns"] + 1)
 
 
 def test_our_types_deserialize_from_embedded_schemas(bag_exe: Path, our_bag: Path) -> None:
@@ -195,7 +248,7 @@ def test_rosbags_typestore_from_msg_files_matches_schema(our_bag: Path) -> None:
         for c, _t, raw in reader.messages():
             msg = store.deserialize_cdr(raw, c.msgtype)
             assert msg.header.frame_id == "road"
-            assert store.serialize_cdr(msg, c.msgtype) == raw or c.msgtype.endswith("Belief")
+            assert store.serialize_cdr(msg, c.msgtype) == raw, (c.msgtype, raw.hex())
 
 
 # ---------------------------------------------------------------- rosbags bags here
@@ -310,7 +363,7 @@ def test_rosbag2_file_and_message_compression_is_a_clear_error(bag_exe: Path, tm
     bag = tmp_path / "compressed"
     write_rosbags_bag(bag, plugin, 9, mode)
     with Reader(bag) as reader:  # rosbags itself reads it
-        assert sum(1 for _ in reader.messages()) > 0
+        assert sum(1 for _ in reader.messages()) == 300 + 300 + 150 + 30
     proc = run(bag_exe, "info", bag, check=False)
     assert proc.returncode == 1
     assert "compression" in proc.stderr and "not supported" in proc.stderr, proc.stderr

@@ -7,6 +7,8 @@
   and the same (seeded test) models and greedy selection it reproduces every
   recorded command exactly, and its own belief filter matches the recorded
   belief;
+- every message the nodes published re-serializes to the recorded bytes with
+  a rosbags typestore built from msgs/msg/*.msg;
 - the recorded bag round-trips through `play` -> `record` unchanged.
 
 Loopback-only participants, a DDS domain per test (see conftest.py); the
@@ -17,6 +19,7 @@ from __future__ import annotations
 
 import json
 import signal
+from collections import Counter
 import subprocess
 import time
 from pathlib import Path
@@ -25,8 +28,11 @@ import pytest
 from conftest import NodeProcess, next_domain_id
 
 from rosbags.highlevel import AnyReader
+from rosbags.rosbag2 import Reader
 
-from test_bags import bag_exe, dds_env, dump, info, per_topic, run, start_recorder  # noqa: F401
+from test_bags import (  # noqa: F401
+    TOPICS, bag_exe, dds_env, dump, info, lkmrl_typestore, per_topic, run, start_recorder,
+)
 
 EPISODES = 4
 
@@ -70,8 +76,26 @@ def test_node_suite_recording_is_complete(bag_exe: Path, suite_bag) -> None:
     assert finished == set(range(EPISODES))
     with AnyReader([bag]) as reader:
         assert sum(1 for _ in reader.messages()) == summary["message_count"]
+    # Every step the simulator ran is in the bag.
     sim_summary = json.loads((out / "summary.json").read_text())
-    assert sim_summary  # the simulator finished its run
+    assert sim_summary["total"]["episodes"] == EPISODES
+    observed = Counter(m["decoded"]["episode_id"] for m in msgs if m["topic"] == "/lkmrl/observation")
+    assert {e["episode_id"]: e["steps"] for e in sim_summary["episodes"]} == dict(observed)
+
+
+def test_node_suite_messages_reserialize_to_the_recorded_bytes(suite_bag) -> None:
+    """What the running nodes published (beliefs with skip notes, shield
+    overrides, ...) re-serializes byte for byte with a typestore built from
+    msgs/msg/*.msg: the Rust CDR is rosbags' CDR."""
+    bag, _ = suite_bag
+    store = lkmrl_typestore()
+    seen = Counter()
+    with Reader(bag) as reader:
+        for c, _t, raw in reader.messages():
+            msg = store.deserialize_cdr(raw, c.msgtype)
+            assert store.serialize_cdr(msg, c.msgtype) == raw, (c.msgtype, raw.hex())
+            seen[c.msgtype] += 1
+    assert set(seen) == set(TOPICS.values()) and min(seen.values()) >= EPISODES, seen
 
 
 def test_eval_on_node_suite_bag_reproduces_the_policy(bag_exe: Path, node_models: Path, suite_bag, tmp_path: Path) -> None:
@@ -90,7 +114,14 @@ def test_eval_on_node_suite_bag_reproduces_the_policy(bag_exe: Path, node_models
         assert e["safety_overrides"] == e["safety_overrides_recorded"], e
         # Our filter on the recorded observations = the inference node.
         assert e["belief_accuracy"] == pytest.approx(e["recorded_belief_accuracy"]), e
-        assert e["min_clearance_m"] == pytest.approx(e["recorded_min_distance_m"], abs=0.3) or e["outcome"] == "collision"
+        # The replay's minimum is over the observed states (steps 0..n-1),
+        # the simulator's also covers the state after the last step: 0 after
+        # a collision, far past the crossing after an arrival.
+        assert e["recorded_min_distance_m"] <= e["min_clearance_m"] + 1e-3, e
+        if e["outcome"] == "collision":
+            assert e["recorded_min_distance_m"] == 0.0 < e["min_clearance_m"], e
+        elif e["outcome"] == "arrived":
+            assert e["min_clearance_m"] == pytest.approx(e["recorded_min_distance_m"], abs=1e-3), e
     md = (report_dir / "report.md").read_text()
     assert "| episode | steps | outcome | true model |" in md
     pngs = sorted(p.name for p in report_dir.glob("*.png"))

@@ -463,7 +463,18 @@ def test_diagnostics_stale_belief_shield_and_assumption_violation(node_procs, ro
                 "5 violations in total, counted as shield overrides too")
     # Latency and deadlines were measured on every command; COLA counted.
     lat = wait_status(ros, "lkmrl_policy: decision latency", lambda s: values(s)["samples"] != "0", 5, "latency")
-    assert lat.level in (OK, WARN) and float(values(lat)["p99_us"]) >= float(values(lat)["p50_us"]) > 0
+    lv = values(lat)
+    p50, p99, warn_us = float(lv["p50_us"]), float(lv["p99_us"]), 1000 * float(lv["p99_warn_ms"])
+    assert p99 >= p50 > 0 and float(lv["max_us"]) >= p99
+    # The level follows the threshold it reports (WARN above it, OK at or
+    # below; nodes/tests/logic.rs drives both), the message its figures
+    # (rounded to whole µs there, to 0.1 µs in the values).
+    if p99 > warn_us:
+        m = re.fullmatch(r"p99 (\d+) us above ([\d.]+) ms", lat.message)
+        assert lat.level == WARN and m and abs(int(m[1]) - p99) <= 1 and float(m[2]) == warn_us / 1000, lat
+    else:
+        m = re.fullmatch(r"p50 (\d+) us, p99 (\d+) us", lat.message)
+        assert lat.level == OK and m and abs(int(m[1]) - p50) <= 1 and abs(int(m[2]) - p99) <= 1, lat
     cola_updates = sum(max(c.cola_updates for c in ros.messages(T_CMD) if c.episode_id == e) for e in (1, 3, 4))
     assert cola_updates > 0
     cola = wait_status(ros, "lkmrl_policy: cola", lambda s: values(s)["updates_total"] == str(cola_updates), 5,

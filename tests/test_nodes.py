@@ -239,7 +239,12 @@ def test_nan_and_out_of_range_observation_brake_and_keep_running(node_procs, ros
         assert not cmds[step].safety_override, cmds[step]
     beliefs = {b.step: b for b in ros.messages(T_BELIEF)}
     assert "skipped" in beliefs[5].note and "finite" in beliefs[5].note
-    assert beliefs[6].note == "" or "skipped" in beliefs[6].note  # re-anchors after the NaN
+    # The NaN step neither updates nor anchors: step 6 follows step 4's
+    # anchor, a gap, so it re-anchors without an update (agent/src/belief.rs).
+    assert beliefs[6].note == "update skipped: step gap (4 -> 6): re-anchored, belief kept", beliefs[6].note
+    for step in (5, 6):
+        assert list(beliefs[step].probabilities) == list(beliefs[4].probabilities), step
+        assert beliefs[step].updates == beliefs[4].updates, step
     assert policy.alive() and inference.alive()
     policy.wait_log(r"ERROR.*episode 1 step 5: BRAKE \(safety override\).*car_speed")
     inference.wait_log(r"ERROR.*episode 1 step 5: .*not a finite number")
@@ -403,6 +408,8 @@ def test_lockstep_episodes_complete_with_outcomes(lockstep_run):
     for s in finals:
         assert s.outcome in (EpisodeStatus.COLLISION, EpisodeStatus.ARRIVED, EpisodeStatus.TIMEOUT)
         assert s.missed_deadlines == 0
+        if s.outcome == EpisodeStatus.TIMEOUT:
+            assert s.step == 600 and s.min_distance > 0.0  # the SPEC horizon
         assert (s.outcome == EpisodeStatus.ARRIVED) == math.isfinite(s.time_to_destination)
         if s.outcome == EpisodeStatus.COLLISION:
             assert s.min_distance == 0.0

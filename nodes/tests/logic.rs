@@ -517,7 +517,14 @@ fn sim_core_runs_an_episode_and_reports_it() {
     let record = sim.finish_record();
     assert_eq!(record.steps, status.step);
     assert_eq!(record.episode_id, 3);
-    assert!(["collision", "arrived", "timeout"].contains(&record.outcome.name()));
+    // The record's outcome is the final status's.
+    let outcome = match status.outcome {
+        lkmrl_msgs::EpisodeStatus::COLLISION => "collision",
+        lkmrl_msgs::EpisodeStatus::ARRIVED => "arrived",
+        lkmrl_msgs::EpisodeStatus::TIMEOUT => "timeout",
+        other => panic!("final status {other}"),
+    };
+    assert_eq!(record.outcome.name(), outcome);
     // Seeded: the same episode again gives the same record.
     let ped = pedestrian_agent(PedModel::Level0Type2, &cfg, None).unwrap();
     sim.begin(3, 42, PedModel::Level0Type2, ped);

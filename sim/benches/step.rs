@@ -1,10 +1,9 @@
-//! Simulator throughput: raw `Env::step`, whole episodes with the level-0
-//! agents, and `BatchEnv::step` for N = 1, 64, 1024. Throughput is reported
-//! in environment steps.
+//! Simulator throughput: raw `Env::step` and whole episodes with the
+//! level-0 agents. Throughput is reported in environment steps.
 
-use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
+use criterion::{criterion_group, criterion_main, Criterion, Throughput};
 use lkmrl_sim::{
-    run_episode, Action, BatchEnv, Env, Level0Car, Level0Pedestrian, PedestrianType, ScenarioConfig,
+    run_episode, Action, Env, Level0Car, Level0Pedestrian, PedestrianType, ScenarioConfig,
 };
 use std::hint::black_box;
 
@@ -52,27 +51,5 @@ fn single(c: &mut Criterion) {
     g.finish();
 }
 
-fn batched(c: &mut Criterion) {
-    let cfg = ScenarioConfig::default();
-    let mut g = c.benchmark_group("batch_env");
-    for n in [1usize, 64, 1024] {
-        let steps_per_iter = (16_384 / n).max(1);
-        g.throughput(Throughput::Elements((steps_per_iter * n) as u64));
-        g.bench_with_input(BenchmarkId::from_parameter(n), &n, |b, &n| {
-            let mut batch = BatchEnv::new(&cfg, n, 1);
-            let mut out = batch.new_step_buffer();
-            let cars: Vec<Vec<Action>> = (0..4).map(|k| vec![CYCLE[k].0; n]).collect();
-            let peds: Vec<Vec<Action>> = (0..4).map(|k| vec![CYCLE[k].1; n]).collect();
-            b.iter(|| {
-                for k in 0..steps_per_iter {
-                    batch.step(&cars[k & 3], &peds[k & 3], &mut out);
-                }
-                black_box(out.car_rewards[0])
-            })
-        });
-    }
-    g.finish();
-}
-
-criterion_group!(benches, single, batched);
+criterion_group!(benches, single);
 criterion_main!(benches);

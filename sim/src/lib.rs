@@ -1,6 +1,6 @@
 //! The LK-MRL jaywalking scenario (SPEC §2): a car driving along +x and a
-//! pedestrian crossing in front of it, the paper's level-0 agents, and a
-//! batched form for training.
+//! pedestrian crossing in front of it, the paper's level-0 agents, the rule
+//! car, the braking envelope and the stress-test pedestrians.
 //!
 //! This crate knows nothing of ROS or libtorch. Everything here is
 //! deterministic from a seed: [`Env::reset`] takes the episode seed, agents
@@ -20,7 +20,6 @@ mod action;
 mod adversary;
 mod agents;
 pub mod alloc_count;
-mod batch;
 mod config;
 mod env;
 mod envelope;
@@ -32,7 +31,6 @@ pub use adversary::{GreedyAdversary, Script, ScriptedPedestrian, UniformPedestri
 pub use agents::{
     one_hot, Agent, Decision, Level0Car, Level0Pedestrian, PedestrianType, RuleCar, RuleCarConfig,
 };
-pub use batch::{BatchEnv, BatchStep};
 pub use config::{
     CarConfig, CarReward, ConfigError, Level0Config, PedestrianConfig, PedestrianReward,
     RoadConfig, ScenarioConfig, Type1Probabilities,

@@ -2,9 +2,7 @@
 //! counting global allocator in this test binary proves it).
 
 use lkmrl_sim::alloc_count::{allocations_in, CountingAllocator};
-use lkmrl_sim::{
-    Agent, BatchEnv, Env, Level0Car, Level0Pedestrian, PedestrianType, ScenarioConfig, SimRng,
-};
+use lkmrl_sim::{Agent, Env, Level0Car, Level0Pedestrian, PedestrianType, ScenarioConfig, SimRng};
 use rand::SeedableRng;
 
 #[global_allocator]
@@ -17,10 +15,6 @@ fn stepping_allocates_nothing() {
     let mut car = Level0Car::new(&cfg);
     let mut ped = Level0Pedestrian::new(PedestrianType::Type1, &cfg);
     let mut rng = SimRng::seed_from_u64(0);
-    let mut batch = BatchEnv::new(&cfg, 16, 0);
-    let mut out = batch.new_step_buffer();
-    let cars = vec![lkmrl_sim::Action::Accelerate; 16];
-    let peds = vec![lkmrl_sim::Action::Cruise; 16];
 
     let mut episode = 0;
     env.reset(episode);
@@ -33,7 +27,6 @@ fn stepping_allocates_nothing() {
                 episode += 1;
                 env.reset(episode);
             }
-            batch.step(&cars, &peds, &mut out);
         }
     });
     assert_eq!(count, 0, "allocations during 20 000 steps");

@@ -1,8 +1,8 @@
 //! Behaviour of the scenario against SPEC §2, on hand-computed cases.
 
 use lkmrl_sim::{
-    obs, run_episode, run_episode_with, Action, Agent, BatchEnv, Env, Level0Car, Level0Pedestrian,
-    Outcome, PedestrianType, ScenarioConfig, SimRng,
+    obs, run_episode, run_episode_with, Action, Agent, Env, Level0Car, Level0Pedestrian, Outcome,
+    PedestrianType, ScenarioConfig, SimRng,
 };
 use lkmrl_sim::{StepResult, WorldState};
 use rand::SeedableRng;
@@ -385,51 +385,6 @@ fn same_seed_same_trajectory_bit_for_bit() {
     assert_eq!(a, b);
     assert_eq!(sa, sb);
     assert_ne!(a, c, "a different seed gives a different episode");
-}
-
-#[test]
-fn batched_equals_sequential() {
-    let cfg = ScenarioConfig::default();
-    let n = 8;
-    let mut batch = BatchEnv::new(&cfg, n, 99);
-    let mut out = batch.new_step_buffer();
-    let mut singles: Vec<Env> = (0..n)
-        .map(|i| {
-            let mut e = Env::new(&cfg);
-            e.reset(BatchEnv::episode_seed(99, i, 0));
-            e
-        })
-        .collect();
-    let mut episodes = vec![1u64; n];
-    let mut rng = SimRng::seed_from_u64(5);
-    let mut resets = 0;
-    for _ in 0..2000 {
-        // Random actions so episodes end in all three ways.
-        let cars: Vec<Action> = (0..n)
-            .map(|_| lkmrl_sim::sample_action(&[0.3, 0.3, 0.4], &mut rng))
-            .collect();
-        let peds: Vec<Action> = (0..n)
-            .map(|_| lkmrl_sim::sample_action(&[0.2, 0.3, 0.5], &mut rng))
-            .collect();
-        batch.step(&cars, &peds, &mut out);
-        for i in 0..n {
-            let r = singles[i].step(cars[i], peds[i]);
-            assert_eq!(r.car_reward.to_bits(), out.car_rewards[i].to_bits());
-            assert_eq!(
-                r.pedestrian_reward.to_bits(),
-                out.pedestrian_rewards[i].to_bits()
-            );
-            assert_eq!(r.outcome, out.outcomes[i]);
-            assert_eq!(singles[i].observation(), out.final_observations[i]);
-            if r.outcome.is_some() {
-                singles[i].reset(BatchEnv::episode_seed(99, i, episodes[i]));
-                episodes[i] += 1;
-                resets += 1;
-            }
-            assert_eq!(singles[i].observation(), batch.observations()[i]);
-        }
-    }
-    assert!(resets > 20, "auto-reset exercised ({resets} resets)");
 }
 
 #[test]

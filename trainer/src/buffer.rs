@@ -267,24 +267,44 @@ impl WindowSums {
     }
 }
 
+/// What a buffer is collected from and written to.
+#[derive(Clone, Copy)]
+pub struct BufferJob<'a> {
+    /// The base car policy whose gradients are stored.
+    pub base: &'a PolicyNet,
+    /// Its model name (stored in the buffer).
+    pub source_model: &'a str,
+    pub hypotheses: &'a [BufferHypothesis],
+    pub scenario: &'a ScenarioConfig,
+    pub cfg: &'a BufferConfig,
+    /// The base policy's training settings (γ, reward scale, the shield).
+    pub a3c: &'a A3cConfig,
+    pub seed: u64,
+    /// The mean buffer's file.
+    pub out: &'a Path,
+    /// The other forms to write next to it.
+    pub kinds: &'a [BufferKind],
+    pub progress: bool,
+}
+
 /// Collects `cfg.episodes` episodes per hypothesis and writes the mean
 /// buffer to `out` and the other requested `kinds` next to it. Episodes
 /// run in blocks on two threads (episode `e` of hypothesis `h` is seeded
 /// `derive_seed(derive_seed(seed, h), e)` whichever thread runs it) and are
 /// summed in episode order, so the files do not depend on the split.
-#[allow(clippy::too_many_arguments)]
-pub fn collect(
-    base: &PolicyNet,
-    source_model: &str,
-    hypotheses: &[BufferHypothesis],
-    scenario: &ScenarioConfig,
-    cfg: &BufferConfig,
-    a3c: &A3cConfig,
-    seed: u64,
-    out: &Path,
-    kinds: &[BufferKind],
-    progress: bool,
-) -> Result<Vec<BufferSummary>> {
+pub fn collect(job: &BufferJob<'_>) -> Result<Vec<BufferSummary>> {
+    let BufferJob {
+        base,
+        source_model,
+        hypotheses,
+        scenario,
+        cfg,
+        a3c,
+        seed,
+        out,
+        kinds,
+        progress,
+    } = *job;
     let dtype = if cfg.f16 {
         GradientDtype::F16
     } else {
@@ -414,31 +434,16 @@ pub fn collect(
 
 /// Collects and writes `<out>` (and the other `kinds`), plus
 /// `<out stem>.provenance.json`.
-#[allow(clippy::too_many_arguments)]
-pub fn build_and_save(
-    base: &PolicyNet,
-    source_model: &str,
-    hypotheses: &[BufferHypothesis],
-    scenario: &ScenarioConfig,
-    cfg: &BufferConfig,
-    a3c: &A3cConfig,
-    seed: u64,
-    out: &Path,
-    kinds: &[BufferKind],
-    progress: bool,
-) -> Result<Vec<BufferSummary>> {
-    let summaries = collect(
-        base,
+pub fn build_and_save(job: &BufferJob<'_>) -> Result<Vec<BufferSummary>> {
+    let summaries = collect(job)?;
+    let BufferJob {
         source_model,
-        hypotheses,
-        scenario,
         cfg,
         a3c,
         seed,
         out,
-        kinds,
-        progress,
-    )?;
+        ..
+    } = *job;
     let info = serde_json::json!({
         "buffer": out.file_name().map(|n| n.to_string_lossy().to_string()),
         "form": "mean: one stored episode per hypothesis holding, per window, the mean gradient over the episodes that lasted to it (window_episodes)",

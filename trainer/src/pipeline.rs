@@ -422,18 +422,18 @@ pub fn build_buffer(
         1 => (&cfg.car, stream::BUFFER),
         _ => (&cfg.level2, stream::BUFFER_LEVEL2),
     };
-    crate::buffer::build_and_save(
-        &net,
-        &meta.name,
-        &hyps,
+    crate::buffer::build_and_save(&crate::buffer::BufferJob {
+        base: &net,
+        source_model: &meta.name,
+        hypotheses: &hyps,
         scenario,
-        &cfg.buffer,
+        cfg: &cfg.buffer,
         a3c,
-        derive_seed(cfg.seed, seed_stream),
-        file,
+        seed: derive_seed(cfg.seed, seed_stream),
+        out: file,
         kinds,
         progress,
-    )
+    })
 }
 
 /// One stage of the level-k hierarchy (`lkmrl-train all` runs

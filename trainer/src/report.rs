@@ -6,7 +6,7 @@ use crate::eval::CellStats;
 use crate::experiments::{
     Belief, Car, Cell, Key, Model, Ped, Protocol, Results, SafetyOptions, SafetyRow, Tuning,
 };
-use crate::plot::{self, AxisFormat, Bar, BarPanel, Panel, Series};
+use crate::plot::{self, AxisFormat, Bar, BarPanel, HBarPanel, Panel, Series};
 use anyhow::Result;
 use lkmrl_agent::ActionSelection;
 use lkmrl_sim::{derive_seed, SimRng};
@@ -282,6 +282,14 @@ impl Context<'_> {
         cell_table(&table)
     }
 
+    /// Each claim's lines ([`Context::claim_lines`]) into `md`.
+    fn write_claims(&self, md: &mut String, claims: &[Claim<'_>]) -> Result<()> {
+        for c in claims {
+            md.push_str(&self.claim_lines(c)?);
+        }
+        Ok(())
+    }
+
     /// A claim "`a` beats `b`", checked per seed on the same episodes (the
     /// paired difference of the returns, `a − b`).
     fn claim_lines(&self, c: &Claim<'_>) -> Result<String> {
@@ -413,55 +421,43 @@ pub fn mode1(ctx: &Context<'_>, out: &Path) -> Result<String> {
         ctx,
     );
     let _ = writeln!(md, "## Targets (test seeds, shield on)\n");
-    let _ = write!(
-        md,
-        "{}",
-        ctx.claim_lines(&Claim::new(
-            a3c,
-            Car::Rule,
-            Ped::Mixture,
-            true,
-            "level-1 car ≥ rule car"
-        ))?
-    );
-    let _ = write!(
-        md,
-        "{}",
-        ctx.claim_lines(&Claim::new(
-            inferred,
-            Car::Rule,
-            Ped::Mixture,
-            true,
-            "level-1 car + COLA ≥ rule car"
-        ))?
-    );
+    ctx.write_claims(
+        &mut md,
+        &[
+            Claim::new(a3c, Car::Rule, Ped::Mixture, true, "level-1 car ≥ rule car"),
+            Claim::new(
+                inferred,
+                Car::Rule,
+                Ped::Mixture,
+                true,
+                "level-1 car + COLA ≥ rule car",
+            ),
+        ],
+    )?;
     let _ = writeln!(
         md,
         "\nThe same without the shield (the learned cars were trained with it in the loop):\n"
     );
-    let _ = write!(
-        md,
-        "{}",
-        ctx.claim_lines(&Claim {
-            a: a3c,
-            a_shield: false,
-            b: Car::Rule,
-            b_shield: true,
-            ped: Ped::Mixture,
-            text: "level-1 car without the shield vs the (shielded) rule car",
-        })?
-    );
-    let _ = write!(
-        md,
-        "{}",
-        ctx.claim_lines(&Claim::new(
-            a3c,
-            Car::Level0,
-            Ped::Mixture,
-            false,
-            "level-1 car vs the level-0 car, both without the shield"
-        ))?
-    );
+    ctx.write_claims(
+        &mut md,
+        &[
+            Claim {
+                a: a3c,
+                a_shield: false,
+                b: Car::Rule,
+                b_shield: true,
+                ped: Ped::Mixture,
+                text: "level-1 car without the shield vs the (shielded) rule car",
+            },
+            Claim::new(
+                a3c,
+                Car::Level0,
+                Ped::Mixture,
+                false,
+                "level-1 car vs the level-0 car, both without the shield",
+            ),
+        ],
+    )?;
     for ped in Ped::MODE1 {
         let _ = writeln!(md, "\n## {} (test seeds)\n", ped.label());
         let _ = writeln!(md, "{}", ctx.seeds_table(ped, &rows));
@@ -473,29 +469,27 @@ pub fn mode1(ctx: &Context<'_>, out: &Path) -> Result<String> {
         "## The paper's claim: COLA beats vanilla A3C (paired, test seeds)\n"
     );
     for ped in Ped::MODE1 {
-        let _ = write!(
-            md,
-            "{}",
-            ctx.claim_lines(&Claim::new(
+        ctx.write_claims(
+            &mut md,
+            &[Claim::new(
                 inferred,
                 a3c,
                 ped,
                 true,
-                "higher return with COLA (inferred belief)"
-            ))?
-        );
+                "higher return with COLA (inferred belief)",
+            )],
+        )?;
     }
-    let _ = write!(
-        md,
-        "{}",
-        ctx.claim_lines(&Claim::new(
+    ctx.write_claims(
+        &mut md,
+        &[Claim::new(
             oracle,
             a3c,
             Ped::Mixture,
             true,
-            "higher return with COLA (oracle belief, the paper's setting)"
-        ))?
-    );
+            "higher return with COLA (oracle belief, the paper's setting)",
+        )],
+    )?;
     let _ = writeln!(md, "- lower variance with COLA (std of the episode returns, COLA / A3C, mixture, 95% bootstrap interval):");
     let _ = write!(md, "{}", ctx.std_ratio_lines(inferred, a3c, Ped::Mixture));
     let _ = writeln!(
@@ -672,71 +666,65 @@ pub fn mode2(ctx: &Context<'_>, out: &Path) -> Result<String> {
         "Each seed's cars meet that seed's level-1 pedestrian (trained against the level-0 car).\n"
     );
     let _ = writeln!(md, "## Targets (test seeds, shield on)\n");
-    let _ = write!(
-        md,
-        "{}",
-        ctx.claim_lines(&Claim::new(
+    ctx.write_claims(
+        &mut md,
+        &[Claim::new(
             l2,
             Car::Level0,
             Ped::Level1,
             true,
-            "level-2 car ≥ level-0 car"
-        ))?
-    );
+            "level-2 car ≥ level-0 car",
+        )],
+    )?;
     let cells = ctx.cells(l2, Ped::Level1, true, dep);
     let collisions: usize = cells.iter().map(|c| c.stats.collisions).sum();
     let episodes: usize = cells.iter().map(|c| c.stats.episodes).sum();
     let _ = writeln!(md, "- level-2 car collisions with the shield: {collisions} in {episodes} episodes (target 0)\n");
-    let _ = write!(
-        md,
-        "{}",
-        ctx.claim_lines(&Claim::new(
+    ctx.write_claims(
+        &mut md,
+        &[Claim::new(
             l2,
             Car::Level0,
             Ped::Level1,
             false,
-            "the same without the shield"
-        ))?
-    );
+            "the same without the shield",
+        )],
+    )?;
     let _ = writeln!(md, "\n## Level-1 pedestrian (test seeds)\n");
     let _ = writeln!(md, "{}", ctx.seeds_table(Ped::Level1, &rows));
     let _ = writeln!(md, "![reward and collisions](mode2_bars.png)\n");
     let _ = writeln!(md, "![car speed](mode2_car_speed.png)\n");
     let _ = writeln!(md, "## The paper's claims (paired, test seeds)\n");
-    let _ = write!(
-        md,
-        "{}",
-        ctx.claim_lines(&Claim::new(
+    ctx.write_claims(
+        &mut md,
+        &[Claim::new(
             l2,
             l1,
             Ped::Level1,
             true,
-            "the level-2 car beats the level-1 car"
-        ))?
-    );
-    let _ = write!(md, "{}", ctx.claim_lines(&Claim::new(l2, control, Ped::Level1, true, "training against the level-1 pedestrian beats the same fine-tune against level 0 (control)"))?);
-    let _ = write!(
-        md,
-        "{}",
-        ctx.claim_lines(&Claim::new(
-            l2c,
-            l2,
-            Ped::Level1,
-            true,
-            "the level-2 meta car (COLA) beats the level-2 car"
-        ))?
-    );
-    let _ = write!(
-        md,
-        "{}",
-        ctx.claim_lines(&Claim::new(
-            l2,
-            Car::Rule,
-            Ped::Level1,
-            true,
-            "the level-2 car vs the rule car"
-        ))?
-    );
+            "the level-2 car beats the level-1 car",
+        )],
+    )?;
+    ctx.write_claims(&mut md, &[Claim::new(l2, control, Ped::Level1, true, "training against the level-1 pedestrian beats the same fine-tune against level 0 (control)")])?;
+    ctx.write_claims(
+        &mut md,
+        &[
+            Claim::new(
+                l2c,
+                l2,
+                Ped::Level1,
+                true,
+                "the level-2 meta car (COLA) beats the level-2 car",
+            ),
+            Claim::new(
+                l2,
+                Car::Rule,
+                Ped::Level1,
+                true,
+                "the level-2 car vs the rule car",
+            ),
+        ],
+    )?;
     let _ = writeln!(
         md,
         "- lower variance, level-2 vs level-1 car (std ratio, 95% bootstrap):"
@@ -982,76 +970,59 @@ pub fn safety(o: &SafetyOptions, rows: &[SafetyRow], seconds: f64) -> Result<Str
     );
     std::fs::write(o.out.join("safety.md"), &md)?;
 
-    // Collision rate per pedestrian and car, unshielded vs shielded.
-    let peds: Vec<String> = {
-        let mut v: Vec<String> = Vec::new();
-        for r in rows {
-            if !v.contains(&r.shielded.pedestrian) {
-                v.push(r.shielded.pedestrian.clone());
-            }
+    // Collision rate per pedestrian and car, without and with the shield.
+    let mut peds: Vec<&str> = Vec::new();
+    let mut cars: Vec<&str> = Vec::new();
+    for r in rows {
+        if !peds.contains(&r.shielded.pedestrian.as_str()) {
+            peds.push(&r.shielded.pedestrian);
         }
-        v
-    };
-    let mut series: Vec<(String, Vec<Bar>)> = Vec::new();
-    let cars: Vec<String> = {
-        let mut v: Vec<String> = Vec::new();
-        for r in rows {
-            if !v.contains(&r.shielded.car) {
-                v.push(r.shielded.car.clone());
-            }
-        }
-        v
-    };
-    for car in &cars {
-        for shielded in [false, true] {
-            let bars: Vec<Bar> = peds
-                .iter()
-                .map(|p| {
-                    let row = rows
-                        .iter()
-                        .find(|r| &r.shielded.car == car && &r.shielded.pedestrian == p);
-                    let cell = row.and_then(|r| {
-                        if shielded {
-                            Some(&r.shielded)
-                        } else {
-                            r.unshielded.as_ref()
-                        }
-                    });
-                    cell.map_or(
-                        Bar {
-                            value: 0.0,
-                            lo: 0.0,
-                            hi: 0.0,
-                        },
-                        |c| Bar {
-                            value: c.collision_rate,
-                            lo: c.collision_ci.0,
-                            hi: c.collision_ci.1,
-                        },
-                    )
-                })
-                .collect();
-            if !shielded
-                && rows
-                    .iter()
-                    .all(|r| &r.shielded.car != car || r.unshielded.is_none())
-            {
-                continue;
-            }
-            series.push((
-                format!("{car}{}", if shielded { " + shield" } else { "" }),
-                bars,
-            ));
+        if !cars.contains(&r.shielded.car.as_str()) {
+            cars.push(&r.shielded.car);
         }
     }
-    plot::bar_panels(
+    let bars = |shielded: bool| -> Vec<(usize, Vec<Option<Bar>>)> {
+        cars.iter()
+            .enumerate()
+            .map(|(i, car)| {
+                let cells = peds.iter().map(|p| {
+                    let row = rows
+                        .iter()
+                        .find(|r| r.shielded.car == *car && r.shielded.pedestrian == *p)?;
+                    let c = if shielded {
+                        Some(&row.shielded)
+                    } else {
+                        row.unshielded.as_ref()
+                    }?;
+                    Some(Bar {
+                        value: c.collision_rate,
+                        lo: c.collision_ci.0,
+                        hi: c.collision_ci.1,
+                    })
+                });
+                (i, cells.collect::<Vec<_>>())
+            })
+            .filter(|(_, cells)| cells.iter().any(Option::is_some))
+            .collect()
+    };
+    let shielded_title =
+        format!("with the shield: {total} collisions (bars to the 95% Wilson upper bound)");
+    plot::hbar_panels(
         &o.out.join("safety_collisions.png"),
-        &[BarPanel {
-            title: "collision rate (95% Wilson): unshielded vs shielded",
-            y_label: "collision rate",
-            groups: peds,
-            series,
-        }],
+        &peds.iter().map(|p| p.to_string()).collect::<Vec<_>>(),
+        &cars.iter().map(|c| c.to_string()).collect::<Vec<_>>(),
+        &[
+            HBarPanel {
+                title: "collision rate without the shield (95% Wilson)",
+                x_label: "collision rate",
+                series: bars(false),
+            },
+            HBarPanel {
+                title: &shielded_title,
+                x_label: "collision rate",
+                series: bars(true),
+            },
+        ],
     )?;
     Ok(md)
 }

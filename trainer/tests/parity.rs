@@ -93,15 +93,15 @@ fn tch_and_nalgebra_agree_on_a_model_file() {
 fn tch_and_nalgebra_agree_on_the_shipped_models() {
     let cfg = ScenarioConfig::default();
     let models = Path::new(env!("CARGO_MANIFEST_DIR")).join("../models");
-    let mut checked = 0;
-    for name in ["level1_car", "level2_car", "level1_pedestrian"] {
-        let stem = models.join(name);
-        if stem.with_extension("json").exists() {
-            check_file(&stem, &cfg);
-            checked += 1;
-        }
+    // The shipped models are part of the repository: each one is checked.
+    for name in [
+        "level1_car",
+        "level2_car",
+        "level2_control_car",
+        "level1_pedestrian",
+    ] {
+        check_file(&models.join(name), &cfg);
     }
-    eprintln!("checked {checked} shipped models");
 }
 
 fn mean_return(net: &PolicyNet, cfg: &ScenarioConfig, episodes: u64) -> f32 {

@@ -109,14 +109,16 @@ impl<'p> Storage<'p> for McapStorage<'p> {
                 Route::Deliver(c) => c,
                 Route::Skip => return Ok(()),
                 // Defined in the data section but not in the summary.
-                Route::Unknown => return Err(BagError::mcap(
-                    path,
-                    format!(
+                Route::Unknown => {
+                    return Err(BagError::mcap(
+                        path,
+                        format!(
                         "message stream, after {n} messages, a channel the summary does not list"
                     ),
-                    mcap::McapError::UnknownChannel(header.sequence, header.channel_id),
-                )
-                .into()),
+                        mcap::McapError::UnknownChannel(header.sequence, header.channel_id),
+                    )
+                    .into())
+                }
             };
             *n += 1;
             f(MessageRef {

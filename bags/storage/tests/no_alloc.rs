@@ -56,7 +56,8 @@ fn write_and_read_allocate_per_chunk_not_per_message() {
                 .unwrap();
         });
         assert_eq!(n, N);
-        assert!(sum > 0);
+        // Every payload handed on whole (observations are all one length).
+        assert_eq!(sum, N * lkmrl_msgs::to_cdr(&o).unwrap().len() as u64);
         println!("{c:?}: {write_allocs} allocations writing, {read_allocs} reading {N} messages");
         assert!(
             write_allocs < N / 100,

@@ -55,15 +55,31 @@ mod tests {
     fn bad_numbers_are_refused() {
         assert_eq!(seconds("2.5").unwrap(), Duration::from_millis(2500));
         assert_eq!(seconds("0").unwrap(), Duration::ZERO);
-        for bad in ["inf", "-inf", "NaN", "-1", "1e10", "1e300", "", "x"] {
-            let e = seconds(bad).unwrap_err();
-            assert!(e.contains(bad) || e.contains("not a number"), "{bad}: {e}");
+        for bad in ["inf", "-inf", "NaN", "-1", "1e10", "1e300"] {
+            assert_eq!(
+                seconds(bad).unwrap_err(),
+                format!("must be a number of seconds from 0 to 1e9, got {bad}")
+            );
+        }
+        for bad in ["", "x", "1,5"] {
+            assert_eq!(
+                seconds(bad).unwrap_err(),
+                format!("{bad:?} is not a number")
+            );
         }
         assert_eq!(rate("0").unwrap(), 0.0);
-        for bad in ["inf", "NaN", "-0.5"] {
-            assert!(rate(bad).is_err(), "{bad}");
+        assert_eq!(rate(" 2.5 ").unwrap(), 2.5);
+        for bad in ["inf", "NaN"] {
+            assert_eq!(
+                rate(bad).unwrap_err(),
+                format!("must be a finite number, got {bad}")
+            );
         }
+        assert_eq!(rate("-0.5").unwrap_err(), "must be >= 0, got -0.5");
         assert_eq!(finite("-3").unwrap(), -3.0);
-        assert!(finite("nan").is_err());
+        assert_eq!(
+            finite("nan").unwrap_err(),
+            "must be a finite number, got nan"
+        );
     }
 }
