@@ -64,6 +64,8 @@ pub struct Panel<'a> {
     pub x_label: &'a str,
     pub x_format: AxisFormat,
     pub y_label: &'a str,
+    /// A fixed y range (shares: 0 to 1) instead of the data's.
+    pub y_range: Option<(f64, f64)>,
     pub series: Vec<Series>,
 }
 
@@ -87,7 +89,7 @@ pub fn line_panels(path: &Path, width: u32, panels: &[Panel<'_>]) -> Result<()> 
                 .flat_map(|(p, b)| [p.1 - b, p.1 + b])
                 .collect::<Vec<_>>()
         });
-        let (y0, y1) = bounds(ys);
+        let (y0, y1) = panel.y_range.unwrap_or_else(|| bounds(ys));
         let mut chart = ChartBuilder::on(area)
             .caption(panel.title, ("sans-serif", 18))
             .margin(8)
@@ -418,6 +420,7 @@ mod tests {
             x_label: "",
             x_format: AxisFormat::Integer,
             y_label: "",
+            y_range: None,
             series: vec![
                 Series {
                     name: "a".into(),

@@ -835,6 +835,7 @@ fn plot_mode(
             x_label: "time s",
             x_format: AxisFormat::Decimal,
             y_label: "car speed m/s",
+            y_range: None,
             series: cars
                 .iter()
                 .filter_map(|&(car, shield)| {

@@ -223,6 +223,7 @@ pub fn plot_curve(path: &Path, info: &CurveInfo<'_>, curve: &CurveFile) -> Resul
             x_label: "episodes",
             x_format: AxisFormat::Integer,
             y_label: "return",
+            y_range: None,
             series: vec![Series {
                 name: String::new(),
                 points: rows
@@ -237,6 +238,7 @@ pub fn plot_curve(path: &Path, info: &CurveInfo<'_>, curve: &CurveFile) -> Resul
             x_label: "episodes",
             x_format: AxisFormat::Integer,
             y_label: "share of the block's episodes",
+            y_range: Some((0.0, 1.02)),
             series: ends,
         },
     ];
@@ -246,6 +248,7 @@ pub fn plot_curve(path: &Path, info: &CurveInfo<'_>, curve: &CurveFile) -> Resul
             x_label: "episodes",
             x_format: AxisFormat::Integer,
             y_label: "override rate",
+            y_range: None,
             series: vec![line("", &|r| r.override_rate)],
         });
     }

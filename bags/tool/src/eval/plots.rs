@@ -240,11 +240,23 @@ pub(crate) fn summary_plot(path: &Path, episodes: &[EpisodeEval]) -> Result<()> 
         .y_label_area_size(45)
         .build_cartesian_2d(0f32..n, 0f32..1.05f32)
         .map_err(err(path))?;
+    // The episode ids under their bars (at most about 20 labels).
+    let every = episodes.len().div_ceil(20).max(1);
+    let label = |x: &f32| {
+        let i = (x - 0.5).round();
+        let on_centre = (x - 0.5 - i).abs() < 1e-3 && i >= 0.0;
+        match episodes.get(i as usize) {
+            Some(e) if on_centre && (i as usize) % every == 0 => e.episode_id.to_string(),
+            _ => String::new(),
+        }
+    };
     chart
         .configure_mesh()
-        .x_desc("episode (in bag order)")
+        .x_desc("episode id (in bag order)")
         .y_desc("fraction of steps")
         .disable_x_mesh()
+        .x_labels(2 * episodes.len() + 1)
+        .x_label_formatter(&label)
         .draw()
         .map_err(err(path))?;
     // One bar per value and episode: (value, bar's left and right edge, colour).
