@@ -8,7 +8,8 @@
 //! previous report and give per-period figures plus totals (since the core
 //! was configured). The only per-step work is
 //! [`PolicyDiagnostics::record_decision`] (a push into a pre-allocated
-//! window, no allocation, no log); everything else runs at report time.
+//! window, no allocation, no log) and the [`LoadCounter`]'s increments;
+//! everything else runs at report time.
 //! Levels and keys are documented in docs/nodes.md ("Diagnostics").
 
 use crate::config::{DiagnosticsParams, PolicyDiagnosticsParams};
@@ -266,6 +267,66 @@ impl LatencyWindow {
 /// decides a few thousand times a second; at 20 Hz all are kept).
 pub const LATENCY_WINDOW: usize = 4096;
 
+/// Load of a node that answers observations (policy, inference): the
+/// observations superseded by newer ones before their turn (newest first,
+/// [`crate::newest_first`]) and the answers that could not be published
+/// within [`crate::ros::PUBLISH_WAIT_LIMIT`]. Fed per turn by the node
+/// (counter increments, no allocation); reported as `<node>: load`.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct LoadCounter {
+    superseded: u64,
+    superseded_total: u64,
+    unpublished: u64,
+    unpublished_total: u64,
+}
+
+impl LoadCounter {
+    /// The total of superseded observations so far (a monotonic count, as
+    /// [`crate::newest_first::NewestFirst::superseded`] gives it).
+    pub fn record_superseded_total(&mut self, total: u64) {
+        self.superseded += total.saturating_sub(self.superseded_total);
+        self.superseded_total = total;
+    }
+
+    /// One answer that could not be published.
+    pub fn record_unpublished(&mut self) {
+        self.unpublished += 1;
+        self.unpublished_total += 1;
+    }
+
+    /// The `load` status of the period; starts the next period. `output`
+    /// names what the node publishes (`commands`, `beliefs`).
+    fn status(&mut self, id: &Identity, output: &str) -> DiagnosticStatus {
+        let superseded = std::mem::take(&mut self.superseded);
+        let unpublished = std::mem::take(&mut self.unpublished);
+        let mut problems = Vec::new();
+        if superseded > 0 {
+            problems.push(format!(
+                "{superseded} observations superseded by newer ones before their turn \
+                 (answering the newest)"
+            ));
+        }
+        if unpublished > 0 {
+            problems.push(format!("{unpublished} {output} not published"));
+        }
+        let (level, message) = if problems.is_empty() {
+            (OK, "keeping up: every observation answered".to_string())
+        } else {
+            (WARN, problems.join("; "))
+        };
+        id.status("load")
+            .level(level, message)
+            .kv("superseded_observations", superseded)
+            .kv("superseded_observations_total", self.superseded_total)
+            .kv(&format!("unpublished_{output}"), unpublished)
+            .kv(
+                &format!("unpublished_{output}_total"),
+                self.unpublished_total,
+            )
+            .done()
+    }
+}
+
 /// Per-period difference of counters; a counter that went backwards (a new
 /// core after cleanup + configure) counts from zero.
 fn since(now: u64, before: u64) -> u64 {
@@ -303,7 +364,7 @@ fn invalid_inputs(c: &PolicyCounts) -> u64 {
 }
 
 /// The policy node's statuses: lifecycle, models, belief, safety shield,
-/// deadlines, decision latency, cola.
+/// deadlines, decision latency, cola, load.
 pub struct PolicyDiagnostics {
     id: Identity,
     belief_stale_warn: Duration,
@@ -316,6 +377,8 @@ pub struct PolicyDiagnostics {
     /// When the last decision's observation arrived (the belief's age is
     /// judged then: an idle tail of the period is no stale belief).
     last_decision_at: Option<Duration>,
+    /// Superseded observations and unpublished commands.
+    pub load: LoadCounter,
 }
 
 impl PolicyDiagnostics {
@@ -330,6 +393,7 @@ impl PolicyDiagnostics {
             missed: 0,
             missed_total: 0,
             last_decision_at: None,
+            load: LoadCounter::default(),
         }
     }
 
@@ -369,6 +433,7 @@ impl Reporter<PolicyCore> for PolicyDiagnostics {
                     "deadlines",
                     "decision latency",
                     "cola",
+                    "load",
                 ] {
                     out.push(not_active(id, concern, state));
                 }
@@ -522,6 +587,7 @@ impl Reporter<PolicyCore> for PolicyDiagnostics {
                 .kv("episode_updates", core.controller().cola_updates())
                 .done(),
         );
+        out.push(self.load.status(id, v.output));
         out
     }
 }
@@ -530,10 +596,12 @@ fn opt<T: Display>(v: Option<T>) -> String {
     v.map_or("none".to_string(), |v| v.to_string())
 }
 
-/// The inference node's statuses: lifecycle, models, belief.
+/// The inference node's statuses: lifecycle, models, belief, load.
 pub struct InferenceDiagnostics {
     id: Identity,
     last: InferenceCounts,
+    /// Superseded observations and unpublished beliefs.
+    pub load: LoadCounter,
 }
 
 impl InferenceDiagnostics {
@@ -541,6 +609,7 @@ impl InferenceDiagnostics {
         Self {
             id: Identity::new(fqn, &p.hardware_id),
             last: InferenceCounts::default(),
+            load: LoadCounter::default(),
         }
     }
 }
@@ -567,6 +636,7 @@ impl Reporter<InferenceCore> for InferenceDiagnostics {
             (StateId::Active, Some(core)) => core,
             (state, _) => {
                 out.push(not_active(id, "belief", state));
+                out.push(not_active(id, "load", state));
                 return out;
             }
         };
@@ -601,6 +671,7 @@ impl Reporter<InferenceCore> for InferenceDiagnostics {
                 .kv("updates", filter.update_count())
                 .done(),
         );
+        out.push(self.load.status(id, v.output));
         out
     }
 }

@@ -10,6 +10,7 @@
 //! - [`runtime`]: start-up of a node binary;
 //! - [`sim_core`], [`inference_core`], [`policy_core`]: the node logic
 //!   without DDS; [`step_order`]: duplicate / out-of-order messages;
+//!   [`newest_first`]: the newest observation per episode under load;
 //!   [`report`]: the simulator's episode lines and summary;
 //! - [`lifecycle`]: the managed-node state machine without DDS, and
 //!   [`managed`]: its lifecycle services and `transition_event` topic;
@@ -26,6 +27,7 @@ pub mod lifecycle;
 pub mod logging;
 pub mod managed;
 pub mod models;
+pub mod newest_first;
 pub mod params;
 pub mod policy_core;
 pub mod report;

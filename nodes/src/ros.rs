@@ -115,11 +115,10 @@ pub fn fully_qualified(namespace: &str, name: &str) -> String {
     }
 }
 
-/// The QoS of every lkmrl topic, writers and readers alike: RELIABLE
-/// (blocking up to 100 ms when the send window is full), VOLATILE, KEEP_LAST
-/// `depth` — exactly rclpy's default profile (`qos_profile_default`, depth
-/// 10), so `ros2 topic echo`, rclpy nodes and `ros2 bag record` match in
-/// both directions.
+/// The QoS of every lkmrl topic, writers and readers alike: RELIABLE,
+/// VOLATILE, KEEP_LAST `depth` — exactly rclpy's default profile
+/// (`qos_profile_default`, depth 10), so `ros2 topic echo`, rclpy nodes and
+/// `ros2 bag record` match in both directions.
 ///
 /// - RELIABLE: the lock-step simulator waits for the command of each step
 ///   and the final `episode_status` must arrive; a BEST_EFFORT writer would
@@ -128,7 +127,10 @@ pub fn fully_qualified(namespace: &str, name: &str) -> String {
 ///   a TRANSIENT_LOCAL reader does not match a VOLATILE writer, whereas a
 ///   VOLATILE reader matches either.
 /// - KEEP_LAST 10: a consumer that stalls for half a second (10 steps at
-///   20 Hz) still gets every sample; beyond that the newest win.
+///   20 Hz) still gets every sample; beyond that the newest win: the writer
+///   replaces its oldest sample instead of waiting for a reader that lags or
+///   has stopped acknowledging (vendor/rustdds/LKMRL_PATCH.md), so one slow
+///   subscriber never silences a node.
 pub fn topic_qos(_topic: LkTopic, depth: usize) -> QosProfile {
     default_qos(depth)
 }
@@ -323,18 +325,37 @@ pub fn create_named_subscription<M: RosMessage + DeserializeOwned>(
         .map_err(|e| anyhow::anyhow!("cannot create subscription to {namespace}/{name}: {e:?}"))
 }
 
-/// Publishes without blocking the executor (RELIABLE writers may wait for
-/// send-window space). Errors are logged, never fatal.
+/// The longest a node waits for one publish, a small part of a 50 ms step.
+/// A KEEP_LAST writer (every topic here) never waits: it replaces its oldest
+/// sample when a reader lags (vendor/rustdds/LKMRL_PATCH.md). The bound is
+/// for a writer that still cannot take a sample; rustdds's async write
+/// enforces its own `max_blocking_time` only when something else wakes it.
+pub const PUBLISH_WAIT_LIMIT: Duration = Duration::from_millis(10);
+
+/// Publishes without blocking the executor for longer than
+/// [`PUBLISH_WAIT_LIMIT`]. `false` when the message was not published (the
+/// reason is logged); never fatal.
 pub async fn publish<M: Serialize>(publisher: &Publisher<M>, topic: LkTopic, message: M) -> bool {
     publish_to(publisher, topic.name(), message).await
 }
 
 /// [`publish`] on any topic (`topic` names it in the log).
 pub async fn publish_to<M: Serialize>(publisher: &Publisher<M>, topic: &str, message: M) -> bool {
-    match publisher.async_publish(message).await {
-        Ok(()) => true,
-        Err(e) => {
+    use futures::future::{select, Either};
+    // The write is polled first: when it completes at once, as it does but
+    // for a full writer, the timer is never armed.
+    let write = std::pin::pin!(publisher.async_publish(message));
+    match select(write, smol::Timer::after(PUBLISH_WAIT_LIMIT)).await {
+        Either::Left((Ok(()), _)) => true,
+        Either::Left((Err(e), _)) => {
             tracing::warn!(topic, "publish failed: {e}");
+            false
+        }
+        Either::Right(_) => {
+            tracing::warn!(
+                topic,
+                "publish failed: the writer took no sample within {PUBLISH_WAIT_LIMIT:?}"
+            );
             false
         }
     }

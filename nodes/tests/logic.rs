@@ -962,6 +962,7 @@ mod diagnostics {
                 "lkmrl_policy: deadlines",
                 "lkmrl_policy: decision latency",
                 "lkmrl_policy: cola",
+                "lkmrl_policy: load",
             ]
         );
         assert!(s.iter().all(|s| s.hardware_id == "/lkmrl/policy"));
@@ -1165,6 +1166,7 @@ mod diagnostics {
             "deadlines",
             "decision latency",
             "cola",
+            "load",
         ] {
             let st = find(&s, &format!("lkmrl_policy: {concern}"));
             assert_eq!(
@@ -1224,6 +1226,44 @@ mod diagnostics {
         assert_eq!(value(m, "base_policy_model.safetensors.sha256"), "00ff");
     }
 
+    /// Superseded observations and unpublished answers: per period and in
+    /// total, WARN while either happens.
+    #[test]
+    fn load_status_counts_superseded_and_unpublished() {
+        let c = core(None);
+        let mut r = policy_reporter();
+        let active = view(StateId::Active);
+        let load = |r: &mut PolicyDiagnostics| {
+            let s = r.report(&active, Some(&c), Duration::ZERO);
+            find(&s, "lkmrl_policy: load").clone()
+        };
+        let l = load(&mut r);
+        assert_eq!(
+            (l.level, l.message.as_str()),
+            (OK, "keeping up: every observation answered")
+        );
+        r.load.record_superseded_total(7);
+        r.load.record_superseded_total(9);
+        r.load.record_unpublished();
+        let l = load(&mut r);
+        assert_eq!(l.level, WARN);
+        assert_eq!(
+            l.message,
+            "9 observations superseded by newer ones before their turn (answering the newest); \
+             1 commands not published"
+        );
+        assert_eq!(value(&l, "superseded_observations"), "9");
+        assert_eq!(value(&l, "unpublished_commands"), "1");
+        r.load.record_superseded_total(12);
+        let l = load(&mut r);
+        assert_eq!(value(&l, "superseded_observations"), "3");
+        assert_eq!(value(&l, "superseded_observations_total"), "12");
+        assert_eq!(value(&l, "unpublished_commands"), "0");
+        assert_eq!(value(&l, "unpublished_commands_total"), "1");
+        let l = load(&mut r);
+        assert_eq!(l.level, OK);
+    }
+
     #[test]
     fn inference_belief_status() {
         let cfg = ScenarioConfig::default();
@@ -1238,7 +1278,7 @@ mod diagnostics {
             ..view(StateId::Active)
         };
         let s = r.report(&v, Some(&core), Duration::ZERO);
-        assert_eq!(s.len(), 3);
+        assert_eq!(s.len(), 4);
         let b = find(&s, "lkmrl_inference: belief");
         assert_eq!(b.level, OK, "{}", b.message);
         assert_eq!(value(b, "observations"), "2");

@@ -19,6 +19,7 @@ use lkmrl_nodes::inference_core::{self, InferenceEvent};
 use lkmrl_nodes::lifecycle::{self, Managed};
 use lkmrl_nodes::logging::LogBudget;
 use lkmrl_nodes::managed::{LifecycleServer, ManagedNode};
+use lkmrl_nodes::newest_first::NewestFirst;
 use lkmrl_nodes::runtime::{self, Startup};
 use lkmrl_nodes::{ros, LkTopic};
 use std::pin::pin;
@@ -80,6 +81,7 @@ fn run(startup: Startup<InferenceParams>) -> anyhow::Result<()> {
         let mut observations = pin!(obs_sub.async_stream());
         let mut stop = pin!(shutdown.wait().fuse());
         let mut count: u64 = 0;
+        let mut waiting = NewestFirst::default();
         let mut last_episode: Option<u32> = None;
         // Bad input is logged, but a flood of it only at this rate.
         let mut bad_input = LogBudget::per_second(5);
@@ -93,53 +95,62 @@ fn run(startup: Startup<InferenceParams>) -> anyhow::Result<()> {
                 }
                 _ = ticks.select_next_some() => mn.on_tick(origin.elapsed()).await,
                 r = observations.select_next_some() => {
-                    let obs = match r {
-                        Ok((obs, _)) => obs,
-                        Err(e) => {
+                    // Newest first: of what has arrived, the newest step of
+                    // each episode updates the belief (the others are superseded).
+                    waiting.take_ready(
+                        r,
+                        || observations.next().now_or_never().flatten(),
+                        |(obs, _info)| (obs.episode_id, obs),
+                        |e| {
                             if let Some(more) = bad_input.allow(Instant::now()) {
                                 tracing::warn!("cannot read an observation: {e:?}{more}");
                             }
+                        },
+                    );
+                    mn.reporter.load.record_superseded_total(waiting.superseded());
+                    while let Some(obs) = waiting.next() {
+                        let Some(core) = mn.managed.active_mut() else {
+                            mn.ignore_input("observations");
                             continue;
+                        };
+                        let (belief, events) = core.on_observation(&obs);
+                        if let Some(belief) = belief {
+                            if ros::publish(belief_pub, LkTopic::PedestrianBelief, belief).await {
+                                count += 1;
+                            } else {
+                                mn.reporter.load.record_unpublished();
+                            }
                         }
-                    };
-                    let Some(core) = mn.managed.active_mut() else {
-                        mn.ignore_input("observations");
-                        continue;
-                    };
-                    let (belief, events) = core.on_observation(&obs);
-                    if let Some(belief) = belief {
-                        ros::publish(belief_pub, LkTopic::PedestrianBelief, belief).await;
-                        count += 1;
-                    }
-                    for event in events {
-                        match event {
-                            InferenceEvent::NewEpisode { episode } => {
-                                match last_episode {
-                                    Some(prev) if episode != prev.wrapping_add(1) => {
-                                        if let Some(more) = bad_input.allow(Instant::now()) {
-                                            tracing::info!(
-                                                "episode id {episode} after {prev} (not the next one): \
-                                                 new episode, belief reset to the prior{more}"
-                                            );
+                        for event in events {
+                            match event {
+                                InferenceEvent::NewEpisode { episode } => {
+                                    match last_episode {
+                                        Some(prev) if episode != prev.wrapping_add(1) => {
+                                            if let Some(more) = bad_input.allow(Instant::now()) {
+                                                tracing::info!(
+                                                    "episode id {episode} after {prev} (not the next one): \
+                                                     new episode, belief reset to the prior{more}"
+                                                );
+                                            }
                                         }
+                                        _ => tracing::debug!("episode {episode}: belief reset to the prior"),
                                     }
-                                    _ => tracing::debug!("episode {episode}: belief reset to the prior"),
+                                    last_episode = Some(episode);
                                 }
-                                last_episode = Some(episode);
-                            }
-                            InferenceEvent::NonFinite { episode, step, reason } => {
-                                if let Some(more) = bad_input.allow(Instant::now()) {
-                                    tracing::error!(
-                                        "episode {episode} step {step}: {reason}; belief not updated{more}"
-                                    );
+                                InferenceEvent::NonFinite { episode, step, reason } => {
+                                    if let Some(more) = bad_input.allow(Instant::now()) {
+                                        tracing::error!(
+                                            "episode {episode} step {step}: {reason}; belief not updated{more}"
+                                        );
+                                    }
                                 }
-                            }
-                            InferenceEvent::OutOfOrder { episode, step, latest: (e, s) } => {
-                                if let Some(more) = bad_input.allow(Instant::now()) {
-                                    tracing::warn!(
-                                        "episode {episode} step {step}: older than episode {e} step {s}, \
-                                         already answered; dropped{more}"
-                                    );
+                                InferenceEvent::OutOfOrder { episode, step, latest: (e, s) } => {
+                                    if let Some(more) = bad_input.allow(Instant::now()) {
+                                        tracing::warn!(
+                                            "episode {episode} step {step}: older than episode {e} step {s}, \
+                                             already answered; dropped{more}"
+                                        );
+                                    }
                                 }
                             }
                         }

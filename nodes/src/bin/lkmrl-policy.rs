@@ -22,6 +22,7 @@ use lkmrl_nodes::diagnostics::PolicyDiagnostics;
 use lkmrl_nodes::lifecycle::{self, Managed};
 use lkmrl_nodes::logging::LogBudget;
 use lkmrl_nodes::managed::{LifecycleServer, ManagedNode};
+use lkmrl_nodes::newest_first::NewestFirst;
 use lkmrl_nodes::policy_core::{self, PolicyCore, PolicyEvent};
 use lkmrl_nodes::runtime::{self, Startup};
 use lkmrl_nodes::{ros, LkTopic};
@@ -149,6 +150,7 @@ fn run(startup: Startup<PolicyParams>) -> anyhow::Result<()> {
         let mut beliefs = pin!(belief_sub.async_stream());
         let mut stop = pin!(shutdown.wait().fuse());
         let mut decisions: u64 = 0;
+        let mut waiting = NewestFirst::default();
         let mut last_episode: Option<u32> = None;
         // Bad input is logged, but a flood of it only at this rate.
         let mut bad_input = LogBudget::per_second(5);
@@ -162,56 +164,63 @@ fn run(startup: Startup<PolicyParams>) -> anyhow::Result<()> {
                 }
                 _ = ticks.select_next_some() => mn.on_tick(origin.elapsed()).await,
                 r = observations.select_next_some() => {
-                    let received = Instant::now();
-                    let obs = match r {
-                        Ok((obs, _info)) => obs,
-                        Err(e) => {
+                    // Newest first: of what has arrived, the newest step of
+                    // each episode is decided (the others are superseded).
+                    waiting.take_ready(
+                        r,
+                        || observations.next().now_or_never().flatten(),
+                        |(obs, _info)| (obs.episode_id, (obs, Instant::now())),
+                        |e| {
                             if let Some(more) = bad_input.allow(Instant::now()) {
                                 tracing::warn!("cannot read an observation: {e:?}{more}");
                             }
+                        },
+                    );
+                    mn.reporter.load.record_superseded_total(waiting.superseded());
+                    while let Some((obs, received)) = waiting.next() {
+                        let Some(core) = mn.managed.active_mut() else {
+                            mn.ignore_input("observations");
                             continue;
+                        };
+                        // Take any belief that is already waiting, then wait (at
+                        // most belief_wait) for the belief of this very step.
+                        while let Some(Some(r)) = beliefs.next().now_or_never() {
+                            take_belief(core, r, origin, &mut bad_input);
                         }
-                    };
-                    let Some(core) = mn.managed.active_mut() else {
-                        mn.ignore_input("observations");
-                        continue;
-                    };
-                    // Take any belief that is already waiting, then wait (at
-                    // most belief_wait) for the belief of this very step.
-                    while let Some(Some(r)) = beliefs.next().now_or_never() {
-                        take_belief(core, r, origin, &mut bad_input);
-                    }
-                    let until = received + belief_wait;
-                    while !core.has_belief_for(obs.episode_id, obs.step) {
-                        let mut timer = FutureExt::fuse(smol::Timer::at(until));
-                        futures::select_biased! {
-                            r = beliefs.select_next_some() => take_belief(core, r, origin, &mut bad_input),
-                            _ = timer => break,
-                        }
-                    }
-                    let decision = core.decide(&obs, received.duration_since(origin));
-                    if decision.new_episode {
-                        match last_episode {
-                            Some(prev) if obs.episode_id != prev.wrapping_add(1) => {
-                                if let Some(more) = bad_input.allow(Instant::now()) {
-                                    tracing::info!(
-                                        "episode id {} after {prev} (not the next one): new \
-                                         episode, adapter reset{more}",
-                                        obs.episode_id
-                                    );
-                                }
+                        let until = received + belief_wait;
+                        while !core.has_belief_for(obs.episode_id, obs.step) {
+                            let mut timer = FutureExt::fuse(smol::Timer::at(until));
+                            futures::select_biased! {
+                                r = beliefs.select_next_some() => take_belief(core, r, origin, &mut bad_input),
+                                _ = timer => break,
                             }
-                            _ => tracing::debug!("episode {}: adapter reset", obs.episode_id),
                         }
-                        last_episode = Some(obs.episode_id);
+                        let decision = core.decide(&obs, received.duration_since(origin));
+                        if decision.new_episode {
+                            match last_episode {
+                                Some(prev) if obs.episode_id != prev.wrapping_add(1) => {
+                                    if let Some(more) = bad_input.allow(Instant::now()) {
+                                        tracing::info!(
+                                            "episode id {} after {prev} (not the next one): new \
+                                             episode, adapter reset{more}",
+                                            obs.episode_id
+                                        );
+                                    }
+                                }
+                                _ => tracing::debug!("episode {}: adapter reset", obs.episode_id),
+                            }
+                            last_episode = Some(obs.episode_id);
+                        }
+                        let mut cmd = decision.to_command(&obs);
+                        cmd.decision_latency_us = received.elapsed().as_secs_f32() * 1e6;
+                        let latency_us = f64::from(cmd.decision_latency_us);
+                        if !ros::publish(cmd_pub, LkTopic::ControlCommand, cmd).await {
+                            mn.reporter.load.record_unpublished();
+                        }
+                        mn.reporter.record_decision(latency_us, received.duration_since(origin));
+                        decisions += 1;
+                        log_events(core, &mut bad_input);
                     }
-                    let mut cmd = decision.to_command(&obs);
-                    cmd.decision_latency_us = received.elapsed().as_secs_f32() * 1e6;
-                    let latency_us = f64::from(cmd.decision_latency_us);
-                    ros::publish(cmd_pub, LkTopic::ControlCommand, cmd).await;
-                    mn.reporter.record_decision(latency_us, received.duration_since(origin));
-                    decisions += 1;
-                    log_events(core, &mut bad_input);
                 }
                 r = beliefs.select_next_some() => match mn.managed.core_mut() {
                     Some(core) => take_belief(core, r, origin, &mut bad_input),
