@@ -60,11 +60,14 @@ def repo_root() -> Path:
 
 
 @functools.lru_cache(maxsize=None)
-def cargo_executable(package: str, *, example: str | None = None, bin: str | None = None) -> Path:
+def cargo_executable(package: str, *, example: str | None = None, bin: str | None = None,
+                     release: bool = False) -> Path:
     """Builds a Rust binary/example of the workspace once per session
-    (`cargo build`, debug profile) and returns its path. Waiting on the cargo
-    build lock held by someone else is normal."""
+    (`cargo build`, debug profile unless `release`) and returns its path.
+    Waiting on the cargo build lock held by someone else is normal."""
     cmd = ["cargo", "build", "-q", "-p", package, "--message-format=json-render-diagnostics"]
+    if release:
+        cmd.append("--release")
     if example:
         cmd += ["--example", example]
     if bin:
