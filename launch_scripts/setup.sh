@@ -5,7 +5,9 @@
 set -euo pipefail
 source "$(dirname "${BASH_SOURCE[0]}")/common.sh"
 
-debs=(pkg-config libfontconfig1-dev fonts-dejavu-core iproute2 util-linux)
+# iptables: the lossy-loopback test (tests/lossy_loopback.py) queues the
+# loopback's packets to user space, this kernel having no netem qdisc.
+debs=(pkg-config libfontconfig1-dev fonts-dejavu-core iproute2 util-linux iptables)
 missing=()
 for d in "${debs[@]}"; do
   dpkg-query -W -f='${Status}' "$d" 2>/dev/null | grep -q "install ok installed" || missing+=("$d")

@@ -382,9 +382,21 @@ def wait_ready(ros, pub, n_obs_readers: int = 2, timeout: float = 20.0) -> None:
     time.sleep(0.3)  # both directions of every pair matched
 
 
-def publish_stream(ros, pub, items, period: float = 0.003):
+def publish_stream(ros, pub, items, period: float = 0.003, answers=None, timeout: float = 10.0):
+    """Publishes `items` ((episode, step, values)) one at a time, each once
+    the previous one was answered on every topic of `answers` (default: the
+    commands and / or beliefs `ros` subscribed to; `()` waits for nothing),
+    `period` apart. Under load the nodes answer only the newest observation
+    of a burst (docs/nodes.md, "Newest first"): a peer that wants every step
+    answered waits for each answer, as the lock-step simulator does."""
+    if answers is None:
+        answers = [t for t in (T_CMD, T_BELIEF) if t in ros.received]
     for episode, step, values in items:
         pub.publish(make_obs(episode, step, values))
+        for topic in answers:
+            ros.wait_for(lambda t=topic: any(m.episode_id == episode and m.step == step
+                                             for _, m in reversed(ros.received[t])), timeout,
+                         f"the answer on {topic} to episode {episode} step {step}")
         time.sleep(period)
 
 

@@ -254,12 +254,14 @@ def test_inference_node_survives_hostile_observations(node_procs, ros, domain_id
     pick = StepPicker(rng, HOSTILE_EPISODES)
 
     def answer_reference(k: int) -> list:
-        for m in ref:
+        # Step by step (each observation once the previous one is answered:
+        # a burst would be answered by its newest observation only).
+        for i, m in enumerate(ref):
             pub.publish(m)
-            time.sleep(0.002)
+            want = REF_STEPS * k + i + 1
+            ros.wait_for(lambda: sum(1 for _, b in beliefs if b.episode_id == REF_EPISODE) >= want, 30,
+                         f"reference belief {i} after burst {k}")
         want = REF_STEPS * (k + 1)
-        ros.wait_for(lambda: sum(1 for _, b in beliefs if b.episode_id == REF_EPISODE) >= want, 30,
-                     f"the reference beliefs after burst {k}")
         got = [b for _, b in list(beliefs) if b.episode_id == REF_EPISODE]
         assert len(got) == want, f"{len(got)} reference beliefs, expected {want}"
         return [belief_key(b) for b in got[-REF_STEPS:]]

@@ -37,14 +37,14 @@ import time
 from pathlib import Path
 
 import pytest
-from conftest import NodeProcess, Rclpy, cargo_executable, next_domain_id
+from conftest import NodeProcess, Rclpy, cargo_executable, next_domain_id, publish_stream
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from lifecycle_msgs.msg import State, Transition, TransitionDescription, TransitionEvent
 from lifecycle_msgs.srv import ChangeState, GetAvailableStates, GetAvailableTransitions, GetState
 from lkmrl_msgs.msg import ControlCommand, Observation, PedestrianBelief
 from rclpy.serialization import deserialize_message, serialize_message
-from test_nodes import T_BELIEF, T_CMD, T_OBS, approach_stream, make_obs
+from test_nodes import T_BELIEF, T_CMD, T_OBS, approach_stream
 
 POLICY = "/lkmrl/policy"
 INFERENCE = "/lkmrl/inference"
@@ -317,10 +317,8 @@ def test_inactive_nodes_publish_nothing_until_activated(node_procs, ros, domain_
     policy_ready(ros, pub, readers=2)
     far = [(1, k, v) for _, k, v in approach_stream(1, 2.0, 8.0, 200, -5.0, 0.0)]
 
-    def publish(frm: int, to: int) -> None:
-        for e, k, v in far[frm:to]:
-            pub.publish(make_obs(e, k, v))
-            time.sleep(0.01)
+    def publish(frm: int, to: int, answers=()) -> None:
+        publish_stream(ros, pub, far[frm:to], period=0.01, answers=answers)
 
     # Unconfigured: a second of observations, no belief, no command.
     publish(0, 60)
@@ -340,7 +338,7 @@ def test_inactive_nodes_publish_nothing_until_activated(node_procs, ros, domain_
     policy.wait_log(r"node (unconfigured|inactive): ignoring observations, publishing no commands")
     # Active: every further observation gets a belief and a command.
     assert lc_inference.change(Transition.TRANSITION_ACTIVATE) and lc_policy.change(Transition.TRANSITION_ACTIVATE)
-    publish(100, 140)
+    publish(100, 140, answers=(T_CMD, T_BELIEF))
     ros.wait_for(lambda: len(cmds) >= 40 and len(beliefs) >= 40, 10, "40 commands and beliefs")
     assert sorted(c.step for c in ros.messages(T_CMD)) == list(range(100, 140))
     wait_status(ros, "lkmrl_policy: lifecycle", lambda s: s.level == OK, 5, "policy lifecycle OK")
@@ -349,7 +347,7 @@ def test_inactive_nodes_publish_nothing_until_activated(node_procs, ros, domain_
     # Deactivated policy: commands stop, beliefs go on.
     assert lc_policy.change(Transition.TRANSITION_DEACTIVATE)
     n_cmds, n_beliefs = len(cmds), len(beliefs)
-    publish(140, 180)
+    publish(140, 180, answers=(T_BELIEF,))
     ros.wait_for(lambda: len(beliefs) >= n_beliefs + 40, 10, "beliefs while the policy is inactive")
     time.sleep(0.3)
     assert len(cmds) == n_cmds, "an inactive policy sent commands"
@@ -416,9 +414,7 @@ def test_diagnostics_stale_belief_shield_and_assumption_violation(node_procs, ro
     assert hw.hardware_id == POLICY and hw.level == OK and hw.message.startswith("idle")
 
     def send(items):
-        for e, k, v in items:
-            pub.publish(make_obs(e, k, v))
-            time.sleep(0.01)
+        publish_stream(ros, pub, items, period=0.01, answers=(T_CMD,))
 
     # Stale belief: past max_belief_lag_steps on the uniform prior.
     send(approach_stream(1, 2.0, 8.0, 30, -5.0, 0.0))

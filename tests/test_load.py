@@ -25,7 +25,6 @@ import signal
 import statistics
 import subprocess
 import sys
-import threading
 import time
 
 from conftest import (REPO_ROOT, T_BELIEF, T_CMD, T_OBS, T_STATUS, cargo_executable, make_obs, next_domain_id,
@@ -112,6 +111,7 @@ def test_observation_flood_with_a_lagging_subscriber(node_procs, ros, domain_id,
     warm = [m for m in memory if m[0] >= 20]
     growth = [max(m[i] for m in warm) - warm[0][i] for i in (1, 2)]
     peak = [max(m[i] for m in memory) for i in (1, 2)]
+    series = ", ".join(f"{t:.0f} s {a:.1f}/{b:.1f}" for t, a, b in memory[::10])
     totals = (f"flood {held['seconds']:.0f} s at {held['rate']:.0f} obs/s (per second min {min(held['per_second'])}, "
               f"max {max(held['per_second'])}), unpublished {held['unpublished']}; policy {statistics.median(decided):.0f} "
               f"decisions/s (min {min(decided)}), inference {statistics.median(updated):.0f} updates/s "
@@ -120,7 +120,7 @@ def test_observation_flood_with_a_lagging_subscriber(node_procs, ros, domain_id,
               f"{staleness_ms[len(staleness_ms) // 2]:.1f} ms p99 {staleness_ms[int(len(staleness_ms) * 0.99)]:.1f} ms "
               f"({len(staleness_ms)} heard); RSS start {memory[0][1]:.0f}/{memory[0][2]:.0f} MB, peak "
               f"{peak[0]:.0f}/{peak[1]:.0f} MB, growth after 20 s {growth[0]:.1f}/{growth[1]:.1f} MB "
-              f"(inference/policy); fresh episode: first command after {first * 1e3:.0f} ms, "
+              f"(inference/policy; every 10 s: {series}); fresh episode: first command after {first * 1e3:.0f} ms, "
               f"{len(steps)} steps answered")
     report_totals("load_flood", totals)
     assert held["unpublished"] == 0 and min(held["per_second"]) > 0, held

@@ -36,7 +36,7 @@ import time
 from pathlib import Path
 
 import pytest
-from conftest import (HYPOTHESES, NODE_BINARIES, NS, REPO_ROOT, T_BELIEF, T_CMD, T_OBS, T_STATUS, connect, make_obs,
+from conftest import (HYPOTHESES, NODE_BINARIES, NS, REPO_ROOT, T_BELIEF, T_CMD, T_OBS, T_STATUS, connect,
                       publish_stream, release_binary, start_core, values_of, wait_ready)
 
 from lkmrl_msgs.msg import ControlCommand, EpisodeStatus, Observation, PedestrianBelief
@@ -339,8 +339,8 @@ def test_inference_restart_policy_falls_back_and_recovers(node_procs, ros, domai
         if recovered_at is None and i > restart_at and any(b.step > restart_at for b in ros.messages(T_BELIEF)):
             recovered_at = i
         assert time.monotonic() < deadline, "the restarted inference node never published"
-        pub.publish(make_obs(2, i, vals[i % len(vals)]))
-        time.sleep(0.012)
+        # Each observation once the previous one is answered (newest first).
+        publish_stream(ros, pub, [(2, i, vals[i % len(vals)])], period=0.012, answers=(T_CMD,))
         i += 1
     n = i
     ros.wait_for(lambda: len(subs[T_CMD]) >= n, 10, "a command for every observation")
@@ -378,6 +378,8 @@ def lockstep_run(node_models, tmp_path_factory):
                   NodeProcess("lkmrl-policy", domain, tmp, *deep, models=node_models)]
         subs = {t: ros.subscribe(ty, t, qos=2000) for t, ty in
                 ((T_OBS, Observation), (T_BELIEF, PedestrianBelief), (T_CMD, ControlCommand), (T_STATUS, EpisodeStatus))}
+        from diagnostic_msgs.msg import DiagnosticArray
+        ros.subscribe(DiagnosticArray, "/diagnostics", qos=100)
         for t in (T_BELIEF, T_CMD):
             ros.wait_for(lambda t=t: ros.node.count_publishers(t) >= 1, 20, f"publisher on {t}")
         summary = tmp / "summary.json"
@@ -385,9 +387,15 @@ def lockstep_run(node_models, tmp_path_factory):
                           "--summary-json", str(summary), models=node_models)
         procs.append(sim)
         rc = sim.wait(timeout=90)
-        time.sleep(0.3)
+        # The inference node's next report counts the beliefs it superseded
+        # (newest first: a step whose successor was already waiting).
+        done = time.monotonic()
+        load = lambda: [(t, s) for t, a in ros.timed("/diagnostics") if t > done  # noqa: E731
+                        for s in a.status if s.name == "lkmrl_inference: load"]
+        ros.wait_for(lambda: load(), 5, "an inference load report after the run")
+        superseded = int({kv.key: kv.value for kv in load()[0][1].values}["superseded_observations_total"])
         yield {"rc": rc, "log": sim.log(), "summary": json.loads(summary.read_text()) if summary.exists() else None,
-               **{t: ros.messages(t) for t in subs}}
+               "superseded_beliefs": superseded, **{t: ros.messages(t) for t in subs}}
     finally:
         for p in procs:
             p.stop()
@@ -413,7 +421,9 @@ def test_lockstep_episodes_complete_with_outcomes(lockstep_run):
         e = by_id[s.episode_id]
         assert e["steps"] == s.step and e["pedestrian_model"] == s.pedestrian_model
         assert e["outcome"] == {1: "collision", 2: "arrived", 3: "timeout"}[s.outcome]
-        assert e["beliefs"] == s.step and e["commands"] == s.step
+        assert e["beliefs"] <= s.step and e["commands"] == s.step
+    # Every step got a belief but those the inference node superseded.
+    assert sum(s.step - by_id[s.episode_id]["beliefs"] for s in finals) == r["superseded_beliefs"]
     for line in ("episode   0 level0_type1", "collision rate", "decision latency p50"):
         assert line in r["log"], line
 
@@ -424,10 +434,13 @@ def test_echo_receives_every_topic_with_consistent_contents(lockstep_run):
     obs = {(o.episode_id, o.step): o for o in r[T_OBS]}
     beliefs = {(b.episode_id, b.step): b for b in r[T_BELIEF]}
     cmds = {(c.episode_id, c.step): c for c in r[T_CMD]}
+    unanswered = 0
     for ep, final in finals.items():
         keys = {(ep, s) for s in range(final.step)}
         assert {k for k in obs if k[0] == ep} == keys, f"observations of episode {ep}"
-        assert {k for k in beliefs if k[0] == ep} == keys, f"beliefs of episode {ep}"
+        believed = {k for k in beliefs if k[0] == ep}
+        assert believed <= keys, f"beliefs of episode {ep}"
+        unanswered += len(keys - believed)
         assert {k for k in cmds if k[0] == ep} == keys, f"commands of episode {ep}"
         first = values_of(obs[(ep, 0)])
         assert first[:6] == first[6:], "t-1 half repeats t at step 0"
@@ -437,10 +450,13 @@ def test_echo_receives_every_topic_with_consistent_contents(lockstep_run):
             assert cur[6:] == prev[:6], f"t-1 half of step {s}"
             # Lock-step: the command of step s-1 is the car action seen at s.
             assert cur[4] == cmds[(ep, s - 1)].action, f"episode {ep} step {s}"
-            assert beliefs[(ep, s)].header.stamp == obs[(ep, s)].header.stamp
+            if (ep, s) in beliefs:
+                assert beliefs[(ep, s)].header.stamp == obs[(ep, s)].header.stamp
         running = [st for st in r[T_STATUS] if st.episode_id == ep and st.outcome == EpisodeStatus.RUNNING]
         assert running and running[0].step == 0
         assert all(st.step % 20 == 0 for st in running)
+    # A step without a belief is one the inference node superseded (newest first).
+    assert unanswered == r["superseded_beliefs"]
 
 
 def test_realtime_mode_holds_commands(node_procs, domain_id, node_models, tmp_path):

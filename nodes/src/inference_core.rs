@@ -1,6 +1,7 @@
 //! The inference node's logic without DDS: the agent crate's belief filter,
-//! reset on every new episode, one belief message per observation (in step
-//! order: see [`crate::step_order`]).
+//! reset on every new episode, one belief message per observation answered
+//! (in step order: see [`crate::step_order`]; a superseded observation
+//! updates the filter without one, see [`crate::newest_first`]).
 
 use lkmrl_agent::{BeliefConfig, BeliefFilter, BeliefUpdate, Hypothesis, PolicyNet, SkipReason};
 use lkmrl_msgs::{Observation as ObservationMsg, PedestrianBelief};
@@ -106,6 +107,20 @@ impl InferenceCore {
         &mut self,
         obs: &ObservationMsg,
     ) -> (Option<PedestrianBelief>, Vec<InferenceEvent>) {
+        let (note, events) = self.update(obs);
+        (note.map(|note| self.belief_message(obs, note)), events)
+    }
+
+    /// Updates on `obs` like [`Self::on_observation`] but builds no belief:
+    /// `obs` was superseded by a newer observation of its episode
+    /// ([`crate::newest_first`]), whose belief then includes it.
+    pub fn absorb(&mut self, obs: &ObservationMsg) -> Vec<InferenceEvent> {
+        self.update(obs).1
+    }
+
+    /// The filter step for `obs`: the note of its belief (`None`: no belief,
+    /// the observation is older than one answered) and what to log.
+    fn update(&mut self, obs: &ObservationMsg) -> (Option<String>, Vec<InferenceEvent>) {
         let mut events = Vec::new();
         let arrival = self.order.classify(obs.episode_id, obs.step);
         let note = match arrival {
@@ -148,8 +163,12 @@ impl InferenceCore {
                 }
             }
         };
+        (Some(note), events)
+    }
+
+    fn belief_message(&self, obs: &ObservationMsg, note: String) -> PedestrianBelief {
         let (_, most_likely) = self.filter.most_likely();
-        let msg = PedestrianBelief {
+        PedestrianBelief {
             header: obs.header.clone(),
             episode_id: obs.episode_id,
             step: obs.step,
@@ -160,8 +179,7 @@ impl InferenceCore {
             updates: self.filter.update_count() as u32,
             oracle: self.filter.is_oracle(),
             note,
-        };
-        (Some(msg), events)
+        }
     }
 }
 

@@ -574,6 +574,44 @@ fn inference_core_resets_per_episode_and_notes_skips() {
     assert_eq!(core.filter().update_count(), updates);
 }
 
+/// A superseded observation still updates the filter (`absorb`): the belief
+/// of the newest one is the belief a node answering every step publishes.
+#[test]
+fn absorbed_observations_keep_the_belief_exact() {
+    let cfg = ScenarioConfig::default();
+    let filter = || build_filter(&PedModel::ALL[..3], None, BeliefConfig::default(), &cfg).unwrap();
+    let mut env = Env::new(&cfg);
+    let mut stream = vec![env.reset(5)];
+    for _ in 0..30 {
+        env.step(Action::Cruise, Action::Accelerate);
+        stream.push(env.observation());
+    }
+    let msgs: Vec<ObsMsg> = stream
+        .iter()
+        .enumerate()
+        .map(|(k, v)| ObsMsg::from_values(Header::new(Time::from_nanos(0), "road"), 3, k as u32, v))
+        .collect();
+    let (mut every, mut newest) = (InferenceCore::new(filter()), InferenceCore::new(filter()));
+    let answered: Vec<PedestrianBelief> = msgs
+        .iter()
+        .map(|o| every.on_observation(o).0.unwrap())
+        .collect();
+    let (last, superseded) = msgs.split_last().unwrap();
+    for o in superseded {
+        newest.absorb(o);
+    }
+    let belief = newest.on_observation(last).0.unwrap();
+    let want = answered.last().unwrap();
+    assert_eq!(belief.probabilities, want.probabilities);
+    assert_eq!((belief.updates, belief.step), (want.updates, want.step));
+    assert!(
+        belief.updates >= 10,
+        "the stream was informative: {}",
+        belief.updates
+    );
+    assert_eq!(newest.counts(), every.counts());
+}
+
 #[test]
 fn percentiles_and_summary() {
     assert_eq!(percentile(&[], 0.5), None);

@@ -1,6 +1,7 @@
 //! `lkmrl-inference`: observation → pedestrian-type belief, on every
 //! observation (the agent crate's Bayesian filter over the configured
-//! hypotheses; reset on each new episode id). A NaN/inf observation leaves
+//! hypotheses; reset on each new episode id); under load the newest of each
+//! episode (`newest_first`). A NaN/inf observation leaves
 //! the belief unchanged (published with a `note`, logged); a duplicate gets
 //! the same belief again, an older observation none.
 //!
@@ -19,7 +20,7 @@ use lkmrl_nodes::inference_core::{self, InferenceEvent};
 use lkmrl_nodes::lifecycle::{self, Managed};
 use lkmrl_nodes::logging::LogBudget;
 use lkmrl_nodes::managed::{LifecycleServer, ManagedNode};
-use lkmrl_nodes::newest_first::NewestFirst;
+use lkmrl_nodes::newest_first::{NewestFirst, Turn};
 use lkmrl_nodes::runtime::{self, Startup};
 use lkmrl_nodes::{ros, LkTopic};
 use std::pin::pin;
@@ -96,7 +97,8 @@ fn run(startup: Startup<InferenceParams>) -> anyhow::Result<()> {
                 _ = ticks.select_next_some() => mn.on_tick(origin.elapsed()).await,
                 r = observations.select_next_some() => {
                     // Newest first: of what has arrived, the newest step of
-                    // each episode updates the belief (the others are superseded).
+                    // each episode gets a belief; the others (superseded) only
+                    // update the filter.
                     waiting.take_ready(
                         r,
                         || observations.next().now_or_never().flatten(),
@@ -107,13 +109,15 @@ fn run(startup: Startup<InferenceParams>) -> anyhow::Result<()> {
                             }
                         },
                     );
-                    mn.reporter.load.record_superseded_total(waiting.superseded());
-                    while let Some(obs) = waiting.next() {
+                    while let Some(turn) = waiting.next() {
                         let Some(core) = mn.managed.active_mut() else {
                             mn.ignore_input("observations");
                             continue;
                         };
-                        let (belief, events) = core.on_observation(&obs);
+                        let (belief, events) = match turn {
+                            Turn::Answer(obs) => core.on_observation(&obs),
+                            Turn::Superseded(obs) => (None, core.absorb(&obs)),
+                        };
                         if let Some(belief) = belief {
                             if ros::publish(belief_pub, LkTopic::PedestrianBelief, belief).await {
                                 count += 1;
@@ -155,6 +159,7 @@ fn run(startup: Startup<InferenceParams>) -> anyhow::Result<()> {
                             }
                         }
                     }
+                    mn.reporter.load.record_superseded_total(waiting.superseded());
                 }
             }
         }

@@ -5,7 +5,8 @@
 //! action passes the runtime safety shield (docs/safety.md); a non-finite
 //! or out-of-range observation gets BRAKE with `safety_override`; a stale
 //! or missing belief falls back to the uniform prior (warned once per
-//! episode) and the node keeps commanding.
+//! episode) and the node keeps commanding. Under load it decides the newest
+//! observation of each episode (`newest_first`).
 //!
 //! A managed (lifecycle) node: configure loads the models, it commands only
 //! while active (`autostart`, the default, configures and activates at
@@ -22,7 +23,7 @@ use lkmrl_nodes::diagnostics::PolicyDiagnostics;
 use lkmrl_nodes::lifecycle::{self, Managed};
 use lkmrl_nodes::logging::LogBudget;
 use lkmrl_nodes::managed::{LifecycleServer, ManagedNode};
-use lkmrl_nodes::newest_first::NewestFirst;
+use lkmrl_nodes::newest_first::{NewestFirst, Turn};
 use lkmrl_nodes::policy_core::{self, PolicyCore, PolicyEvent};
 use lkmrl_nodes::runtime::{self, Startup};
 use lkmrl_nodes::{ros, LkTopic};
@@ -165,7 +166,8 @@ fn run(startup: Startup<PolicyParams>) -> anyhow::Result<()> {
                 _ = ticks.select_next_some() => mn.on_tick(origin.elapsed()).await,
                 r = observations.select_next_some() => {
                     // Newest first: of what has arrived, the newest step of
-                    // each episode is decided (the others are superseded).
+                    // each episode is decided (the others are superseded:
+                    // not decided, counted).
                     waiting.take_ready(
                         r,
                         || observations.next().now_or_never().flatten(),
@@ -176,8 +178,10 @@ fn run(startup: Startup<PolicyParams>) -> anyhow::Result<()> {
                             }
                         },
                     );
-                    mn.reporter.load.record_superseded_total(waiting.superseded());
-                    while let Some((obs, received)) = waiting.next() {
+                    while let Some(turn) = waiting.next() {
+                        let Turn::Answer((obs, received)) = turn else {
+                            continue;
+                        };
                         let Some(core) = mn.managed.active_mut() else {
                             mn.ignore_input("observations");
                             continue;
@@ -221,6 +225,7 @@ fn run(startup: Startup<PolicyParams>) -> anyhow::Result<()> {
                         decisions += 1;
                         log_events(core, &mut bad_input);
                     }
+                    mn.reporter.load.record_superseded_total(waiting.superseded());
                 }
                 r = beliefs.select_next_some() => match mn.managed.core_mut() {
                     Some(core) => take_belief(core, r, origin, &mut bad_input),
