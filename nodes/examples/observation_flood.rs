@@ -104,7 +104,7 @@ fn main() -> anyhow::Result<()> {
                 unpublished += 1;
             }
             step += 1;
-            if step % 1024 == 0 {
+            if step.is_multiple_of(1024) {
                 // Let the node's spinner (graph events) run now and then.
                 smol::future::yield_now().await;
             }

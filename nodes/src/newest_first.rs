@@ -80,7 +80,7 @@ impl<T> NewestFirst<T> {
     }
 
     /// The next observation in arrival order, and whether to answer it.
-    pub fn next(&mut self) -> Option<Turn<T>> {
+    pub fn next_turn(&mut self) -> Option<Turn<T>> {
         let (episode, observation) = self.waiting.pop_front()?;
         if self.waiting.iter().any(|(e, _)| *e == episode) {
             self.superseded += 1;
@@ -111,7 +111,7 @@ mod tests {
     use Turn::{Answer, Superseded};
 
     fn drain<T>(q: &mut NewestFirst<T>) -> Vec<Turn<T>> {
-        std::iter::from_fn(|| q.next()).collect()
+        std::iter::from_fn(|| q.next_turn()).collect()
     }
 
     #[test]

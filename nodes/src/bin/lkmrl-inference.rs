@@ -109,7 +109,7 @@ fn run(startup: Startup<InferenceParams>) -> anyhow::Result<()> {
                             }
                         },
                     );
-                    while let Some(turn) = waiting.next() {
+                    while let Some(turn) = waiting.next_turn() {
                         let Some(core) = mn.managed.active_mut() else {
                             mn.ignore_input("observations");
                             continue;

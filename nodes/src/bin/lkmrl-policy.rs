@@ -178,7 +178,7 @@ fn run(startup: Startup<PolicyParams>) -> anyhow::Result<()> {
                             }
                         },
                     );
-                    while let Some(turn) = waiting.next() {
+                    while let Some(turn) = waiting.next_turn() {
                         let Turn::Answer((obs, received)) = turn else {
                             continue;
                         };
