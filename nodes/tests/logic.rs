@@ -581,6 +581,44 @@ fn inference_core_resets_per_episode_and_notes_skips() {
     assert_eq!(core.filter().update_count(), updates);
 }
 
+/// A superseded observation still updates the filter (`absorb`): the belief
+/// of the newest one is the belief a node answering every step publishes.
+#[test]
+fn absorbed_observations_keep_the_belief_exact() {
+    let cfg = ScenarioConfig::default();
+    let filter = || build_filter(&PedModel::ALL[..3], None, BeliefConfig::default(), &cfg).unwrap();
+    let mut env = Env::new(&cfg);
+    let mut stream = vec![env.reset(5)];
+    for _ in 0..30 {
+        env.step(Action::Cruise, Action::Accelerate);
+        stream.push(env.observation());
+    }
+    let msgs: Vec<ObsMsg> = stream
+        .iter()
+        .enumerate()
+        .map(|(k, v)| ObsMsg::from_values(Header::new(Time::from_nanos(0), "road"), 3, k as u32, v))
+        .collect();
+    let (mut every, mut newest) = (InferenceCore::new(filter()), InferenceCore::new(filter()));
+    let answered: Vec<PedestrianBelief> = msgs
+        .iter()
+        .map(|o| every.on_observation(o).0.unwrap())
+        .collect();
+    let (last, superseded) = msgs.split_last().unwrap();
+    for o in superseded {
+        newest.absorb(o);
+    }
+    let belief = newest.on_observation(last).0.unwrap();
+    let want = answered.last().unwrap();
+    assert_eq!(belief.probabilities, want.probabilities);
+    assert_eq!((belief.updates, belief.step), (want.updates, want.step));
+    assert!(
+        belief.updates >= 10,
+        "the stream was informative: {}",
+        belief.updates
+    );
+    assert_eq!(newest.counts(), every.counts());
+}
+
 #[test]
 fn percentiles_and_summary() {
     assert_eq!(percentile(&[], 0.5), None);
@@ -969,6 +1007,7 @@ mod diagnostics {
                 "lkmrl_policy: deadlines",
                 "lkmrl_policy: decision latency",
                 "lkmrl_policy: cola",
+                "lkmrl_policy: load",
             ]
         );
         assert!(s.iter().all(|s| s.hardware_id == "/lkmrl/policy"));
@@ -1172,6 +1211,7 @@ mod diagnostics {
             "deadlines",
             "decision latency",
             "cola",
+            "load",
         ] {
             let st = find(&s, &format!("lkmrl_policy: {concern}"));
             assert_eq!(
@@ -1231,6 +1271,44 @@ mod diagnostics {
         assert_eq!(value(m, "base_policy_model.safetensors.sha256"), "00ff");
     }
 
+    /// Superseded observations and unpublished answers: per period and in
+    /// total, WARN while either happens.
+    #[test]
+    fn load_status_counts_superseded_and_unpublished() {
+        let c = core(None);
+        let mut r = policy_reporter();
+        let active = view(StateId::Active);
+        let load = |r: &mut PolicyDiagnostics| {
+            let s = r.report(&active, Some(&c), Duration::ZERO);
+            find(&s, "lkmrl_policy: load").clone()
+        };
+        let l = load(&mut r);
+        assert_eq!(
+            (l.level, l.message.as_str()),
+            (OK, "keeping up: every observation answered")
+        );
+        r.load.record_superseded_total(7);
+        r.load.record_superseded_total(9);
+        r.load.record_unpublished();
+        let l = load(&mut r);
+        assert_eq!(l.level, WARN);
+        assert_eq!(
+            l.message,
+            "9 observations superseded by newer ones before their turn (answering the newest); \
+             1 commands not published"
+        );
+        assert_eq!(value(&l, "superseded_observations"), "9");
+        assert_eq!(value(&l, "unpublished_commands"), "1");
+        r.load.record_superseded_total(12);
+        let l = load(&mut r);
+        assert_eq!(value(&l, "superseded_observations"), "3");
+        assert_eq!(value(&l, "superseded_observations_total"), "12");
+        assert_eq!(value(&l, "unpublished_commands"), "0");
+        assert_eq!(value(&l, "unpublished_commands_total"), "1");
+        let l = load(&mut r);
+        assert_eq!(l.level, OK);
+    }
+
     #[test]
     fn inference_belief_status() {
         let cfg = ScenarioConfig::default();
@@ -1245,7 +1323,7 @@ mod diagnostics {
             ..view(StateId::Active)
         };
         let s = r.report(&v, Some(&core), Duration::ZERO);
-        assert_eq!(s.len(), 3);
+        assert_eq!(s.len(), 4);
         let b = find(&s, "lkmrl_inference: belief");
         assert_eq!(b.level, OK, "{}", b.message);
         assert_eq!(value(b, "observations"), "2");
