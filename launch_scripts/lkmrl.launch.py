@@ -23,7 +23,9 @@ Arguments: params_file (default config/nodes.yaml), extra_params_file
 (applied after it; default none), namespace (/lkmrl), bin_dir
 (target/release), with_simulator (true), domain_id ('' = $ROS_DOMAIN_ID),
 loopback_only (false), log_level (info), autostart (true). When the
-simulator finishes its episodes the whole launch shuts down.
+simulator finishes its episodes the whole launch shuts down. Each node gets
+the DDS Security enclave <namespace>/<node> (`--enclave`), used when
+ROS_SECURITY_ENABLE=true with ROS_SECURITY_KEYSTORE (docs/security.md).
 """
 
 import os
@@ -69,8 +71,9 @@ def _nodes(context, *_args, **_kwargs):
     env = {"ROS_DOMAIN_ID": arg["domain_id"]} if arg["domain_id"] else {}
 
     def node(binary: str, name: str, extra: list[str] = ()) -> ExecuteProcess:
+        enclave = ["--enclave", f"{arg['namespace'].rstrip('/')}/{name}"]
         return ExecuteProcess(
-            cmd=[os.path.join(arg["bin_dir"], binary), *options, *ros_args, *extra],
+            cmd=[os.path.join(arg["bin_dir"], binary), *options, *ros_args, *enclave, *extra],
             cwd=REPO,  # model paths in the parameter file are relative to the repository
             name=name,
             output="screen",

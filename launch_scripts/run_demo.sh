@@ -23,6 +23,9 @@
 #   --domain-id N          DDS domain (default 87)
 #   --summary-json PATH    also write the summary as JSON (default target/demo/summary.json)
 #   --record-bag DIR       record all four topics into a rosbag2 MCAP bag DIR
+#   --secure               DDS Security (Enforce): makes an SROS2 keystore with
+#                          launch_scripts/make_keystore.sh in a temporary folder
+#                          and gives every node its enclave (docs/security.md)
 #   --test-models          use seeded random test models even if trained ones exist
 #   --no-build             skip `cargo build --release`
 set -euo pipefail
@@ -41,6 +44,7 @@ summary="target/demo/summary.json"
 record_bag=""
 force_test_models=0
 build=1
+secure=0
 orig_args=("$@")
 while [[ $# -gt 0 ]]; do
     case "$1" in
@@ -61,8 +65,9 @@ while [[ $# -gt 0 ]]; do
         --summary-json) summary="$2"; shift 2 ;;
         --record-bag) record_bag="$2"; shift 2 ;;
         --test-models) force_test_models=1; shift ;;
+        --secure) secure=1; shift ;;
         --no-build) build=0; shift ;;
-        -h|--help) sed -n '2,28p' "$0" | sed 's/^# \{0,1\}//'; exit 0 ;;
+        -h|--help) sed -n '2,31p' "$0" | sed 's/^# \{0,1\}//'; exit 0 ;;
         *) echo "run_demo.sh: unknown option $1 (see --help)" >&2; exit 2 ;;
     esac
 done
@@ -142,13 +147,21 @@ policy:
       enabled: $shield
 YAML
 
+keystore=""
+if [[ $secure == 1 ]]; then
+    keystore=$(mktemp -d "${TMPDIR:-/tmp}/lkmrl-keystore.XXXXXX")
+    "$LKMRL_ROOT/launch_scripts/make_keystore.sh" "$keystore" >"$out/logs/keystore.log"
+    export ROS_SECURITY_ENABLE=true ROS_SECURITY_STRATEGY=Enforce ROS_SECURITY_KEYSTORE="$keystore"
+    log "DDS Security (Enforce): keystore $keystore, enclaves /lkmrl/<node>"
+fi
+
 sim_args=(--summary-json "$summary")
 recorder_pid=""
 if [[ -n "$record_bag" ]]; then
     # ---- HOOK (bags): record the run with the bags crate's recorder. ----
     if [[ -x target/release/lkmrl-bag ]]; then
         log "recording all four topics into $record_bag"
-        target/release/lkmrl-bag record --output "$record_bag" --domain-id "$domain" \
+        target/release/lkmrl-bag record --output "$record_bag" --domain-id "$domain" --enclave /lkmrl/bag_record \
             >"$out/logs/recorder.log" 2>&1 &
         recorder_pid=$!
         # The simulator starts once the recorder subscribed too.
@@ -166,7 +179,12 @@ stop_recorder() {
     fi
     recorder_pid=""
 }
-trap stop_recorder EXIT
+finish() {
+    stop_recorder
+    [[ -n "$keystore" ]] && rm -rf "$keystore"
+    return 0
+}
+trap finish EXIT
 
 car="level-$level car, COLA $cola"
 [[ $base_policy == rule ]] && car="rule car"

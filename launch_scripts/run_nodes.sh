@@ -16,6 +16,9 @@
 #   --log-dir DIR        also write each node's output to DIR/<node>.log
 #   --quiet-core         with --log-dir: inference/policy output only to their
 #                        log files (the terminal shows the simulator)
+#   --enclaves PREFIX    DDS Security enclave prefix: each node runs with
+#                        --enclave PREFIX/<node> (default /lkmrl; used only when
+#                        ROS_SECURITY_ENABLE=true, see docs/security.md)
 # The script returns when the simulator finishes (its exit code), or runs
 # until interrupted with --no-simulator. Run from anywhere; paths in the
 # parameter file are relative to the repository root.
@@ -34,6 +37,7 @@ inference_args=()
 common_args=()
 log_dir=""
 quiet_core=0
+enclaves=/lkmrl
 while [[ $# -gt 0 ]]; do
     case "$1" in
         --params-file) params+=("$2"); shift 2 ;;
@@ -46,8 +50,9 @@ while [[ $# -gt 0 ]]; do
         --inference-arg) inference_args+=("$2"); shift 2 ;;
         --log-dir) log_dir="$2"; shift 2 ;;
         --quiet-core) quiet_core=1; shift ;;
+        --enclaves) enclaves="${2%/}"; shift 2 ;;
         --) shift; common_args=("$@"); break ;;
-        -h|--help) sed -n '2,20p' "$0" | sed 's/^# \{0,1\}//'; exit 0 ;;
+        -h|--help) sed -n '2,23p' "$0" | sed 's/^# \{0,1\}//'; exit 0 ;;
         *) echo "run_nodes.sh: unknown option $1 (see --help)" >&2; exit 2 ;;
     esac
 done
@@ -101,13 +106,13 @@ trap 'teardown; exit 130' INT
 trap 'teardown; exit 143' TERM
 
 node_args=("${param_args[@]}" "${domain_args[@]}" "${loopback[@]}" "${common_args[@]}")
-start_node inference "$bin_dir/lkmrl-inference" "${node_args[@]}" "${inference_args[@]}"
-start_node policy "$bin_dir/lkmrl-policy" "${node_args[@]}" "${policy_args[@]}"
+start_node inference "$bin_dir/lkmrl-inference" "${node_args[@]}" --enclave "$enclaves/inference" "${inference_args[@]}"
+start_node policy "$bin_dir/lkmrl-policy" "${node_args[@]}" --enclave "$enclaves/policy" "${policy_args[@]}"
 if [[ $with_sim == 1 ]]; then
     if [[ -n "$log_dir" ]]; then
-        "$bin_dir/lkmrl-simulator" "${node_args[@]}" "${sim_args[@]}" > >(tee "$log_dir/simulator.log") 2>&1 &
+        "$bin_dir/lkmrl-simulator" "${node_args[@]}" --enclave "$enclaves/simulator" "${sim_args[@]}" > >(tee "$log_dir/simulator.log") 2>&1 &
     else
-        "$bin_dir/lkmrl-simulator" "${node_args[@]}" "${sim_args[@]}" &
+        "$bin_dir/lkmrl-simulator" "${node_args[@]}" --enclave "$enclaves/simulator" "${sim_args[@]}" &
     fi
     sim_pid=$!
     # Forward Ctrl-C to the simulator first so it publishes its final status.

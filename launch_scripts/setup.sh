@@ -5,7 +5,9 @@
 set -euo pipefail
 source "$(dirname "${BASH_SOURCE[0]}")/common.sh"
 
-debs=(pkg-config libfontconfig1-dev fonts-dejavu-core iproute2 util-linux)
+# libssl-dev + openssl: rustdds' DDS Security plugins (openssl-sys) and
+# launch_scripts/make_keystore.sh; tcpdump: the secure-capture test.
+debs=(pkg-config libfontconfig1-dev fonts-dejavu-core iproute2 util-linux libssl-dev openssl tcpdump)
 missing=()
 for d in "${debs[@]}"; do
   dpkg-query -W -f='${Status}' "$d" 2>/dev/null | grep -q "install ok installed" || missing+=("$d")

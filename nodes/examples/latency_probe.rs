@@ -5,7 +5,7 @@
 //!
 //! ```sh
 //! cargo run --release -p lkmrl-nodes --example latency_probe -- \
-//!     --domain-id 90 --samples 2000 --warmup 200 [--json out.json] [--label ours]
+//!     --domain-id 90 --samples 2000 --warmup 200 [--json out.json] [--label ours] [--enclave /e]
 //! ```
 //! Prints p50/p99/mean/max of the round trip (µs) and of the responder's own
 //! `decision_latency_us`. Loopback-only participant.
@@ -27,6 +27,8 @@ struct Args {
     json: Option<String>,
     label: String,
     timeout_ms: u64,
+    /// DDS Security enclave (with ROS_SECURITY_ENABLE=true).
+    enclave: Option<String>,
 }
 
 fn parse() -> Result<Args, String> {
@@ -37,6 +39,7 @@ fn parse() -> Result<Args, String> {
         json: None,
         label: "probe".into(),
         timeout_ms: 1000,
+        enclave: None,
     };
     let mut it = std::env::args().skip(1);
     while let Some(k) = it.next() {
@@ -48,6 +51,7 @@ fn parse() -> Result<Args, String> {
             "--json" => a.json = Some(v()?),
             "--label" => a.label = v()?,
             "--timeout-ms" => a.timeout_ms = v()?.parse().map_err(|e| format!("{e}"))?,
+            "--enclave" => a.enclave = Some(v()?),
             other => return Err(format!("unknown argument {other}")),
         }
     }
@@ -68,10 +72,7 @@ fn stats(v: &[f64]) -> serde_json::Value {
 fn main() -> anyhow::Result<()> {
     lkmrl_nodes::ros::prepare_environment();
     let a = parse().map_err(|e| anyhow::anyhow!(e))?;
-    let dds = DdsOptions {
-        domain_id: a.domain,
-        loopback_only: true,
-    };
+    let dds = DdsOptions::resolve(Some(a.domain), true, a.enclave.as_deref())?;
     let mut handle = NodeHandle::create(&dds, "/lkmrl", "latency_probe")?;
     let node = handle.node_mut();
     let obs_pub = ros::create_publisher::<Observation>(node, LkTopic::Observation, 10)?;

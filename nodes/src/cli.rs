@@ -36,6 +36,12 @@ pub struct CommonArgs {
     #[arg(long = "loopback-only")]
     pub loopback_only: bool,
 
+    /// DDS Security enclave, e.g. `/lkmrl/policy` (used when
+    /// $ROS_SECURITY_ENABLE=true; $ROS_SECURITY_ENCLAVE_OVERRIDE wins;
+    /// default `/`). Files: $ROS_SECURITY_KEYSTORE/enclaves/<enclave>/.
+    #[arg(long, value_name = "NAME")]
+    pub enclave: Option<String>,
+
     /// Log filter for stdout (tracing EnvFilter syntax, e.g. `debug` or
     /// `info,lkmrl_nodes=debug`); $RUST_LOG wins when set.
     #[arg(long = "log-level", default_value = "info", value_name = "FILTER")]
@@ -76,10 +82,11 @@ impl CommonArgs {
         let env_loopback = std::env::var("LKMRL_LOOPBACK_ONLY")
             .map(|v| v == "1" || v.eq_ignore_ascii_case("true"))
             .unwrap_or(false);
-        Ok(DdsOptions {
-            domain_id: crate::ros::resolve_domain_id(self.domain_id)?,
-            loopback_only: self.loopback_only || env_loopback,
-        })
+        DdsOptions::resolve(
+            self.domain_id,
+            self.loopback_only || env_loopback,
+            self.enclave.as_deref(),
+        )
     }
 }
 
@@ -92,6 +99,7 @@ impl CommonArgs {
 /// | `-r __ns:=/x`, `--remap __ns:=/x` | `--namespace /x` |
 /// | `-r __node:=n`, `-r __name:=n` | `--node-name n` |
 /// | `--params-file f` | unchanged |
+/// | `--enclave /e`, `-e /e` | `--enclave /e` |
 /// | `-p a:=b`, `--param a:=b` | unchanged |
 /// | `--log-level l` | unchanged (`--log-level name:=l` takes `l`) |
 /// | `--enable-rosout-logs` / `--disable-rosout-logs` | dropped / `--no-rosout` |
@@ -146,6 +154,7 @@ pub fn translate_ros_args<I: IntoIterator<Item = String>>(args: I) -> Result<Vec
                 out.push("--log-level".into());
                 out.push(level);
             }
+            "-e" if in_ros_args => out.push("--enclave".into()),
             "--disable-rosout-logs" => out.push("--no-rosout".into()),
             "--enable-rosout-logs" | "--enable-stdout-logs" | "--disable-stdout-logs" => {}
             _ => out.push(arg),

@@ -2,7 +2,8 @@
 //! nodes (and the bags tools) share.
 //!
 //! - [`ros`]: DDS participant (`ROS_DOMAIN_ID`, loopback-only), nodes, the
-//!   four topics and their QoS, publishing;
+//!   four topics and their QoS, publishing; [`security`]: DDS Security from
+//!   `ROS_SECURITY_*` and the enclave (SROS2 keystore);
 //! - [`params`]: ROS 2 parameter files (`--params-file`) and `-p` overrides
 //!   into serde structs; [`config`]: the nodes' parameter structs;
 //! - [`cli`]: the options every node takes (and `--ros-args` translation);
@@ -31,6 +32,7 @@ pub mod policy_core;
 pub mod report;
 pub mod ros;
 pub mod runtime;
+pub mod security;
 pub mod shutdown;
 pub mod sim_core;
 pub mod step_order;

@@ -1,7 +1,7 @@
 //! ROS 2 plumbing on ros2-client/rustdds shared by the nodes and the bags
 //! tools: the DDS participant (domain from `ROS_DOMAIN_ID`, optional
-//! loopback-only), node creation, the four topics with their QoS, and
-//! publishing helpers.
+//! loopback-only, DDS Security from `ROS_SECURITY_*` and the enclave),
+//! node creation, the four topics with their QoS, and publishing helpers.
 //!
 //! Facts this relies on (see `docs/nodes.md`):
 //! - ros2-client's `Context::new()` ignores `ROS_DOMAIN_ID`: we build the
@@ -12,6 +12,7 @@
 //!   BEST_EFFORT) are not rclpy's: every topic here uses [`topic_qos`]
 //!   (RELIABLE, VOLATILE, KEEP_LAST depth), the rclpy default profile.
 
+use crate::security::{SecurityPlan, SecurityRequest};
 use lkmrl_msgs::RosMessage;
 use ros2_client::{
     dds::rustdds::{DomainParticipant, DomainParticipantBuilder},
@@ -148,12 +149,31 @@ pub fn default_qos(depth: usize) -> QosProfile {
 }
 
 /// How to build the DDS participant.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, PartialEq, Eq)]
 pub struct DdsOptions {
     pub domain_id: u16,
     /// Only the loopback interface is used for multicast and advertised as
     /// a locator: nothing leaves this machine.
     pub loopback_only: bool,
+    /// DDS Security as `ROS_SECURITY_*` and the enclave ask (see
+    /// [`crate::security`]).
+    pub security: SecurityRequest,
+}
+
+impl DdsOptions {
+    /// The options of a node or tool: domain as [`resolve_domain_id`],
+    /// security from the process environment and the `--enclave` option.
+    pub fn resolve(
+        domain_id: Option<u16>,
+        loopback_only: bool,
+        enclave: Option<&str>,
+    ) -> anyhow::Result<DdsOptions> {
+        Ok(DdsOptions {
+            domain_id: resolve_domain_id(domain_id)?,
+            loopback_only,
+            security: SecurityRequest::from_env(enclave)?,
+        })
+    }
 }
 
 /// Domain id: the explicit one, else `$ROS_DOMAIN_ID`, else 0.
@@ -174,17 +194,38 @@ pub fn resolve_domain_id(explicit: Option<u16>) -> anyhow::Result<u16> {
     Ok(id)
 }
 
-/// The DDS participant for `opts`.
+/// The DDS participant for `opts`: the one place every node and tool
+/// creates its participant, so DDS Security applies to all of them. With
+/// security on, a missing or invalid security file is an error naming it
+/// (Permissive: a missing one only warns and joins without security).
 pub fn domain_participant(opts: &DdsOptions) -> anyhow::Result<DomainParticipant> {
     let mut builder = DomainParticipantBuilder::new(opts.domain_id);
     if opts.loopback_only {
         builder = builder.with_only_networks([IpAddr::V4(Ipv4Addr::LOCALHOST)]);
     }
-    builder.build().map_err(|e| {
-        anyhow::anyhow!(
+    let plan = opts.security.plan()?;
+    match &plan {
+        SecurityPlan::Off => {}
+        SecurityPlan::Fallback { reason } => tracing::warn!(
+            "{}=true but Permissive: joining WITHOUT DDS Security, as {reason}",
+            crate::security::ENV_ENABLE
+        ),
+        SecurityPlan::Enclave { .. } => tracing::info!("{}", plan.describe()),
+    }
+    if let Some(files) = plan.config_files() {
+        builder = builder.builtin_security(files);
+    }
+    builder.build().map_err(|e| match &plan {
+        SecurityPlan::Enclave { enclave, dir, .. } => anyhow::anyhow!(
+            "cannot create the DDS participant (domain {}) with the security files of enclave \
+             {enclave} ({}): {e}",
+            opts.domain_id,
+            dir.display()
+        ),
+        _ => anyhow::anyhow!(
             "cannot create the DDS participant (domain {}): {e:?}",
             opts.domain_id
-        )
+        ),
     })
 }
 

@@ -255,6 +255,10 @@ fn ros_args_translation() {
         "seed:=1",
         "--log-level",
         "DEBUG",
+        "--enclave",
+        "/lkmrl/policy",
+        "-e",
+        "/lkmrl/other",
         "--",
     ]))
     .unwrap();
@@ -273,6 +277,10 @@ fn ros_args_translation() {
             "seed:=1",
             "--log-level",
             "debug",
+            "--enclave",
+            "/lkmrl/policy",
+            "--enclave",
+            "/lkmrl/other",
         ])
     );
     assert!(

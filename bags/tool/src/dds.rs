@@ -116,13 +116,18 @@ impl no_key::SerializerAdapter<RawCdr> for RawAdapter {
 
 /// A ros2-client context on a participant in `domain` (default
 /// `$ROS_DOMAIN_ID`, else 0), loopback only when asked (the default of both
-/// commands): `lkmrl-nodes`' plumbing, so the bag tools and the nodes meet.
-pub fn create_context(domain: Option<u16>, loopback_only: bool) -> Result<Context> {
-    let domain_id = lkmrl_nodes::ros::resolve_domain_id(domain)?;
-    lkmrl_nodes::ros::create_context(&lkmrl_nodes::ros::DdsOptions {
-        domain_id,
+/// commands), DDS Security from `ROS_SECURITY_*` and `enclave`:
+/// `lkmrl-nodes`' plumbing, so the bag tools and the nodes meet.
+pub fn create_context(
+    domain: Option<u16>,
+    loopback_only: bool,
+    enclave: Option<&str>,
+) -> Result<Context> {
+    lkmrl_nodes::ros::create_context(&lkmrl_nodes::ros::DdsOptions::resolve(
+        domain,
         loopback_only,
-    })
+        enclave,
+    )?)
 }
 
 /// The node `/<name>` (no rosout, no parameters), made the nodes' way.

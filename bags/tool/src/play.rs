@@ -33,6 +33,8 @@ pub struct PlayOptions {
     /// DDS domain (`None`: `$ROS_DOMAIN_ID`, else 0).
     pub domain_id: Option<u16>,
     pub loopback_only: bool,
+    /// DDS Security enclave (used when `ROS_SECURITY_ENABLE=true`).
+    pub enclave: Option<String>,
     /// Everything but DDS: read, schedule and dispatch every message (one
     /// pass, `looped` ignored) to a counter, without waiting for due times.
     pub dry_run: bool,
@@ -242,7 +244,7 @@ pub fn play(opts: &PlayOptions) -> Result<PlayReport> {
         )));
     }
     let shutdown = Shutdown::install()?;
-    let ctx = create_context(opts.domain_id, opts.loopback_only)?;
+    let ctx = create_context(opts.domain_id, opts.loopback_only, opts.enclave.as_deref())?;
     let mut node = create_node(&ctx, "lkmrl_bag_player")?;
     let spinner = node
         .spinner()

@@ -27,6 +27,8 @@ pub struct RecordOptions {
     /// DDS domain (`None`: `$ROS_DOMAIN_ID`, else 0).
     pub domain_id: Option<u16>,
     pub loopback_only: bool,
+    /// DDS Security enclave (used when `ROS_SECURITY_ENABLE=true`).
+    pub enclave: Option<String>,
     /// Print `ready` on stdout once subscribed.
     pub ready_line: bool,
     pub writer: WriterOptions,
@@ -42,7 +44,7 @@ pub struct RecordReport {
 /// Records until SIGINT/SIGTERM (or the limits), then finishes the bag.
 pub fn record(opts: &RecordOptions) -> Result<RecordReport> {
     let shutdown = Shutdown::install()?;
-    let ctx = create_context(opts.domain_id, opts.loopback_only)?;
+    let ctx = create_context(opts.domain_id, opts.loopback_only, opts.enclave.as_deref())?;
     let mut node = create_node(&ctx, "lkmrl_bag_recorder")?;
     let spinner = node
         .spinner()

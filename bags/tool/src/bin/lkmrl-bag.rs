@@ -22,7 +22,8 @@ use std::time::Duration;
         ros2msg schemas, cdr messages, zstd chunks) that ros2 bag and the Python rosbags \
         library read. Reading also accepts a bare .mcap file and rosbag2 sqlite3 (.db3) storage.\n\n\
         Commands that use DDS (record, play) honour ROS_DOMAIN_ID and use loopback only \
-        unless --all-interfaces is given.\n\n\
+        unless --all-interfaces is given; with ROS_SECURITY_ENABLE=true they use DDS Security \
+        (ROS_SECURITY_KEYSTORE, ROS_SECURITY_STRATEGY, --enclave; docs/security.md).\n\n\
         Logging: RUST_LOG (default info), on stderr."
 )]
 struct Cli {
@@ -106,6 +107,9 @@ struct RecordArgs {
     /// Use every network interface instead of loopback only.
     #[arg(long)]
     all_interfaces: bool,
+    /// DDS Security enclave (with $ROS_SECURITY_ENABLE=true; see docs/security.md).
+    #[arg(long, value_name = "NAME")]
+    enclave: Option<String>,
     /// Write a line `ready` to stdout once the subscriptions exist.
     #[arg(long, hide = true)]
     ready_line: bool,
@@ -156,6 +160,9 @@ struct PlayArgs {
     /// Use every network interface instead of loopback only.
     #[arg(long)]
     all_interfaces: bool,
+    /// DDS Security enclave (with $ROS_SECURITY_ENABLE=true; see docs/security.md).
+    #[arg(long, value_name = "NAME")]
+    enclave: Option<String>,
 }
 
 #[derive(Args, Debug)]
@@ -448,6 +455,7 @@ fn cmd_record(a: RecordArgs) -> Result<()> {
         flush_interval: a.flush_interval.max(Duration::from_millis(10)),
         domain_id: a.domain_id,
         loopback_only: !a.all_interfaces,
+        enclave: a.enclave.clone(),
         ready_line: a.ready_line,
         writer: a.write.options(),
     };
@@ -482,6 +490,7 @@ fn cmd_play(a: PlayArgs) -> Result<()> {
         wait_for_subscribers: a.wait_for_subscribers,
         domain_id: a.domain_id,
         loopback_only: !a.all_interfaces,
+        enclave: a.enclave.clone(),
         dry_run: a.dry_run,
     };
     let report = lkmrl_bag_tool::play::play(&opts)?;

@@ -98,6 +98,7 @@ fn play(target: &Path) -> Result<u64, String> {
         wait_for_subscribers: Duration::ZERO,
         domain_id: None,
         loopback_only: true,
+        enclave: None,
         dry_run: true,
     })
     .map_err(|e| format!("{e:#}"))?;
