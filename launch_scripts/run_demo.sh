@@ -156,6 +156,13 @@ if [[ $secure == 1 ]]; then
 fi
 
 sim_args=(--summary-json "$summary")
+if [[ $secure == 1 ]]; then
+    # The simulator starts once its own peers have matched; under DDS
+    # Security the inference -> policy pair may still be exchanging keys
+    # then (docs/security.md), so settle longer before the first episode or
+    # the first beliefs reach the policy late and the summary differs.
+    sim_args+=(-p start_delay_ms:=3000)
+fi
 recorder_pid=""
 if [[ -n "$record_bag" ]]; then
     # ---- HOOK (bags): record the run with the bags crate's recorder. ----

@@ -146,7 +146,7 @@ class NodeProcess:
     """One of our node binaries, output captured to a log file."""
 
     def __init__(self, binary: str, domain: int, log_dir: Path, *args: str, models: Path | None = None,
-                 name: str | None = None):
+                 name: str | None = None, env: dict | None = None):
         self.binary = binary
         self.name = name or binary
         self.log_path = log_dir / f"{self.name}-{next(_domain_counter)}.log"
@@ -162,7 +162,8 @@ class NodeProcess:
             *overrides,
             *args,
         ]
-        env = dict(os.environ, ROS_DOMAIN_ID=str(domain), RUST_LOG=os.environ.get("LKMRL_TEST_RUST_LOG", ""))
+        env = dict(os.environ, ROS_DOMAIN_ID=str(domain), RUST_LOG=os.environ.get("LKMRL_TEST_RUST_LOG", ""),
+                   **(env or {}))
         self._log = open(self.log_path, "w")
         self.proc = subprocess.Popen(self.cmd, cwd=REPO_ROOT, stdout=self._log, stderr=subprocess.STDOUT, env=env)
 
@@ -282,8 +283,9 @@ def node_procs(tmp_path):
     prints their logs when the test failed."""
     procs: list[NodeProcess] = []
 
-    def start(binary: str, domain: int, *args: str, models: Path | None = None, name: str | None = None):
-        p = NodeProcess(binary, domain, tmp_path, *args, models=models, name=name)
+    def start(binary: str, domain: int, *args: str, models: Path | None = None, name: str | None = None,
+              env: dict | None = None):
+        p = NodeProcess(binary, domain, tmp_path, *args, models=models, name=name, env=env)
         procs.append(p)
         return p
 

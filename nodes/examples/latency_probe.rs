@@ -5,7 +5,7 @@
 //!
 //! ```sh
 //! cargo run --release -p lkmrl-nodes --example latency_probe -- \
-//!     --domain-id 90 --samples 2000 --warmup 200 [--json out.json] [--label ours] [--enclave /e]
+//!     --domain-id 90 --samples 2000 --warmup 200 [--json out.json] [--label ours] [--enclave /lkmrl/bridge --node-name bridge]
 //! ```
 //! Prints p50/p99/mean/max of the round trip (µs) and of the responder's own
 //! `decision_latency_us`. Loopback-only participant.
@@ -29,6 +29,9 @@ struct Args {
     timeout_ms: u64,
     /// DDS Security enclave (with ROS_SECURITY_ENABLE=true).
     enclave: Option<String>,
+    /// Node name in /lkmrl (with security: one the enclave's permissions
+    /// name, e.g. `bridge` for the enclave /lkmrl/bridge).
+    node_name: String,
 }
 
 fn parse() -> Result<Args, String> {
@@ -40,6 +43,7 @@ fn parse() -> Result<Args, String> {
         label: "probe".into(),
         timeout_ms: 1000,
         enclave: None,
+        node_name: "latency_probe".into(),
     };
     let mut it = std::env::args().skip(1);
     while let Some(k) = it.next() {
@@ -52,6 +56,7 @@ fn parse() -> Result<Args, String> {
             "--label" => a.label = v()?,
             "--timeout-ms" => a.timeout_ms = v()?.parse().map_err(|e| format!("{e}"))?,
             "--enclave" => a.enclave = Some(v()?),
+            "--node-name" => a.node_name = v()?,
             other => return Err(format!("unknown argument {other}")),
         }
     }
@@ -73,7 +78,7 @@ fn main() -> anyhow::Result<()> {
     lkmrl_nodes::ros::prepare_environment();
     let a = parse().map_err(|e| anyhow::anyhow!(e))?;
     let dds = DdsOptions::resolve(Some(a.domain), true, a.enclave.as_deref())?;
-    let mut handle = NodeHandle::create(&dds, "/lkmrl", "latency_probe")?;
+    let mut handle = NodeHandle::create(&dds, "/lkmrl", &a.node_name)?;
     let node = handle.node_mut();
     let obs_pub = ros::create_publisher::<Observation>(node, LkTopic::Observation, 10)?;
     let cmd_sub = ros::create_subscription::<ControlCommand>(node, LkTopic::ControlCommand, 10)?;
