@@ -161,7 +161,7 @@ if [[ $secure == 1 ]]; then
     # Security the inference -> policy pair may still be exchanging keys
     # then (docs/security.md), so settle longer before the first episode or
     # the first beliefs reach the policy late and the summary differs.
-    sim_args+=(-p start_delay_ms:=3000)
+    sim_args+=(-p start_delay_ms:=5000)
 fi
 recorder_pid=""
 if [[ -n "$record_bag" ]]; then

@@ -148,10 +148,15 @@ def decisions(policy: NodeProcess) -> int:
 # ------------------------------------------------------------- attackers
 
 
+INTRUDER_FRAME = "intruder"
+
+
 class RclpyIntruder:
     """An rclpy participant without credentials: floods commands (for the
     real episode ids, random steps), observations (INTRUDER_EPISODE) and
-    wrong one-hot beliefs, and subscribes to the four topics."""
+    wrong one-hot beliefs, and subscribes to the four topics. Its own
+    messages (header.frame_id INTRUDER_FRAME) and its own subscriptions are
+    not counted."""
 
     def __init__(self, domain: int):
         from lkmrl_msgs.msg import ControlCommand, EpisodeStatus, Observation, PedestrianBelief
@@ -181,14 +186,18 @@ class RclpyIntruder:
         step = 0
         while not self._stop.is_set():
             cmd = ControlCommand()
+            cmd.header.frame_id = INTRUDER_FRAME
             cmd.episode_id = rng.randrange(EPISODES)
             cmd.step = rng.randrange(250)
             cmd.action = ControlCommand.ACCELERATE
             cmd.throttle = 1.0
             cmd.action_probabilities = [0.0, 0.0, 1.0]
             self.pubs[T_CMD].publish(cmd)
-            self.pubs[T_OBS].publish(make_obs(INTRUDER_EPISODE, step, [10.0] * 12))
+            obs = make_obs(INTRUDER_EPISODE, step, [10.0] * 12)
+            obs.header.frame_id = INTRUDER_FRAME
+            self.pubs[T_OBS].publish(obs)
             belief = PedestrianBelief()
+            belief.header.frame_id = INTRUDER_FRAME
             belief.episode_id = rng.randrange(EPISODES)
             belief.step = rng.randrange(250)
             belief.hypotheses = list(HYPOTHESES)
@@ -197,12 +206,16 @@ class RclpyIntruder:
             self.pubs[T_BELIEF].publish(belief)
             self.sent += 3
             step += 1
-            self.max_matched = max(self.max_matched, *(p.get_subscription_count() for p in self.pubs.values()))
-            time.sleep(0.004)
+            if step % 10 == 0:
+                # Each of its topics has its own subscription among the matched.
+                self.max_matched = max(self.max_matched,
+                                       *(p.get_subscription_count() - 1 for p in self.pubs.values()))
+            time.sleep(0.01)  # ~300 messages/s: leaves the GIL to its executor, which must keep up
 
     def received(self) -> dict:
+        """Messages of others per topic."""
         with self.ros.lock:
-            return {t: len(box) for t, box in self.subs.items()}
+            return {t: sum(m.header.frame_id != INTRUDER_FRAME for _, m in box) for t, box in self.subs.items()}
 
     def close(self) -> None:
         self._stop.set()
@@ -350,7 +363,7 @@ def test_uncredentialed_rclpy_participant_is_never_matched(secure_run, plain_run
         f"plain:  matched subscribers {p['matched']}, received {p['received']}, decisions {p['decisions']}, "
         f"steps {p['summary']['steps']}, stray {stray(p['summary'])}",
     ]))
-    assert s["sent"] > 1000 and p["sent"] > 1000
+    assert s["sent"] > 300 and p["sent"] > 300
     # Control: without security the same intruder is matched, reads our
     # topics, gets commands applied or counted, and feeds the policy.
     assert p["matched"] > 0
@@ -376,7 +389,7 @@ def test_valid_identity_without_command_permission_gets_no_command_applied(secur
     assert secure_run["player_alive"], secure_run["player_log"][-2000:]
     # ... the simulator's access control rejected it (per the permissions
     # signed by our CA) ...
-    assert re.search(r"Access control check did not pass for authenticated participant .* to publish to "
+    assert re.search(r"WARN.*Access control check did not pass for authenticated participant .* to publish to "
                      r"topic rt/lkmrl/control_command", secure_run["sim_log"]), secure_run["sim_log"][-3000:]
     # ... and none of its commands was counted or applied.
     assert stray(secure_run["summary"])["commands_minus_steps"] == 0
