@@ -100,10 +100,10 @@ topics_of() {
         "${ns}/bag_record")
             # The recorder's node is /lkmrl_bag_recorder (bags/tool/src/record.rs).
             pub="ros_discovery_info rt/parameter_events rr/lkmrl_bag_recorder/*Reply"
-            sub="rt/${t}* rt/diagnostics ros_discovery_info rq/lkmrl_bag_recorder/*Request" ;;
+            sub="rt/${t}* rt/diagnostics ros_discovery_info rt/clock rq/lkmrl_bag_recorder/*Request" ;;
         "${ns}/bag_play")
             pub="rt/${t}* ros_discovery_info rt/parameter_events rr/lkmrl_bag_player/*Reply"
-            sub="ros_discovery_info rq/lkmrl_bag_player/*Request" ;;
+            sub="ros_discovery_info rt/clock rq/lkmrl_bag_player/*Request" ;;
         *) echo "make_keystore.sh: unknown enclave $e (known: ${enclaves[*]})" >&2; exit 2 ;;
     esac
 }
