@@ -7,7 +7,9 @@ source "$(dirname "${BASH_SOURCE[0]}")/common.sh"
 
 # iptables: the lossy-loopback test (tests/lossy_loopback.py) queues the
 # loopback's packets to user space, this kernel having no netem qdisc.
-debs=(pkg-config libfontconfig1-dev fonts-dejavu-core iproute2 util-linux iptables)
+# libssl-dev + openssl: rustdds' DDS Security plugins (openssl-sys) and
+# launch_scripts/make_keystore.sh; tcpdump: the secure-capture test.
+debs=(pkg-config libfontconfig1-dev fonts-dejavu-core iproute2 util-linux iptables libssl-dev openssl tcpdump)
 missing=()
 for d in "${debs[@]}"; do
   dpkg-query -W -f='${Status}' "$d" 2>/dev/null | grep -q "install ok installed" || missing+=("$d")
