@@ -6,7 +6,10 @@
 #      rosidl build tools, rosbags, pytest),
 #   3. the ROS 2 interface package msgs/ (lkmrl_msgs), built with plain cmake
 #      and installed into the venv, so `from lkmrl_msgs.msg import Observation`
-#      works in that venv with nothing sourced.
+#      works in that venv with nothing sourced,
+#   4. the Python package cluster/ (lkmrl_cluster: sweeps and fleet evaluation
+#      on Ray), installed (not editable) into the venv, so
+#      `python -m lkmrl_cluster` works there.
 #
 # Idempotent: each step keeps a stamp (hash of its inputs) and is skipped when
 # nothing changed; a second run is a fast no-op. Safe to run concurrently
@@ -29,6 +32,7 @@ REQ="$REPO/tests/requirements.txt"
 PY="${LKMRL_PYTHON:-python3}"
 REQ_STAMP="$VENV/.lkmrl-requirements.sha256"
 MSGS_STAMP="$VENV/.lkmrl-msgs.sha256"
+CLUSTER_STAMP="$VENV/.lkmrl-cluster.sha256"
 START=$SECONDS
 
 log() { echo "setup_python: $*"; }
@@ -49,6 +53,9 @@ msgs_hash="$(cd "$REPO/msgs" && hash_of "${msgs_inputs[@]}")"
 # The msgs build depends on the venv contents too.
 msgs_hash="$(printf '%s %s\n' "$msgs_hash" "$req_hash" | sha256sum | cut -d' ' -f1)"
 
+cluster_hash="$(cd "$REPO/cluster" && hash_of pyproject.toml $(find lkmrl_cluster -name '*.py' | LC_ALL=C sort))"
+cluster_hash="$(printf '%s %s\n' "$cluster_hash" "$req_hash" | sha256sum | cut -d' ' -f1)"
+
 venv_ok() {
     [[ -x "$VENV/bin/python" ]] && "$VENV/bin/python" -c '' 2>/dev/null
 }
@@ -56,7 +63,8 @@ venv_ok() {
 # ---- fast path -------------------------------------------------------------
 if [[ "${LKMRL_FORCE:-0}" != 1 && -x "$VENV/bin/python" \
       && "$(cat "$REQ_STAMP" 2>/dev/null)" == "$req_hash" \
-      && "$(cat "$MSGS_STAMP" 2>/dev/null)" == "$msgs_hash" ]] \
+      && "$(cat "$MSGS_STAMP" 2>/dev/null)" == "$msgs_hash" \
+      && "$(cat "$CLUSTER_STAMP" 2>/dev/null)" == "$cluster_hash" ]] \
    && compgen -G "$VENV/lib/python3*/site-packages/lkmrl_msgs/msg/__init__.py" >/dev/null; then
     log "up to date ($VENV)"
     exit 0
@@ -136,6 +144,19 @@ if [[ "${LKMRL_FORCE:-0}" == 1 || "$(cat "$MSGS_STAMP" 2>/dev/null)" != "$msgs_h
         || { log "lkmrl_msgs built but does not import"; exit 1; }
     echo "$msgs_hash" >"$MSGS_STAMP"
     log "lkmrl_msgs built and installed in $((SECONDS - t)) s"
+fi
+
+# ---- 4. lkmrl_cluster ------------------------------------------------------
+if [[ "${LKMRL_FORCE:-0}" == 1 || "$(cat "$CLUSTER_STAMP" 2>/dev/null)" != "$cluster_hash" ]]; then
+    log "installing cluster/ (lkmrl_cluster) into $VENV"
+    # Its dependencies are the pins above (--no-deps); the build backend is
+    # pinned in cluster/pyproject.toml.
+    "$VENV/bin/python" -m pip install --disable-pip-version-check --no-input -q \
+        --no-deps --force-reinstall "$REPO/cluster"
+    # pip leaves a build/ folder next to the sources.
+    rm -rf "$REPO/cluster/build" "$REPO/cluster/"*.egg-info
+    "$VENV/bin/python" -c 'import lkmrl_cluster' || { log "lkmrl_cluster installed but does not import"; exit 1; }
+    echo "$cluster_hash" >"$CLUSTER_STAMP"
 fi
 
 log "done in $((SECONDS - START)) s; use $VENV/bin/python"
