@@ -186,11 +186,18 @@ pub fn save_model(
         ])
         .collect();
     write_tensors(&paths.weights, &tensors, None)?;
+    // The sidecar last and atomically (a sibling file renamed over it): a
+    // process killed while saving leaves no sidecar rather than a partial
+    // one, so "the sidecar exists" means "the model is complete" (what
+    // `lkmrl-train all` checks before keeping a stage on a rerun).
     let json = serde_json::to_string_pretty(meta).expect("a sidecar always serialises");
-    std::fs::write(&paths.sidecar, json + "\n").map_err(|source| ModelError::Write {
-        path: paths.sidecar.clone(),
-        source,
-    })?;
+    let tmp = paths.sidecar.with_extension("json.tmp");
+    std::fs::write(&tmp, json + "\n")
+        .and_then(|()| std::fs::rename(&tmp, &paths.sidecar))
+        .map_err(|source| ModelError::Write {
+            path: paths.sidecar.clone(),
+            source,
+        })?;
     Ok(paths)
 }
 

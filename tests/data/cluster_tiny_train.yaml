@@ -32,6 +32,6 @@ level2:
   shield: {latency_steps: 1, margin_m: 0.05, tolerance: 0.001}
   shield_credit: proposed
 buffer:
-  episodes: 8
+  episodes: 4
   window: 10
-  max_windows: 60
+  max_windows: 20

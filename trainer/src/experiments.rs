@@ -230,6 +230,46 @@ impl Results {
     }
 }
 
+/// The experiments' results as data (`lkmrl-train experiments --json`):
+/// every cell's key and figures, and the choices made on the validation
+/// seeds.
+#[derive(Debug, Serialize)]
+pub struct TypedResults<'a> {
+    pub seeds: &'a [u64],
+    pub protocol: &'a Protocol,
+    pub tuning: &'a Tuning,
+    pub cells: Vec<KeyedCell<'a>>,
+}
+
+#[derive(Debug, Serialize)]
+pub struct KeyedCell<'a> {
+    pub key: &'a Key,
+    pub stats: &'a CellStats,
+}
+
+impl<'a> TypedResults<'a> {
+    pub fn new(
+        results: &'a Results,
+        tuning: &'a Tuning,
+        protocol: &'a Protocol,
+        seeds: &'a [u64],
+    ) -> Self {
+        Self {
+            seeds,
+            protocol,
+            tuning,
+            cells: results
+                .cells
+                .iter()
+                .map(|(key, cell)| KeyedCell {
+                    key,
+                    stats: &cell.stats,
+                })
+                .collect(),
+        }
+    }
+}
+
 /// The models of one training seed (`<dir>/seed<N>/`, from `lkmrl-train all`).
 #[derive(Debug, Clone, Serialize)]
 pub struct SeedModels {

@@ -1,6 +1,6 @@
 //! `lkmrl-train`: the level-k training pipeline and the paper's experiments.
 
-use anyhow::Result;
+use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
 use lkmrl_trainer::buffer::BufferKind;
 use lkmrl_trainer::buffer::BufferSummary;
@@ -139,6 +139,10 @@ enum Command {
         /// Output directory of the reports and plots.
         #[arg(long, default_value = "docs/results")]
         out: PathBuf,
+        /// Also write the typed results (every cell's key and figures, the
+        /// tuning) to this JSON file.
+        #[arg(long)]
+        json: Option<PathBuf>,
     },
     /// The safety experiment: every car with and without the safety shield
     /// against the level-0 types, the level-1 pedestrian and unseen
@@ -308,6 +312,7 @@ fn main() -> Result<()> {
             alphas,
             rule_speeds,
             out,
+            json,
         } => {
             use lkmrl_trainer::experiments as ex;
             anyhow::ensure!(
@@ -373,6 +378,11 @@ fn main() -> Result<()> {
                 out.join("tuning.json"),
                 serde_json::to_string_pretty(&tuning)? + "\n",
             )?;
+            if let Some(file) = json {
+                let typed = ex::TypedResults::new(&results, &tuning, &setup.protocol, &seeds);
+                std::fs::write(&file, serde_json::to_string(&typed)? + "\n")
+                    .with_context(|| format!("writing {}", file.display()))?;
+            }
         }
         Command::Safety {
             episodes,

@@ -188,16 +188,21 @@ fn run_stage(
     training.extend(extra);
     let mut meta = ModelMeta::new(spec.name, spec.role, spec.level, spec.seed, training);
     meta.curve = Some(csv_name);
-    let net = state.policy_net(norm);
-    save_model(opts.out_dir.join(spec.name), &net, &meta)
-        .with_context(|| format!("saving model {}", spec.name))?;
+    // The optimiser state before the model (whose sidecar marks the stage
+    // done for a rerun), each written to a sibling file and renamed: a kill
+    // while saving leaves the stage to redo, never half a stage.
     let optim = OptimizerState {
         actor_adam: state.actor_adam.clone(),
         critic_adam: state.critic_adam.clone(),
     };
     let optim_file = optim_path(&opts.out_dir.join(spec.name));
-    std::fs::write(&optim_file, serde_json::to_vec(&optim)?)
+    let optim_tmp = optim_file.with_extension("tmp");
+    std::fs::write(&optim_tmp, serde_json::to_vec(&optim)?)
+        .and_then(|()| std::fs::rename(&optim_tmp, &optim_file))
         .with_context(|| format!("writing {}", optim_file.display()))?;
+    let net = state.policy_net(norm);
+    save_model(opts.out_dir.join(spec.name), &net, &meta)
+        .with_context(|| format!("saving model {}", spec.name))?;
     let _ = std::fs::remove_file(&ckpt_path);
     Ok(StageReport {
         name: spec.name.to_owned(),

@@ -337,6 +337,8 @@ struct Recording {
     beliefs: Vec<(u64, PedestrianBelief)>,
     /// Log time the replay's clock starts at (the first message).
     origin: u64,
+    /// Messages read (of the four lkmrl topics).
+    messages: u64,
 }
 
 fn read_recording(bag_path: &Path) -> Result<Recording> {
@@ -412,6 +414,7 @@ fn read_recording(bag_path: &Path) -> Result<Recording> {
         episodes: ordered,
         beliefs,
         origin: if origin == u64::MAX { 0 } else { origin },
+        messages: index,
     })
 }
 
@@ -519,6 +522,7 @@ pub fn run_cli(bag_path: &Path, o: &EvalCliOptions) -> Result<EvalReport> {
         },
         hypotheses: hypotheses.clone(),
         observations,
+        messages: rec.messages,
         overall_agreement: weighted(&|e| e.agreement.map(|a| (a, e.commands_compared as f64))),
         overall_belief_accuracy: weighted(&|e| e.belief_accuracy.map(|a| (a, e.steps as f64))),
         min_clearance_m: results.iter().map(|e| e.min_clearance_m).reduce(f64::min),
@@ -597,6 +601,7 @@ fn evaluate_episode(
     let (mut compared, mut agree, mut tv_sum) = (0u32, 0u32, 0.0f64);
     let (mut correct, mut rec_correct, mut rec_n) = (0usize, 0usize, 0usize);
     let (mut overrides, mut shield_overrides, mut recorded_overrides) = (0u32, 0u32, 0u32);
+    let mut assumption_violations = 0u32;
     let mut min_clear = f64::INFINITY;
     let mut min_ttc: Option<f64> = None;
     // Steps in step order; log times (read from the file) need not follow.
@@ -642,6 +647,13 @@ fn evaluate_episode(
         }
         if d.decision.override_reason.is_some_and(|r| r.is_shield()) {
             shield_overrides += 1;
+        }
+        if d
+            .decision
+            .override_reason
+            .is_some_and(|r| r.is_assumption_violation())
+        {
+            assumption_violations += 1;
         }
         if let Some((_, c)) = rec_cmd {
             compared += 1;
@@ -713,6 +725,7 @@ fn evaluate_episode(
             safety_overrides_recorded: recorded_overrides,
             shield_overrides,
             safety_overrides: overrides,
+            assumption_violations,
             belief_accuracy: truth.map(|_| correct as f64 / steps.max(1) as f64),
             final_true_probability: final_true,
             recorded_belief_accuracy: (rec_n > 0).then(|| rec_correct as f64 / rec_n as f64),

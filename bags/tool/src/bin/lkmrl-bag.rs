@@ -178,6 +178,10 @@ struct EvalArgs {
     bag: PathBuf,
     #[command(flatten)]
     opts: lkmrl_bag_tool::eval::EvalCliOptions,
+    /// Print the report (`summary.json`'s content) as one JSON line on
+    /// stdout instead of the text summary.
+    #[arg(long)]
+    json: bool,
 }
 
 #[derive(Args, Debug)]
@@ -512,6 +516,10 @@ fn cmd_play(a: PlayArgs) -> Result<()> {
 
 fn cmd_eval(a: EvalArgs) -> Result<()> {
     let report = lkmrl_bag_tool::eval::run_cli(&a.bag, &a.opts)?;
-    println!("{}", report);
+    if a.json {
+        println!("{}", serde_json::to_string(&report)?);
+    } else {
+        println!("{report}");
+    }
     Ok(())
 }

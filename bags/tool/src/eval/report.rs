@@ -28,6 +28,9 @@ pub struct EpisodeEval {
     pub shield_overrides: u32,
     /// Replayed decisions overridden by the shield or the input gate.
     pub safety_overrides: u32,
+    /// Of the shield's, those made because the pedestrian was seen outside
+    /// the shield's assumed dynamics bounds.
+    pub assumption_violations: u32,
     /// Replayed belief: fraction of steps whose most likely hypothesis is the truth.
     pub belief_accuracy: Option<f64>,
     pub final_true_probability: Option<f64>,
@@ -56,6 +59,8 @@ pub struct EvalReport {
     pub hypotheses: Vec<String>,
     pub episodes: Vec<EpisodeEval>,
     pub observations: usize,
+    /// Messages read from the bag (its four lkmrl topics).
+    pub messages: u64,
     pub overall_agreement: Option<f64>,
     pub overall_belief_accuracy: Option<f64>,
     pub min_clearance_m: Option<f64>,
