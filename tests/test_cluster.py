@@ -49,7 +49,9 @@ EXPERIMENTS = ["--episodes", "40", "--validation-episodes", "20", "--alphas", "0
 
 
 def only_loopback() -> bool:
-    return sorted(os.listdir("/sys/class/net")) == ["lo"]
+    """This process's network namespace has no interface but loopback."""
+    lines = Path("/proc/self/net/dev").read_text().splitlines()[2:]
+    return [line.split(":")[0].strip() for line in lines] == ["lo"]
 
 
 pytestmark = pytest.mark.skipif(
@@ -128,12 +130,24 @@ def configs(tmp_path_factory) -> list[Path]:
     return [a, b]
 
 
-def model_files(dir: Path) -> dict[str, bytes]:
-    """What must be bit for bit equal: weights, buffers and optimiser states
-    (the sidecars and curves hold wall-clock times)."""
-    out = {}
+def safetensors_content(data: bytes) -> tuple[dict, bytes]:
+    """The header as JSON and the tensor bytes: the header's `__metadata__`
+    map is written in a Rust HashMap's order, which changes from process to
+    process even for the serial command run twice."""
+    n = int.from_bytes(data[:8], "little")
+    return json.loads(data[8 : 8 + n]), data[8 + n :]
+
+
+def model_files(dir: Path) -> dict[str, object]:
+    """What must be bit for bit equal: weights and buffers (tensor bytes),
+    optimiser states (the sidecars and curves hold wall-clock times)."""
+    out: dict[str, object] = {}
     for p in sorted(dir.rglob("*")):
-        if p.is_file() and (p.suffix == ".safetensors" or p.name.endswith(".optim.json")) and "checkpoints" not in p.parts:
+        if not p.is_file() or "checkpoints" in p.parts:
+            continue
+        if p.suffix == ".safetensors":
+            out[str(p.relative_to(dir))] = safetensors_content(p.read_bytes())
+        elif p.name.endswith(".optim.json"):
             out[str(p.relative_to(dir))] = p.read_bytes()
     return out
 

@@ -5,6 +5,7 @@ for the error, and the child tied to the task's worker process."""
 from __future__ import annotations
 
 import os
+import re
 import shutil
 import subprocess
 from dataclasses import dataclass
@@ -27,16 +28,19 @@ class RunFailed(Exception):
         super().__init__(argv, returncode, stderr)
 
     def reason(self) -> str:
-        """The binary's own error line(s), else the exit status."""
-        lines = [line for line in self.stderr.strip().splitlines() if line.strip()]
-        errors = [line for line in lines if "error" in line.lower()]
-        how = (
-            f"killed by signal {-self.returncode}"
-            if self.returncode < 0
-            else f"exit code {self.returncode}"
-        )
-        tail = (errors or lines)[-1] if lines else ""
-        return f"{how}: {tail}" if tail else how
+        """The exit status and the binary's own error: anyhow's `Error: …`
+        with its `Caused by` chain, or `lkmrl-bag: error: …` (a backtrace,
+        if RUST_BACKTRACE asked for one, is left out), else stderr's last line."""
+        how = f"killed by signal {-self.returncode}" if self.returncode < 0 else f"exit code {self.returncode}"
+        text = self.stderr.split("Stack backtrace:", 1)[0]
+        lines = [line.strip() for line in text.splitlines() if line.strip()]
+        start = next((i for i, line in enumerate(lines) if line.startswith("Error:") or ": error:" in line), None)
+        if start is None:
+            return f"{how}: {lines[-1]}" if lines else how
+        message = [lines[start]] + [
+            re.sub(r"^\d+: ", "", line) for line in lines[start + 1 :] if line != "Caused by:"
+        ]
+        return f"{how}: " + "; ".join(message)
 
     def __str__(self) -> str:
         return f"{Path(self.argv[0]).name} failed ({self.reason()})\n  command: {' '.join(self.argv)}"
