@@ -353,14 +353,19 @@ class TwoNodeCluster:
         ray = Path(sys.executable).with_name("ray")
         base = [str(ray), "start", "--block", "--node-ip-address=127.0.0.1", "--num-cpus=2", "--disable-usage-stats"]
         self.head = subprocess.Popen(
-            base + ["--head", f"--port={self.port}", "--include-dashboard=false",
-                    f"--ray-client-server-port={free_port()}", f"--temp-dir={self.dirs[0]}"],
-            env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+            base + ["--head", f"--port={self.port}", "--include-dashboard=false", f"--temp-dir={self.dirs[0]}"],
+            env=env, stdout=self.log(0), stderr=subprocess.STDOUT, start_new_session=True)
         self.wait_nodes(1)
         self.worker = subprocess.Popen(
             base + [f"--address={self.address}", f"--temp-dir={self.dirs[1]}"],
-            env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+            env=env, stdout=self.log(1), stderr=subprocess.STDOUT, start_new_session=True)
         self.wait_nodes(2)
+
+    def log(self, node: int):
+        return open(Path(self.dirs[node]) / "ray_start.log", "w")
+
+    def logs(self) -> str:
+        return "\n".join((Path(d) / "ray_start.log").read_text()[-2000:] for d in self.dirs)
 
     def alive_nodes(self) -> int:
         code = "import ray; ray.init(address=%r, log_to_driver=False); print(sum(n['Alive'] for n in ray.nodes()))" % self.address
@@ -373,7 +378,7 @@ class TwoNodeCluster:
             if self.alive_nodes() == n:
                 return
             time.sleep(1)
-        raise AssertionError(f"the cluster did not reach {n} live nodes in {timeout} s")
+        raise AssertionError(f"the cluster did not reach {n} live nodes in {timeout} s:\n{self.logs()}")
 
     def worker_pids(self) -> set[int]:
         return set(descendants(self.worker.pid))
