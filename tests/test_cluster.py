@@ -356,13 +356,19 @@ class TwoNodeCluster:
             base + ["--head", f"--port={self.port}", "--include-dashboard=false", f"--temp-dir={self.dirs[0]}"],
             env=env, stdout=self.log(0), stderr=subprocess.STDOUT, start_new_session=True)
         self.wait_nodes(1)
-        self.worker = subprocess.Popen(
-            base + [f"--address={self.address}", f"--temp-dir={self.dirs[1]}"],
-            env=env, stdout=self.log(1), stderr=subprocess.STDOUT, start_new_session=True)
-        self.wait_nodes(2)
+        self.worker_cmd = base + [f"--address={self.address}", f"--temp-dir={self.dirs[1]}"]
+        self.worker = None
+        self.start_worker()
+
+    def start_worker(self) -> None:
+        """(Re)starts the worker node and waits until both nodes are alive."""
+        if self.worker is None or self.worker.poll() is not None or not self.alive_nodes() == 2:
+            self.worker = subprocess.Popen(self.worker_cmd, env=self.env, stdout=self.log(1),
+                                           stderr=subprocess.STDOUT, start_new_session=True)
+            self.wait_nodes(2)
 
     def log(self, node: int):
-        return open(Path(self.dirs[node]) / "ray_start.log", "w")
+        return open(Path(self.dirs[node]) / "ray_start.log", "a")
 
     def logs(self) -> str:
         return "\n".join((Path(d) / "ray_start.log").read_text()[-2000:] for d in self.dirs)
@@ -401,11 +407,18 @@ class TwoNodeCluster:
             shutil.rmtree(d, ignore_errors=True)
 
 
-@pytest.fixture
-def two_nodes(ray_env):
+@pytest.fixture(scope="module")
+def cluster(ray_env):
     c = TwoNodeCluster(ray_env)
     yield c
     c.close()
+
+
+@pytest.fixture
+def two_nodes(cluster):
+    """The two-node cluster with its worker node (re)started."""
+    cluster.start_worker()
+    return cluster
 
 
 def run_and_kill_worker(two_nodes: TwoNodeCluster, args: list, storage: Path, env: dict, min_started: int = 1, midway=None):
