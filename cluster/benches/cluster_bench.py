@@ -130,13 +130,15 @@ def main() -> None:
     p.add_argument("--skip", default="", help="comma list of overhead,fleet,pipeline to skip")
     a = p.parse_args()
     skip = set(a.skip.split(","))
-    out = {}
+    out = {"load_average_start": os.getloadavg()[0]}
     with tempfile.TemporaryDirectory(prefix="lkmrl-cluster-bench-") as tmp:
         work = Path(tmp)
         # Ray's token of this run, not ~/.ray/auth_token.
         (work / "token").write_text(secrets.token_hex(32))
-        os.environ.update(RAY_USAGE_STATS_ENABLED="0", RAY_AUTH_MODE="token", RAY_AUTH_TOKEN_PATH=str(work / "token"))
-        env = dict(os.environ, PYTHONPATH=str(REPO / "cluster"))
+        # The workers of the local instances import lkmrl_cluster from this checkout.
+        os.environ.update(RAY_USAGE_STATS_ENABLED="0", RAY_AUTH_MODE="token", RAY_AUTH_TOKEN_PATH=str(work / "token"),
+                          PYTHONPATH=str(REPO / "cluster"))
+        env = dict(os.environ)
         if "overhead" not in skip:
             o = out["overhead"] = overhead(a.cpus, a.overhead_tasks, a.repeats)
             print(f"| Ray no-op task, {o['cpus']} CPUs | {o['noop_us']:.0f} µs/task |")
@@ -156,6 +158,8 @@ def main() -> None:
             print(f"| pipeline {s['config']} seeds {s['seeds']}: serial | {s['serial_s']:.1f} s (training {s['serial_train_s']:.1f} s) |")
             print(f"| sweep on Ray ({s['cpus']} CPUs) | {s['ray_s']:.1f} s, serial/Ray {s['ratio_serial_over_ray']:.2f}, "
                   f"results identical: {s['results_identical']} |")
+    out["load_average_end"] = os.getloadavg()[0]
+    print(f"load average (1 min) at the start {out['load_average_start']:.1f}, at the end {out['load_average_end']:.1f}")
     print(json.dumps(out))
 
 

@@ -648,8 +648,7 @@ fn evaluate_episode(
         if d.decision.override_reason.is_some_and(|r| r.is_shield()) {
             shield_overrides += 1;
         }
-        if d
-            .decision
+        if d.decision
             .override_reason
             .is_some_and(|r| r.is_assumption_violation())
         {

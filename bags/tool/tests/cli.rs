@@ -137,3 +137,47 @@ fn play_dry_run_and_info_on_bad_files_give_clear_errors() {
         );
     }
 }
+
+#[test]
+fn eval_json_prints_the_report_as_one_line() {
+    let dir = tmp("cli_eval_json");
+    let bag = synth_bag(&dir, "drive", 3, &WriterOptions::default());
+    let models = dir.join("models");
+    write_test_models(&models, 3).unwrap();
+    let out = dir.join("report");
+    let (code, stdout, stderr) = run(&[
+        "eval".as_ref(),
+        bag.as_os_str(),
+        "--json".as_ref(),
+        "--policy".as_ref(),
+        models.join("level1_car").as_os_str(),
+        "--pedestrian-model".as_ref(),
+        models.join("level1_pedestrian").as_os_str(),
+        "--cola-buffer".as_ref(),
+        models.join("cola_buffer.safetensors").as_os_str(),
+        "--max-plots".as_ref(),
+        "0".as_ref(),
+        "-o".as_ref(),
+        out.as_os_str(),
+    ]);
+    assert_eq!(code, 0, "{stderr}");
+    let lines: Vec<&str> = stdout.lines().collect();
+    assert_eq!(lines.len(), 1, "one JSON line: {stdout}");
+    let line: serde_json::Value = serde_json::from_str(lines[0]).unwrap();
+    // The same report as summary.json.
+    let summary: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("summary.json")).unwrap()).unwrap();
+    assert_eq!(line, summary);
+    // Every message of the bag's four topics was read.
+    assert_eq!(
+        line["messages"],
+        BagReader::open(&bag).unwrap().message_count()
+    );
+    let episodes = line["episodes"].as_array().unwrap();
+    assert_eq!(episodes.len(), 3);
+    for e in episodes {
+        // A synthetic level-0 pedestrian keeps within the shield's bounds.
+        assert_eq!(e["assumption_violations"], 0, "{e}");
+        assert!(e["safety_overrides"].as_u64().unwrap() >= e["shield_overrides"].as_u64().unwrap());
+    }
+}
