@@ -114,6 +114,27 @@ def test_statistics_conventions() -> None:
     assert abs(lo - 0.2366) < 1e-4 and abs(hi - 0.7634) < 1e-4
 
 
+def test_an_output_folder_is_kept_only_for_its_own_spec(tmp_path) -> None:
+    """A rerun resumes from a task's files only when they were written for
+    the same spec; a changed configuration starts from an empty folder."""
+    from lkmrl_cluster.engine import Task, claim_output
+
+    out = tmp_path / "seed1"
+    task = Task(id="c/seed1", kind="train", commands=[], num_cpus=1, spec={}, output_dir=str(out))
+    claim_output(task, "spec-a")
+    (out / "level1_pedestrian.json").write_text("{}")
+    claim_output(task, "spec-a")
+    assert (out / "level1_pedestrian.json").exists()
+    claim_output(task, "spec-b")
+    assert not (out / "level1_pedestrian.json").exists() and out.is_dir()
+    # A folder no run of ours wrote is not trusted either.
+    other = tmp_path / "foreign"
+    other.mkdir()
+    (other / "x").write_text("")
+    claim_output(Task(id="f", kind="train", commands=[], num_cpus=1, spec={}, output_dir=str(other)), "spec-a")
+    assert not (other / "x").exists()
+
+
 # ------------------------------------------------------------ sweep
 
 

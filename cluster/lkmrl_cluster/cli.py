@@ -40,7 +40,8 @@ def common(p: argparse.ArgumentParser) -> None:
                    help="folder of lkmrl-train / lkmrl-bag, the same path on every node (default target/release)")
     p.add_argument("--max-retries", type=int, default=3,
                    help="retries of a task after a system failure (worker or node lost); a non-zero exit is never retried")
-    p.add_argument("--fresh", action="store_true", help="ignore the manifest: run every task again")
+    p.add_argument("--fresh", action="store_true",
+                   help="ignore the manifest and the tasks' earlier outputs: run every task again from scratch")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
 

@@ -44,6 +44,10 @@ class Task:
     result_file: str | None = None
     # Folder of the attempt markers (node, pid, start time of each try).
     attempts_dir: str | None = None
+    # The folder the commands write; the driver empties it when it holds
+    # the output of another spec (a changed configuration must not resume
+    # from, or keep, the old one's files).
+    output_dir: str | None = None
 
     def spec_hash(self, dep_hashes: dict[str, str]) -> str:
         blob = json.dumps(
@@ -140,6 +144,7 @@ class Manifest:
         self.results_dir = storage / "results"
         self.results_dir.mkdir(parents=True, exist_ok=True)
         self.done: dict[str, dict] = {}
+        self.fresh = fresh
         if fresh and self.path.exists():
             self.path.unlink()
         if self.path.exists():
@@ -174,6 +179,23 @@ class Manifest:
 
 
 # -------------------------------------------------------- driver loop
+
+SPEC_MARKER = ".lkmrl_cluster_spec"
+
+
+def claim_output(task: Task, spec_hash: str) -> None:
+    """Makes `task.output_dir` this spec's: kept (to resume) when it was
+    written for the same spec, emptied otherwise."""
+    if not task.output_dir:
+        return
+    import shutil
+
+    d = Path(task.output_dir)
+    marker = d / SPEC_MARKER
+    if d.exists() and (not marker.exists() or marker.read_text().strip() != spec_hash):
+        shutil.rmtree(d)
+    d.mkdir(parents=True, exist_ok=True)
+    marker.write_text(spec_hash + "\n")
 
 
 @dataclass
@@ -212,6 +234,11 @@ def run_tasks(
     for t in tasks:  # tasks come in dependency order
         hashes[t.id] = t.spec_hash(hashes)
     outcomes: dict[str, Outcome] = {}
+    if manifest.fresh:
+        # Nothing of an earlier run is kept: outputs are claimed anew.
+        for t in tasks:
+            if t.output_dir and (Path(t.output_dir) / SPEC_MARKER).exists():
+                (Path(t.output_dir) / SPEC_MARKER).unlink()
     for t in tasks:
         prior = manifest.finished(t.id, hashes[t.id])
         if prior is not None and all(outcomes.get(d, Outcome(False, None)).ok for d in t.deps):
@@ -241,6 +268,7 @@ def run_tasks(
                 outcomes[t.id] = Outcome(False, None, f"not run: {failed[0]} failed")
                 bar.update(1)
                 continue
+            claim_output(t, hashes[t.id])
             payload = {
                 "id": t.id,
                 "commands": t.commands,

@@ -73,7 +73,8 @@ def build_tasks(storage: Path, binary: Path, bags: list[Path], eval_args: list[s
     tasks = []
     for bag in bags:
         bid = bag_id(bag)
-        cmd = eval_command(binary, bag, storage / "fleet" / bid, eval_args)
+        out = storage / "fleet" / bid
+        cmd = eval_command(binary, bag, out, eval_args)
         tasks.append(
             Task(
                 id=f"eval/{bid}",
@@ -83,6 +84,7 @@ def build_tasks(storage: Path, binary: Path, bags: list[Path], eval_args: list[s
                 spec={"command": cmd, "bag": bag_identity(bag), "binary": ident},
                 result_stdout_json=True,
                 attempts_dir=str(storage / "attempts" / f"eval__{bid}"),
+                output_dir=str(out),
             )
         )
     return tasks

@@ -185,12 +185,12 @@ def build_tasks(
                     num_cpus=workers,
                     spec={"command": cmd, "config_sha256": cfg_hash, "binary": binary},
                     attempts_dir=str(storage / "attempts" / safe_name(tid)),
+                    output_dir=str(root / f"seed{seed}"),
                 )
             )
             train_ids.append(tid)
         if experiments is not None:
             out = root / "experiments"
-            out.mkdir(parents=True, exist_ok=True)
             cmd = experiments_command(train, cfg, seeds, root, out, experiments)
             tid = f"{c.name}/experiments"
             tasks.append(
@@ -203,6 +203,7 @@ def build_tasks(
                     deps=train_ids,
                     result_file=str(out / "results.json"),
                     attempts_dir=str(storage / "attempts" / safe_name(tid)),
+                    output_dir=str(out),
                 )
             )
     return tasks
