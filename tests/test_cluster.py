@@ -135,6 +135,16 @@ def test_an_output_folder_is_kept_only_for_its_own_spec(tmp_path) -> None:
     assert not (other / "x").exists()
 
 
+def test_fleet_eval_options_after_the_separator_replace_the_defaults() -> None:
+    m = Path("/m")
+    assert fleet.eval_options(m, 0, []) == [
+        "--policy", "/m/level1_car", "--pedestrian-model", "/m/level1_pedestrian",
+        "--cola-buffer", "/m/cola_buffer.safetensors", "--max-plots", "0"]
+    opts = fleet.eval_options(m, 0, ["--policy", "rule", "--no-cola", "--max-plots=3"])
+    assert opts == ["--pedestrian-model", "/m/level1_pedestrian", "--cola-buffer", "/m/cola_buffer.safetensors",
+                    "--policy", "rule", "--no-cola", "--max-plots=3"]
+
+
 # ------------------------------------------------------------ sweep
 
 
@@ -276,8 +286,8 @@ def serial_fleet(folder: Path, out: Path) -> tuple[dict, dict, float]:
     t = time.monotonic()
     for bag in fleet.discover(folder):
         cmd = fleet.eval_command(BAG, bag, out / bag.name, [
-            "--policy", models / "level1_car", "--pedestrian-model", models / "level1_pedestrian",
-            "--cola-buffer", models / "cola_buffer.safetensors", "--max-plots", "0"])
+            "--policy", str(models / "level1_car"), "--pedestrian-model", str(models / "level1_pedestrian"),
+            "--cola-buffer", str(models / "cola_buffer.safetensors"), "--max-plots", "0"])
         proc = run(cmd, check=False)
         if proc.returncode == 0:
             reports[str(bag)] = fleet.comparable(json.loads(proc.stdout.splitlines()[-1]))

@@ -32,8 +32,8 @@ def common(p: argparse.ArgumentParser) -> None:
                    help="output folder of every task, the manifest and the report; on a cluster, "
                         "shared storage mounted at the same path on every node")
     p.add_argument("--address", default=None,
-                   help="Ray cluster to join (host:port, `auto` for the latest `ray start` here, or "
-                        "ray://...); default $RAY_ADDRESS; with neither, a local Ray instance is started")
+                   help="Ray cluster to join (host:port of its head, or `auto` for the latest `ray start` "
+                        "on this machine); default $RAY_ADDRESS; with neither, a local Ray instance is started")
     p.add_argument("--num-cpus", type=int, default=None,
                    help="CPUs of the local Ray instance (default: all); ignored when joining a cluster")
     p.add_argument("--bin-dir", type=Path, default=Path("target/release"),
@@ -126,13 +126,7 @@ def cmd_fleet(a: argparse.Namespace) -> int:
         sys.exit(f"lkmrl_cluster fleet-eval: no bags in {a.bags}")
     storage = a.storage.resolve()
     storage.mkdir(parents=True, exist_ok=True)
-    models = a.models.resolve()
-    eval_args = [
-        "--policy", str(models / "level1_car"),
-        "--pedestrian-model", str(models / "level1_pedestrian"),
-        "--cola-buffer", str(models / "cola_buffer.safetensors"),
-        "--max-plots", str(a.max_plots),
-    ] + a.eval_args  # later options win (clap takes the last)
+    eval_args = fleet.eval_options(a.models.resolve(), a.max_plots, a.eval_args)
     tasks = fleet.build_tasks(storage, bag_bin, bags, eval_args)
     cluster = engine.connect(a.address, a.num_cpus)
     print(f"lkmrl_cluster: {cluster}; {len(tasks)} bags", file=sys.stderr)

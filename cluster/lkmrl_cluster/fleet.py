@@ -63,6 +63,21 @@ def bag_identity(bag: Path) -> list[dict]:
     return [{"path": str(bag), "missing": True}]
 
 
+def eval_options(models: Path, max_plots: int, extra: list[str]) -> list[str]:
+    """The options of every bag's `lkmrl-bag eval`: absolute model paths
+    (a task's working folder is Ray's, on any node) and --max-plots, each
+    unless `extra` (the options after `--`) gives it, since clap refuses an
+    option twice; then `extra`."""
+    defaults = {
+        "--policy": str(models / "level1_car"),
+        "--pedestrian-model": str(models / "level1_pedestrian"),
+        "--cola-buffer": str(models / "cola_buffer.safetensors"),
+        "--max-plots": str(max_plots),
+    }
+    given = {arg.split("=", 1)[0] for arg in extra if arg.startswith("--")}
+    return [x for opt, v in defaults.items() if opt not in given for x in (opt, v)] + list(extra)
+
+
 def eval_command(binary: Path, bag: Path, out: Path, eval_args: list[str]) -> list[str]:
     """The serial command of one bag's task."""
     return [str(binary), "eval", str(bag), "--json", "-o", str(out)] + eval_args
