@@ -19,6 +19,7 @@ import json
 import os
 import sys
 import time
+from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -254,37 +255,47 @@ def run_tasks(
         dynamic_ncols=True,
     )
     pending: dict[Any, str] = {}
-    submitted: set[str] = set(outcomes)
+    # Tasks in submission order; those whose dependencies are not finished
+    # wait aside (few: one experiments task per configuration). At most
+    # `window` tasks are in flight, so that each ray.wait stays small with
+    # 100 000 bags (it is linear in the refs it is given).
+    queue = deque(t for t in tasks if t.id not in outcomes)
+    blocked: list[Task] = []
+    window = max(64, 4 * int(ray.cluster_resources().get("CPU", 1)))
+
+    def start(t: Task) -> None:
+        failed = [d for d in t.deps if not outcomes[d].ok]
+        if failed:
+            outcomes[t.id] = Outcome(False, None, f"not run: {failed[0]} failed")
+            bar.update(1)
+            return
+        claim_output(t, hashes[t.id])
+        payload = {
+            "id": t.id,
+            "commands": t.commands,
+            "result_stdout_json": t.result_stdout_json,
+            "result_file": t.result_file,
+            "attempts_dir": t.attempts_dir,
+        }
+        ref = execute.options(
+            num_cpus=t.num_cpus, max_retries=max_retries, retry_exceptions=False, name=t.id
+        ).remote(payload)
+        pending[ref] = t.id
 
     def submit_ready() -> None:
-        for t in tasks:
-            if t.id in submitted:
-                continue
-            if any(d not in outcomes for d in t.deps):
-                continue
-            failed = [d for d in t.deps if not outcomes[d].ok]
-            submitted.add(t.id)
-            if failed:
-                outcomes[t.id] = Outcome(False, None, f"not run: {failed[0]} failed")
-                bar.update(1)
-                continue
-            claim_output(t, hashes[t.id])
-            payload = {
-                "id": t.id,
-                "commands": t.commands,
-                "result_stdout_json": t.result_stdout_json,
-                "result_file": t.result_file,
-                "attempts_dir": t.attempts_dir,
-            }
-            ref = execute.options(
-                num_cpus=t.num_cpus, max_retries=max_retries, retry_exceptions=False, name=t.id
-            ).remote(payload)
-            pending[ref] = t.id
+        waiting = list(blocked)
+        blocked.clear()
+        for t in waiting:
+            (start if all(d in outcomes for d in t.deps) else blocked.append)(t)
+        while queue and len(pending) < window:
+            t = queue.popleft()
+            (start if all(d in outcomes for d in t.deps) else blocked.append)(t)
 
     failures = 0
     submit_ready()
     while pending:
-        ready, _ = ray.wait(list(pending), num_returns=1)
+        ray.wait(list(pending), num_returns=1)
+        ready, _ = ray.wait(list(pending), num_returns=len(pending), timeout=0)
         for ref in ready:
             tid = pending.pop(ref)
             try:
@@ -297,7 +308,6 @@ def run_tasks(
                 bar.set_postfix(failed=failures)
             bar.update(1)
         submit_ready()
-    submit_ready()  # dependants of the last failures
     bar.close()
     assert set(outcomes) == set(by_id), "every task has an outcome"
     return outcomes
