@@ -279,6 +279,10 @@ pub struct ExperimentsArgs {
     /// Output directory of the reports and plots.
     #[arg(long, default_value = "docs/results")]
     pub out: PathBuf,
+    /// Also write the typed results (every cell's key and figures, the
+    /// tuning) to this JSON file.
+    #[arg(long)]
+    pub json: Option<PathBuf>,
 }
 
 impl ExperimentsArgs {
@@ -362,6 +366,11 @@ pub fn experiments(
         a.out.join("tuning.json"),
         serde_json::to_string_pretty(&tuning)? + "\n",
     )?;
+    if let Some(file) = &a.json {
+        let typed = ex::TypedResults::new(&results, &tuning, &setup.protocol, &a.seeds);
+        std::fs::write(file, serde_json::to_string(&typed)? + "\n")
+            .with_context(|| format!("writing {}", file.display()))?;
+    }
     Ok(())
 }
 

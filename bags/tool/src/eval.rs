@@ -336,6 +336,8 @@ struct Recording {
     beliefs: Vec<(u64, PedestrianBelief)>,
     /// Log time the replay's clock starts at (the first message).
     origin: u64,
+    /// Messages read (of the four lkmrl topics).
+    messages: u64,
 }
 
 fn read_recording(bag_path: &Path) -> Result<Recording> {
@@ -411,6 +413,7 @@ fn read_recording(bag_path: &Path) -> Result<Recording> {
         episodes: ordered,
         beliefs,
         origin: if origin == u64::MAX { 0 } else { origin },
+        messages: index,
     })
 }
 
@@ -523,6 +526,7 @@ pub fn run_cli(bag_path: &Path, o: &EvalCliOptions) -> Result<EvalReport> {
         },
         hypotheses: hypotheses.clone(),
         observations,
+        messages: rec.messages,
         overall_agreement: rate(agreement),
         overall_agreement_ci: interval(agreement),
         overall_belief_accuracy: rate(accuracy),
@@ -658,6 +662,7 @@ struct EpisodeStats {
     recorded_belief_correct: Proportion,
     overrides: u32,
     shield_overrides: u32,
+    assumption_violations: u32,
     recorded_overrides: u32,
     min_clearance: f64,
     min_ttc: Option<f64>,
@@ -690,6 +695,12 @@ impl EpisodeStats {
                 .decision
                 .override_reason
                 .is_some_and(|r| r.is_shield()),
+        );
+        self.assumption_violations += u32::from(
+            s.decision
+                .decision
+                .override_reason
+                .is_some_and(|r| r.is_assumption_violation()),
         );
         if let Some((_, c)) = ep.commands.get(&s.step) {
             let same = Action::from_code(c.action).inspect(|ra| self.recorded[ra.index()] += 1)
@@ -758,6 +769,7 @@ impl EpisodeStats {
             safety_overrides_recorded: self.recorded_overrides,
             shield_overrides: self.shield_overrides,
             safety_overrides: self.overrides,
+            assumption_violations: self.assumption_violations,
             belief_accuracy: rate(self.belief_correct),
             belief_steps: self.belief_correct.n as u32,
             belief_correct_steps: self.belief_correct.k as u32,

@@ -30,6 +30,9 @@ pub struct EpisodeEval {
     pub shield_overrides: u32,
     /// Replayed decisions overridden by the shield or the input gate.
     pub safety_overrides: u32,
+    /// Of the shield's, those made because the pedestrian was seen outside
+    /// the shield's assumed dynamics bounds.
+    pub assumption_violations: u32,
     /// Steps with a replayed belief and a known true model.
     pub belief_steps: u32,
     /// Of those, steps whose most likely replayed hypothesis is the truth.
@@ -66,6 +69,8 @@ pub struct EvalReport {
     pub hypotheses: Vec<String>,
     pub episodes: Vec<EpisodeEval>,
     pub observations: usize,
+    /// Messages read from the bag (its four lkmrl topics).
+    pub messages: u64,
     /// Agreeing steps over compared steps, all episodes pooled, with its
     /// 95 % Wilson interval.
     pub overall_agreement: Option<f64>,
