@@ -2,17 +2,22 @@
 //! action), the safety shield's check alone, the whole decision of the
 //! policy node's core (input gate → network → selection → shield), one
 //! belief update over the four SPEC hypotheses (one a level-1 network), one
-//! COLA update with D = 200.
+//! COLA update with D = 200 — for the paper's single pedestrian, and the
+//! shield, the decision and the per-track beliefs over random streets of
+//! 8 pedestrians and 4 parked vans.
 
-use criterion::{criterion_group, criterion_main, Criterion};
+use criterion::{criterion_group, criterion_main, Criterion, Throughput};
 use lkmrl_agent::test_support::{random_buffer, random_net};
 use lkmrl_agent::{
     ActionSelection, BeliefConfig, BeliefFilter, CarController, CarPolicy, ColaAdapter, ColaConfig,
-    ControllerConfig, GradientDtype, NoBeliefs, PolicyAgent, Shield, ShieldConfig,
+    Combination, ControllerConfig, GradientDtype, NoBeliefs, PolicyAgent, Shield, ShieldConfig,
+    TrackBeliefs, TrackConfig,
 };
+use lkmrl_sim::street::StreetSpec;
 use lkmrl_sim::{
-    run_episode_with, Action, Agent, Env, Level0Car, Level0Pedestrian, Observation, PedestrianType,
-    ScenarioConfig, SceneView, Script, ScriptedPedestrian, SimRng,
+    derive_seed, run_episode_with, Action, Agent, Env, Level0Car, Level0Pedestrian, Observation,
+    PedestrianModel, PedestrianType, ScenarioConfig, Scene, SceneSnapshot, SceneTracker,
+    SceneView, Script, ScriptedPedestrian, SimRng,
 };
 use rand::SeedableRng;
 use std::hint::black_box;
@@ -94,6 +99,76 @@ fn controller(c: &mut Criterion) {
     });
 }
 
+/// The shield alone and the whole shielded decision (no COLA) over the
+/// steps of random streets with 8 pedestrians and 4 parked vans, one of
+/// them hiding a pedestrian who steps out at the phantom speed (see
+/// [`street_stream`]), for both combination rules.
+fn scene(c: &mut Criterion) {
+    let cfg = ScenarioConfig::default();
+    let stream = street_stream(&cfg, 8, 4, true, 24);
+    let s = Shield::new(&cfg, ShieldConfig::default()).unwrap();
+    let mut g = c.benchmark_group("scene_8p4o");
+    let mut i = 0;
+    g.bench_function("shield_check", |b| {
+        b.iter(|| {
+            i = (i + 1) % stream.len();
+            black_box(s.check(black_box(&stream[i].1), Action::Accelerate, &[], None))
+        })
+    });
+    for combination in [Combination::MostRestrictive, Combination::MostCritical] {
+        let mut car = CarController::new(
+            CarPolicy::Network {
+                net: random_net(1),
+                cola: None,
+            },
+            &cfg,
+            ControllerConfig {
+                combination,
+                ..ControllerConfig::default()
+            },
+        )
+        .unwrap();
+        let mut i = 0;
+        g.bench_function(format!("decision_shielded/{}", combination.name()), |b| {
+            b.iter(|| {
+                i = (i + 1) % stream.len();
+                let (step, view) = &stream[i];
+                if *step == 0 {
+                    car.begin_episode(i as u64);
+                }
+                black_box(car.decide(*step, black_box(view), &NoBeliefs))
+            })
+        });
+    }
+    g.finish();
+}
+
+/// One `TrackBeliefs::update` over 8 pedestrians all in view (streets
+/// without vans), i.e. 8 per-track updates of the four SPEC hypotheses
+/// (one a level-1 network); criterion's throughput is per track.
+fn track_beliefs(c: &mut Criterion) {
+    let cfg = ScenarioConfig::default();
+    let stream = street_stream(&cfg, 8, 0, false, 16);
+    assert!(stream.iter().all(|(_, v)| v.pedestrians.len() == 8));
+    let filter = BeliefFilter::standard(&cfg, Some(random_net(2)), BeliefConfig::default()).unwrap();
+    let mut tracks = TrackBeliefs::new(filter, TrackConfig::default());
+    let mut g = c.benchmark_group("belief");
+    g.throughput(Throughput::Elements(8));
+    let mut i = 0;
+    g.bench_function("track_update_8_tracks", |b| {
+        b.iter(|| {
+            i = (i + 1) % stream.len();
+            let (step, view) = &stream[i];
+            if *step == 0 {
+                tracks.reset();
+            }
+            tracks.update(&cfg, *step, black_box(view));
+            black_box(tracks.belief(0).first().copied())
+        })
+    });
+    g.finish();
+}
+
 fn belief(c: &mut Criterion) {
     let cfg = ScenarioConfig::default();
     let mut filter =
@@ -162,6 +237,92 @@ fn dash_stream(episodes: u64) -> Vec<(u32, Observation)> {
     stream(episodes, &mut ScriptedPedestrian::new(Script::Dash, &cfg))
 }
 
+/// `(step, view)` of every step of `streets` random streets
+/// (`lkmrl_sim::street::StreetSpec`, seeds 0, 1, … skipping draws with
+/// fewer than `vans` vans) with `pedestrians` pedestrians, each an
+/// adversary, a uniform walker, a level-0 type, a script or a level-1
+/// network (random weights), driven by the shielded random-network car
+/// (most-restrictive rule, sampled actions); the views are what the car
+/// side sees (hidden pedestrians left out).
+fn street_stream(
+    base: &ScenarioConfig,
+    pedestrians: usize,
+    vans: usize,
+    hidden: bool,
+    streets: usize,
+) -> Vec<(u32, SceneView)> {
+    let mut models = vec![
+        Some(PedestrianModel::Adversary),
+        Some(PedestrianModel::Uniform),
+        Some(PedestrianModel::Level1),
+    ];
+    models.extend(PedestrianType::ALL.map(|t| Some(PedestrianModel::Level0(t))));
+    models.extend(Script::ALL.map(|s| Some(PedestrianModel::Script(s))));
+    let spec = StreetSpec {
+        pedestrians,
+        occluders: vans,
+        hidden,
+        models,
+        ..StreetSpec::default()
+    };
+    let mut car = CarController::new(
+        CarPolicy::Network {
+            net: random_net(1),
+            cola: None,
+        },
+        base,
+        ControllerConfig::default(),
+    )
+    .unwrap();
+    let mut rng = SimRng::seed_from_u64(7);
+    let mut out = Vec::new();
+    let mut played = 0;
+    for seed in 0.. {
+        if played == streets {
+            break;
+        }
+        let cfg = spec.draw(base, seed);
+        if cfg.occluders.len() != vans {
+            continue;
+        }
+        played += 1;
+        let mut scene = Scene::new(&cfg);
+        let mut agents: Vec<Box<dyn Agent + Send>> = scene
+            .pedestrians()
+            .iter()
+            .map(|p| {
+                p.model.and_then(|m| m.agent(&cfg)).unwrap_or_else(|| {
+                    Box::new(PolicyAgent::new(
+                        random_net(2),
+                        "level1",
+                        ActionSelection::Sample,
+                    ))
+                })
+            })
+            .collect();
+        let episode = derive_seed(seed, 1);
+        scene.reset(episode);
+        car.begin_episode(episode);
+        agents.iter_mut().for_each(|a| a.reset());
+        let mut tracker = SceneTracker::new();
+        let mut snapshot = SceneSnapshot::default();
+        let mut actions = vec![Action::Cruise; scene.len()];
+        loop {
+            scene.snapshot_into(0, &mut snapshot);
+            let view = tracker.update(&cfg, &snapshot);
+            out.push((scene.steps(), view.clone()));
+            let d = car.decide(scene.steps(), view, &NoBeliefs);
+            for (k, a) in agents.iter_mut().enumerate() {
+                actions[k] = a.act(&scene.observation(k), &mut rng).action;
+            }
+            if scene.step(d.action, &actions).outcome.is_some() {
+                break;
+            }
+        }
+    }
+    out
+}
+
 fn stream(episodes: u64, ped: &mut dyn Agent) -> Vec<(u32, Observation)> {
     let cfg = ScenarioConfig::default();
     let mut env = Env::new(&cfg);
@@ -178,5 +339,14 @@ fn stream(episodes: u64, ped: &mut dyn Agent) -> Vec<(u32, Observation)> {
     out
 }
 
-criterion_group!(benches, decision, shield, controller, belief, cola);
+criterion_group!(
+    benches,
+    decision,
+    shield,
+    controller,
+    belief,
+    cola,
+    scene,
+    track_beliefs
+);
 criterion_main!(benches);

@@ -12,7 +12,7 @@
 //! measured choice.
 
 use crate::{
-    actor_probabilities, ActionSelection, Beliefs, ColaAdapter, ObservationBounds,
+    actor_probabilities_batch, ActionSelection, Beliefs, ColaAdapter, ObservationBounds,
     ObservationError, PolicyNet, Shield, ShieldConfig, ShieldError, ShieldReason,
 };
 use lkmrl_sim::{
@@ -210,6 +210,8 @@ pub struct CarController {
     cola_rng: SimRng,
     /// Per-pedestrian observations of the current step.
     observations: Vec<Observation>,
+    /// The actor's distribution for each of the candidate observations.
+    probs: Vec<ActionProbs>,
 }
 
 impl CarController {
@@ -233,6 +235,7 @@ impl CarController {
             cola_rng: SimRng::seed_from_u64(config.cola_seed),
             scenario: scenario.clone(),
             observations: Vec::with_capacity(lkmrl_sim::MAX_PEDESTRIANS),
+            probs: Vec::with_capacity(lkmrl_sim::MAX_PEDESTRIANS),
             config,
         })
     }
@@ -391,9 +394,11 @@ impl CarController {
             Combination::MostCritical => &self.observations[focus..=focus],
             Combination::MostRestrictive => &self.observations,
         };
+        self.probs.clear();
+        self.probs.resize(candidates.len(), [0.0; lkmrl_sim::ACTION_COUNT]);
+        actor_probabilities_batch(params, norm, candidates, &mut self.probs);
         let mut best: Option<(ActionProbs, Action)> = None;
-        for o in candidates {
-            let probs = actor_probabilities(params, norm, o);
+        for &probs in &self.probs {
             if !probs.iter().all(|p| p.is_finite()) {
                 return (probs, Action::Decelerate);
             }

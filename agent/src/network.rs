@@ -163,6 +163,112 @@ pub fn actor_probabilities(
     softmax(&actor_logits(actor, norm, observation))
 }
 
+/// Observations [`actor_probabilities_batch`] evaluates side by side.
+pub const LANES: usize = 8;
+
+/// One value per lane.
+type Lanes = [f32; LANES];
+
+/// [`dense`] for `LANES` inputs side by side (`x[i][lane]`), each lane
+/// bit for bit what `dense` gives: nalgebra's dot product (`dotx` in its
+/// `blas.rs`) sums the products in eight partial sums over whole blocks of
+/// eight, folds them as `(0 + 4) + (1 + 5) + …`, then adds the rest in
+/// order; the same operations are done here in the same order per lane,
+/// with the lanes in the innermost loop so that they run as SIMD.
+#[inline]
+fn dense_lanes<const IN: usize, const OUT: usize>(
+    params: &[f32],
+    weight: &ParamTensor,
+    bias: &ParamTensor,
+    x: &[Lanes; IN],
+    relu_after: bool,
+) -> [Lanes; OUT] {
+    let w = weight.of(params);
+    let b = bias.of(params);
+    let blocks = IN / 8 * 8;
+    let mut y = [[0.0; LANES]; OUT];
+    for (j, out) in y.iter_mut().enumerate() {
+        let row: &[f32; IN] = w[j * IN..(j + 1) * IN].try_into().expect("weight row");
+        let mut acc = [[0.0f32; LANES]; 8];
+        for block in (0..blocks).step_by(8) {
+            for (k, a) in acc.iter_mut().enumerate() {
+                let (wi, xi) = (row[block + k], &x[block + k]);
+                for lane in 0..LANES {
+                    a[lane] += wi * xi[lane];
+                }
+            }
+        }
+        let mut res = [0.0f32; LANES];
+        for k in 0..4 {
+            for lane in 0..LANES {
+                res[lane] += acc[k][lane] + acc[k + 4][lane];
+            }
+        }
+        for i in blocks..IN {
+            for lane in 0..LANES {
+                res[lane] += row[i] * x[i][lane];
+            }
+        }
+        for lane in 0..LANES {
+            let v = res[lane] + b[j];
+            out[lane] = if relu_after { relu(v) } else { v };
+        }
+    }
+    y
+}
+
+/// [`actor_probabilities`] of each of `observations` into `out` (the same
+/// length), bit for bit: up to [`LANES`] at a time side by side, a lone one
+/// alone. Panics if `actor` is not [`ACTOR_PARAMS`] long or the lengths
+/// differ.
+pub fn actor_probabilities_batch(
+    actor: &[f32],
+    norm: &Normalization,
+    observations: &[Observation],
+    out: &mut [ActionProbs],
+) {
+    assert_eq!(actor.len(), ACTOR_PARAMS, "actor parameter vector length");
+    assert_eq!(observations.len(), out.len(), "one output per observation");
+    for (obs, probs) in observations.chunks(LANES).zip(out.chunks_mut(LANES)) {
+        if let [o] = obs {
+            probs[0] = actor_probabilities(actor, norm, o);
+            continue;
+        }
+        let mut x = [[0.0; LANES]; INPUTS];
+        for (lane, o) in obs.iter().enumerate() {
+            let v = norm.apply(o);
+            for (i, xi) in x.iter_mut().enumerate() {
+                xi[lane] = v[i];
+            }
+        }
+        let l = &ACTOR_LAYOUT;
+        let h1: [Lanes; HIDDEN1] = dense_lanes(
+            actor,
+            &l[slot::FC1_WEIGHT],
+            &l[slot::FC1_BIAS],
+            &x,
+            true,
+        );
+        let h2: [Lanes; HIDDEN2] = dense_lanes(
+            actor,
+            &l[slot::FC2_WEIGHT],
+            &l[slot::FC2_BIAS],
+            &h1,
+            true,
+        );
+        let logits: [Lanes; ACTIONS] = dense_lanes(
+            actor,
+            &l[slot::OUT_WEIGHT],
+            &l[slot::OUT_BIAS],
+            &h2,
+            false,
+        );
+        for (lane, p) in probs.iter_mut().enumerate() {
+            *p = softmax(&logits.map(|z| z[lane]));
+        }
+    }
+}
+
 /// Actor and critic parameters (flat, [`crate::layout`] order) with their
 /// input normalisation.
 #[derive(Debug, Clone, PartialEq)]

@@ -432,16 +432,14 @@ impl Shield {
             };
         }
         let car = self.car(view);
-        let reach = match self.reach(view) {
-            Ok(r) => r,
-            Err(v) => {
-                return ShieldVerdict {
-                    action: Action::Decelerate,
-                    plan: None,
-                    reason: Some(ShieldReason::AssumptionViolation(v)),
-                }
-            }
-        };
+        let mut reach = ReachSet::new();
+        if let Err(v) = self.reach(view, &mut reach) {
+            return ShieldVerdict {
+                action: Action::Decelerate,
+                plan: None,
+                reason: Some(ShieldReason::AssumptionViolation(v)),
+            };
+        }
         let peds = reach.as_slice();
         if let Some(plan) = self.envelope.admits_all(&car, peds, proposed, held) {
             return ShieldVerdict {
@@ -478,9 +476,9 @@ impl Shield {
     }
 
     /// Everyone the car must keep clear of now: the pedestrians seen, those
-    /// remembered but unseen, and the phantoms behind the occluders.
-    pub fn reach(&self, view: &SceneView) -> Result<ReachSet, AssumptionViolation> {
-        let mut set = ReachSet::new();
+    /// remembered but unseen, and the phantoms behind the occluders, added
+    /// to `set` (filled in place: the set is a few kilobytes).
+    pub fn reach(&self, view: &SceneView, set: &mut ReachSet) -> Result<(), AssumptionViolation> {
         let too_many = |seen| AssumptionViolation::TooMany {
             seen,
             capacity: MAX_REACH,
@@ -498,7 +496,7 @@ impl Shield {
             }
         }
         set.add_phantoms(&self.envelope, view, &self.phantoms);
-        Ok(set)
+        Ok(())
     }
 
     /// Updates the memory to `step`: seen pedestrians as they are now,

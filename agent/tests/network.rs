@@ -190,3 +190,38 @@ fn sampling_follows_the_probabilities() {
         assert!((*c as f64 / n as f64 - f64::from(p)).abs() < 5.0 * sd + 1e-3);
     }
 }
+
+/// The side-by-side forward pass gives each observation bit for bit what
+/// the one-at-a-time pass gives: 1 to 19 observations (full and partial
+/// groups of `LANES`, a lone leftover), random weights, observations spread
+/// over ±50 so that ReLUs switch both ways.
+#[test]
+fn batched_actor_matches_one_at_a_time_bit_for_bit() {
+    use lkmrl_agent::actor_probabilities_batch;
+    use lkmrl_agent::test_support::random_net;
+    use rand::Rng;
+    let mut rng = SimRng::seed_from_u64(11);
+    for seed in 0..4 {
+        let net = random_net(seed);
+        for n in 1..=19 {
+            let observations: Vec<[f32; 12]> = (0..n)
+                .map(|_| std::array::from_fn(|_| rng.random_range(-50.0..50.0)))
+                .collect();
+            let mut batched = vec![[f32::NAN; 3]; n];
+            actor_probabilities_batch(
+                net.actor_params(),
+                net.normalization(),
+                &observations,
+                &mut batched,
+            );
+            for (o, b) in observations.iter().zip(&batched) {
+                let one = net.probabilities(o);
+                assert_eq!(
+                    one.map(f32::to_bits),
+                    b.map(f32::to_bits),
+                    "seed {seed}, {n} observations, {o:?}"
+                );
+            }
+        }
+    }
+}

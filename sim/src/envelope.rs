@@ -152,8 +152,11 @@ pub struct CarPoint {
     pub speed: f32,
 }
 
-/// Where a pedestrian's conflict with the car lies.
+/// Where a pedestrian's conflict with the car lies. (`repr(u32)`: the
+/// first variant's tag is 0, so `PLACEHOLDER` is all zero bits and an
+/// array of it is set up as one memset.)
 #[derive(Debug, Clone, Copy, PartialEq)]
+#[repr(u32)]
 enum Geometry {
     /// On a crossing: the car's zone, the band and the curbs along its line.
     Crossing {
@@ -282,14 +285,19 @@ impl ReachSet {
     }
 }
 
+/// Fills the unused slots of a [`ReachSet`]; never read.
 const PLACEHOLDER: PedReach = PedReach {
     lo: 0.0,
     hi: 0.0,
     v_lo: 0.0,
     v_hi: 0.0,
-    geometry: Geometry::Along {
-        sign: 1.0,
-        zone_half: 0.0,
+    geometry: Geometry::Crossing {
+        zone_lo: 0.0,
+        zone_hi: 0.0,
+        band_lo: 0.0,
+        band_hi: 0.0,
+        start: 0.0,
+        goal: 0.0,
     },
 };
 
@@ -551,20 +559,14 @@ impl Envelope {
         action: Action,
         held: &[Action],
     ) -> Option<Plan> {
-        let mut open = [PLACEHOLDER; MAX_REACH];
-        let mut n = 0;
-        for p in peds.iter().take(MAX_REACH) {
-            if !self.settled(car, p) {
-                open[n] = *p;
-                n += 1;
-            }
-        }
-        if n == 0 {
+        let peds = &peds[..peds.len().min(MAX_REACH)];
+        if peds.iter().all(|p| self.settled(car, p)) {
             return Some(Plan::Stop);
         }
-        [Plan::Stop, Plan::Clear]
-            .into_iter()
-            .find(|&plan| self.plan_is_safe(car, &open[..n], action, held, plan))
+        [Plan::Stop, Plan::Clear].into_iter().find(|&plan| {
+            peds.iter()
+                .all(|p| self.settled(car, p) || self.plan_is_safe(car, p, action, held, plan))
+        })
     }
 
     /// [`fallback`](Envelope::fallback) for a whole scene.
@@ -662,14 +664,18 @@ impl Envelope {
         (lo, hi)
     }
 
-    /// Steps the car and every open pedestrian together; a pedestrian is
-    /// closed once the car is past its zone for good, or (braking) when the
-    /// car will stop before it. Any step with the car in a conflict of a
-    /// pedestrian that can be there fails the plan.
+    /// True when `plan` keeps the car clear of pedestrian `ped`: steps the
+    /// car and the pedestrian's box together until the car is past its zone
+    /// for good, or (braking) will stop before it. Any step with the car in
+    /// a conflict of a pedestrian that can be there fails the plan. The
+    /// car's path does not depend on the pedestrians, nor one pedestrian's
+    /// box on another's, so a plan keeps a whole scene clear when it keeps
+    /// each of its pedestrians clear (one at a time: the car and one box
+    /// stay in registers).
     fn plan_is_safe(
         &self,
         start: &CarPoint,
-        peds: &[PedReach],
+        ped: &PedReach,
         action: Action,
         held: &[Action],
         plan: Plan,
@@ -680,9 +686,7 @@ impl Envelope {
             v_lo: start.speed,
             v_hi: start.speed,
         };
-        let mut open = [PLACEHOLDER; MAX_REACH];
-        let mut n = peds.len().min(MAX_REACH);
-        open[..n].copy_from_slice(&peds[..n]);
+        let mut p = *ped;
         // After step `held.len()` only the plan's action is applied.
         let committed = held.len();
         let stops = self.car_min_speed <= 0.0;
@@ -690,34 +694,24 @@ impl Envelope {
             let (a_lo, a_hi) = self.accel_range(i, action, held, plan);
             car = self.step_car(car, a_lo, a_hi);
             let braking_only = plan == Plan::Stop && i >= committed && stops;
+            p = self.step_ped(p);
+            if self.in_conflict(&car, &p) {
+                return false;
+            }
             // Continuous braking from the farthest state bounds the discrete
             // stop point from above (the speed drops before each move).
             let stop_x = car.x_hi + car.v_hi * car.v_hi / (2.0 * self.car_braking);
-            let mut k = 0;
-            while k < n {
-                let p = self.step_ped(open[k]);
-                if self.in_conflict(&car, &p) {
-                    return false;
+            let (zone_lo, zone_hi) = p.zone();
+            let closed = match p.geometry {
+                Geometry::Crossing { .. } => {
+                    car.x_lo > zone_hi || (braking_only && stop_x < zone_lo)
                 }
-                let (zone_lo, zone_hi) = p.zone();
-                let closed = match p.geometry {
-                    Geometry::Crossing { .. } => {
-                        car.x_lo > zone_hi || (braking_only && stop_x < zone_lo)
-                    }
-                    Geometry::Along { sign, .. } => {
-                        (car.x_lo > zone_hi && (sign < 0.0 || car.v_lo >= self.ped_max_speed))
-                            || (braking_only && sign > 0.0 && stop_x < zone_lo)
-                    }
-                };
-                if closed {
-                    n -= 1;
-                    open[k] = open[n];
-                } else {
-                    open[k] = p;
-                    k += 1;
+                Geometry::Along { sign, .. } => {
+                    (car.x_lo > zone_hi && (sign < 0.0 || car.v_lo >= self.ped_max_speed))
+                        || (braking_only && sign > 0.0 && stop_x < zone_lo)
                 }
-            }
-            if n == 0 {
+            };
+            if closed {
                 return true;
             }
             if braking_only && car.v_hi <= self.car_min_speed {
