@@ -16,8 +16,8 @@ use lkmrl_agent::{
 use lkmrl_sim::street::StreetSpec;
 use lkmrl_sim::{
     derive_seed, run_episode_with, Action, Agent, Env, Level0Car, Level0Pedestrian, Observation,
-    PedestrianModel, PedestrianType, ScenarioConfig, Scene, SceneSnapshot, SceneTracker,
-    SceneView, Script, ScriptedPedestrian, SimRng,
+    PedestrianModel, PedestrianType, ScenarioConfig, Scene, SceneSnapshot, SceneTracker, SceneView,
+    Script, ScriptedPedestrian, SimRng,
 };
 use rand::SeedableRng;
 use std::hint::black_box;
@@ -150,7 +150,8 @@ fn track_beliefs(c: &mut Criterion) {
     let cfg = ScenarioConfig::default();
     let stream = street_stream(&cfg, 8, 0, false, 16);
     assert!(stream.iter().all(|(_, v)| v.pedestrians.len() == 8));
-    let filter = BeliefFilter::standard(&cfg, Some(random_net(2)), BeliefConfig::default()).unwrap();
+    let filter =
+        BeliefFilter::standard(&cfg, Some(random_net(2)), BeliefConfig::default()).unwrap();
     let mut tracks = TrackBeliefs::new(filter, TrackConfig::default());
     let mut g = c.benchmark_group("belief");
     g.throughput(Throughput::Elements(8));

@@ -395,7 +395,8 @@ impl CarController {
             Combination::MostRestrictive => &self.observations,
         };
         self.probs.clear();
-        self.probs.resize(candidates.len(), [0.0; lkmrl_sim::ACTION_COUNT]);
+        self.probs
+            .resize(candidates.len(), [0.0; lkmrl_sim::ACTION_COUNT]);
         actor_probabilities_batch(params, norm, candidates, &mut self.probs);
         let mut best: Option<(ActionProbs, Action)> = None;
         for &probs in &self.probs {

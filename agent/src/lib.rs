@@ -49,7 +49,8 @@ pub use model_file::{
     MODEL_FORMAT, MODEL_FORMAT_VERSION,
 };
 pub use network::{
-    actor_logits, actor_probabilities, actor_probabilities_batch, softmax, NetworkError, Normalization, PolicyNet,
+    actor_logits, actor_probabilities, actor_probabilities_batch, softmax, NetworkError,
+    Normalization, PolicyNet,
 };
 pub use observation::{
     validate_observation, ObservationBounds, ObservationError, OBSERVATION_NAMES,

@@ -242,27 +242,12 @@ pub fn actor_probabilities_batch(
             }
         }
         let l = &ACTOR_LAYOUT;
-        let h1: [Lanes; HIDDEN1] = dense_lanes(
-            actor,
-            &l[slot::FC1_WEIGHT],
-            &l[slot::FC1_BIAS],
-            &x,
-            true,
-        );
-        let h2: [Lanes; HIDDEN2] = dense_lanes(
-            actor,
-            &l[slot::FC2_WEIGHT],
-            &l[slot::FC2_BIAS],
-            &h1,
-            true,
-        );
-        let logits: [Lanes; ACTIONS] = dense_lanes(
-            actor,
-            &l[slot::OUT_WEIGHT],
-            &l[slot::OUT_BIAS],
-            &h2,
-            false,
-        );
+        let h1: [Lanes; HIDDEN1] =
+            dense_lanes(actor, &l[slot::FC1_WEIGHT], &l[slot::FC1_BIAS], &x, true);
+        let h2: [Lanes; HIDDEN2] =
+            dense_lanes(actor, &l[slot::FC2_WEIGHT], &l[slot::FC2_BIAS], &h1, true);
+        let logits: [Lanes; ACTIONS] =
+            dense_lanes(actor, &l[slot::OUT_WEIGHT], &l[slot::OUT_BIAS], &h2, false);
         for (lane, p) in probs.iter_mut().enumerate() {
             *p = softmax(&logits.map(|z| z[lane]));
         }
