@@ -69,7 +69,7 @@ pub trait SceneCar {
 
 /// The deterministic choice `action` as a [`Decision`], drawn like any
 /// other so every car consumes its random stream alike.
-fn scripted(action: Action, rng: &mut SimRng) -> Decision {
+pub(crate) fn scripted(action: Action, rng: &mut SimRng) -> Decision {
     let probs = one_hot(action);
     Decision {
         action: sample_action(&probs, rng),

@@ -2,6 +2,7 @@
 //! spec's values as defaults. Files are YAML; missing fields take defaults,
 //! unknown fields are refused (a typo must not silently become a default).
 
+use crate::protocol::ProtocolTest;
 use crate::scene::{Curb, Motion, MAX_OCCLUDERS, MAX_PEDESTRIANS};
 use crate::{PedestrianType, Script};
 use serde::{Deserialize, Serialize};
@@ -31,6 +32,20 @@ pub enum ConfigError {
     },
 }
 
+impl ConfigError {
+    /// The same refusal, saying which file it came from.
+    pub fn in_file(self, origin: &str) -> Self {
+        match self {
+            ConfigError::Invalid { field, reason, .. } => ConfigError::Invalid {
+                origin: format!(" ({origin})"),
+                field,
+                reason,
+            },
+            other => other,
+        }
+    }
+}
+
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct ScenarioConfig {
@@ -52,6 +67,10 @@ pub struct ScenarioConfig {
     /// Parked vehicles beside the lane that hide pedestrians.
     #[serde(skip_serializing_if = "Vec::is_empty")]
     pub occluders: Vec<OccluderSpec>,
+    /// The protocol test this file encodes (`scenarios/*.yaml`); a concrete
+    /// scene per test speed comes from [`ScenarioConfig::at_test_speed`].
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub test: Option<ProtocolTest>,
 }
 
 /// Who a pedestrian of a scene is: its behaviour, by the names used in
@@ -178,7 +197,9 @@ pub struct PedestrianSpec {
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub model: Option<PedestrianModel>,
     /// `{crossing: {x, from: near|far}}` or
-    /// `{along: {x, y, direction: with_traffic|against_traffic}}`.
+    /// `{along: {x, y, direction: with_traffic|against_traffic}}` (a
+    /// one-key map, as documented, not a YAML tag).
+    #[serde(with = "serde_yaml::with::singleton_map")]
     pub motion: Motion,
     /// Start delay, s; omitted: drawn from `U(0, pedestrian.start_delay_max)`.
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -335,6 +356,7 @@ impl Default for ScenarioConfig {
             pedestrian_reward: PedestrianReward::default(),
             pedestrians: Vec::new(),
             occluders: Vec::new(),
+            test: None,
         }
     }
 }
@@ -425,7 +447,7 @@ impl Default for PedestrianReward {
     }
 }
 
-fn check(
+pub(crate) fn check(
     ok: bool,
     field: impl Into<Cow<'static, str>>,
     reason: impl Into<String>,
@@ -465,14 +487,7 @@ impl ScenarioConfig {
                 origin: origin.to_string(),
                 source,
             })?;
-        cfg.validate().map_err(|e| match e {
-            ConfigError::Invalid { field, reason, .. } => ConfigError::Invalid {
-                origin: format!(" ({origin})"),
-                field,
-                reason,
-            },
-            other => other,
-        })?;
+        cfg.validate().map_err(|e| e.in_file(origin))?;
         Ok(cfg)
     }
 
@@ -617,7 +632,8 @@ impl ScenarioConfig {
         ] {
             finite(value, field)?;
         }
-        self.validate_scene()
+        self.validate_scene()?;
+        self.validate_protocol()
     }
 }
 

@@ -20,10 +20,12 @@ mod action;
 mod adversary;
 mod agents;
 pub mod alloc_count;
+pub mod autoware_car;
 mod batch;
 mod config;
 mod env;
 mod envelope;
+pub mod protocol;
 mod runner;
 pub mod scene;
 mod seed;
@@ -37,6 +39,7 @@ pub use agents::{
     one_hot, Agent, Decision, Level0Car, Level0Pedestrian, PedestrianType, RuleCar, RuleCarConfig,
     SceneCar, Walker,
 };
+pub use autoware_car::{AutowareStyleCar, AutowareStyleConfig};
 pub use batch::{BatchEnv, BatchStep};
 pub use config::{
     CarConfig, CarReward, ConfigError, Level0Config, OccluderSpec, PedestrianConfig,
@@ -51,6 +54,7 @@ pub use envelope::{
     CarPoint, Envelope, EnvelopeState, PedReach, PhantomBounds, Plan, ReachSet, MAX_LATENCY_STEPS,
     MAX_REACH,
 };
+pub use protocol::{ImpactLimit, NominalImpact, ProtocolTest};
 pub use runner::{run_episode, run_episode_with, EpisodeSummary, StepRecord};
 pub use scene::{
     CarState, Curb, Direction, Motion, Occluder, PedestrianState, Scene, ScenePedestrian,

@@ -1,0 +1,35 @@
+# CPNA-25: Car-to-Pedestrian Nearside Adult, impact at 25 % of the car's width.
+# Source: Euro NCAP Test Protocol – AEB/LSS VRU systems v4.5.1 (February 2024), scenario CPNA-25;
+# parameters as encoded in vectorgrp/OSC-NCAP-scenarios, OpenSCENARIO/NCAP/AEB_VRU_2023/NCAP_AEB_VRU_CPNA_2023.xosc and Variations/NCAP_AEB_VRU_CPNA-25_Variation_2023.xosc (adult, 5 km/h, 4 m lateral start, 1 m to reach its speed, 10-60 km/h).
+# Encoding version 1 (see `test.version`); the rules are in docs/protocol.md.
+test:
+  name: CPNA-25
+  version: 1
+  source: "Euro NCAP Test Protocol – AEB/LSS VRU systems v4.5.1 (February 2024), CPNA-25"
+  speeds_kmh: [10, 15, 20, 25, 30, 35, 40, 45, 50, 55, 60]
+  impact_share: 0.25
+  lead_time_s: 2.0
+dt: 0.05
+horizon: 2400           # 120 s
+car:
+  # The test car (docs/protocol.md, "The test car"): the SPEC's body, a top
+  # speed above every test speed, AEB-strength full braking.
+  length: 4.5
+  width: 1.8
+  lane_center_y: -1.75
+  start_x: 0.0
+  destination_x: 180.0
+  min_speed: 0.0
+  max_speed: 22.5       # m/s (81 km/h)
+  acceleration: 2.5     # m/s²
+  braking: 9.0          # m/s², full braking
+  # initial_speed_min/max: set to the test speed for each run
+pedestrian:
+  crossing_x: 150.0     # the networks' frame: 30 m before the destination (docs/protocol.md)
+  start_y: -5.75
+  goal_y: 5.0
+  acceleration: 1.0
+  start_delay_max: 0.0
+pedestrians:
+  - model: walk_5kmh
+    motion: {crossing: {x: 120.0, from: near}}
