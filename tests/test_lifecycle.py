@@ -37,14 +37,14 @@ import time
 from pathlib import Path
 
 import pytest
-from conftest import NodeProcess, Rclpy, cargo_executable, next_domain_id
+from conftest import NodeProcess, Rclpy, cargo_executable, next_domain_id, publish_stream
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from lifecycle_msgs.msg import State, Transition, TransitionDescription, TransitionEvent
 from lifecycle_msgs.srv import ChangeState, GetAvailableStates, GetAvailableTransitions, GetState
 from lkmrl_msgs.msg import ControlCommand, Observation, PedestrianBelief
 from rclpy.serialization import deserialize_message, serialize_message
-from test_nodes import T_BELIEF, T_CMD, T_OBS, approach_stream, make_obs
+from test_nodes import T_BELIEF, T_CMD, T_OBS, approach_stream
 
 POLICY = "/lkmrl/policy"
 INFERENCE = "/lkmrl/inference"
@@ -317,10 +317,8 @@ def test_inactive_nodes_publish_nothing_until_activated(node_procs, ros, domain_
     policy_ready(ros, pub, readers=2)
     far = [(1, k, v) for _, k, v in approach_stream(1, 2.0, 8.0, 200, -5.0, 0.0)]
 
-    def publish(frm: int, to: int) -> None:
-        for e, k, v in far[frm:to]:
-            pub.publish(make_obs(e, k, v))
-            time.sleep(0.01)
+    def publish(frm: int, to: int, answers=()) -> None:
+        publish_stream(ros, pub, far[frm:to], period=0.01, answers=answers)
 
     # Unconfigured: a second of observations, no belief, no command.
     publish(0, 60)
@@ -340,7 +338,7 @@ def test_inactive_nodes_publish_nothing_until_activated(node_procs, ros, domain_
     policy.wait_log(r"node (unconfigured|inactive): ignoring observations, publishing no commands")
     # Active: every further observation gets a belief and a command.
     assert lc_inference.change(Transition.TRANSITION_ACTIVATE) and lc_policy.change(Transition.TRANSITION_ACTIVATE)
-    publish(100, 140)
+    publish(100, 140, answers=(T_CMD, T_BELIEF))
     ros.wait_for(lambda: len(cmds) >= 40 and len(beliefs) >= 40, 10, "40 commands and beliefs")
     assert sorted(c.step for c in ros.messages(T_CMD)) == list(range(100, 140))
     wait_status(ros, "lkmrl_policy: lifecycle", lambda s: s.level == OK, 5, "policy lifecycle OK")
@@ -349,7 +347,7 @@ def test_inactive_nodes_publish_nothing_until_activated(node_procs, ros, domain_
     # Deactivated policy: commands stop, beliefs go on.
     assert lc_policy.change(Transition.TRANSITION_DEACTIVATE)
     n_cmds, n_beliefs = len(cmds), len(beliefs)
-    publish(140, 180)
+    publish(140, 180, answers=(T_BELIEF,))
     ros.wait_for(lambda: len(beliefs) >= n_beliefs + 40, 10, "beliefs while the policy is inactive")
     time.sleep(0.3)
     assert len(cmds) == n_cmds, "an inactive policy sent commands"
@@ -416,9 +414,7 @@ def test_diagnostics_stale_belief_shield_and_assumption_violation(node_procs, ro
     assert hw.hardware_id == POLICY and hw.level == OK and hw.message.startswith("idle")
 
     def send(items):
-        for e, k, v in items:
-            pub.publish(make_obs(e, k, v))
-            time.sleep(0.01)
+        publish_stream(ros, pub, items, period=0.01, answers=(T_CMD,))
 
     # Stale belief: past max_belief_lag_steps on the uniform prior.
     send(approach_stream(1, 2.0, 8.0, 30, -5.0, 0.0))
@@ -463,7 +459,18 @@ def test_diagnostics_stale_belief_shield_and_assumption_violation(node_procs, ro
                 "5 violations in total, counted as shield overrides too")
     # Latency and deadlines were measured on every command; COLA counted.
     lat = wait_status(ros, "lkmrl_policy: decision latency", lambda s: values(s)["samples"] != "0", 5, "latency")
-    assert lat.level in (OK, WARN) and float(values(lat)["p99_us"]) >= float(values(lat)["p50_us"]) > 0
+    lv = values(lat)
+    p50, p99, warn_us = float(lv["p50_us"]), float(lv["p99_us"]), 1000 * float(lv["p99_warn_ms"])
+    assert p99 >= p50 > 0 and float(lv["max_us"]) >= p99
+    # The level follows the threshold it reports (WARN above it, OK at or
+    # below; nodes/tests/logic.rs drives both), the message its figures
+    # (rounded to whole µs there, to 0.1 µs in the values).
+    if p99 > warn_us:
+        m = re.fullmatch(r"p99 (\d+) us above ([\d.]+) ms", lat.message)
+        assert lat.level == WARN and m and abs(int(m[1]) - p99) <= 1 and float(m[2]) == warn_us / 1000, lat
+    else:
+        m = re.fullmatch(r"p50 (\d+) us, p99 (\d+) us", lat.message)
+        assert lat.level == OK and m and abs(int(m[1]) - p50) <= 1 and abs(int(m[2]) - p99) <= 1, lat
     cola_updates = sum(max(c.cola_updates for c in ros.messages(T_CMD) if c.episode_id == e) for e in (1, 3, 4))
     assert cola_updates > 0
     cola = wait_status(ros, "lkmrl_policy: cola", lambda s: values(s)["updates_total"] == str(cola_updates), 5,

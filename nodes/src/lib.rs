@@ -2,7 +2,8 @@
 //! nodes (and the bags tools) share.
 //!
 //! - [`ros`]: DDS participant (`ROS_DOMAIN_ID`, loopback-only), nodes, the
-//!   four topics and their QoS, publishing;
+//!   four topics and their QoS, publishing; [`security`]: DDS Security from
+//!   `ROS_SECURITY_*` and the enclave (SROS2 keystore);
 //! - [`params`]: ROS 2 parameter files (`--params-file`) and `-p` overrides
 //!   into serde structs; [`config`]: the nodes' parameter structs;
 //! - [`cli`]: the options every node takes (and `--ros-args` translation);
@@ -10,6 +11,7 @@
 //! - [`runtime`]: start-up of a node binary;
 //! - [`sim_core`], [`inference_core`], [`policy_core`]: the node logic
 //!   without DDS; [`step_order`]: duplicate / out-of-order messages;
+//!   [`newest_first`]: the newest observation per episode under load;
 //!   [`report`]: the simulator's episode lines and summary;
 //! - [`lifecycle`]: the managed-node state machine without DDS, and
 //!   [`managed`]: its lifecycle services and `transition_event` topic;
@@ -26,11 +28,13 @@ pub mod lifecycle;
 pub mod logging;
 pub mod managed;
 pub mod models;
+pub mod newest_first;
 pub mod params;
 pub mod policy_core;
 pub mod report;
 pub mod ros;
 pub mod runtime;
+pub mod security;
 pub mod shutdown;
 pub mod sim_core;
 pub mod step_order;

@@ -1,7 +1,7 @@
 //! ROS 2 plumbing on ros2-client/rustdds shared by the nodes and the bags
 //! tools: the DDS participant (domain from `ROS_DOMAIN_ID`, optional
-//! loopback-only), node creation, the four topics with their QoS, and
-//! publishing helpers.
+//! loopback-only, DDS Security from `ROS_SECURITY_*` and the enclave),
+//! node creation, the four topics with their QoS, and publishing helpers.
 //!
 //! Facts this relies on (see `docs/nodes.md`):
 //! - ros2-client's `Context::new()` ignores `ROS_DOMAIN_ID`: we build the
@@ -12,6 +12,7 @@
 //!   BEST_EFFORT) are not rclpy's: every topic here uses [`topic_qos`]
 //!   (RELIABLE, VOLATILE, KEEP_LAST depth), the rclpy default profile.
 
+use crate::security::{SecurityPlan, SecurityRequest};
 use lkmrl_msgs::RosMessage;
 use ros2_client::{
     dds::rustdds::{DomainParticipant, DomainParticipantBuilder},
@@ -115,11 +116,10 @@ pub fn fully_qualified(namespace: &str, name: &str) -> String {
     }
 }
 
-/// The QoS of every lkmrl topic, writers and readers alike: RELIABLE
-/// (blocking up to 100 ms when the send window is full), VOLATILE, KEEP_LAST
-/// `depth` — exactly rclpy's default profile (`qos_profile_default`, depth
-/// 10), so `ros2 topic echo`, rclpy nodes and `ros2 bag record` match in
-/// both directions.
+/// The QoS of every lkmrl topic, writers and readers alike: RELIABLE,
+/// VOLATILE, KEEP_LAST `depth` — exactly rclpy's default profile
+/// (`qos_profile_default`, depth 10), so `ros2 topic echo`, rclpy nodes and
+/// `ros2 bag record` match in both directions.
 ///
 /// - RELIABLE: the lock-step simulator waits for the command of each step
 ///   and the final `episode_status` must arrive; a BEST_EFFORT writer would
@@ -128,7 +128,10 @@ pub fn fully_qualified(namespace: &str, name: &str) -> String {
 ///   a TRANSIENT_LOCAL reader does not match a VOLATILE writer, whereas a
 ///   VOLATILE reader matches either.
 /// - KEEP_LAST 10: a consumer that stalls for half a second (10 steps at
-///   20 Hz) still gets every sample; beyond that the newest win.
+///   20 Hz) still gets every sample; beyond that the newest win: the writer
+///   replaces its oldest sample instead of waiting for a reader that lags or
+///   has stopped acknowledging (vendor/rustdds/LKMRL_PATCH.md), so one slow
+///   subscriber never silences a node.
 pub fn topic_qos(_topic: LkTopic, depth: usize) -> QosProfile {
     default_qos(depth)
 }
@@ -148,12 +151,31 @@ pub fn default_qos(depth: usize) -> QosProfile {
 }
 
 /// How to build the DDS participant.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, PartialEq, Eq)]
 pub struct DdsOptions {
     pub domain_id: u16,
     /// Only the loopback interface is used for multicast and advertised as
     /// a locator: nothing leaves this machine.
     pub loopback_only: bool,
+    /// DDS Security as `ROS_SECURITY_*` and the enclave ask (see
+    /// [`crate::security`]).
+    pub security: SecurityRequest,
+}
+
+impl DdsOptions {
+    /// The options of a node or tool: domain as [`resolve_domain_id`],
+    /// security from the process environment and the `--enclave` option.
+    pub fn resolve(
+        domain_id: Option<u16>,
+        loopback_only: bool,
+        enclave: Option<&str>,
+    ) -> anyhow::Result<DdsOptions> {
+        Ok(DdsOptions {
+            domain_id: resolve_domain_id(domain_id)?,
+            loopback_only,
+            security: SecurityRequest::from_env(enclave)?,
+        })
+    }
 }
 
 /// Domain id: the explicit one, else `$ROS_DOMAIN_ID`, else 0.
@@ -174,17 +196,38 @@ pub fn resolve_domain_id(explicit: Option<u16>) -> anyhow::Result<u16> {
     Ok(id)
 }
 
-/// The DDS participant for `opts`.
+/// The DDS participant for `opts`: the one place every node and tool
+/// creates its participant, so DDS Security applies to all of them. With
+/// security on, a missing or invalid security file is an error naming it
+/// (Permissive: a missing one only warns and joins without security).
 pub fn domain_participant(opts: &DdsOptions) -> anyhow::Result<DomainParticipant> {
     let mut builder = DomainParticipantBuilder::new(opts.domain_id);
     if opts.loopback_only {
         builder = builder.with_only_networks([IpAddr::V4(Ipv4Addr::LOCALHOST)]);
     }
-    builder.build().map_err(|e| {
-        anyhow::anyhow!(
+    let plan = opts.security.plan()?;
+    match &plan {
+        SecurityPlan::Off => {}
+        SecurityPlan::Fallback { reason } => tracing::warn!(
+            "{}=true but Permissive: joining WITHOUT DDS Security, as {reason}",
+            crate::security::ENV_ENABLE
+        ),
+        SecurityPlan::Enclave { .. } => tracing::info!("{}", plan.describe()),
+    }
+    if let Some(files) = plan.config_files() {
+        builder = builder.builtin_security(files);
+    }
+    builder.build().map_err(|e| match &plan {
+        SecurityPlan::Enclave { enclave, dir, .. } => anyhow::anyhow!(
+            "cannot create the DDS participant (domain {}) with the security files of enclave \
+             {enclave} ({}): {e}",
+            opts.domain_id,
+            dir.display()
+        ),
+        _ => anyhow::anyhow!(
             "cannot create the DDS participant (domain {}): {e:?}",
             opts.domain_id
-        )
+        ),
     })
 }
 
@@ -323,18 +366,37 @@ pub fn create_named_subscription<M: RosMessage + DeserializeOwned>(
         .map_err(|e| anyhow::anyhow!("cannot create subscription to {namespace}/{name}: {e:?}"))
 }
 
-/// Publishes without blocking the executor (RELIABLE writers may wait for
-/// send-window space). Errors are logged, never fatal.
+/// The longest a node waits for one publish, a small part of a 50 ms step.
+/// A KEEP_LAST writer (every topic here) never waits: it replaces its oldest
+/// sample when a reader lags (vendor/rustdds/LKMRL_PATCH.md). The bound is
+/// for a writer that still cannot take a sample; rustdds's async write
+/// enforces its own `max_blocking_time` only when something else wakes it.
+pub const PUBLISH_WAIT_LIMIT: Duration = Duration::from_millis(10);
+
+/// Publishes without blocking the executor for longer than
+/// [`PUBLISH_WAIT_LIMIT`]. `false` when the message was not published (the
+/// reason is logged); never fatal.
 pub async fn publish<M: Serialize>(publisher: &Publisher<M>, topic: LkTopic, message: M) -> bool {
     publish_to(publisher, topic.name(), message).await
 }
 
 /// [`publish`] on any topic (`topic` names it in the log).
 pub async fn publish_to<M: Serialize>(publisher: &Publisher<M>, topic: &str, message: M) -> bool {
-    match publisher.async_publish(message).await {
-        Ok(()) => true,
-        Err(e) => {
+    use futures::future::{select, Either};
+    // The write is polled first: when it completes at once, as it does but
+    // for a full writer, the timer is never armed.
+    let write = std::pin::pin!(publisher.async_publish(message));
+    match select(write, smol::Timer::after(PUBLISH_WAIT_LIMIT)).await {
+        Either::Left((Ok(()), _)) => true,
+        Either::Left((Err(e), _)) => {
             tracing::warn!(topic, "publish failed: {e}");
+            false
+        }
+        Either::Right(_) => {
+            tracing::warn!(
+                topic,
+                "publish failed: the writer took no sample within {PUBLISH_WAIT_LIMIT:?}"
+            );
             false
         }
     }

@@ -1,6 +1,6 @@
 //! The LK-MRL jaywalking scenario (SPEC §2): a car driving along +x and a
-//! pedestrian crossing in front of it, the paper's level-0 agents, and a
-//! batched form for training.
+//! pedestrian crossing in front of it, the paper's level-0 agents, the rule
+//! car, the braking envelope and the stress-test pedestrians.
 //!
 //! This crate knows nothing of ROS or libtorch. Everything here is
 //! deterministic from a seed: [`Env::reset`] takes the episode seed, agents
@@ -21,7 +21,6 @@ mod adversary;
 mod agents;
 pub mod alloc_count;
 pub mod autoware_car;
-mod batch;
 mod config;
 mod env;
 mod envelope;
@@ -40,7 +39,6 @@ pub use agents::{
     SceneCar, Walker,
 };
 pub use autoware_car::{AutowareStyleCar, AutowareStyleConfig};
-pub use batch::{BatchEnv, BatchStep};
 pub use config::{
     CarConfig, CarReward, ConfigError, Level0Config, OccluderSpec, PedestrianConfig,
     PedestrianModel, PedestrianReward, PedestrianSpec, RoadConfig, ScenarioConfig,

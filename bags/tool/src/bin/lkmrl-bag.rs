@@ -22,7 +22,8 @@ use std::time::Duration;
         ros2msg schemas, cdr messages, zstd chunks) that ros2 bag and the Python rosbags \
         library read. Reading also accepts a bare .mcap file and rosbag2 sqlite3 (.db3) storage.\n\n\
         Commands that use DDS (record, play) honour ROS_DOMAIN_ID and use loopback only \
-        unless --all-interfaces is given.\n\n\
+        unless --all-interfaces is given; with ROS_SECURITY_ENABLE=true they use DDS Security \
+        (ROS_SECURITY_KEYSTORE, ROS_SECURITY_STRATEGY, --enclave; docs/security.md).\n\n\
         Logging: RUST_LOG (default info), on stderr."
 )]
 struct Cli {
@@ -106,6 +107,9 @@ struct RecordArgs {
     /// Use every network interface instead of loopback only.
     #[arg(long)]
     all_interfaces: bool,
+    /// DDS Security enclave (with $ROS_SECURITY_ENABLE=true; see docs/security.md).
+    #[arg(long, value_name = "NAME")]
+    enclave: Option<String>,
     /// Write a line `ready` to stdout once the subscriptions exist.
     #[arg(long, hide = true)]
     ready_line: bool,
@@ -156,6 +160,9 @@ struct PlayArgs {
     /// Use every network interface instead of loopback only.
     #[arg(long)]
     all_interfaces: bool,
+    /// DDS Security enclave (with $ROS_SECURITY_ENABLE=true; see docs/security.md).
+    #[arg(long, value_name = "NAME")]
+    enclave: Option<String>,
 }
 
 #[derive(Args, Debug)]
@@ -178,6 +185,10 @@ struct EvalArgs {
     bag: PathBuf,
     #[command(flatten)]
     opts: lkmrl_bag_tool::eval::EvalCliOptions,
+    /// Print the report (`summary.json`'s content) as one JSON line on
+    /// stdout instead of the text summary.
+    #[arg(long)]
+    json: bool,
 }
 
 #[derive(Args, Debug)]
@@ -448,6 +459,7 @@ fn cmd_record(a: RecordArgs) -> Result<()> {
         flush_interval: a.flush_interval.max(Duration::from_millis(10)),
         domain_id: a.domain_id,
         loopback_only: !a.all_interfaces,
+        enclave: a.enclave.clone(),
         ready_line: a.ready_line,
         writer: a.write.options(),
     };
@@ -482,6 +494,7 @@ fn cmd_play(a: PlayArgs) -> Result<()> {
         wait_for_subscribers: a.wait_for_subscribers,
         domain_id: a.domain_id,
         loopback_only: !a.all_interfaces,
+        enclave: a.enclave.clone(),
         dry_run: a.dry_run,
     };
     let report = lkmrl_bag_tool::play::play(&opts)?;
@@ -512,6 +525,10 @@ fn cmd_play(a: PlayArgs) -> Result<()> {
 
 fn cmd_eval(a: EvalArgs) -> Result<()> {
     let report = lkmrl_bag_tool::eval::run_cli(&a.bag, &a.opts)?;
-    println!("{}", report);
+    if a.json {
+        println!("{}", serde_json::to_string(&report)?);
+    } else {
+        println!("{report}");
+    }
     Ok(())
 }
