@@ -12,7 +12,7 @@ use crate::pipeline::{
 };
 use anyhow::{Context as _, Result};
 use lkmrl_agent::{ActionSelection, ShieldConfig};
-use lkmrl_sim::{RuleCarConfig, ScenarioConfig};
+use lkmrl_sim::{AutowareStyleConfig, RuleCarConfig, ScenarioConfig};
 use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -115,7 +115,8 @@ pub fn all(s: &Session, out: &mut dyn Write) -> Result<()> {
 /// Options of `evaluate`: one evaluation cell.
 #[derive(Debug, Clone, clap::Args)]
 pub struct EvaluateArgs {
-    /// Car: a model stem (e.g. models/level1_car), `rule` or `level0`.
+    /// Car: a model stem (e.g. models/level1_car), `rule`, `autoware` or
+    /// `level0`.
     #[arg(long)]
     pub car: String,
     /// level0_type1|2|3, mixture, level1 (the level-1 pedestrian of
@@ -133,7 +134,7 @@ pub struct EvaluateArgs {
     pub greedy: bool,
     #[arg(long)]
     pub no_shield: bool,
-    /// The rule car's target speed (with --car rule).
+    /// The scripted car's target speed, m/s (with --car rule or autoware).
     #[arg(long)]
     pub target_speed: Option<f32>,
     /// Print the cell's figures as JSON instead of a table row.
@@ -141,11 +142,12 @@ pub struct EvaluateArgs {
     pub json: bool,
 }
 
-/// The car of `--car`: `rule` (with `target_speed`), `level0`, or a model.
+/// The car of `--car`: `rule` or `autoware` (with `target_speed`),
+/// `level0`, or a model.
 pub fn car_spec(car: &str, target_speed: Option<f32>) -> Result<CarSpec> {
     anyhow::ensure!(
-        target_speed.is_none() || car == "rule",
-        "--target-speed is the rule car's (--car rule), not {car}'s"
+        target_speed.is_none() || car == "rule" || car == "autoware",
+        "--target-speed is the scripted cars' (--car rule or autoware), not {car}'s"
     );
     Ok(match car {
         "rule" => {
@@ -154,6 +156,13 @@ pub fn car_spec(car: &str, target_speed: Option<f32>) -> Result<CarSpec> {
                 rule.target_speed = v;
             }
             CarSpec::Rule(rule)
+        }
+        "autoware" => {
+            let mut autoware = AutowareStyleConfig::default();
+            if let Some(v) = target_speed {
+                autoware.target_speed = v;
+            }
+            CarSpec::Autoware(autoware)
         }
         "level0" => CarSpec::Level0,
         path => CarSpec::Network(Box::new(pipeline::load_net(Path::new(path))?.0)),
@@ -427,6 +436,129 @@ pub fn safety(s: &Session, a: &SafetyArgs, command: &str, out: &mut dyn Write) -
     Ok(())
 }
 
+/// Options of `protocol`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct ProtocolArgs {
+    /// Folder of the protocol scenario files.
+    #[arg(long, default_value = "scenarios")]
+    pub scenarios: PathBuf,
+    /// Only these scenario files (instead of the folder's; repeatable).
+    #[arg(long = "scenario")]
+    pub files: Vec<PathBuf>,
+    /// Only this car test speed, km/h (one of each file's `test.speeds_kmh`):
+    /// prints the runs instead of writing the report.
+    #[arg(long)]
+    pub speed: Option<f32>,
+    /// Cars, comma separated (of: rule, autoware, level1, level2).
+    #[arg(long, value_delimiter = ',', default_value = "rule,autoware,level1,level2")]
+    pub cars: Vec<String>,
+    /// Only the shielded cars (no comparison rows without the shield).
+    #[arg(long)]
+    pub shielded_only: bool,
+    /// Runs per speed of a learned (sampling) car; scripted cars run once.
+    #[arg(long, default_value_t = 10)]
+    pub repeats: usize,
+    /// Episode seeds of the runs: run r uses derive_seed(seed, r).
+    #[arg(long, default_value_t = 2024)]
+    pub eval_seed: u64,
+    /// COLA gradient buffer (default: <models>/cola_buffer.safetensors).
+    #[arg(long)]
+    pub buffer: Option<PathBuf>,
+    /// COLA's α for the level-1 car (docs/results/mode1.md).
+    #[arg(long, default_value_t = 0.01)]
+    pub alpha: f32,
+    /// Episodes of the paper's mixture per shielded car for the speed
+    /// comparison (0: skip it).
+    #[arg(long, default_value_t = 10_000)]
+    pub mixture_episodes: usize,
+    /// Episode seeds of the mixture comparison.
+    #[arg(long, default_value_t = 2024)]
+    pub mixture_seed: u64,
+    /// With --speed: every run's result as a JSON line.
+    #[arg(long)]
+    pub json: bool,
+    /// Output folder of the report and plots.
+    #[arg(long, default_value = "docs/results")]
+    pub out: PathBuf,
+}
+
+/// `protocol`: one speed's runs printed (`--speed`), or every test at
+/// every speed with `protocol.md` and its plots written. A refused scenario
+/// file or test speed comes back as a [`lkmrl_sim::ConfigError`] (the
+/// binary exits with status 2 on it).
+pub fn protocol(s: &Session, a: &ProtocolArgs, command: &str, out: &mut dyn Write) -> Result<()> {
+    use crate::protocol::{self as p, RunPlan};
+    let paths = if a.files.is_empty() {
+        p::scenario_paths(&a.scenarios)?
+    } else {
+        a.files.clone()
+    };
+    anyhow::ensure!(!paths.is_empty(), "no scenario files");
+    let files = p::load_files(&paths)?;
+    if let Some(kmh) = a.speed {
+        for f in &files {
+            f.at_speed(kmh)?;
+        }
+    }
+    let buffer = a
+        .buffer
+        .clone()
+        .unwrap_or_else(|| s.model(COLA_BUFFER).with_extension("safetensors"));
+    let cars = p::select_cars(&a.cars, &s.models, &buffer, a.alpha, !a.shielded_only)?;
+    let plan = RunPlan {
+        repeats: a.repeats.max(1),
+        seed: a.eval_seed,
+    };
+    let Some(kmh) = a.speed else {
+        let t = Instant::now();
+        let results = p::run_all(&cars, &files, plan, s.progress)?;
+        let mixture = crate::protocol_report::mixture(
+            &cars,
+            a.mixture_episodes,
+            a.mixture_seed,
+            &s.scenario,
+            s.progress,
+        )?;
+        let summary = crate::protocol_report::write(
+            &crate::protocol_report::Context {
+                files: &files,
+                results: &results,
+                mixture: &mixture,
+                plan,
+                command,
+                seconds: t.elapsed().as_secs_f64(),
+            },
+            &a.out,
+        )?;
+        writeln!(out, "{summary}")?;
+        return Ok(());
+    };
+    for f in &files {
+        for car in &cars {
+            let r = p::run_test(car, f, &[kmh], plan)?;
+            if a.json {
+                writeln!(out, "{}", serde_json::to_string(&r)?)?;
+                continue;
+            }
+            let sp = &r.speeds[0];
+            writeln!(
+                out,
+                "{} v{} {} at {kmh} km/h: avoided {}/{}, worst impact {:.1} km/h, min clearance {:.2} m, time lost {}, shield overrides {:.1}",
+                r.test,
+                r.version,
+                r.car,
+                sp.avoided(),
+                sp.runs.len(),
+                sp.worst_impact_kmh(),
+                sp.min_clearance(),
+                sp.time_lost_s().map_or("—".into(), |t| format!("{t:.2} s")),
+                sp.shield_overrides()
+            )?;
+        }
+    }
+    Ok(())
+}
+
 /// Options of `bench`.
 #[derive(Debug, Clone, clap::Args)]
 pub struct BenchArgs {
@@ -597,7 +729,7 @@ mod tests {
         let a = eval_args(&["--car", "level0", "--target-speed", "12"]);
         assert_eq!(
             error(evaluate(&s, &a, &mut out)),
-            "--target-speed is the rule car's (--car rule), not level0's"
+            "--target-speed is the scripted cars' (--car rule or autoware), not level0's"
         );
         let a = eval_args(&["--car", "no-such-models/level1_car"]);
         assert!(error(evaluate(&s, &a, &mut out))

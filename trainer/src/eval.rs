@@ -14,7 +14,7 @@ use lkmrl_agent::{
     TrackBeliefs, TrackConfig, LEVEL1_HYPOTHESIS,
 };
 use lkmrl_sim::{
-    derive_seed, Agent, Env, GreedyAdversary, Level0Car, Level0Pedestrian, Observation, Outcome,
+    derive_seed, Agent, AutowareStyleCar, AutowareStyleConfig, Env, GreedyAdversary, Level0Car, Level0Pedestrian, Observation, Outcome,
     PedestrianType, RuleCar, RuleCarConfig, ScenarioConfig, Script, ScriptedPedestrian, SimRng,
     UniformPedestrian,
 };
@@ -31,6 +31,8 @@ pub enum CarSpec {
     Level0,
     /// The rule car.
     Rule(RuleCarConfig),
+    /// The Autoware-style crosswalk car (`lkmrl_sim::AutowareStyleCar`).
+    Autoware(AutowareStyleConfig),
     /// A learned network as trained.
     Network(Box<PolicyNet>),
     /// A learned network adapted by COLA from a belief.
@@ -86,11 +88,15 @@ impl CarCell {
         matches!(self.spec, CarSpec::Cola { oracle: true, .. })
     }
 
-    fn build(&self, scenario: &ScenarioConfig) -> Result<OnlineCar> {
+    /// The cell's car for `scenario`: its policy, belief and shield.
+    pub fn build(&self, scenario: &ScenarioConfig) -> Result<OnlineCar> {
         let mut filter = None;
         let policy = match &self.spec {
             CarSpec::Level0 => CarPolicy::Scripted(Box::new(Level0Car::new(scenario))),
             CarSpec::Rule(rule) => CarPolicy::Scripted(Box::new(RuleCar::new(scenario, rule))),
+            CarSpec::Autoware(config) => {
+                CarPolicy::Scripted(Box::new(AutowareStyleCar::new(scenario, config)))
+            }
             CarSpec::Network(net) => CarPolicy::Network {
                 net: (**net).clone(),
                 cola: None,

@@ -20,4 +20,6 @@ pub mod experiments;
 pub mod net;
 pub mod pipeline;
 pub mod plot;
+pub mod protocol;
+pub mod protocol_report;
 pub mod report;

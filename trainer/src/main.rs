@@ -4,7 +4,7 @@
 use anyhow::Result;
 use clap::{Parser, Subcommand};
 use lkmrl_trainer::commands::{
-    self, BenchArgs, BufferArgs, EvaluateArgs, ExperimentsArgs, SafetyArgs, Session,
+    self, BenchArgs, BufferArgs, EvaluateArgs, ExperimentsArgs, ProtocolArgs, SafetyArgs, Session,
 };
 use lkmrl_trainer::pipeline::Stage;
 use std::path::PathBuf;
@@ -66,6 +66,12 @@ enum Command {
     /// (adversarial, random, scripted) pedestrians → docs/results/safety.md.
     /// Fails when a shielded car collides.
     Safety(SafetyArgs),
+    /// The standard pedestrian test protocol: every scenario of scenarios/
+    /// (Euro NCAP AEB VRU, UN R152-style) at each car test speed, the rule,
+    /// Autoware-style and learned cars shielded (and not, for comparison)
+    /// → docs/results/protocol.md (+ PNGs). A refused scenario file or test
+    /// speed exits with status 2.
+    Protocol(ProtocolArgs),
     /// Training throughput: env steps/s and updates/s for 1 and 2 workers.
     Bench(BenchArgs),
     /// The whole hierarchy: pedestrian, car, its buffer, level2, its buffer, level2 control (existing models are kept unless --fresh).
@@ -110,6 +116,15 @@ fn main() -> Result<()> {
         Command::Buffer(a) => commands::buffer(&session()?, a, out)?,
         Command::Experiments(a) => commands::experiments(&session()?, a, &command_line, out)?,
         Command::Safety(a) => commands::safety(&session()?, a, &command_line, out)?,
+        Command::Protocol(a) => {
+            if let Err(e) = commands::protocol(&session()?, a, &command_line, out) {
+                if e.downcast_ref::<lkmrl_sim::ConfigError>().is_some() {
+                    eprintln!("error: {e:#}");
+                    std::process::exit(2);
+                }
+                return Err(e);
+            }
+        }
         Command::Bench(a) if a.update_only => return commands::bench(&session()?, a, out),
         Command::Bench(a) => commands::bench(&session()?, a, out)?,
     }
