@@ -213,3 +213,38 @@ fn a_test_speed_outside_the_list_is_refused() {
     assert!(cfg.at_test_speed(10.0).is_ok());
     assert!(ScenarioConfig::default().at_test_speed(10.0).is_err());
 }
+
+/// CPNA-25 at 20 km/h by hand, from the file's numbers alone: the impact
+/// point is 25 % of the 1.8 m width in from the near side of a car centred
+/// at y = −1.75 (y = −2.65 + 0.45 = −2.2), 3.55 m from the pedestrian's
+/// start (y = −5.75). Walking: 1 m/s² up to 5 km/h (1.389 s, 0.965 m), then
+/// 2.585 m at 1.389 m/s (1.861 s): 3.250 s = 65.0 steps of 0.05 s, after
+/// the 2 s (40 steps) lead. The car's front meets the 0.3 m disk at
+/// x = 120 − 0.3, so it starts (20/3.6)·0.05·105 = 29.17 m before that,
+/// less half its 4.5 m length: start_x ≈ 119.7 − 29.17 − 2.25 = 88.28 m.
+#[test]
+fn cpna_25_at_20_kmh_is_placed_as_computed_by_hand() {
+    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenarios/cpna-25.yaml");
+    let file = ScenarioConfig::from_file(&path).unwrap();
+    let (cfg, nominal) = file.test_setup(20.0).unwrap();
+    assert_eq!(nominal.pedestrian, (120.0, -2.2));
+    assert!((nominal.front_x - 119.7).abs() < 1e-5, "{}", nominal.front_x);
+    // The simulator's discrete walk against the continuous one: within a
+    // step.
+    assert!((nominal.steps - 105.0).abs() <= 1.0, "{}", nominal.steps);
+    let v = 20.0 / 3.6;
+    let expected_start = 119.7 - v * 0.05 * nominal.steps - 2.25;
+    assert!((cfg.car.start_x - expected_start).abs() < 1e-3);
+    assert!((cfg.car.start_x - 88.28).abs() < 0.3, "{}", cfg.car.start_x);
+    assert_eq!(cfg.pedestrians[0].start_delay, Some(2.0));
+    assert!(cfg.test.is_none());
+    // Driven without braking: the contact step is the nominal one rounded
+    // up, with the car's front at most one step's travel past the point.
+    let (step, (px, py)) = unbraked_contact(&cfg);
+    assert_eq!(step, nominal.steps.ceil() as u32);
+    assert_eq!(px, 120.0);
+    let front = cfg.car.start_x + 2.25 + v * 0.05 * step as f32;
+    assert!(front >= 119.7 - 1e-3 && front <= 119.7 + v * 0.05 + 1e-3, "{front}");
+    // Within one step's walk (0.069 m) of the stated point.
+    assert!((py + 2.2).abs() <= 5.0 / 3.6 * 0.05 + 1e-4, "{py}");
+}
