@@ -124,8 +124,10 @@ pub struct AutowareStyleConfig {
 }
 
 impl Default for AutowareStyleConfig {
-    /// Autoware's defaults, and the target speed picked on the validation
-    /// seeds (`docs/protocol.md`, "The Autoware-style car").
+    /// Autoware's defaults; the target speed is the rule car's, picked on
+    /// the validation seeds (`docs/results/mode1.md`), so that both
+    /// baselines drive the same speed limit (`docs/protocol.md`, "The
+    /// Autoware-style car"). The protocol sets it to the test speed.
     fn default() -> Self {
         Self {
             target_speed: 13.9,
