@@ -344,7 +344,11 @@ impl AutowareStyleCar {
         }
         let preferred = (edge - STOP_DISTANCE_FROM_CROSSWALK_M - front).max(0.0);
         let limit = (edge - STOP_DISTANCE_FROM_CROSSWALK_LIMIT_M - front).max(0.0);
-        let tolerance = 0.5 * g.braking * g.dt;
+        // A stop is still feasible while the car is within one braking
+        // step of the stop profile: its next step sheds that much. (Half a
+        // step, the speed tracker's own dead band, would cancel every stop
+        // at the very step the tracker would start braking for it.)
+        let tolerance = g.braking * g.dt;
         let v_preferred = (2.0 * MIN_ACC_PREFERRED * preferred).sqrt();
         let v_limit = (2.0 * self.config.no_stop_deceleration * limit).sqrt();
         if v <= v_preferred + tolerance {

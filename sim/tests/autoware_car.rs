@@ -10,9 +10,12 @@
 //! floor 1.39 m/s, so its TTV uses 1.39). Target speed 12 m/s.
 
 use lkmrl_sim::{
-    AutowareStyleCar, AutowareStyleConfig, CarView, Curb, Motion, Occluder, PedestrianSample,
-    PedestrianView, ScenarioConfig, SceneView,
+    Agent, AutowareStyleCar, AutowareStyleConfig, CarView, Curb, Motion, Occluder, Outcome,
+    PedestrianSample, PedestrianView, ScenarioConfig, Scene, SceneCar, SceneSnapshot,
+    SceneTracker, SceneView, SimRng,
 };
+use rand::SeedableRng;
+use std::path::Path;
 
 const TARGET: f32 = 12.0;
 
@@ -96,7 +99,7 @@ fn cancels_a_stop_that_needs_more_than_the_no_stop_deceleration() {
     // At 10 m/s, crossing at x = 85: TTC = 3.755 s, 3.755 + 4.5 = 8.255 >
     // 7.914: yield. Preferred stop: 7.609 m/s < 10. Limit stop 3 m before
     // the edge: 29.45 m at 1.5 m/s² allows sqrt(88.35) = 9.399 m/s, plus
-    // half a step's braking (0.125) < 10: the no-stop decision.
+    // one step's braking (0.25) < 10: the no-stop decision.
     let v = view(10.0, Some(85.0), FAR_Y);
     assert_eq!(car(AutowareStyleConfig::default()).wanted_speed(&v), TARGET);
     // Allowed 2 m/s²: sqrt(2 · 2 · 29.45) = 10.854 m/s ≥ 10: it stops there.
@@ -111,7 +114,7 @@ fn cancels_a_stop_that_needs_more_than_the_no_stop_deceleration() {
 fn keeps_passing_first_within_the_additional_margin() {
     // At 8 m/s, crossing at x = 76.45: TTC = 29 / 8 = 3.625 s; 3.625 + 4.5
     // = 8.125 > 7.914 (a fresh judgement yields: limit stop 76.15 − 3 −
-    // 52.25 = 20.9 m, sqrt(2 · 1.5 · 20.9) = 7.918 m/s, within 8 − 0.125),
+    // 52.25 = 20.9 m, sqrt(2 · 1.5 · 20.9) = 7.918 m/s, within 8 − 0.25),
     // but 3.625 + 4.0 = 7.625 < 7.914 keeps a pass-first judgement.
     let later = view(8.0, Some(76.45), FAR_Y);
     let mut fresh = car(AutowareStyleConfig::default());
@@ -167,4 +170,48 @@ fn slows_for_an_occluded_crossing_after_half_a_second() {
     for _ in 0..20 {
         assert_eq!(c.wanted_speed(&v), TARGET);
     }
+}
+
+/// Closed loop, without any shield: CPNA-25 at 15 km/h (the car starts
+/// 24 m before the crossing, 8.7 m of braking at 1 m/s² suffice). The car
+/// yields: it stops, its front at least the limit stop distance (3 m)
+/// before the crosswalk's edge (x = 120 − 0.3), lets the pedestrian cross
+/// and arrives. (A stop-feasibility band equal to the speed tracker's dead
+/// band never braked for a stop: a collision at 15 km/h.)
+#[test]
+fn stops_before_the_crosswalk_in_cpna_25_at_15_kmh_without_a_shield() {
+    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenarios/cpna-25.yaml");
+    let cfg = ScenarioConfig::from_file(&path)
+        .unwrap()
+        .at_test_speed(15.0)
+        .unwrap();
+    let mut car = AutowareStyleCar::new(
+        &cfg,
+        &AutowareStyleConfig {
+            target_speed: 15.0 / 3.6,
+            ..AutowareStyleConfig::default()
+        },
+    );
+    let mut scene = Scene::new(&cfg);
+    let mut walker = scene.pedestrians()[0].model.unwrap().agent(&cfg).unwrap();
+    let mut rng = SimRng::seed_from_u64(1);
+    scene.reset(1);
+    let (mut tracker, mut snapshot) = (SceneTracker::new(), SceneSnapshot::default());
+    let (mut stopped, mut nearest_front) = (false, f32::NEG_INFINITY);
+    let outcome = loop {
+        scene.snapshot_into(0, &mut snapshot);
+        let view = tracker.update(&cfg, &snapshot);
+        let action = car.act(view, &mut rng).action;
+        let walk = walker.act(&scene.observation(0), &mut rng).action;
+        if snapshot.car_speed == 0.0 {
+            stopped = true;
+            nearest_front = nearest_front.max(snapshot.car_x + 0.5 * cfg.car.length);
+        }
+        if let Some(o) = scene.step(action, &[walk]).outcome {
+            break o;
+        }
+    };
+    assert_eq!(outcome, Outcome::Arrived);
+    assert!(stopped, "never stopped");
+    assert!(nearest_front <= 119.7 - 3.0 + 1e-3, "stopped at front x = {nearest_front}");
 }
