@@ -137,6 +137,7 @@ fn verdict_lines(ctx: &Context<'_>) -> Vec<String> {
             hit.join("; ")
         )
     });
+    lines.extend(baseline_lines(ctx));
     let autoware = ctx
         .mixture
         .iter()
@@ -165,6 +166,99 @@ fn verdict_lines(ctx: &Context<'_>) -> Vec<String> {
         }
     }
     lines
+}
+
+/// A car's Euro NCAP-style total (sum of its tests' shares) and its mean
+/// time lost over the test speeds where every run arrived.
+fn car_summary(ctx: &Context<'_>, car: &str) -> (f32, Option<f32>) {
+    let mut total = 0.0;
+    for f in ncap_tests(ctx) {
+        if let Some(r) = ctx.result(car, &f.test().name) {
+            let (p, max) = points(r);
+            total += p / max;
+        }
+    }
+    let lost: Vec<f32> = ctx
+        .results
+        .iter()
+        .filter(|r| r.car == car)
+        .flat_map(|r| &r.speeds)
+        .filter(|s| s.timeouts() == 0)
+        .filter_map(|s| s.time_lost_s())
+        .collect();
+    let mean = (!lost.is_empty()).then(|| lost.iter().sum::<f32>() / lost.len() as f32);
+    (total, mean)
+}
+
+/// The shielded baselines against the shielded learned cars, said plainly:
+/// the rating and the time the protocol's pedestrians cost.
+fn baseline_lines(ctx: &Context<'_>) -> Vec<String> {
+    let shielded: Vec<&str> = ctx
+        .cars()
+        .into_iter()
+        .filter(|(_, s)| *s)
+        .map(|(c, _)| c)
+        .collect();
+    let (learned, baselines): (Vec<&str>, Vec<&str>) =
+        shielded.into_iter().partition(|c| c.starts_with("level"));
+    if learned.is_empty() || baselines.is_empty() {
+        return Vec::new();
+    }
+    let summary = |cars: &[&str]| -> Vec<(String, f32, Option<f32>)> {
+        cars.iter()
+            .map(|c| {
+                let (t, l) = car_summary(ctx, c);
+                (c.to_string(), t, l)
+            })
+            .collect()
+    };
+    let (l, b) = (summary(&learned), summary(&baselines));
+    let list = |v: &[(String, f32, Option<f32>)], time: bool| -> String {
+        v.iter()
+            .map(|(c, t, lost)| {
+                if time {
+                    format!("{c} {}", lost.map_or("—".into(), |x| format!("{x:.2} s")))
+                } else {
+                    format!("{c} {t:.2}")
+                }
+            })
+            .collect::<Vec<_>>()
+            .join(", ")
+    };
+    let best_l = l.iter().map(|e| e.1).fold(f32::NEG_INFINITY, f32::max);
+    let best_b = b.iter().map(|e| e.1).fold(f32::NEG_INFINITY, f32::max);
+    let n = ncap_tests(ctx).len();
+    let rating = if best_b > best_l {
+        "**a baseline beats the learned cars**"
+    } else if best_b == best_l {
+        "**a tie**: the best baseline rates as high as the best learned car"
+    } else {
+        "the learned cars rate higher"
+    };
+    let mut out = vec![format!(
+        "Rating with the shield on (of {n}): {rating}: {}; {}.",
+        list(&b, false),
+        list(&l, false)
+    )];
+    let fastest = |v: &[(String, f32, Option<f32>)]| {
+        v.iter()
+            .filter_map(|e| e.2)
+            .fold(f32::INFINITY, f32::min)
+    };
+    let (fl, fb) = (fastest(&l), fastest(&b));
+    if fl.is_finite() && fb.is_finite() {
+        let verdict = if fb < fl {
+            "**a baseline loses less time than the learned cars**"
+        } else {
+            "the learned cars lose no more time than the baselines"
+        };
+        out.push(format!(
+            "Time lost to the protocol's pedestrians, shielded, mean over the test speeds where every run arrived: {verdict}: {}; {}.",
+            list(&b, true),
+            list(&l, true)
+        ));
+    }
+    out
 }
 
 fn markdown(ctx: &Context<'_>) -> String {
