@@ -198,7 +198,10 @@ impl AutowareStyleCar {
                 lane_center_y: c.lane_center_y,
                 acceleration: c.acceleration,
                 braking: c.braking,
-                cfg_curbs: [crossing_curbs(cfg, Curb::Near), crossing_curbs(cfg, Curb::Far)],
+                cfg_curbs: [
+                    crossing_curbs(cfg, Curb::Near),
+                    crossing_curbs(cfg, Curb::Far),
+                ],
             },
             tracks: [None; TRACK_SLOTS],
             occlusions: [OcclusionSlot::default(); MAX_OCCLUDERS],

@@ -261,7 +261,11 @@ impl ScenarioConfig {
         let Some(test) = &self.test else {
             return Ok(());
         };
-        check(!test.name.trim().is_empty(), "test.name", "must not be empty")?;
+        check(
+            !test.name.trim().is_empty(),
+            "test.name",
+            "must not be empty",
+        )?;
         check(test.version >= 1, "test.version", "must be at least 1")?;
         check(
             !test.source.trim().is_empty(),

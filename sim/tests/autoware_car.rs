@@ -11,8 +11,8 @@
 
 use lkmrl_sim::{
     Agent, AutowareStyleCar, AutowareStyleConfig, CarView, Curb, Motion, Occluder, Outcome,
-    PedestrianSample, PedestrianView, ScenarioConfig, Scene, SceneCar, SceneSnapshot,
-    SceneTracker, SceneView, SimRng,
+    PedestrianSample, PedestrianView, ScenarioConfig, Scene, SceneCar, SceneSnapshot, SceneTracker,
+    SceneView, SimRng,
 };
 use rand::SeedableRng;
 use std::path::Path;
@@ -213,5 +213,8 @@ fn stops_before_the_crosswalk_in_cpna_25_at_15_kmh_without_a_shield() {
     };
     assert_eq!(outcome, Outcome::Arrived);
     assert!(stopped, "never stopped");
-    assert!(nearest_front <= 119.7 - 3.0 + 1e-3, "stopped at front x = {nearest_front}");
+    assert!(
+        nearest_front <= 119.7 - 3.0 + 1e-3,
+        "stopped at front x = {nearest_front}"
+    );
 }

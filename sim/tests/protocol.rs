@@ -5,7 +5,8 @@
 //! not earlier. Bad protocol sections are refused with the field named.
 
 use lkmrl_sim::{
-    Action, Agent, ConfigError, Curb, Motion, Outcome, ScenarioConfig, Scene, SimRng, MAX_PEDESTRIANS,
+    Action, Agent, ConfigError, Curb, Motion, Outcome, ScenarioConfig, Scene, SimRng,
+    MAX_PEDESTRIANS,
 };
 use rand::SeedableRng;
 use std::path::{Path, PathBuf};
@@ -95,7 +96,10 @@ fn without_braking_each_test_speed_hits_at_the_stated_point_and_step() {
         let file = ScenarioConfig::from_file(&f).unwrap();
         let t = file.protocol().unwrap().clone();
         let timed = t.timed_pedestrian;
-        let walk_kmh: f32 = file.pedestrians[timed].model.unwrap().name()
+        let walk_kmh: f32 = file.pedestrians[timed]
+            .model
+            .unwrap()
+            .name()
             .trim_start_matches("walk_")
             .trim_end_matches("kmh")
             .parse()
@@ -176,7 +180,10 @@ fn bad_protocol_sections_are_refused_with_the_field_named() {
     assert_eq!(f, "test.speeds_kmh[10]");
     let (f, _) = refusal(&cpna_with("impact_share: 0.25", "impact_share: 1.5"));
     assert_eq!(f, "test.impact_share");
-    let (f, r) = refusal(&cpna_with("  version: 1\n", "  version: 1\n  colour: red\n"));
+    let (f, r) = refusal(&cpna_with(
+        "  version: 1\n",
+        "  version: 1\n  colour: red\n",
+    ));
     assert_eq!(f, "parse");
     assert!(r.contains("bad.yaml") && r.contains("colour"), "{r}");
     let (f, _) = refusal(&cpna_with(
@@ -228,7 +235,11 @@ fn cpna_25_at_20_kmh_is_placed_as_computed_by_hand() {
     let file = ScenarioConfig::from_file(&path).unwrap();
     let (cfg, nominal) = file.test_setup(20.0).unwrap();
     assert_eq!(nominal.pedestrian, (120.0, -2.2));
-    assert!((nominal.front_x - 119.7).abs() < 1e-5, "{}", nominal.front_x);
+    assert!(
+        (nominal.front_x - 119.7).abs() < 1e-5,
+        "{}",
+        nominal.front_x
+    );
     // The simulator's discrete walk against the continuous one: within a
     // step.
     assert!((nominal.steps - 105.0).abs() <= 1.0, "{}", nominal.steps);
@@ -244,7 +255,10 @@ fn cpna_25_at_20_kmh_is_placed_as_computed_by_hand() {
     assert_eq!(step, nominal.steps.ceil() as u32);
     assert_eq!(px, 120.0);
     let front = cfg.car.start_x + 2.25 + v * 0.05 * step as f32;
-    assert!(front >= 119.7 - 1e-3 && front <= 119.7 + v * 0.05 + 1e-3, "{front}");
+    assert!(
+        front >= 119.7 - 1e-3 && front <= 119.7 + v * 0.05 + 1e-3,
+        "{front}"
+    );
     // Within one step's walk (0.069 m) of the stated point.
     assert!((py + 2.2).abs() <= 5.0 / 3.6 * 0.05 + 1e-4, "{py}");
 }

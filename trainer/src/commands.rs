@@ -450,7 +450,11 @@ pub struct ProtocolArgs {
     #[arg(long)]
     pub speed: Option<f32>,
     /// Cars, comma separated (of: rule, autoware, level1, level2).
-    #[arg(long, value_delimiter = ',', default_value = "rule,autoware,level1,level2")]
+    #[arg(
+        long,
+        value_delimiter = ',',
+        default_value = "rule,autoware,level1,level2"
+    )]
     pub cars: Vec<String>,
     /// Only the shielded cars (no comparison rows without the shield).
     #[arg(long)]

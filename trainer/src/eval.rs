@@ -14,9 +14,9 @@ use lkmrl_agent::{
     TrackBeliefs, TrackConfig, LEVEL1_HYPOTHESIS,
 };
 use lkmrl_sim::{
-    derive_seed, Agent, AutowareStyleCar, AutowareStyleConfig, Env, GreedyAdversary, Level0Car, Level0Pedestrian, Observation, Outcome,
-    PedestrianType, RuleCar, RuleCarConfig, ScenarioConfig, Script, ScriptedPedestrian, SimRng,
-    UniformPedestrian,
+    derive_seed, Agent, AutowareStyleCar, AutowareStyleConfig, Env, GreedyAdversary, Level0Car,
+    Level0Pedestrian, Observation, Outcome, PedestrianType, RuleCar, RuleCarConfig, ScenarioConfig,
+    Script, ScriptedPedestrian, SimRng, UniformPedestrian,
 };
 use lkmrl_stats::{Proportion, Summary};
 use rand::{Rng, SeedableRng};

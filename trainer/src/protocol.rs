@@ -74,7 +74,9 @@ pub fn scenario_paths(dir: &Path) -> Result<Vec<PathBuf>> {
         .collect();
     let rank = |p: &PathBuf| {
         let name = p.file_name().map(|n| n.to_string_lossy().into_owned());
-        let order = ["cpna-25", "cpna-75", "cpfa-50", "cpnco-50", "cpla-50", "cpla-25"];
+        let order = [
+            "cpna-25", "cpna-75", "cpfa-50", "cpnco-50", "cpla-50", "cpla-25",
+        ];
         let name = name.unwrap_or_default();
         (
             order
@@ -249,7 +251,12 @@ pub struct Run {
 
 /// Drives `car` through `cfg`'s scene (or, when `empty_road`, the same
 /// road without pedestrians and parked vehicles) on episode `seed`.
-pub fn drive(car: &mut OnlineCar, cfg: &ScenarioConfig, empty_road: bool, seed: u64) -> Result<Run> {
+pub fn drive(
+    car: &mut OnlineCar,
+    cfg: &ScenarioConfig,
+    empty_road: bool,
+    seed: u64,
+) -> Result<Run> {
     let (mut scene, mut agents) = if empty_road {
         let mut bare = cfg.clone();
         bare.occluders.clear();
@@ -492,7 +499,13 @@ pub enum Band {
 }
 
 impl Band {
-    pub const ALL: [Band; 5] = [Band::Green, Band::Yellow, Band::Orange, Band::Brown, Band::Red];
+    pub const ALL: [Band; 5] = [
+        Band::Green,
+        Band::Yellow,
+        Band::Orange,
+        Band::Brown,
+        Band::Red,
+    ];
 
     /// The band of the worst run at `speed_kmh` with impact `impact_kmh`
     /// (0 = avoided).
@@ -558,7 +571,11 @@ impl Band {
 impl SpeedResult {
     /// The band of the worst run.
     pub fn band(&self) -> Band {
-        let impact = self.runs.iter().filter_map(|r| r.impact_kmh).reduce(f32::max);
+        let impact = self
+            .runs
+            .iter()
+            .filter_map(|r| r.impact_kmh)
+            .reduce(f32::max);
         Band::of(self.speed_kmh, impact)
     }
 }
@@ -601,4 +618,3 @@ pub fn verdicts(test: &ProtocolTest, r: &TestResult) -> Vec<RowVerdict> {
         })
         .collect()
 }
-

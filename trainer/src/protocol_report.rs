@@ -48,14 +48,7 @@ pub fn mixture(
             TestCarKind::Learned(spec) => spec.clone(),
         };
         let cell = CarCell::new(car.label.clone(), spec);
-        let recs = run_cell(
-            &cell,
-            &PedSpec::Mixture,
-            paper,
-            episodes,
-            seed,
-            false,
-        )?;
+        let recs = run_cell(&cell, &PedSpec::Mixture, paper, episodes, seed, false)?;
         rows.push(MixtureRow {
             car: car.label.clone(),
             stats: stats(&car.label, "mixture", &recs, paper.dt),
@@ -88,9 +81,7 @@ impl Context<'_> {
     }
 
     fn result(&self, car: &str, test: &str) -> Option<&TestResult> {
-        self.results
-            .iter()
-            .find(|r| r.car == car && r.test == test)
+        self.results.iter().find(|r| r.car == car && r.test == test)
     }
 }
 
@@ -138,10 +129,7 @@ fn verdict_lines(ctx: &Context<'_>) -> Vec<String> {
         )
     });
     lines.extend(baseline_lines(ctx));
-    let autoware = ctx
-        .mixture
-        .iter()
-        .find(|m| m.car.starts_with("Autoware"));
+    let autoware = ctx.mixture.iter().find(|m| m.car.starts_with("Autoware"));
     if let Some(a) = autoware {
         for m in ctx.mixture.iter().filter(|m| m.car.starts_with("level")) {
             let (Some(t), Some(ta)) = (m.stats.time_to_destination, a.stats.time_to_destination)
@@ -241,9 +229,7 @@ fn baseline_lines(ctx: &Context<'_>) -> Vec<String> {
         list(&l, false)
     )];
     let fastest = |v: &[(String, f32, Option<f32>)]| {
-        v.iter()
-            .filter_map(|e| e.2)
-            .fold(f32::INFINITY, f32::min)
+        v.iter().filter_map(|e| e.2).fold(f32::INFINITY, f32::min)
     };
     let (fl, fb) = (fastest(&l), fastest(&b));
     if fl.is_finite() && fb.is_finite() {
@@ -387,7 +373,11 @@ fn grids(ctx: &Context<'_>, s: &mut String) {
 }
 
 fn r152(ctx: &Context<'_>, s: &mut String) {
-    for f in ctx.files.iter().filter(|f| !f.test().max_impact_kmh.is_empty()) {
+    for f in ctx
+        .files
+        .iter()
+        .filter(|f| !f.test().max_impact_kmh.is_empty())
+    {
         let t = f.test();
         let _ = writeln!(
             s,
@@ -421,11 +411,7 @@ fn r152(ctx: &Context<'_>, s: &mut String) {
                 );
             }
             let pass = rows.iter().all(|v| v.pass);
-            let _ = writeln!(
-                s,
-                "{line} {} |",
-                if pass { "**pass**" } else { "**fail**" }
-            );
+            let _ = writeln!(s, "{line} {} |", if pass { "**pass**" } else { "**fail**" });
         }
     }
 }
@@ -575,8 +561,12 @@ fn plot_grid(ctx: &Context<'_>, path: &Path) -> Result<()> {
         .map_err(err)?;
         for (j, &v) in t.speeds_kmh.iter().enumerate() {
             let x = label_w + j as i32 * cell_w;
-            root.draw(&Text::new(kmh(v), (x + 10, top + title_h - 8), font.clone()))
-                .map_err(err)?;
+            root.draw(&Text::new(
+                kmh(v),
+                (x + 10, top + title_h - 8),
+                font.clone(),
+            ))
+            .map_err(err)?;
         }
         for (i, (car, _)) in cars.iter().enumerate() {
             let y = top + title_h + 8 + i as i32 * cell_h;

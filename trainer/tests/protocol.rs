@@ -22,7 +22,13 @@ fn protocol(args: &[&str]) -> Output {
     let r = repo();
     Command::new(env!("CARGO_BIN_EXE_lkmrl-train"))
         .current_dir(&r)
-        .args(["--quiet", "--config", "config/train.yaml", "--models", "models"])
+        .args([
+            "--quiet",
+            "--config",
+            "config/train.yaml",
+            "--models",
+            "models",
+        ])
         .arg("protocol")
         .args(args)
         .output()
@@ -55,11 +61,7 @@ fn one_scenario_runs_end_to_end_and_twice_the_same() {
             "--out",
             out.to_str().unwrap(),
         ]);
-        assert!(
-            o.status.success(),
-            "{}",
-            String::from_utf8_lossy(&o.stderr)
-        );
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
         String::from_utf8(o.stdout).unwrap()
     };
     let summary = run(&a);
@@ -71,7 +73,10 @@ fn one_scenario_runs_end_to_end_and_twice_the_same() {
     let report = report_without_time(&a);
     assert_eq!(report, report_without_time(&b), "not deterministic");
     for png in ["protocol_impact.png", "protocol_grid.png"] {
-        assert!(std::fs::metadata(a.join(png)).unwrap().len() > 1000, "{png}");
+        assert!(
+            std::fs::metadata(a.join(png)).unwrap().len() > 1000,
+            "{png}"
+        );
     }
     // The detail table: one row per car (3 shielded, 3 not) and test speed.
     let section = report
@@ -111,18 +116,28 @@ fn bad_scenarios_and_speeds_exit_2_naming_the_file_and_field() {
     let dir = temp("bad");
     let text = std::fs::read_to_string(repo().join("scenarios/cpna-25.yaml")).unwrap();
     let bad = dir.join("bad.yaml");
-    std::fs::write(&bad, text.replacen("  version: 1\n", "  version: 1\n  colour: red\n", 1))
-        .unwrap();
+    std::fs::write(
+        &bad,
+        text.replacen("  version: 1\n", "  version: 1\n  colour: red\n", 1),
+    )
+    .unwrap();
     let o = protocol(&["--scenario", bad.to_str().unwrap(), "--cars", "rule"]);
     let err = String::from_utf8_lossy(&o.stderr);
     assert_eq!(o.status.code(), Some(2), "{err}");
     assert!(err.contains("bad.yaml") && err.contains("colour"), "{err}");
 
-    std::fs::write(&bad, text.replacen("impact_share: 0.25", "impact_share: -0.25", 1)).unwrap();
+    std::fs::write(
+        &bad,
+        text.replacen("impact_share: 0.25", "impact_share: -0.25", 1),
+    )
+    .unwrap();
     let o = protocol(&["--scenario", bad.to_str().unwrap(), "--cars", "rule"]);
     let err = String::from_utf8_lossy(&o.stderr);
     assert_eq!(o.status.code(), Some(2), "{err}");
-    assert!(err.contains("bad.yaml") && err.contains("test.impact_share"), "{err}");
+    assert!(
+        err.contains("bad.yaml") && err.contains("test.impact_share"),
+        "{err}"
+    );
 
     let o = protocol(&[
         "--scenario",
