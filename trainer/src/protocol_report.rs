@@ -596,7 +596,7 @@ fn plot_grid(ctx: &Context<'_>, path: &Path) -> Result<()> {
     }
     let legend_y = height as i32 - 28;
     for (i, b) in Band::ALL.iter().enumerate() {
-        let x = 10 + i as i32 * 170;
+        let x = 10 + i as i32 * 145;
         let (cr, cg, cb) = b.rgb();
         root.draw(&Rectangle::new(
             [(x, legend_y), (x + 18, legend_y + 16)],
