@@ -427,6 +427,66 @@ pub fn safety(s: &Session, a: &SafetyArgs, command: &str, out: &mut dyn Write) -
     Ok(())
 }
 
+/// Options of `scenes`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct ScenesArgs {
+    /// Episodes per test cell.
+    #[arg(long, default_value_t = 10_000)]
+    pub episodes: usize,
+    /// Episodes per validation cell (the combination choice).
+    #[arg(long, default_value_t = 2000)]
+    pub validation_episodes: usize,
+    /// Test episode seeds (played once, nothing is chosen on them).
+    #[arg(long, default_value_t = 2024)]
+    pub test_seed: u64,
+    /// Validation episode seeds (the combination choice).
+    #[arg(long, default_value_t = 1013)]
+    pub validation_seed: u64,
+    /// Pedestrians per street (each without and with occluders), 1..=8.
+    #[arg(long, value_delimiter = ',', default_value = "1,2,4,8")]
+    pub counts: Vec<usize>,
+    /// COLA's α of the level-1 car (validated in mode 1).
+    #[arg(long, default_value_t = 0.01)]
+    pub alpha_level1: f32,
+    /// COLA's α of the level-2 car (validated in mode 2).
+    #[arg(long, default_value_t = 0.001)]
+    pub alpha_level2: f32,
+    /// Also evaluate the paper's level-0 car.
+    #[arg(long)]
+    pub level0: bool,
+    /// Output directory of the report and plots.
+    #[arg(long, default_value = "docs/results")]
+    pub out: PathBuf,
+}
+
+/// `scenes`: the combination choice on the validation seeds, the grid on
+/// the test seeds → `scenes.md`, `scenes.json` and PNGs in `--out`; an error
+/// when a shielded car collided.
+pub fn scenes(s: &Session, a: &ScenesArgs, command: &str, out: &mut dyn Write) -> Result<()> {
+    let o = crate::scenes::ScenesOptions {
+        models: s.models.clone(),
+        episodes: a.episodes,
+        validation_episodes: a.validation_episodes,
+        test_seed: a.test_seed,
+        validation_seed: a.validation_seed,
+        counts: a.counts.clone(),
+        alpha_level1: a.alpha_level1,
+        alpha_level2: a.alpha_level2,
+        level0: a.level0,
+        rule: RuleCarConfig::default(),
+        progress: s.progress,
+        command: command.to_string(),
+    };
+    let result = crate::scenes::run(&o, &s.scenario, &a.out)?;
+    writeln!(out, "{}", result.markdown)?;
+    anyhow::ensure!(
+        result.collisions == 0,
+        "{} collisions with the shield on: a bug to explain (see the report)",
+        result.collisions
+    );
+    Ok(())
+}
+
 /// Options of `bench`.
 #[derive(Debug, Clone, clap::Args)]
 pub struct BenchArgs {

@@ -10,7 +10,7 @@
 use anyhow::{Context, Result};
 use lkmrl_agent::{
     ActionSelection, BeliefConfig, BeliefFilter, CarController, CarPolicy, ColaAdapter, ColaConfig,
-    ControllerConfig, GradientBuffer, OnlineCar, PolicyAgent, PolicyNet, ShieldConfig,
+    Combination, ControllerConfig, GradientBuffer, OnlineCar, PolicyAgent, PolicyNet, ShieldConfig,
     TrackBeliefs, TrackConfig, LEVEL1_HYPOTHESIS,
 };
 use lkmrl_sim::{
@@ -54,6 +54,8 @@ pub struct CarCell {
     pub selection: ActionSelection,
     /// `None` drives unshielded (the comparison rows).
     pub shield: Option<ShieldConfig>,
+    /// How a network's proposals for several pedestrians combine (scenes).
+    pub combination: Combination,
 }
 
 impl CarCell {
@@ -64,6 +66,7 @@ impl CarCell {
             spec,
             selection: ActionSelection::Sample,
             shield: Some(ShieldConfig::default()),
+            combination: Combination::default(),
         }
     }
 
@@ -82,11 +85,16 @@ impl CarCell {
         self
     }
 
+    pub fn with_combination(mut self, combination: Combination) -> Self {
+        self.combination = combination;
+        self
+    }
+
     fn oracle(&self) -> bool {
         matches!(self.spec, CarSpec::Cola { oracle: true, .. })
     }
 
-    fn build(&self, scenario: &ScenarioConfig) -> Result<OnlineCar> {
+    pub(crate) fn build(&self, scenario: &ScenarioConfig) -> Result<OnlineCar> {
         let mut filter = None;
         let policy = match &self.spec {
             CarSpec::Level0 => CarPolicy::Scripted(Box::new(Level0Car::new(scenario))),
@@ -129,7 +137,7 @@ impl CarCell {
                 seed: 0,
                 cola_seed: 1,
                 shield: self.shield.clone(),
-                ..ControllerConfig::default()
+                combination: self.combination,
             },
         )?;
         Ok(OnlineCar::new(controller, filter))

@@ -21,3 +21,4 @@ pub mod net;
 pub mod pipeline;
 pub mod plot;
 pub mod report;
+pub mod scenes;

@@ -4,7 +4,8 @@
 use anyhow::Result;
 use clap::{Parser, Subcommand};
 use lkmrl_trainer::commands::{
-    self, BenchArgs, BufferArgs, EvaluateArgs, ExperimentsArgs, SafetyArgs, Session,
+    self, BenchArgs, BufferArgs, EvaluateArgs, ExperimentsArgs, SafetyArgs, ScenesArgs,
+    Session,
 };
 use lkmrl_trainer::pipeline::Stage;
 use std::path::PathBuf;
@@ -66,6 +67,12 @@ enum Command {
     /// (adversarial, random, scripted) pedestrians → docs/results/safety.md.
     /// Fails when a shielded car collides.
     Safety(SafetyArgs),
+    /// Street scenes: every car, shielded, on random streets of 1, 2, 4 and
+    /// 8 pedestrians without and with parked vans (and a pedestrian hidden
+    /// behind one) → docs/results/scenes.md (+ PNGs, scenes.json). The
+    /// learned cars' combination rule is chosen on the validation seeds;
+    /// the test seeds are played once. Fails when a shielded car collides.
+    Scenes(ScenesArgs),
     /// Training throughput: env steps/s and updates/s for 1 and 2 workers.
     Bench(BenchArgs),
     /// The whole hierarchy: pedestrian, car, its buffer, level2, its buffer, level2 control (existing models are kept unless --fresh).
@@ -110,6 +117,7 @@ fn main() -> Result<()> {
         Command::Buffer(a) => commands::buffer(&session()?, a, out)?,
         Command::Experiments(a) => commands::experiments(&session()?, a, &command_line, out)?,
         Command::Safety(a) => commands::safety(&session()?, a, &command_line, out)?,
+        Command::Scenes(a) => commands::scenes(&session()?, a, &command_line, out)?,
         Command::Bench(a) if a.update_only => return commands::bench(&session()?, a, out),
         Command::Bench(a) => commands::bench(&session()?, a, out)?,
     }
