@@ -643,8 +643,9 @@ pub struct CombinationChoice {
     pub cells: Vec<SceneCell>,
     /// Per learned car and street: most critical − most restrictive.
     pub differences: Vec<(Driver, Street, ScenePaired)>,
-    /// The mean of the return differences over every (car, street) pair.
-    pub mean_return_difference: f64,
+    /// The return difference paired per episode over every validation
+    /// episode of every (car, street) pair at once.
+    pub pooled_return: Mean,
     pub chosen: Combination,
 }
 
@@ -714,9 +715,12 @@ impl Drop for Progress {
 }
 
 /// Both combinations for every learned car on every street with several
-/// pedestrians, on the validation seeds; the choice: the higher mean
-/// return (the mean over the (car, street) pairs of the paired return
-/// difference decides; collisions enter the return at −50 each).
+/// pedestrians (with one, both rules are the same), on the validation
+/// seeds. The criterion: the return (collisions enter it at −50 each),
+/// paired per episode and pooled over every (car, street, episode);
+/// *most critical* is shipped when its 95 % interval lies wholly above
+/// *most restrictive*'s, else *most restrictive* (the more cautious rule
+/// wins a tie).
 pub fn choose_combination(
     o: &ScenesOptions,
     cars: &Cars,
@@ -754,13 +758,23 @@ pub fn choose_combination(
             cells.extend([restrictive, critical]);
         }
     }
-    let mean_return_difference = differences.iter().map(|d| d.2.ret.mean).sum::<f64>()
-        / differences.len().max(1) as f64;
+    let returns = |rule: Combination| -> Vec<f64> {
+        cells
+            .iter()
+            .filter(|c| c.combination == Some(rule))
+            .flat_map(|c| c.records.iter().map(|r| f64::from(r.ret)))
+            .collect()
+    };
+    let pooled_return: Mean = paired_difference(
+        &returns(Combination::MostCritical),
+        &returns(Combination::MostRestrictive),
+    )?
+    .into();
     Ok(CombinationChoice {
         cells,
         differences,
-        mean_return_difference,
-        chosen: if mean_return_difference > 0.0 {
+        pooled_return,
+        chosen: if pooled_return.above_zero() {
             Combination::MostCritical
         } else {
             Combination::MostRestrictive
@@ -811,7 +825,8 @@ pub struct ScenesResult {
 pub fn run(o: &ScenesOptions, base: &ScenarioConfig, out: &std::path::Path) -> Result<ScenesResult> {
     anyhow::ensure!(
         o.validation_seed != o.test_seed,
-        "the validation and test seeds must differ"
+        "the validation and test seeds must differ (both {})",
+        o.test_seed
     );
     anyhow::ensure!(
         o.counts

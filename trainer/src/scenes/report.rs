@@ -181,11 +181,19 @@ pub fn render(
     let _ = writeln!(
         md,
         "Each learned car with either rule on the streets with several pedestrians; differences \
-         are *most critical − most restrictive*, paired per episode. The rule: the higher mean \
-         return, averaged over the (car, street) pairs (a collision costs −50 in the return). \
-         Mean return difference: **{:+.4}** → shipped: **{}** (`Combination::default()`).\n",
-        choice.mean_return_difference,
+         are *most critical − most restrictive*, paired per episode. The criterion: the return \
+         (a collision costs −50 in it), paired per episode and pooled over every validation \
+         episode of every (car, street); *most critical* is shipped when its 95% interval lies \
+         wholly above 0, else *most restrictive* (the more cautious rule wins a tie). Pooled \
+         return difference: **{}** over {} paired episodes → shipped: **{}**{}.\n",
+        signed(&choice.pooled_return, 4),
+        choice.differences.iter().map(|d| d.2.episodes).sum::<usize>(),
         combination_name(choice.chosen),
+        if choice.chosen == Combination::default() {
+            " (`Combination::default()`, what the nodes run)"
+        } else {
+            " — **not** `Combination::default()`: the default is to be changed"
+        },
     );
     let rows: Vec<(String, String, ScenePaired)> = choice
         .differences
