@@ -51,15 +51,18 @@ impl fmt::Debug for CarPolicy {
 }
 
 /// How a network's proposals for several pedestrians make one action.
+/// The default, *most critical*, is the one measured better on the
+/// validation seeds (`docs/results/scenes.md`, `docs/design.md`); with one
+/// pedestrian (or none) both rules are the same decision.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum Combination {
     /// Each pedestrian's proposal is drawn; the most cautious one wins
     /// (BRAKE before CRUISE before ACCELERATE).
-    #[default]
     MostRestrictive,
     /// Only the most critical pedestrian's proposal counts (smallest time
     /// to conflict, see [`CarController::critical`]).
+    #[default]
     MostCritical,
 }
 

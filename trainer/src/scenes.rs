@@ -29,12 +29,12 @@ use crate::pipeline::{
 };
 use anyhow::{Context, Result};
 use lkmrl_agent::{ColaConfig, Combination, GradientBuffer, OnlineCar};
-use lkmrl_stats::{paired_difference, wilson95, Summary};
 use lkmrl_sim::street::StreetSpec;
 use lkmrl_sim::{
     derive_seed, Action, Agent, Outcome, PedestrianModel, PedestrianType, PhantomBounds,
     RuleCarConfig, ScenarioConfig, Scene, SceneSnapshot, SceneTracker, SimRng,
 };
+use lkmrl_stats::{paired_difference, wilson95, Summary};
 use rand::SeedableRng;
 use serde::Serialize;
 use std::hash::{Hash, Hasher};
@@ -297,7 +297,14 @@ pub fn run_episode(
     seed: u64,
     e: u64,
 ) -> Result<SceneRecord> {
-    play(&mut car.build(base)?, base, street, seed, e, &mut Scratch::new())
+    play(
+        &mut car.build(base)?,
+        base,
+        street,
+        seed,
+        e,
+        &mut Scratch::new(),
+    )
 }
 
 /// Episodes `0..episodes` of `street` with `car`, on two threads (the
@@ -319,7 +326,14 @@ pub fn run_street(
                     let mut scratch = Scratch::new();
                     let mut out = Vec::new();
                     for e in (t..episodes).step_by(threads) {
-                        out.push(play(&mut online, base, street, seed, e as u64, &mut scratch)?);
+                        out.push(play(
+                            &mut online,
+                            base,
+                            street,
+                            seed,
+                            e as u64,
+                            &mut scratch,
+                        )?);
                         tick();
                     }
                     Ok(out)
@@ -480,12 +494,10 @@ pub fn paired(a: &[SceneRecord], b: &[SceneRecord], dt: f32) -> Result<ScenePair
     }
     // Equal lengths are checked above: the paired statistic cannot fail.
     let pair = |x: &[f64], y: &[f64]| -> Mean {
-        paired_difference(x, y)
-            .map(Mean::from)
-            .unwrap_or(Mean {
-                mean: f64::NAN,
-                half: f64::NAN,
-            })
+        paired_difference(x, y).map(Mean::from).unwrap_or(Mean {
+            mean: f64::NAN,
+            half: f64::NAN,
+        })
     };
     let diff = |f: &dyn Fn(&SceneRecord) -> f64| pair(&column(a, f), &column(b, f));
     let (ta, tb): (Vec<f64>, Vec<f64>) = a
@@ -575,9 +587,9 @@ impl Cars {
         let (ped1, _) = load_net(&o.models.join(LEVEL1_PEDESTRIAN))?;
         let buffer = |name: &str| -> Result<Arc<GradientBuffer>> {
             let path = o.models.join(name).with_extension("safetensors");
-            Ok(Arc::new(GradientBuffer::load(&path).with_context(|| {
-                format!("loading COLA buffer {}", path.display())
-            })?))
+            Ok(Arc::new(GradientBuffer::load(&path).with_context(
+                || format!("loading COLA buffer {}", path.display()),
+            )?))
         };
         let cola = |net, buffer, alpha| CarSpec::Cola {
             net: Box::new(net),
@@ -617,7 +629,10 @@ impl Cars {
     }
 
     pub fn get(&self, driver: Driver) -> Option<&CarCell> {
-        self.cells.iter().find(|(d, _)| *d == driver).map(|(_, c)| c)
+        self.cells
+            .iter()
+            .find(|(d, _)| *d == driver)
+            .map(|(_, c)| c)
     }
 
     pub fn drivers(&self) -> impl Iterator<Item = Driver> + '_ {
@@ -822,7 +837,11 @@ pub struct ScenesResult {
 /// The whole experiment: the combination choice on the validation seeds,
 /// then the grid on the test seeds with the chosen rule; writes the report
 /// into `out`.
-pub fn run(o: &ScenesOptions, base: &ScenarioConfig, out: &std::path::Path) -> Result<ScenesResult> {
+pub fn run(
+    o: &ScenesOptions,
+    base: &ScenarioConfig,
+    out: &std::path::Path,
+) -> Result<ScenesResult> {
     anyhow::ensure!(
         o.validation_seed != o.test_seed,
         "the validation and test seeds must differ (both {})",

@@ -43,7 +43,10 @@ fn scenes_plays_every_cell_and_the_report_adds_up() {
     let mut printed = Vec::new();
     commands::scenes(&session, &args, "lkmrl-train scenes (test)", &mut printed).unwrap();
     let md = std::fs::read_to_string(out.join("scenes.md")).unwrap();
-    assert_eq!(String::from_utf8(printed).unwrap().trim_end(), md.trim_end());
+    assert_eq!(
+        String::from_utf8(printed).unwrap().trim_end(),
+        md.trim_end()
+    );
     for png in ["scenes_time.png", "scenes_hard_braking.png"] {
         assert!(
             std::fs::metadata(out.join(png)).unwrap().len() > 1000,
@@ -146,12 +149,7 @@ fn scenes_plays_every_cell_and_the_report_adds_up() {
         pedestrians: 2,
         occluded: false,
     };
-    let validation = r
-        .choice
-        .cells
-        .iter()
-        .find(|c| c.street == street)
-        .unwrap();
+    let validation = r.choice.cells.iter().find(|c| c.street == street).unwrap();
     let test = r.grid.cell(validation.driver, street).unwrap();
     assert_ne!(validation.records[0].street, test.records[0].street);
 
@@ -186,7 +184,10 @@ fn scenes_refuses_equal_seeds_and_bad_counts() {
     let base = lkmrl_sim::ScenarioConfig::default();
     let out = std::env::temp_dir().join("lkmrl-scenes-refused");
     let err = |o: &scenes::ScenesOptions| format!("{:#}", scenes::run(o, &base, &out).unwrap_err());
-    assert_eq!(err(&o), "the validation and test seeds must differ (both 5)");
+    assert_eq!(
+        err(&o),
+        "the validation and test seeds must differ (both 5)"
+    );
     o.validation_seed = 4;
     o.counts = vec![2, 9];
     assert_eq!(

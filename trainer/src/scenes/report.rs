@@ -178,7 +178,8 @@ pub fn render(
     protocol(&mut md, o);
     verdicts(&mut md, grid, dt)?;
     let _ = writeln!(md, "## Combination rule (validation seeds)\n");
-    let _ = writeln!(
+    let _ =
+        writeln!(
         md,
         "Each learned car with either rule on the streets with several pedestrians; differences \
          are *most critical − most restrictive*, paired per episode. The criterion: the return \
@@ -203,10 +204,14 @@ pub fn render(
     let _ = writeln!(md, "{}", paired_table(&rows));
     let cells: Vec<&SceneStats> = choice.cells.iter().map(|c| &c.stats).collect();
     let _ = writeln!(md, "<details><summary>validation cells</summary>\n");
-    let _ = writeln!(md, "{}", cell_table(&cells).replace(
-        "| street | car |",
-        "| street | car (combination rule in the order most restrictive, most critical) |",
-    ));
+    let _ = writeln!(
+        md,
+        "{}",
+        cell_table(&cells).replace(
+            "| street | car |",
+            "| street | car (combination rule in the order most restrictive, most critical) |",
+        )
+    );
     let _ = writeln!(md, "</details>\n");
 
     let _ = writeln!(
@@ -308,7 +313,11 @@ fn verdicts(md: &mut String, grid: &SceneGrid, dt: f32) -> Result<()> {
                 format!(
                     "episode {e}: {} ({}, {} steps in view, {:.2} m/s)",
                     n.model,
-                    if n.crossing { "crossing" } else { "walking along" },
+                    if n.crossing {
+                        "crossing"
+                    } else {
+                        "walking along"
+                    },
                     n.seen_steps,
                     n.speed
                 )

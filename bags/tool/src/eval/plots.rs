@@ -246,7 +246,7 @@ pub(crate) fn summary_plot(path: &Path, episodes: &[EpisodeEval]) -> Result<()> 
         let i = (x - 0.5).round();
         let on_centre = (x - 0.5 - i).abs() < 1e-3 && i >= 0.0;
         match episodes.get(i as usize) {
-            Some(e) if on_centre && (i as usize) % every == 0 => e.episode_id.to_string(),
+            Some(e) if on_centre && (i as usize).is_multiple_of(every) => e.episode_id.to_string(),
             _ => String::new(),
         }
     };
