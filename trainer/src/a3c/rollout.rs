@@ -79,12 +79,12 @@ impl EpisodeEnd {
     /// Whether the episode *terminated* (no bootstrap from the critic)
     /// rather than being truncated.
     pub fn terminal(self, learner: Learner) -> bool {
-        match (self, learner) {
-            (EpisodeEnd::Collision, _) => true,
-            (EpisodeEnd::Arrived, Learner::Car) => true,
-            (EpisodeEnd::Crossed, Learner::Pedestrian) => true,
-            _ => false,
-        }
+        matches!(
+            (self, learner),
+            (EpisodeEnd::Collision, _)
+                | (EpisodeEnd::Arrived, Learner::Car)
+                | (EpisodeEnd::Crossed, Learner::Pedestrian)
+        )
     }
 
     /// The end of an episode after a step: the simulator's `outcome`, or
