@@ -65,10 +65,8 @@ fn episode_values() -> Vec<[f32; 12]> {
 fn main() -> anyhow::Result<()> {
     ros::prepare_environment();
     let a = parse().map_err(|e| anyhow::anyhow!(e))?;
-    let dds = DdsOptions {
-        domain_id: a.domain,
-        loopback_only: true,
-    };
+    // Security as every node and tool: from `ROS_SECURITY_*`.
+    let dds = DdsOptions::resolve(Some(a.domain), true, None)?;
     let values = episode_values();
     let mut handle = NodeHandle::create(&dds, "/lkmrl", "observation_flood")?;
     let obs_pub =
