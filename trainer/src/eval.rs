@@ -10,7 +10,7 @@
 use anyhow::{Context, Result};
 use lkmrl_agent::{
     ActionSelection, BeliefConfig, BeliefFilter, CarController, CarPolicy, ColaAdapter, ColaConfig,
-    ControllerConfig, GradientBuffer, OnlineCar, PolicyAgent, PolicyNet, ShieldConfig,
+    Combination, ControllerConfig, GradientBuffer, OnlineCar, PolicyAgent, PolicyNet, ShieldConfig,
     TrackBeliefs, TrackConfig, LEVEL1_HYPOTHESIS,
 };
 use lkmrl_sim::{
@@ -56,6 +56,8 @@ pub struct CarCell {
     pub selection: ActionSelection,
     /// `None` drives unshielded (the comparison rows).
     pub shield: Option<ShieldConfig>,
+    /// How a network's proposals for several pedestrians combine (scenes).
+    pub combination: Combination,
 }
 
 impl CarCell {
@@ -66,6 +68,7 @@ impl CarCell {
             spec,
             selection: ActionSelection::Sample,
             shield: Some(ShieldConfig::default()),
+            combination: Combination::default(),
         }
     }
 
@@ -81,6 +84,11 @@ impl CarCell {
 
     pub fn with_selection(mut self, selection: ActionSelection) -> Self {
         self.selection = selection;
+        self
+    }
+
+    pub fn with_combination(mut self, combination: Combination) -> Self {
+        self.combination = combination;
         self
     }
 
@@ -135,7 +143,7 @@ impl CarCell {
                 seed: 0,
                 cola_seed: 1,
                 shield: self.shield.clone(),
-                ..ControllerConfig::default()
+                combination: self.combination,
             },
         )?;
         Ok(OnlineCar::new(controller, filter))

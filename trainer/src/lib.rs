@@ -23,3 +23,4 @@ pub mod plot;
 pub mod protocol;
 pub mod protocol_report;
 pub mod report;
+pub mod scenes;
