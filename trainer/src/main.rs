@@ -4,8 +4,8 @@
 use anyhow::Result;
 use clap::{Parser, Subcommand};
 use lkmrl_trainer::commands::{
-    self, BenchArgs, BufferArgs, EvaluateArgs, ExperimentsArgs, ProtocolArgs, SafetyArgs, ScenesArgs,
-    Session,
+    self, BenchArgs, BufferArgs, EvaluateArgs, ExperimentsArgs, ProtocolArgs, SafetyArgs,
+    ScenesArgs, Session,
 };
 use lkmrl_trainer::pipeline::Stage;
 use std::path::PathBuf;
