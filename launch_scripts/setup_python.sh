@@ -5,18 +5,27 @@
 #      tests/requirements.txt (ROS 2 Kilted wheels: rclpy + Fast DDS, the
 #      rosidl build tools, rosbags, pytest),
 #   3. the ROS 2 interface package msgs/ (lkmrl_msgs), built with plain cmake
-#      and installed into the venv, so `from lkmrl_msgs.msg import Observation`
-#      works in that venv with nothing sourced.
+#      against that venv into a prefix of its own keyed by the hash of the
+#      msgs/ sources: ${LKMRL_CACHE}/lkmrl_msgs/<hash>/. Worktrees with
+#      different .msg files (branches) each get their own build and never
+#      overwrite each other's; the same sources share one. The prefix of
+#      this tree is written to target/lkmrl_msgs.prefix, which
+#      tests/lkmrl_msgs_env.py reads (tests/conftest.py and the benches call
+#      it before importing lkmrl_msgs: it preloads the prefix's libraries
+#      and puts its package first on sys.path, so it wins over any other
+#      lkmrl_msgs, e.g. one an older set-up installed into the venv).
 #
-# Idempotent: each step keeps a stamp (hash of its inputs) and is skipped when
-# nothing changed; a second run is a fast no-op. Safe to run concurrently
-# (one run at a time holds a lock).
+# Idempotent: the venv keeps a stamp (hash of the requirements), each
+# lkmrl_msgs prefix a completion mark; a second run is a fast no-op. A
+# change of any file under msgs/msg, CMakeLists.txt, package.xml or the
+# requirements gives a new hash, hence a new build. Prefixes unused for 14
+# days are removed. Safe to run concurrently (one run at a time holds a lock).
 #
 # Environment:
 #   LKMRL_CACHE   cache folder (default ~/.cache/lkmrl), outside the repo so
 #                 fresh clones reuse it
 #   LKMRL_PYTHON  interpreter for the venv (default python3; must be 3.11)
-#   LKMRL_FORCE=1 rebuild lkmrl_msgs even if its stamp matches
+#   LKMRL_FORCE=1 rebuild this tree's lkmrl_msgs even if it is complete
 #
 # Usage: launch_scripts/setup_python.sh && "$HOME/.cache/lkmrl/venv/bin/python" -m pytest tests
 set -euo pipefail
@@ -24,11 +33,10 @@ set -euo pipefail
 REPO="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 CACHE="${LKMRL_CACHE:-$HOME/.cache/lkmrl}"
 VENV="$CACHE/venv"
-BUILD="$CACHE/build/lkmrl_msgs"
 REQ="$REPO/tests/requirements.txt"
 PY="${LKMRL_PYTHON:-python3}"
 REQ_STAMP="$VENV/.lkmrl-requirements.sha256"
-MSGS_STAMP="$VENV/.lkmrl-msgs.sha256"
+POINTER="$REPO/target/lkmrl_msgs.prefix"
 START=$SECONDS
 
 log() { echo "setup_python: $*"; }
@@ -48,6 +56,16 @@ while IFS= read -r f; do msgs_inputs+=("$f"); done < <(cd "$REPO/msgs" && find m
 msgs_hash="$(cd "$REPO/msgs" && hash_of "${msgs_inputs[@]}")"
 # The msgs build depends on the venv contents too.
 msgs_hash="$(printf '%s %s\n' "$msgs_hash" "$req_hash" | sha256sum | cut -d' ' -f1)"
+MSGS_PREFIX="$CACHE/lkmrl_msgs/${msgs_hash:0:16}"
+BUILD="$CACHE/build/lkmrl_msgs-${msgs_hash:0:16}"
+MSGS_DONE="$MSGS_PREFIX/.lkmrl-complete"
+
+# Records this tree's prefix for tests/lkmrl_msgs_env.py and marks it used.
+use_prefix() {
+    mkdir -p "$(dirname "$POINTER")"
+    printf '%s\n' "$MSGS_PREFIX" >"$POINTER.tmp" && mv "$POINTER.tmp" "$POINTER"
+    touch "$MSGS_DONE"
+}
 
 venv_ok() {
     [[ -x "$VENV/bin/python" ]] && "$VENV/bin/python" -c '' 2>/dev/null
@@ -55,10 +73,9 @@ venv_ok() {
 
 # ---- fast path -------------------------------------------------------------
 if [[ "${LKMRL_FORCE:-0}" != 1 && -x "$VENV/bin/python" \
-      && "$(cat "$REQ_STAMP" 2>/dev/null)" == "$req_hash" \
-      && "$(cat "$MSGS_STAMP" 2>/dev/null)" == "$msgs_hash" ]] \
-   && compgen -G "$VENV/lib/python3*/site-packages/lkmrl_msgs/msg/__init__.py" >/dev/null; then
-    log "up to date ($VENV)"
+      && "$(cat "$REQ_STAMP" 2>/dev/null)" == "$req_hash" && -f "$MSGS_DONE" ]]; then
+    use_prefix
+    log "up to date ($VENV, lkmrl_msgs in $MSGS_PREFIX)"
     exit 0
 fi
 
@@ -92,38 +109,35 @@ if ! venv_ok; then
     log "creating venv $VENV with $("$PY" --version 2>&1)"
     rm -rf "$VENV"
     "$PY" -m venv "$VENV"
-    rm -f "$REQ_STAMP" "$MSGS_STAMP"
+    rm -f "$REQ_STAMP"
 fi
 if [[ "$(cat "$REQ_STAMP" 2>/dev/null)" != "$req_hash" ]]; then
     log "installing pinned packages from tests/requirements.txt (pip)"
     t=$SECONDS
     "$VENV/bin/python" -m pip install --disable-pip-version-check --no-input -q -r "$REQ"
     echo "$req_hash" >"$REQ_STAMP"
-    rm -f "$MSGS_STAMP"
     log "packages installed in $((SECONDS - t)) s"
 fi
 
 # ---- 3. lkmrl_msgs ---------------------------------------------------------
-if [[ "${LKMRL_FORCE:-0}" == 1 || "$(cat "$MSGS_STAMP" 2>/dev/null)" != "$msgs_hash" ]] \
-   || ! compgen -G "$VENV/lib/python3*/site-packages/lkmrl_msgs/msg/__init__.py" >/dev/null; then
-    log "building msgs/ (lkmrl_msgs) with cmake into $VENV (build dir $BUILD)"
+if [[ "${LKMRL_FORCE:-0}" == 1 || ! -f "$MSGS_DONE" ]]; then
+    log "building msgs/ (lkmrl_msgs) with cmake into $MSGS_PREFIX (build dir $BUILD)"
     t=$SECONDS
-    # Remove what the previous build installed (a deleted .msg must not linger).
-    if [[ -f "$BUILD/install_manifest.txt" ]]; then
-        while IFS= read -r f; do
-            [[ "$f" == "$VENV"/* ]] && rm -f "$f"
-        done <"$BUILD/install_manifest.txt"
-    fi
-    rm -rf "$BUILD"
+    rm -rf "$BUILD" "$MSGS_PREFIX"
     mkdir -p "$BUILD"
     (
         export VIRTUAL_ENV="$VENV"
         export PATH="$VENV/bin:$PATH"
         export AMENT_PREFIX_PATH="$VENV"   # else "No 'rosidl_typesupport_c' found"
         unset CMAKE_PREFIX_PATH PYTHONPATH
+        # RPATH (not RUNPATH): the prefix's libraries find each other before
+        # anything on LD_LIBRARY_PATH (the ROS wheels put the venv's lib there).
         cmake -S "$REPO/msgs" -B "$BUILD" \
             -DCMAKE_BUILD_TYPE=Release \
-            -DCMAKE_INSTALL_PREFIX="$VENV" \
+            -DCMAKE_INSTALL_PREFIX="$MSGS_PREFIX" \
+            -DCMAKE_INSTALL_RPATH="$MSGS_PREFIX/lib" \
+            -DCMAKE_SHARED_LINKER_FLAGS=-Wl,--disable-new-dtags \
+            -DCMAKE_MODULE_LINKER_FLAGS=-Wl,--disable-new-dtags \
             -DPython3_EXECUTABLE="$VENV/bin/python" \
             -DBUILD_TESTING=OFF >"$BUILD/configure.log" 2>&1 \
             || { tail -40 "$BUILD/configure.log"; exit 1; }
@@ -132,10 +146,26 @@ if [[ "${LKMRL_FORCE:-0}" == 1 || "$(cat "$MSGS_STAMP" 2>/dev/null)" != "$msgs_h
         cmake --install "$BUILD" >"$BUILD/install.log" 2>&1 \
             || { tail -40 "$BUILD/install.log"; exit 1; }
     )
-    "$VENV/bin/python" -c 'from lkmrl_msgs.msg import Observation, PedestrianBelief, ControlCommand, EpisodeStatus' \
+    "$VENV/bin/python" -c "
+import sys; from pathlib import Path; sys.path.insert(0, '$REPO/tests')
+import lkmrl_msgs_env; lkmrl_msgs_env.activate(Path('$MSGS_PREFIX'))
+from rclpy.serialization import serialize_message
+from lkmrl_msgs.msg import Observation, PedestrianBelief, ControlCommand, EpisodeStatus, Scene, PedestrianBeliefArray
+serialize_message(Scene())" \
         || { log "lkmrl_msgs built but does not import"; exit 1; }
-    echo "$msgs_hash" >"$MSGS_STAMP"
+    rm -rf "$BUILD"
+    touch "$MSGS_DONE"
     log "lkmrl_msgs built and installed in $((SECONDS - t)) s"
 fi
+use_prefix
+# Builds of other sources nobody has set up for two weeks (by their mark).
+for d in "$CACHE"/lkmrl_msgs/*/; do
+    d="${d%/}"
+    [[ "$d" == "$MSGS_PREFIX" ]] && continue
+    if [[ -z "$(find "$d/.lkmrl-complete" -newermt '-14 days' 2>/dev/null)" ]]; then
+        log "removing $d (unused for 14 days)"
+        rm -rf "$d"
+    fi
+done
 
 log "done in $((SECONDS - START)) s; use $VENV/bin/python"

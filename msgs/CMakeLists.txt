@@ -41,6 +41,11 @@ rosidl_generate_interfaces(${PROJECT_NAME}
   "msg/PedestrianBelief.msg"
   "msg/ControlCommand.msg"
   "msg/EpisodeStatus.msg"
+  "msg/Occluder.msg"
+  "msg/ScenePedestrian.msg"
+  "msg/Scene.msg"
+  "msg/TrackBelief.msg"
+  "msg/PedestrianBeliefArray.msg"
   DEPENDENCIES builtin_interfaces std_msgs
 )
 

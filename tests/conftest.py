@@ -17,6 +17,8 @@ from pathlib import Path
 
 import pytest
 
+import lkmrl_msgs_env
+
 REPO_ROOT = Path(__file__).resolve().parents[1]
 CACHE = Path(os.environ.get("LKMRL_CACHE", Path.home() / ".cache" / "lkmrl"))
 VENV = CACHE / "venv"
@@ -24,6 +26,15 @@ SETUP_HINT = (
     "run launch_scripts/setup_python.sh, then "
     f"{VENV}/bin/python -m pytest {REPO_ROOT / 'tests'}"
 )
+
+# This tree's lkmrl_msgs (launch_scripts/setup_python.sh builds one per set
+# of .msg files), before any test module imports it.
+try:
+    LKMRL_MSGS_PREFIX: Path | None = lkmrl_msgs_env.activate()
+    _MSGS_PROBLEM = ""
+except (lkmrl_msgs_env.NotSetUp, OSError) as e:
+    LKMRL_MSGS_PREFIX = None
+    _MSGS_PROBLEM = str(e)
 
 # Safety net: any rclpy participant a test creates stays on this machine.
 # (Tests that need isolation across runs still pick their own ROS_DOMAIN_ID.)
@@ -41,6 +52,8 @@ def pytest_sessionstart(session: pytest.Session) -> None:
         import rclpy  # noqa: F401
     except ImportError as e:
         pytest.exit(f"rclpy not importable ({e}) with {sys.executable}: {SETUP_HINT}", returncode=4)
+    if LKMRL_MSGS_PREFIX is None:
+        pytest.exit(f"lkmrl_msgs not set up ({_MSGS_PROBLEM}): {SETUP_HINT}", returncode=4)
 
 
 def report_totals(name: str, text: str) -> None:

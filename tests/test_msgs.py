@@ -1,6 +1,7 @@
 """lkmrl_msgs: the rclpy build of msgs/ and the Rust crate lkmrl-msgs agree.
 
-- the four message types import in rclpy; their fields (names, types, order)
+- every message type imports in rclpy (the nested ones of Scene and
+  PedestrianBeliefArray too); their fields (names, types, order)
   and constants equal what the Rust crate generated from the same .msg files;
 - CDR made by Rust deserializes in rclpy with the right values, and CDR made
   by rclpy (Fast DDS type support) deserializes in Rust;
@@ -21,10 +22,20 @@ import sys
 from pathlib import Path
 
 import pytest
-from conftest import REPO_ROOT, SETUP_HINT, cargo_executable
+from conftest import LKMRL_MSGS_PREFIX, REPO_ROOT, SETUP_HINT, cargo_executable
 
 try:
-    from lkmrl_msgs.msg import ControlCommand, EpisodeStatus, Observation, PedestrianBelief
+    from lkmrl_msgs.msg import (
+        ControlCommand,
+        EpisodeStatus,
+        Observation,
+        Occluder,
+        PedestrianBelief,
+        PedestrianBeliefArray,
+        Scene,
+        ScenePedestrian,
+        TrackBelief,
+    )
 except ImportError as e:  # pragma: no cover - environment problem
     pytest.exit(f"lkmrl_msgs not importable ({e}): {SETUP_HINT}", returncode=4)
 
@@ -35,6 +46,17 @@ CLASSES = {
     "lkmrl_msgs/msg/PedestrianBelief": PedestrianBelief,
     "lkmrl_msgs/msg/ControlCommand": ControlCommand,
     "lkmrl_msgs/msg/EpisodeStatus": EpisodeStatus,
+    "lkmrl_msgs/msg/Occluder": Occluder,
+    "lkmrl_msgs/msg/ScenePedestrian": ScenePedestrian,
+    "lkmrl_msgs/msg/Scene": Scene,
+    "lkmrl_msgs/msg/TrackBelief": TrackBelief,
+    "lkmrl_msgs/msg/PedestrianBeliefArray": PedestrianBeliefArray,
+}
+# Element types of the message-typed fields (rclpy builds those from dicts here).
+NESTED = {
+    ("lkmrl_msgs/msg/Scene", "pedestrians"): ScenePedestrian,
+    ("lkmrl_msgs/msg/Scene", "occluders"): Occluder,
+    ("lkmrl_msgs/msg/PedestrianBeliefArray", "beliefs"): TrackBelief,
 }
 MSG_DIR = REPO_ROOT / "msgs" / "msg"
 
@@ -54,7 +76,8 @@ def idl_type(msg_type: str) -> str:
     m = re.fullmatch(r"([\w/]+)(?:\[(<=)?(\d*)\])?", msg_type)
     assert m, msg_type
     base, bounded, size = m.groups()
-    base = IDL_NAMES.get(base, base)
+    # A message of this package named without its package, as rclpy names it.
+    base = IDL_NAMES.get(base, base if "/" in base else f"lkmrl_msgs/{base}")
     if m.group(0).endswith("]"):
         if bounded:
             return f"sequence<{base}, {size}>"
@@ -167,6 +190,65 @@ SAMPLES: dict[str, dict] = {
         "assumption_violations": 2,
         "belief_fallback_steps": 5,
     },
+    "lkmrl_msgs/msg/Occluder": {"x_min": 20.0, "x_max": 25.5, "y_min": -4.5, "y_max": -2.9},
+    "lkmrl_msgs/msg/ScenePedestrian": {
+        "track_id": 3_000_000_000,
+        "motion": 3,
+        "line": -3.3,
+        "radius": 0.25,
+        "x": 41.5,
+        "y": -3.3,
+        "speed": 1.4,
+        "vx": -1.4,
+        "vy": 0.0,
+        "action": -1,
+        "observed": True,
+    },
+    "lkmrl_msgs/msg/Scene": {
+        "header": {"stamp": {"sec": 2, "nanosec": 150_000_000}, "frame_id": "road"},
+        "episode_id": 5,
+        "step": 43,
+        "car_x": 17.25,
+        "car_speed": 9.1,
+        "car_action": -1,
+        "destination_x": 60.0,
+        "lane_center_y": -1.75,
+        "car_length": 4.5,
+        "car_width": 1.8,
+        "near_curb_y": -5.0,
+        "far_curb_y": 5.0,
+        "pedestrians": [
+            {"track_id": 0, "motion": 1, "line": 38.0, "radius": 0.3, "x": 38.0, "y": 3.1,
+             "speed": 1.2, "vx": 0.0, "vy": -1.2, "action": 1, "observed": True},
+            {"track_id": 1, "motion": 0, "line": 27.0, "radius": 0.3, "x": 27.0, "y": -4.2,
+             "speed": 0.0, "vx": 0.0, "vy": 0.0, "action": 0, "observed": False},
+        ],
+        "occluders": [{"x_min": 20.0, "x_max": 25.5, "y_min": -4.5, "y_max": -2.9}],
+    },
+    "lkmrl_msgs/msg/TrackBelief": {
+        "track_id": 2,
+        "hypotheses": ["level0_type1", "level1"],
+        "probabilities": [0.3, 0.7],
+        "most_likely": "level1",
+        "entropy": 0.61,
+        "updates": 12,
+        "seen": False,
+        "note": "not seen",
+    },
+    "lkmrl_msgs/msg/PedestrianBeliefArray": {
+        "header": {"stamp": {"sec": 2, "nanosec": 150_000_000}, "frame_id": "road"},
+        "episode_id": 5,
+        "step": 43,
+        "beliefs": [
+            {"track_id": 0, "hypotheses": ["a", "b"], "probabilities": [0.5, 0.5], "most_likely": "a",
+             "entropy": 0.69, "updates": 3, "seen": True, "note": ""},
+            {"track_id": 7, "hypotheses": ["a", "b"], "probabilities": [0.1, 0.9], "most_likely": "b",
+             "entropy": 0.33, "updates": 30, "seen": False, "note": "not seen"},
+        ],
+        "max_tracks": 16,
+        "refused_tracks": 2,
+        "refused_updates_total": 12_000_000_000,
+    },
 }
 
 
@@ -174,14 +256,21 @@ def f32(x: float) -> float:
     return struct.unpack("<f", struct.pack("<f", x))[0]
 
 
+def ros_type_of(cls) -> str:
+    return next(t for t, c in CLASSES.items() if c is cls)
+
+
 def to_rclpy(cls, values: dict):
-    """Builds an rclpy message (nested header included) from a plain dict."""
+    """Builds an rclpy message (nested header and message arrays included) from a plain dict."""
     msg = cls()
     for name, value in values.items():
         if name == "header":
             msg.header.stamp.sec = value["stamp"]["sec"]
             msg.header.stamp.nanosec = value["stamp"]["nanosec"]
             msg.header.frame_id = value["frame_id"]
+        elif (ros_type_of(cls), name) in NESTED:
+            element = NESTED[(ros_type_of(cls), name)]
+            setattr(msg, name, [to_rclpy(element, v) for v in value])
         else:
             setattr(msg, name, value)
     return msg
@@ -196,6 +285,11 @@ def assert_same(ros_type: str, msg, values: dict) -> None:
             assert got.stamp.sec == want["stamp"]["sec"]
             assert got.stamp.nanosec == want["stamp"]["nanosec"]
             assert got.frame_id == want["frame_id"]
+        elif (ros_type, name) in NESTED:
+            element = ros_type_of(NESTED[(ros_type, name)])
+            assert len(got) == len(want), name
+            for g, w in zip(got, want):
+                assert_same(element, g, w)
         elif types[name].startswith("float") or types[name] == "sequence<float>":
             got_list = list(got) if not isinstance(got, float) else [got]
             want_list = want if isinstance(want, list) else [want]
@@ -210,7 +304,11 @@ def assert_json_same(got: dict, values: dict) -> None:
     """Rust-decoded message (JSON, float32 as shortest decimal) holds `values`."""
     for name, want in values.items():
         g = got[name]
-        if isinstance(want, float) or (isinstance(want, list) and want and isinstance(want[0], float)):
+        if isinstance(want, list) and want and isinstance(want[0], dict):
+            assert len(g) == len(want), name
+            for gi, wi in zip(g, want):
+                assert_json_same(gi, wi)
+        elif isinstance(want, float) or (isinstance(want, list) and want and isinstance(want[0], float)):
             gl = g if isinstance(g, list) else [g]
             wl = want if isinstance(want, list) else [want]
             assert [f32(x) for x in gl] == [f32(x) for x in wl], name
@@ -243,11 +341,16 @@ def test_same_message_set_everywhere(schema):
 
 
 def test_venv_build_is_current():
-    """The lkmrl_msgs installed in this venv was built from these .msg files
-    (else: rerun launch_scripts/setup_python.sh)."""
-    prefix = Path(sys.prefix)
+    """The lkmrl_msgs Python imports is this tree's build, made from these
+    .msg files (else: rerun launch_scripts/setup_python.sh)."""
+    import lkmrl_msgs
+
+    assert LKMRL_MSGS_PREFIX is not None
+    assert Path(lkmrl_msgs.__file__).is_relative_to(LKMRL_MSGS_PREFIX), lkmrl_msgs.__file__
+    installed_dir = LKMRL_MSGS_PREFIX / "share" / "lkmrl_msgs" / "msg"
+    assert sorted(p.name for p in installed_dir.glob("*.msg")) == sorted(p.name for p in MSG_DIR.glob("*.msg"))
     for p in MSG_DIR.glob("*.msg"):
-        installed = prefix / "share" / "lkmrl_msgs" / "msg" / p.name
+        installed = installed_dir / p.name
         assert installed.read_text() == p.read_text(), f"stale build: {installed}"
 
 
@@ -306,8 +409,10 @@ def test_rclpy_cdr_deserializes_in_rust(rust, ros_type):
     cls = CLASSES[ros_type]
     assert deserialize_message(rust_bytes, cls) == deserialize_message(data, cls)
     # ... and equals Fast DDS's bytes except padding: Fast DDS leaves padding
-    # bytes uninitialised, Rust writes zeros; both end at the last field.
-    assert len(rust_bytes) == len(data)
+    # bytes uninitialised (Rust writes zeros) and pads the whole payload to a
+    # multiple of 4 bytes (ScenePedestrian ends on two 1-byte fields), Rust
+    # ends at the last field.
+    assert len(data) == len(rust_bytes) + (-len(rust_bytes)) % 4
     diff = [i for i, (a, b) in enumerate(zip(rust_bytes, data)) if a != b]
     assert all(rust_bytes[i] == 0 for i in diff), diff
 
@@ -354,19 +459,29 @@ def test_schema_text_works_in_rosbags(rust, schema, ros_type):
     from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
     text = schema[ros_type]["schema"]
-    assert "\n" + "=" * 80 + "\nMSG: std_msgs/Header\n" in text
+    if "header" in SAMPLES[ros_type]:
+        assert "\n" + "=" * 80 + "\nMSG: std_msgs/Header\n" in text
     for store in (Stores.EMPTY, Stores.ROS2_KILTED):
         typestore = get_typestore(store)
         typestore.register(get_types_from_msg(text, ros_type))
         decoded = typestore.deserialize_cdr(rust.encode(ros_type, SAMPLES[ros_type]), ros_type)
-        for name, want in SAMPLES[ros_type].items():
-            got = getattr(decoded, name)
-            if name == "header":
-                assert (got.stamp.sec, got.stamp.nanosec, got.frame_id) == (
-                    want["stamp"]["sec"], want["stamp"]["nanosec"], want["frame_id"])
-            elif isinstance(want, float):
-                assert f32(float(got)) == f32(want), name
-            elif isinstance(want, list) and want and isinstance(want[0], float):
-                assert [f32(float(g)) for g in got] == [f32(w) for w in want], name
-            else:
-                assert (list(got) if isinstance(want, list) else got) == want, name
+        assert_rosbags_same(decoded, SAMPLES[ros_type])
+
+
+def assert_rosbags_same(decoded, values: dict) -> None:
+    """A message rosbags decoded holds `values` (nested messages compared field by field)."""
+    for name, want in values.items():
+        got = getattr(decoded, name)
+        if name == "header":
+            assert (got.stamp.sec, got.stamp.nanosec, got.frame_id) == (
+                want["stamp"]["sec"], want["stamp"]["nanosec"], want["frame_id"])
+        elif isinstance(want, float):
+            assert f32(float(got)) == f32(want), name
+        elif isinstance(want, list) and want and isinstance(want[0], dict):
+            assert len(got) == len(want), name
+            for g, w in zip(got, want):
+                assert_rosbags_same(g, w)
+        elif isinstance(want, list) and want and isinstance(want[0], float):
+            assert [f32(float(g)) for g in got] == [f32(w) for w in want], name
+        else:
+            assert (list(got) if isinstance(want, list) else got) == want, name

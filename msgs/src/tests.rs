@@ -76,6 +76,107 @@ fn round_trip_all_messages() {
     });
     round_trip(&Observation::default());
     round_trip(&PedestrianBelief::default());
+    round_trip(&sample_scene());
+    round_trip(&Scene::default());
+    round_trip(&PedestrianBeliefArray {
+        header: header(),
+        episode_id: 1,
+        step: 2,
+        beliefs: vec![
+            TrackBelief {
+                track_id: 4,
+                hypotheses: vec!["level0_type1".into(), "level1".into()],
+                probabilities: vec![0.25, 0.75],
+                most_likely: "level1".into(),
+                entropy: 0.562,
+                updates: 40,
+                seen: true,
+                note: String::new(),
+            },
+            TrackBelief {
+                track_id: 9,
+                seen: false,
+                note: "not seen".into(),
+                ..TrackBelief::default()
+            },
+        ],
+        max_tracks: 16,
+        refused_tracks: 1,
+        refused_updates_total: 5_000_000_000,
+    });
+    round_trip(&PedestrianBeliefArray::default());
+}
+
+fn sample_scene() -> Scene {
+    Scene {
+        header: header(),
+        episode_id: 7,
+        step: 30,
+        car_x: 12.5,
+        car_speed: 8.0,
+        car_action: ControlCommand::BRAKE,
+        destination_x: 60.0,
+        lane_center_y: -1.75,
+        car_length: 4.5,
+        car_width: 1.8,
+        near_curb_y: -5.0,
+        far_curb_y: 5.0,
+        pedestrians: vec![ScenePedestrian {
+            track_id: 2,
+            motion: ScenePedestrian::CROSSING_FROM_FAR,
+            line: 33.0,
+            radius: 0.3,
+            x: 33.0,
+            y: 4.0,
+            speed: 1.25,
+            vx: 0.0,
+            vy: -1.25,
+            action: -1,
+            observed: false,
+        }],
+        occluders: vec![Occluder {
+            x_min: 20.0,
+            x_max: 25.0,
+            y_min: -4.5,
+            y_max: -2.9,
+        }],
+    }
+}
+
+/// Hand-computed CDR of a scene: nested sequences carry their length, each
+/// element is aligned as a struct of its own, and int8/bool fields pack.
+#[test]
+fn scene_cdr_is_byte_exact() {
+    let expected = concat!(
+        "00010000", // encapsulation CDR_LE                       body
+        "01000000", "02000000", // header.stamp 1 s 2 ns          0
+        "03000000", "616200", "00", // frame_id "ab" + pad        8
+        "07000000", "1e000000", // episode_id 7, step 30          16
+        "00004841", // car_x = 12.5                               24
+        "00000041", // car_speed = 8.0                            28
+        "ff", "000000", // car_action = BRAKE + pad               32
+        "00007042", // destination_x = 60                         36
+        "0000e0bf", // lane_center_y = -1.75                      40
+        "00009040", // car_length = 4.5                           44
+        "6666e63f", // car_width = 1.8                            48
+        "0000a0c0", // near_curb_y = -5                           52
+        "0000a040", // far_curb_y = 5                             56
+        "01000000", // pedestrians: 1 element                     60
+        "02000000", // track_id = 2                               64
+        "01", "000000", // motion = CROSSING_FROM_FAR + pad       68
+        "00000442", // line = 33                                  72
+        "9a99993e", // radius = 0.3                               76
+        "00000442", // x = 33                                     80
+        "00008040", // y = 4                                      84
+        "0000a03f", // speed = 1.25                               88
+        "00000000", // vx = 0                                     92
+        "0000a0bf", // vy = -1.25                                 96
+        "ff", "00", "0000", // action -1, observed false, pad     100
+        "01000000", // occluders: 1 element                       104
+        "0000a041", "0000c841", // x_min 20, x_max 25             108
+        "000090c0", "9a9939c0", // y_min -4.5, y_max -2.9         116
+    );
+    assert_eq!(hex(&to_cdr(&sample_scene()).unwrap()), expected);
 }
 
 #[test]
@@ -204,7 +305,12 @@ fn type_names() {
             "lkmrl_msgs/msg/ControlCommand",
             "lkmrl_msgs/msg/EpisodeStatus",
             "lkmrl_msgs/msg/Observation",
+            "lkmrl_msgs/msg/Occluder",
             "lkmrl_msgs/msg/PedestrianBelief",
+            "lkmrl_msgs/msg/PedestrianBeliefArray",
+            "lkmrl_msgs/msg/Scene",
+            "lkmrl_msgs/msg/ScenePedestrian",
+            "lkmrl_msgs/msg/TrackBelief",
         ]
     );
 }
@@ -273,6 +379,19 @@ fn schema_text_follows_rosbag2() {
     );
     assert_eq!(Time::SCHEMA, Time::DEFINITION);
     assert!(Observation::DEFINITION.contains("float32 prev_ped_action"));
+    // Nested messages of this package follow, each once, in rosbag2's order
+    // (sorted names, depth first).
+    assert_eq!(
+        Scene::SCHEMA,
+        format!(
+            "{}\n{sep}\nMSG: lkmrl_msgs/Occluder\n{}\n{sep}\nMSG: lkmrl_msgs/ScenePedestrian\n{}\n{sep}\nMSG: std_msgs/Header\n{}\n{sep}\nMSG: builtin_interfaces/Time\n{}",
+            Scene::DEFINITION,
+            Occluder::DEFINITION,
+            ScenePedestrian::DEFINITION,
+            Header::DEFINITION,
+            Time::DEFINITION
+        )
+    );
 }
 
 #[test]
