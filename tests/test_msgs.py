@@ -409,10 +409,10 @@ def test_rclpy_cdr_deserializes_in_rust(rust, ros_type):
     cls = CLASSES[ros_type]
     assert deserialize_message(rust_bytes, cls) == deserialize_message(data, cls)
     # ... and equals Fast DDS's bytes except padding: Fast DDS leaves padding
-    # bytes uninitialised (Rust writes zeros) and pads the whole payload to a
-    # multiple of 4 bytes (ScenePedestrian ends on two 1-byte fields), Rust
-    # ends at the last field.
-    assert len(data) == len(rust_bytes) + (-len(rust_bytes)) % 4
+    # bytes uninitialised (Rust writes zeros) and may pad the payload to a
+    # multiple of 4 bytes (it does after ScenePedestrian's last two 1-byte
+    # fields, not after a string); Rust ends at the last field.
+    assert len(data) in (len(rust_bytes), len(rust_bytes) + (-len(rust_bytes)) % 4)
     diff = [i for i, (a, b) in enumerate(zip(rust_bytes, data)) if a != b]
     assert all(rust_bytes[i] == 0 for i in diff), diff
 

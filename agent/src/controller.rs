@@ -103,6 +103,9 @@ impl Default for ControllerConfig {
 pub enum Override {
     /// The observation was refused before the policy saw it: BRAKE.
     InvalidObservation(ObservationError),
+    /// A scene message was refused before the policy saw it (by its
+    /// reader, e.g. the policy node, through [`CarController::refuse`]): BRAKE.
+    InvalidScene(SceneFault),
     /// The policy produced non-finite probabilities: BRAKE (through the
     /// shield, which may keep the car clearing the crossing instead).
     NonFiniteProbabilities,
@@ -118,6 +121,56 @@ pub enum Override {
         latest_episode: u32,
         latest_step: u32,
     },
+}
+
+/// What was wrong with a scene message (an object list from outside).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SceneFault {
+    /// The message field, e.g. `pedestrians[].motion`, `destination_x`.
+    pub field: &'static str,
+    /// The entry of an array field (a pedestrian, an occluder): shown in
+    /// place of the field's `[]`.
+    pub index: Option<usize>,
+    pub value: f64,
+    pub problem: SceneProblem,
+}
+
+/// Why a scene field was refused.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum SceneProblem {
+    /// NaN or infinite.
+    NonFinite,
+    /// None of the field's codes.
+    UnknownCode,
+    /// Other than it must be: a road constant of another scenario than the
+    /// one decided in, a pedestrian off its own line.
+    Differs { expected: f32 },
+    /// Not above `bound` (a radius, an occluder's extent).
+    NotAbove { bound: f32 },
+    /// More entries than the reader keeps.
+    TooMany { max: usize },
+}
+
+impl fmt::Display for SceneFault {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self.index {
+            Some(i) => f.write_str(&self.field.replacen("[]", &format!("[{i}]"), 1))?,
+            None => f.write_str(self.field)?,
+        }
+        match self.problem {
+            SceneProblem::NonFinite => write!(f, " is {}, not a finite number", self.value),
+            SceneProblem::UnknownCode => write!(f, " = {} is not one of its codes", self.value),
+            SceneProblem::Differs { expected } => {
+                write!(f, " = {}, expected {expected}", self.value)
+            }
+            SceneProblem::NotAbove { bound } => {
+                write!(f, " = {} must be above {bound}", self.value)
+            }
+            SceneProblem::TooMany { max } => {
+                write!(f, " has {} entries, more than the {max} kept", self.value)
+            }
+        }
+    }
 }
 
 impl Override {
@@ -136,6 +189,7 @@ impl fmt::Display for Override {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         match self {
             Override::InvalidObservation(e) => write!(f, "invalid observation: {e}; braking"),
+            Override::InvalidScene(e) => write!(f, "invalid scene: {e}; braking"),
             Override::NonFiniteProbabilities => {
                 write!(
                     f,
@@ -329,10 +383,7 @@ impl CarController {
             .iter()
             .find_map(|o| self.bounds.validate(o).err())
         {
-            if let Some(s) = self.shield.as_mut() {
-                s.note_issued(Action::Decelerate);
-            }
-            return CarDecision::refused(Override::InvalidObservation(e), self.cola_updates());
+            return self.refuse(Override::InvalidObservation(e));
         }
         let critical = self.critical(view);
         let (probs, proposed) = self.propose(step, view, critical, beliefs);
@@ -359,6 +410,16 @@ impl CarController {
             cola_updates: self.cola_updates(),
             critical_track: critical.map(|i| view.pedestrians[i].track),
         }
+    }
+
+    /// BRAKE for an input refused before any policy could read it (the
+    /// input gate's refusals, a malformed scene message): the shield notes
+    /// the BRAKE as issued, nothing else changes.
+    pub fn refuse(&mut self, reason: Override) -> CarDecision {
+        if let Some(s) = self.shield.as_mut() {
+            s.note_issued(Action::Decelerate);
+        }
+        CarDecision::refused(reason, self.cola_updates())
     }
 
     /// The policy's distribution and proposal before the shield.

@@ -38,7 +38,8 @@ pub use belief::{
 };
 pub use cola::{ColaAdapter, ColaConfig, ColaError, ColaStats, MixRule};
 pub use controller::{
-    CarController, CarDecision, CarPolicy, Combination, ControllerConfig, Override,
+    CarController, CarDecision, CarPolicy, Combination, ControllerConfig, Override, SceneFault,
+    SceneProblem,
 };
 pub use gradient_buffer::{
     GradientBuffer, GradientBufferError, GradientBufferWriter, GradientDtype, HypothesisGradients,

@@ -53,6 +53,14 @@ impl PedModel {
         Self::ALL.into_iter().find(|m| m.name() == name)
     }
 
+    /// The same model in the sim crate's terms (scene files name models so).
+    pub fn sim_model(self) -> lkmrl_sim::PedestrianModel {
+        match self.level0() {
+            Some(t) => lkmrl_sim::PedestrianModel::Level0(t),
+            None => lkmrl_sim::PedestrianModel::Level1,
+        }
+    }
+
     /// The scripted type, `None` for the level-1 pedestrian.
     pub fn level0(self) -> Option<PedestrianType> {
         match self {
@@ -345,10 +353,6 @@ impl SimulatorParams {
         }
     }
 
-    /// Does any episode use the level-1 pedestrian?
-    pub fn uses_level1(&self) -> bool {
-        self.models().contains(&PedModel::Level1)
-    }
 }
 
 impl Validate for SimulatorParams {
@@ -566,6 +570,10 @@ pub struct PolicyParams {
     pub base_policy_model: String,
     /// `sample` (as trained; A3C policies are stochastic) or `greedy`.
     pub action_selection: lkmrl_agent::ActionSelection,
+    /// How a network's proposals for several pedestrians of a scene make
+    /// one: `most_restrictive` or `most_critical` (the agent crate's
+    /// default; docs/design.md).
+    pub combination: lkmrl_agent::Combination,
     /// Seed of action sampling (episode k uses `derive_seed(seed, k)`).
     pub seed: u64,
     /// Belief hypotheses COLA weighs (matched by name against the belief
@@ -598,6 +606,7 @@ impl Default for PolicyParams {
             base_policy: BasePolicy::Network,
             base_policy_model: DEFAULT_LEVEL1_CAR.into(),
             action_selection: lkmrl_agent::ActionSelection::Sample,
+            combination: lkmrl_agent::ControllerConfig::default().combination,
             seed: 0,
             hypotheses: PedModel::ALL.to_vec(),
             belief_timeout_ms: 250,

@@ -291,6 +291,8 @@ fn policy_delta(now: &PolicyCounts, before: &PolicyCounts) -> PolicyCounts {
         duplicates: since(now.duplicates, before.duplicates),
         out_of_order: since(now.out_of_order, before.out_of_order),
         cola_updates: since(now.cola_updates, before.cola_updates),
+        scene_decisions: since(now.scene_decisions, before.scene_decisions),
+        copies_dropped: since(now.copies_dropped, before.copies_dropped),
     }
 }
 
@@ -476,6 +478,8 @@ impl Reporter<PolicyCore> for PolicyDiagnostics {
                 .kv("missed_deadlines", missed)
                 .kv("missed_deadlines_total", self.missed_total)
                 .kv("decisions", d.decisions)
+                .kv("scene_decisions", d.scene_decisions)
+                .kv("copies_dropped_total", counts.copies_dropped)
                 .done(),
         );
 
@@ -640,8 +644,8 @@ impl SimulatorDiagnostics {
         } else {
             v.episodes_planned.to_string()
         };
-        let (episode, step, model) = match p.current {
-            Some((e, s, m)) => (e.to_string(), s.to_string(), m.name()),
+        let (episode, step, model) = match &p.current {
+            Some((e, s, m)) => (e.to_string(), s.to_string(), m.as_str()),
             None => ("none".to_string(), "none".to_string(), "none"),
         };
         let episodes = self

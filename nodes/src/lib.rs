@@ -9,7 +9,8 @@
 //! - [`logging`]: tracing to stdout and `/rosout`; [`shutdown`]: SIGINT/SIGTERM;
 //! - [`runtime`]: start-up of a node binary;
 //! - [`sim_core`], [`inference_core`], [`policy_core`]: the node logic
-//!   without DDS; [`step_order`]: duplicate / out-of-order messages;
+//!   without DDS; [`scene_msg`]: the `Scene` message to and from the sim
+//!   crate's snapshot, checked; [`step_order`]: duplicate / out-of-order messages;
 //!   [`report`]: the simulator's episode lines and summary;
 //! - [`lifecycle`]: the managed-node state machine without DDS, and
 //!   [`managed`]: its lifecycle services and `transition_event` topic;
@@ -31,6 +32,7 @@ pub mod policy_core;
 pub mod report;
 pub mod ros;
 pub mod runtime;
+pub mod scene_msg;
 pub mod shutdown;
 pub mod sim_core;
 pub mod step_order;

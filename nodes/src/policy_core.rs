@@ -5,19 +5,30 @@
 //! freshness (fallback to the uniform prior), per-episode reset and the
 //! counts the node reports.
 //!
+//! Two inputs decide: the paper's 12-value `observation` (one pedestrian)
+//! with the single `pedestrian_belief`, and the `scene` (any number of
+//! pedestrians, through a [`SceneTracker`]) with the per-track
+//! `pedestrian_beliefs`. Each `(episode, step)` is decided once: the
+//! simulator publishes both for a scene of one pedestrian, and the copy
+//! that arrives second is dropped and counted ([`PolicyCounts::copies_dropped`]).
+//!
 //! Time is a [`Duration`] since any fixed origin (the node uses its start,
 //! bag playback the log times), so replays see the same freshness.
 
 use crate::config::{model_names, BasePolicy, PolicyParams};
 use crate::lifecycle::{Configured, ModelFile};
 use crate::models;
+use crate::scene_msg;
 use crate::step_order::{Arrival, StepOrder};
 use lkmrl_agent::{
-    CarController, CarDecision, CarPolicy, ColaAdapter, ColaConfig, ControllerConfig, Override,
-    PolicyNet, Role, ShieldReason,
+    Beliefs, CarController, CarDecision, CarPolicy, ColaAdapter, ColaConfig, ControllerConfig,
+    Override, PolicyNet, Role, ShieldReason,
 };
-use lkmrl_msgs::{ControlCommand, Observation as ObservationMsg, PedestrianBelief};
-use lkmrl_sim::{Action, RuleCar, SceneView};
+use lkmrl_msgs::{
+    ControlCommand, Header, Observation as ObservationMsg, PedestrianBelief,
+    PedestrianBeliefArray, Scene as SceneMsg,
+};
+use lkmrl_sim::{Action, RuleCar, SceneSnapshot, SceneTracker, SceneView};
 use std::time::Duration;
 
 /// Settings of [`PolicyCore`] besides the controller.
@@ -73,6 +84,13 @@ pub enum BeliefUse {
 /// Why a belief message was refused.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum BeliefError {
+    #[error("beliefs (episode {episode}, step {step}), track {track}: {problem}")]
+    Track {
+        episode: u32,
+        step: u32,
+        track: u32,
+        problem: Box<BeliefError>,
+    },
     #[error("belief (episode {episode}, step {step}) has {hypotheses} hypotheses but {probabilities} probabilities")]
     Lengths {
         episode: u32,
@@ -127,7 +145,9 @@ pub struct PolicyDecision {
 pub fn override_kind(reason: Option<&Override>) -> u8 {
     match reason {
         None => ControlCommand::OVERRIDE_NONE,
-        Some(Override::InvalidObservation(_)) => ControlCommand::OVERRIDE_INVALID_OBSERVATION,
+        Some(Override::InvalidObservation(_) | Override::InvalidScene(_)) => {
+            ControlCommand::OVERRIDE_INVALID_OBSERVATION
+        }
         Some(Override::NonFiniteProbabilities) => ControlCommand::OVERRIDE_NON_FINITE_POLICY,
         Some(Override::Shield(ShieldReason::Envelope { .. })) => ControlCommand::OVERRIDE_SHIELD,
         Some(Override::Shield(ShieldReason::AssumptionViolation(_))) => {
@@ -149,8 +169,18 @@ impl PolicyDecision {
         self.decision.override_reason.is_some()
     }
 
-    /// The command message (the caller fills `decision_latency_us`).
+    /// The command answering `obs` (the caller fills `decision_latency_us`).
     pub fn to_command(&self, obs: &ObservationMsg) -> ControlCommand {
+        self.command(&obs.header, obs.episode_id, obs.step)
+    }
+
+    /// The command answering `scene`.
+    pub fn to_scene_command(&self, scene: &SceneMsg) -> ControlCommand {
+        self.command(&scene.header, scene.episode_id, scene.step)
+    }
+
+    /// The command answering the input of `(episode_id, step)` with `header`.
+    pub fn command(&self, header: &Header, episode_id: u32, step: u32) -> ControlCommand {
         let d = &self.decision;
         let override_reason = match (&d.override_reason, &self.belief) {
             (Some(r), _) => r.to_string(),
@@ -158,9 +188,9 @@ impl PolicyDecision {
             (None, _) => String::new(),
         };
         ControlCommand {
-            header: obs.header.clone(),
-            episode_id: obs.episode_id,
-            step: obs.step,
+            header: header.clone(),
+            episode_id,
+            step,
             action: d.action.code(),
             throttle: if d.action == Action::Accelerate {
                 1.0
@@ -203,6 +233,11 @@ pub struct PolicyCounts {
     pub out_of_order: u64,
     /// COLA updates of the actor, all episodes.
     pub cola_updates: u64,
+    /// Decisions on a `scene` (the others on an `observation`).
+    pub scene_decisions: u64,
+    /// Inputs dropped as the second copy of a step decided from the other
+    /// topic (a scene of one pedestrian comes as both).
+    pub copies_dropped: u64,
 }
 
 /// The newest stored belief: which step it is of and when it arrived.
@@ -221,7 +256,62 @@ struct StoredBelief {
     received: Duration,
 }
 
-/// Observation + latest belief → command.
+/// The newest per-track beliefs (probabilities mapped to our order).
+#[derive(Debug, Clone)]
+struct StoredTracks {
+    episode: u32,
+    step: u32,
+    received: Duration,
+    /// `(track, probabilities)` of the tracks with a usable belief.
+    tracks: Vec<(u32, Vec<f32>)>,
+}
+
+/// Which input topic a step came on.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Source {
+    Observation,
+    Scene,
+}
+
+/// What the core did with an input.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Answer {
+    /// Decided (or answered again / braked as out of order): send this.
+    Decided(PolicyDecision),
+    /// The second copy of a step already decided from the other topic:
+    /// send nothing (counted).
+    Copy,
+}
+
+impl Answer {
+    pub fn decision(self) -> Option<PolicyDecision> {
+        match self {
+            Answer::Decided(d) => Some(d),
+            Answer::Copy => None,
+        }
+    }
+}
+
+/// The beliefs of a scene view's pedestrians, looked up by track: the
+/// stored track's belief when fresh, the prior otherwise.
+struct TrackLookup<'a> {
+    view: &'a SceneView,
+    tracks: Option<&'a [(u32, Vec<f32>)]>,
+    prior: &'a [f32],
+}
+
+impl Beliefs for TrackLookup<'_> {
+    fn of(&self, i: usize) -> &[f32] {
+        let Some(p) = self.view.pedestrians.get(i) else {
+            return self.prior;
+        };
+        self.tracks
+            .and_then(|t| t.iter().find(|(track, _)| *track == p.track))
+            .map_or(self.prior, |(_, probs)| probs.as_slice())
+    }
+}
+
+/// Observation or scene + latest belief → command.
 pub struct PolicyCore {
     controller: CarController,
     hypotheses: Vec<String>,
@@ -244,6 +334,17 @@ pub struct PolicyCore {
     events: Vec<PolicyEvent>,
     /// The view of the observation being decided (reused).
     view: SceneView,
+    /// The newest per-track beliefs (scene path).
+    track_beliefs: Option<StoredTracks>,
+    /// Steps in order per input topic, to tell the other topic's copy of a
+    /// decided step from a duplicate or a stale one.
+    observation_order: StepOrder,
+    scene_order: StepOrder,
+    /// Scenes in, views out (history of each track).
+    tracker: SceneTracker,
+    snapshot: SceneSnapshot,
+    /// The topic the latest decision came from.
+    decided_from: Source,
 }
 
 impl PolicyCore {
@@ -267,6 +368,12 @@ impl PolicyCore {
             counts: PolicyCounts::default(),
             events: Vec::with_capacity(8),
             view: SceneView::with_capacity(),
+            track_beliefs: None,
+            observation_order: StepOrder::default(),
+            scene_order: StepOrder::default(),
+            tracker: SceneTracker::new(),
+            snapshot: SceneSnapshot::default(),
+            decided_from: Source::Observation,
         }
     }
 
@@ -286,13 +393,23 @@ impl PolicyCore {
         &self.counts
     }
 
-    /// The newest stored belief (for the diagnostics' freshness figures).
+    /// The newest stored belief, single or per track (for the
+    /// diagnostics' freshness figures).
     pub fn last_belief(&self) -> Option<BeliefStamp> {
-        self.belief.as_ref().map(|b| BeliefStamp {
+        let single = self.belief.as_ref().map(|b| BeliefStamp {
             episode: b.episode,
             step: b.step,
             received: b.received,
-        })
+        });
+        let tracks = self.track_beliefs.as_ref().map(|b| BeliefStamp {
+            episode: b.episode,
+            step: b.step,
+            received: b.received,
+        });
+        match (single, tracks) {
+            (Some(a), Some(b)) => Some(if b.received > a.received { b } else { a }),
+            (a, b) => a.or(b),
+        }
     }
 
     /// Events since the last call (to be logged by the node).
@@ -325,18 +442,77 @@ impl PolicyCore {
         Ok(())
     }
 
-    fn map_belief(&mut self, msg: &PedestrianBelief) -> Result<(), BeliefError> {
+    /// Stores per-track beliefs (each mapped to our hypothesis order by
+    /// name). A malformed track refuses the whole message, naming the
+    /// track; the previous beliefs are kept.
+    pub fn on_beliefs(
+        &mut self,
+        msg: &PedestrianBeliefArray,
+        now: Duration,
+    ) -> Result<(), BeliefError> {
         let (episode, step) = (msg.episode_id, msg.step);
-        if msg.hypotheses.len() != msg.probabilities.len() {
+        for b in &msg.beliefs {
+            self.map_probabilities(episode, step, &b.hypotheses, &b.probabilities)
+                .map_err(|problem| BeliefError::Track {
+                    episode,
+                    step,
+                    track: b.track_id,
+                    problem: Box::new(problem),
+                })?;
+        }
+        let stored = self.track_beliefs.get_or_insert_with(|| StoredTracks {
+            episode,
+            step,
+            received: now,
+            tracks: Vec::with_capacity(msg.beliefs.len()),
+        });
+        let mut tracks = std::mem::take(&mut stored.tracks);
+        tracks.truncate(msg.beliefs.len());
+        for (k, b) in msg.beliefs.iter().enumerate() {
+            // Checked above: this maps.
+            let _ = self.map_probabilities(episode, step, &b.hypotheses, &b.probabilities);
+            match tracks.get_mut(k) {
+                Some((track, probs)) => {
+                    *track = b.track_id;
+                    probs.clear();
+                    probs.extend_from_slice(&self.mapped);
+                }
+                None => tracks.push((b.track_id, self.mapped.clone())),
+            }
+        }
+        self.track_beliefs = Some(StoredTracks {
+            episode,
+            step,
+            received: now,
+            tracks,
+        });
+        Ok(())
+    }
+
+    fn map_belief(&mut self, msg: &PedestrianBelief) -> Result<(), BeliefError> {
+        self.map_probabilities(msg.episode_id, msg.step, &msg.hypotheses, &msg.probabilities)
+    }
+
+    /// `probabilities` (of `hypotheses`) in our hypothesis order, normalised,
+    /// into `self.mapped`.
+    fn map_probabilities(
+        &mut self,
+        episode: u32,
+        step: u32,
+        hypotheses: &[String],
+        probabilities: &[f32],
+    ) -> Result<(), BeliefError> {
+        let msg = (hypotheses, probabilities);
+        if msg.0.len() != msg.1.len() {
             return Err(BeliefError::Lengths {
                 episode,
                 step,
-                hypotheses: msg.hypotheses.len(),
-                probabilities: msg.probabilities.len(),
+                hypotheses: msg.0.len(),
+                probabilities: msg.1.len(),
             });
         }
         if let Some(&value) = msg
-            .probabilities
+            .1
             .iter()
             .find(|p| !(p.is_finite() && **p >= 0.0))
         {
@@ -348,7 +524,7 @@ impl PolicyCore {
         }
         self.mapped.clear();
         self.mapped.resize(self.hypotheses.len(), 0.0);
-        for (name, p) in msg.hypotheses.iter().zip(&msg.probabilities) {
+        for (name, p) in msg.0.iter().zip(msg.1) {
             if let Some(i) = self.hypotheses.iter().position(|h| h == name) {
                 self.mapped[i] = *p;
             }
@@ -359,7 +535,7 @@ impl PolicyCore {
                 episode,
                 step,
                 ours: self.hypotheses.clone(),
-                theirs: msg.hypotheses.clone(),
+                theirs: msg.0.to_vec(),
             });
         }
         self.mapped.iter_mut().for_each(|p| *p /= sum);
@@ -373,87 +549,220 @@ impl PolicyCore {
         self.recovery_reported = false;
         self.overrides_logged = 0;
         self.episode_cola_updates = 0;
+        self.tracker.reset();
         self.controller.begin_episode(episode as u64);
     }
 
-    /// The belief for this step, or why not.
-    fn belief_for(&self, episode: u32, step: u32, now: Duration) -> Result<u32, Staleness> {
-        let Some(b) = self.belief.as_ref() else {
+    /// Whether a stamp of `(episode, step)` received at `received` is
+    /// fresh for `(episode_now, step_now)`, or why not.
+    fn freshness(
+        &self,
+        stamp: Option<(u32, u32, Duration)>,
+        episode: u32,
+        step: u32,
+        now: Duration,
+    ) -> Result<u32, Staleness> {
+        let Some((b_episode, b_step, received)) = stamp else {
             return Err(Staleness::Missing);
         };
-        if b.episode != episode {
+        if b_episode != episode {
             return Err(Staleness::OtherEpisode {
-                belief_episode: b.episode,
+                belief_episode: b_episode,
             });
         }
-        let age = now.saturating_sub(b.received);
+        let age = now.saturating_sub(received);
         if age > self.cfg.belief_timeout {
             return Err(Staleness::TooOld {
                 age_ms: age.as_millis() as u64,
             });
         }
-        if b.step.saturating_add(self.cfg.max_belief_lag_steps) < step {
+        if b_step.saturating_add(self.cfg.max_belief_lag_steps) < step {
             return Err(Staleness::Behind {
-                belief_step: b.step,
+                belief_step: b_step,
                 step,
             });
         }
-        Ok(b.step)
+        Ok(b_step)
+    }
+
+    /// The stamp of the belief `source` decides with.
+    fn stamp(&self, source: Source) -> Option<(u32, u32, Duration)> {
+        match source {
+            Source::Observation => self.belief.as_ref().map(|b| (b.episode, b.step, b.received)),
+            Source::Scene => self
+                .track_beliefs
+                .as_ref()
+                .map(|b| (b.episode, b.step, b.received)),
+        }
     }
 
     /// True when the stored belief is of this episode and at least `step`
-    /// (the node waits for it, up to `belief_wait_ms`, before deciding).
+    /// (the node waits for it, up to `belief_wait_ms`, before deciding an
+    /// observation).
     pub fn has_belief_for(&self, episode: u32, step: u32) -> bool {
-        !self.belief_predates_restart(episode, step)
-            && self
-                .belief
-                .as_ref()
-                .is_some_and(|b| b.episode == episode && b.step >= step)
+        self.has_for(Source::Observation, episode, step)
     }
 
-    /// The stored belief is of an earlier run of this episode id: the
-    /// observation starts the episode at step 0 (a restarted simulator
+    /// The same for the per-track beliefs (before deciding a scene).
+    pub fn has_beliefs_for(&self, episode: u32, step: u32) -> bool {
+        self.has_for(Source::Scene, episode, step)
+    }
+
+    fn has_for(&self, source: Source, episode: u32, step: u32) -> bool {
+        !self.predates_restart(source, episode, step)
+            && self
+                .stamp(source)
+                .is_some_and(|(e, s, _)| e == episode && s >= step)
+    }
+
+    /// The stored belief of `source` is of an earlier run of this episode
+    /// id: the input starts the episode at step 0 (a restarted simulator
     /// reuses its ids) and the belief is for a later step.
-    fn belief_predates_restart(&self, episode: u32, step: u32) -> bool {
+    fn predates_restart(&self, source: Source, episode: u32, step: u32) -> bool {
         step == 0
             && self.order.classify(episode, step) == Arrival::NewEpisode
             && self
-                .belief
-                .as_ref()
-                .is_some_and(|b| b.episode == episode && b.step > step)
+                .stamp(source)
+                .is_some_and(|(e, s, _)| e == episode && s > step)
     }
 
     /// Decides on one observation received at `now`. A duplicate gets the
     /// same command again; an observation older than one already decided on
-    /// gets BRAKE and changes nothing (no COLA step, no reset).
+    /// gets BRAKE and changes nothing (no COLA step, no reset). For a
+    /// stream of observations only; with scenes interleaved use
+    /// [`on_observation`](PolicyCore::on_observation) (here the copy of a
+    /// step decided from its scene gets that step's command again).
     pub fn decide(&mut self, obs: &ObservationMsg, now: Duration) -> PolicyDecision {
-        let arrival = self.order.classify(obs.episode_id, obs.step);
+        match self.on_observation(obs, now) {
+            Answer::Decided(d) => d,
+            Answer::Copy => self
+                .last_decision
+                .unwrap_or_else(|| self.out_of_order(obs.episode_id, obs.step)),
+        }
+    }
+
+    /// An observation received at `now`: decided, or dropped as the copy
+    /// of a step decided from its scene.
+    pub fn on_observation(&mut self, obs: &ObservationMsg, now: Duration) -> Answer {
+        let (episode, step) = (obs.episode_id, obs.step);
+        let arrival = match self.admit(Source::Observation, episode, step) {
+            Ok(arrival) => arrival,
+            Err(answer) => return answer,
+        };
+        let values = obs.values();
+        self.view
+            .set_from_observation(self.controller.scenario(), &values);
+        let belief_use = self.belief_use(Source::Observation, episode, step, now);
+        let belief: &[f32] = match (&belief_use, &self.belief) {
+            (BeliefUse::Fresh { .. }, Some(b)) => &b.probs,
+            _ => &self.prior,
+        };
+        let decision = self.controller.decide(step, &self.view, &[belief][..]);
+        Answer::Decided(self.finish(Source::Observation, episode, step, arrival, decision, belief_use))
+    }
+
+    /// A scene received at `now`: decided (a malformed one gets BRAKE with
+    /// the field named), or dropped as the copy of a step decided from its
+    /// observation.
+    pub fn on_scene(&mut self, msg: &SceneMsg, now: Duration) -> Answer {
+        let (episode, step) = (msg.episode_id, msg.step);
+        let arrival = match self.admit(Source::Scene, episode, step) {
+            Ok(arrival) => arrival,
+            Err(answer) => {
+                if answer == Answer::Copy {
+                    // Its history still matters to the next scene's view.
+                    self.track(msg);
+                }
+                return answer;
+            }
+        };
+        let decision = match scene_msg::read_scene(msg, self.controller.scenario(), &mut self.snapshot) {
+            Err(fault) => {
+                self.tracker.reset();
+                self.controller.refuse(Override::InvalidScene(fault))
+            }
+            Ok(()) => {
+                let belief_use = self.belief_use(Source::Scene, episode, step, now);
+                let view = self.tracker.update(self.controller.scenario(), &self.snapshot);
+                let tracks = match (&belief_use, &self.track_beliefs) {
+                    (BeliefUse::Fresh { .. }, Some(b)) => Some(b.tracks.as_slice()),
+                    _ => None,
+                };
+                let beliefs = TrackLookup {
+                    view,
+                    tracks,
+                    prior: &self.prior,
+                };
+                let d = self.controller.decide(step, view, &beliefs);
+                self.counts.scene_decisions += 1;
+                return Answer::Decided(self.finish(Source::Scene, episode, step, arrival, d, belief_use));
+            }
+        };
+        Answer::Decided(self.finish(Source::Scene, episode, step, arrival, decision, BeliefUse::Prior))
+    }
+
+    /// Updates the tracker with a scene that is not decided on.
+    fn track(&mut self, msg: &SceneMsg) {
+        match scene_msg::read_scene(msg, self.controller.scenario(), &mut self.snapshot) {
+            Ok(()) => {
+                self.tracker.update(self.controller.scenario(), &self.snapshot);
+            }
+            Err(_) => self.tracker.reset(),
+        }
+    }
+
+    /// Where an input of `source` at `(episode, step)` stands: to be decided
+    /// (with its arrival), or answered at once (`Err`): the other topic's
+    /// copy of a decided step, a duplicate (the same command again), an
+    /// out-of-order step (BRAKE, nothing changes).
+    fn admit(&mut self, source: Source, episode: u32, step: u32) -> Result<Arrival, Answer> {
+        let arrival = self.order.classify(episode, step);
+        let own = match source {
+            Source::Observation => &mut self.observation_order,
+            Source::Scene => &mut self.scene_order,
+        };
+        let own_arrival = own.classify(episode, step);
+        own.accept(episode, step, own_arrival);
+        let new_for_source = matches!(own_arrival, Arrival::Next | Arrival::NewEpisode);
         match arrival {
-            Arrival::Duplicate => {
-                if let Some(d) = self.last_decision {
+            Arrival::Duplicate | Arrival::Stale if new_for_source => {
+                self.counts.copies_dropped += 1;
+                Err(Answer::Copy)
+            }
+            Arrival::Duplicate => match self.last_decision {
+                Some(d) => {
                     self.counts.decisions += 1;
                     self.counts.duplicates += 1;
-                    return d;
+                    Err(Answer::Decided(d))
                 }
-            }
-            Arrival::Stale => return self.out_of_order(obs),
+                // Nothing to repeat (none decided this episode): decide it.
+                None => Ok(arrival),
+            },
+            Arrival::Stale => Err(Answer::Decided(self.out_of_order(episode, step))),
             Arrival::NewEpisode => {
-                if self.belief_predates_restart(obs.episode_id, obs.step) {
+                if self.predates_restart(Source::Observation, episode, step) {
                     self.belief = None;
                 }
-                self.start_episode(obs.episode_id)
+                if self.predates_restart(Source::Scene, episode, step) {
+                    self.track_beliefs = None;
+                }
+                self.start_episode(episode);
+                self.order.accept(episode, step, arrival);
+                Ok(arrival)
             }
-            Arrival::Next => {}
+            Arrival::Next => {
+                self.order.accept(episode, step, arrival);
+                Ok(arrival)
+            }
         }
-        let new_episode = arrival == Arrival::NewEpisode;
-        self.order.accept(obs.episode_id, obs.step, arrival);
-        let values = obs.values();
+    }
 
-        // Belief: fresh, or the uniform prior (said once per episode).
-        let belief_use = match self.belief_for(obs.episode_id, obs.step, now) {
+    /// Belief: fresh, or the uniform prior (said once per episode).
+    fn belief_use(&mut self, source: Source, episode: u32, step: u32, now: Duration) -> BeliefUse {
+        let belief_use = match self.freshness(self.stamp(source), episode, step, now) {
             Ok(step) => BeliefUse::Fresh { step },
             Err(why) => {
-                let early = obs.step < self.cfg.max_belief_lag_steps
+                let early = step < self.cfg.max_belief_lag_steps
                     && matches!(why, Staleness::Missing | Staleness::OtherEpisode { .. });
                 if early {
                     BeliefUse::Prior
@@ -462,19 +771,26 @@ impl PolicyCore {
                 }
             }
         };
-        self.note_belief_use(obs, &belief_use);
-        let belief: &[f32] = match (&belief_use, &self.belief) {
-            (BeliefUse::Fresh { .. }, Some(b)) => &b.probs,
-            _ => &self.prior,
-        };
-        self.view
-            .set_from_observation(self.controller.scenario(), &values);
-        let decision = self.controller.decide(obs.step, &self.view, &[belief][..]);
-        self.count(obs, &decision);
+        self.note_belief_use(episode, step, &belief_use);
+        belief_use
+    }
+
+    /// Counts a decision and keeps it for a duplicate.
+    fn finish(
+        &mut self,
+        source: Source,
+        episode: u32,
+        step: u32,
+        arrival: Arrival,
+        decision: CarDecision,
+        belief: BeliefUse,
+    ) -> PolicyDecision {
+        self.count(episode, step, &decision);
+        self.decided_from = source;
         let d = PolicyDecision {
             decision,
-            belief: belief_use,
-            new_episode,
+            belief,
+            new_episode: arrival == Arrival::NewEpisode,
         };
         self.last_decision = Some(PolicyDecision {
             new_episode: false,
@@ -483,18 +799,23 @@ impl PolicyCore {
         d
     }
 
-    /// BRAKE for an out-of-order observation; no state changes.
-    fn out_of_order(&mut self, obs: &ObservationMsg) -> PolicyDecision {
+    /// The topic the latest decision came from.
+    pub fn decided_from(&self) -> Source {
+        self.decided_from
+    }
+
+    /// BRAKE for an out-of-order input; no state changes.
+    fn out_of_order(&mut self, episode: u32, step: u32) -> PolicyDecision {
         let (latest_episode, latest_step) = self.order.latest().unwrap_or_default();
         let reason = Override::OutOfOrder {
-            episode: obs.episode_id,
-            step: obs.step,
+            episode,
+            step,
             latest_episode,
             latest_step,
         };
         self.counts.out_of_order += 1;
         let decision = CarDecision::refused(reason, self.controller.cola_updates());
-        self.count(obs, &decision);
+        self.count(episode, step, &decision);
         PolicyDecision {
             decision,
             belief: BeliefUse::Prior,
@@ -502,14 +823,14 @@ impl PolicyCore {
         }
     }
 
-    fn note_belief_use(&mut self, obs: &ObservationMsg, belief: &BeliefUse) {
+    fn note_belief_use(&mut self, episode: u32, step: u32, belief: &BeliefUse) {
         match belief {
             BeliefUse::Fallback(why) => {
                 self.counts.fallback_steps += 1;
                 if !self.in_fallback && !self.fallback_warned {
                     self.events.push(PolicyEvent::FallbackStarted {
-                        episode: obs.episode_id,
-                        step: obs.step,
+                        episode,
+                        step,
                         why: *why,
                     });
                     self.fallback_warned = true;
@@ -520,17 +841,14 @@ impl PolicyCore {
                 self.in_fallback = false;
                 if !self.recovery_reported {
                     self.recovery_reported = true;
-                    self.events.push(PolicyEvent::BeliefRecovered {
-                        episode: obs.episode_id,
-                        step: obs.step,
-                    });
+                    self.events.push(PolicyEvent::BeliefRecovered { episode, step });
                 }
             }
             _ => {}
         }
     }
 
-    fn count(&mut self, obs: &ObservationMsg, d: &CarDecision) {
+    fn count(&mut self, episode: u32, step: u32, d: &CarDecision) {
         self.counts.decisions += 1;
         let new_updates = d.cola_updates.saturating_sub(self.episode_cola_updates);
         self.counts.cola_updates += u64::from(new_updates);
@@ -549,8 +867,8 @@ impl PolicyCore {
         if self.overrides_logged & bit == 0 {
             self.overrides_logged |= bit;
             self.events.push(PolicyEvent::FirstOverride {
-                episode: obs.episode_id,
-                step: obs.step,
+                episode,
+                step,
                 action: d.action,
                 reason,
             });
@@ -610,7 +928,7 @@ pub fn build(p: &PolicyParams) -> anyhow::Result<PolicyCore> {
             seed: p.seed,
             cola_seed: p.cola.seed,
             shield,
-            ..ControllerConfig::default()
+            combination: p.combination,
         },
     )?;
     Ok(PolicyCore::new(

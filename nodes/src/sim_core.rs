@@ -1,18 +1,23 @@
 //! The simulator node's logic without DDS: episodes of the sim crate's
-//! scenario with a configured pedestrian, the command bookkeeping of both
-//! modes, the per-episode record, and [`SimRun`] — the whole run as a
-//! state machine the binary drives with received messages and deadlines
-//! (and tests drive without DDS).
+//! street scene (the scenario file's pedestrians and occluders; the SPEC's
+//! one jaywalker without them), each pedestrian with the model of the file
+//! or of the episode schedule, the command bookkeeping of both modes, the
+//! per-episode record, and [`SimRun`] — the whole run as a state machine
+//! the binary drives with received messages and deadlines (and tests drive
+//! without DDS).
 
 use crate::config::{MixOrder, PedModel, SimMode, SimulatorParams};
 use crate::report::{EpisodeOutcome, EpisodeRecord, Summary, SummaryBuilder};
+use crate::scene_msg;
 use lkmrl_agent::{ActionSelection, PolicyAgent, PolicyNet};
 use lkmrl_msgs::{
-    ControlCommand, EpisodeStatus, Header, Observation as ObservationMsg, PedestrianBelief, Time,
+    ControlCommand, EpisodeStatus, Header, Observation as ObservationMsg, PedestrianBelief,
+    PedestrianBeliefArray, Scene as SceneMsg, Time,
 };
 use lkmrl_sim::{
-    derive_seed, Action, Agent, Env, Level0Pedestrian, Observation, Outcome, PedestrianType,
-    ScenarioConfig, SimRng,
+    derive_seed, Action, Agent, GreedyAdversary, Level0Pedestrian, Outcome, PedestrianModel,
+    ScenarioConfig, Scene, ScenePedestrian, SceneSnapshot, ScriptedPedestrian, SimRng,
+    UniformPedestrian, MAX_PEDESTRIANS,
 };
 use rand::{Rng, SeedableRng};
 use std::collections::{BTreeMap, VecDeque};
@@ -48,26 +53,63 @@ impl ModelSchedule {
         };
         self.models[i]
     }
+
+    pub fn models(&self) -> &[PedModel] {
+        &self.models
+    }
 }
 
-/// Builds the pedestrian agent of a model.
+/// Builds the pedestrian agent of a model (the level-1 pedestrian needs
+/// its network).
 pub fn pedestrian_agent(
-    model: PedModel,
+    model: PedestrianModel,
     scenario: &ScenarioConfig,
     level1: Option<&PolicyNet>,
 ) -> anyhow::Result<Box<dyn Agent>> {
-    match model.level0() {
-        Some(kind) => Ok(Box::new(Level0Pedestrian::new(kind, scenario))),
-        None => {
+    Ok(match model {
+        PedestrianModel::Level0(kind) => Box::new(Level0Pedestrian::new(kind, scenario)),
+        PedestrianModel::Level1 => {
             let net = level1
                 .ok_or_else(|| anyhow::anyhow!("pedestrian model level1 needs its model file"))?;
-            Ok(Box::new(PolicyAgent::new(
+            Box::new(PolicyAgent::new(
                 net.clone(),
                 model.name(),
                 ActionSelection::Sample,
-            )))
+            ))
         }
-    }
+        PedestrianModel::Adversary => Box::new(GreedyAdversary::new(scenario)),
+        PedestrianModel::Uniform => Box::new(UniformPedestrian),
+        PedestrianModel::Script(script) => Box::new(ScriptedPedestrian::new(script, scenario)),
+    })
+}
+
+/// The model of each pedestrian of `scenario`'s scene in an episode whose
+/// schedule gives `scheduled`: its own from the scene file, else that one.
+pub fn pedestrian_models(scenario: &ScenarioConfig, scheduled: PedModel) -> Vec<PedestrianModel> {
+    ScenePedestrian::layout(scenario)
+        .iter()
+        .map(|p| p.model.unwrap_or(scheduled.sim_model()))
+        .collect()
+}
+
+/// Whether any episode of `p` on `scenario` has a level-1 pedestrian (its
+/// model file must then be loaded).
+pub fn uses_level1(p: &SimulatorParams, scenario: &ScenarioConfig) -> bool {
+    p.models().into_iter().any(|m| {
+        pedestrian_models(scenario, m)
+            .iter()
+            .any(|&m| m == PedestrianModel::Level1)
+    })
+}
+
+/// `pedestrian_model` of a scene: the models in track order, joined by
+/// commas (one name for the paper's single pedestrian).
+pub fn models_name(models: &[PedestrianModel]) -> String {
+    models
+        .iter()
+        .map(|m| m.name())
+        .collect::<Vec<_>>()
+        .join(",")
 }
 
 /// How a received command relates to the step the simulator waits on.
@@ -141,13 +183,18 @@ impl HeldCommand {
 /// One episode in progress.
 pub struct SimCore {
     scenario: ScenarioConfig,
-    env: Env,
-    pedestrian: Box<dyn Agent>,
+    scene: Scene,
+    /// One agent per pedestrian of the scene, in track order.
+    pedestrians: Vec<Box<dyn Agent>>,
     rng: SimRng,
     pub episode_id: u32,
     pub seed: u64,
+    /// The schedule's model of this episode (pedestrians without one of
+    /// their own in the scene file have it).
     pub model: PedModel,
-    observation: Observation,
+    /// Each pedestrian's model, in track order.
+    models: Vec<PedestrianModel>,
+    snapshot: SceneSnapshot,
     outcome: Option<Outcome>,
     pub missed_deadlines: u32,
     pub record: EpisodeRecord,
@@ -156,16 +203,17 @@ pub struct SimCore {
 
 impl SimCore {
     pub fn new(scenario: &ScenarioConfig) -> Self {
-        let env = Env::new(scenario);
+        let scene = Scene::new(scenario);
         Self {
             scenario: scenario.clone(),
-            observation: env.observation(),
-            env,
-            pedestrian: Box::new(Level0Pedestrian::new(PedestrianType::Type1, scenario)),
+            pedestrians: Vec::with_capacity(scene.len()),
+            models: Vec::with_capacity(scene.len()),
+            scene,
             rng: SimRng::seed_from_u64(0),
             episode_id: 0,
             seed: 0,
             model: PedModel::Level0Type1,
+            snapshot: SceneSnapshot::default(),
             outcome: None,
             missed_deadlines: 0,
             record: EpisodeRecord::default(),
@@ -177,18 +225,36 @@ impl SimCore {
         &self.scenario
     }
 
-    /// Starts episode `episode_id` (seeded `seed`) with `pedestrian`.
+    /// The scene (its pedestrians' and the car's states).
+    pub fn scene(&self) -> &Scene {
+        &self.scene
+    }
+
+    /// Each pedestrian's model, in track order.
+    pub fn models(&self) -> &[PedestrianModel] {
+        &self.models
+    }
+
+    /// Starts episode `episode_id` (seeded `seed`) with one agent per
+    /// pedestrian (`pedestrians[i]`: pedestrian i's model and agent;
+    /// `model` is the schedule's).
     pub fn begin(
         &mut self,
         episode_id: u32,
         seed: u64,
         model: PedModel,
-        mut pedestrian: Box<dyn Agent>,
+        pedestrians: Vec<(PedestrianModel, Box<dyn Agent>)>,
     ) {
-        pedestrian.reset();
-        self.pedestrian = pedestrian;
+        debug_assert_eq!(pedestrians.len(), self.scene.len());
+        self.models.clear();
+        self.pedestrians.clear();
+        for (m, mut agent) in pedestrians {
+            agent.reset();
+            self.models.push(m);
+            self.pedestrians.push(agent);
+        }
         self.rng = SimRng::seed_from_u64(derive_seed(seed, u64::MAX));
-        self.observation = self.env.reset(seed);
+        self.scene.reset(seed);
         self.episode_id = episode_id;
         self.seed = seed;
         self.model = model;
@@ -198,33 +264,32 @@ impl SimCore {
         self.record = EpisodeRecord {
             episode_id,
             seed,
-            pedestrian_model: model.name().to_string(),
+            pedestrian_model: models_name(&self.models),
             ..EpisodeRecord::default()
         };
     }
 
     /// Current step (0 after `begin`).
     pub fn step_index(&self) -> u32 {
-        self.env.steps()
+        self.scene.steps()
     }
 
     pub fn outcome(&self) -> Option<Outcome> {
         self.outcome
     }
 
-    pub fn observation(&self) -> &Observation {
-        &self.observation
-    }
-
-    /// Applies the car's action (the pedestrian acts on the same
-    /// observation) and returns the outcome if the episode ended.
+    /// Applies the car's action (each pedestrian acts on its own
+    /// observation of the same step) and returns the outcome if the
+    /// episode ended.
     pub fn step(&mut self, car: Action) -> Option<Outcome> {
         if self.outcome.is_some() {
             return self.outcome;
         }
-        let ped = self.pedestrian.act(&self.observation, &mut self.rng);
-        let result = self.env.step(car, ped.action);
-        self.observation = self.env.observation();
+        let mut actions = [Action::Cruise; MAX_PEDESTRIANS];
+        for (i, agent) in self.pedestrians.iter_mut().enumerate() {
+            actions[i] = agent.act(&self.scene.observation(i), &mut self.rng).action;
+        }
+        let result = self.scene.step(car, &actions[..self.pedestrians.len()]);
         self.sim_time_ns += (self.scenario.dt as f64 * 1e9).round() as i64;
         self.outcome = result.outcome;
         self.outcome
@@ -235,14 +300,25 @@ impl SimCore {
         Header::new(Time::from_nanos(self.sim_time_ns), "road")
     }
 
-    /// The observation message of the current step.
-    pub fn observation_msg(&self) -> ObservationMsg {
-        ObservationMsg::from_values(
-            self.header(),
-            self.episode_id,
-            self.step_index(),
-            &self.observation,
-        )
+    /// The 12-value observation message of the current step: only for a
+    /// scene of one pedestrian (the paper's, seen as the paper's).
+    pub fn observation_msg(&self) -> Option<ObservationMsg> {
+        (self.scene.len() == 1).then(|| {
+            ObservationMsg::from_values(
+                self.header(),
+                self.episode_id,
+                self.step_index(),
+                &self.scene.observation(0),
+            )
+        })
+    }
+
+    /// The scene message of the current step: every pedestrian, `observed`
+    /// as the car's front sees it.
+    pub fn scene_msg(&mut self) -> SceneMsg {
+        self.scene
+            .snapshot_into(self.episode_id, &mut self.snapshot);
+        scene_msg::scene_msg(&self.snapshot, &self.scenario, self.header())
     }
 
     /// The status message now (RUNNING, or the outcome once ended).
@@ -254,26 +330,26 @@ impl SimCore {
             Some(Outcome::Timeout) => EpisodeStatus::TIMEOUT,
         };
         let ttd = if self.outcome == Some(Outcome::Arrived) {
-            self.env.steps() as f32 * self.scenario.dt
+            self.scene.steps() as f32 * self.scenario.dt
         } else {
             f32::NAN
         };
         let min_distance = if self.outcome == Some(Outcome::Collision) {
             0.0
         } else {
-            self.env.min_clearance().max(0.0)
+            self.scene.min_clearance().max(0.0)
         };
         EpisodeStatus {
             header: self.header(),
             episode_id: self.episode_id,
             step: self.step_index(),
             outcome,
-            car_return: self.env.car_return(),
-            ped_return: self.env.pedestrian_return(),
+            car_return: self.scene.car_return(),
+            ped_return: self.scene.pedestrian_returns().iter().sum(),
             time_to_destination: ttd,
-            mean_car_speed: self.env.mean_car_speed(),
+            mean_car_speed: self.scene.mean_car_speed(),
             min_distance,
-            pedestrian_model: self.model.name().to_string(),
+            pedestrian_model: self.record.pedestrian_model.clone(),
             missed_deadlines: self.missed_deadlines,
             safety_overrides: self.record.safety_overrides,
             shield_overrides: self.record.shield_overrides,
@@ -357,6 +433,30 @@ impl BeliefTally {
         }
     }
 
+    /// The beliefs of a scene: each seen track's against its pedestrian's
+    /// model (`truth[track]`); the last is the tracks' most likely models in
+    /// track order, joined like [`models_name`] (`-` for a track without a
+    /// belief), so it equals the episode's `pedestrian_model` when all are right.
+    pub fn add_tracks(&mut self, msg: &PedestrianBeliefArray, truth: &[&str]) {
+        for b in msg.beliefs.iter().filter(|b| b.seen) {
+            self.beliefs += 1;
+            if truth.get(b.track_id as usize) == Some(&b.most_likely.as_str()) {
+                self.correct += 1;
+            }
+        }
+        if self.last.as_ref().is_none_or(|(s, _)| msg.step >= *s) {
+            let names: Vec<&str> = (0..truth.len())
+                .map(|k| {
+                    msg.beliefs
+                        .iter()
+                        .find(|b| b.track_id as usize == k)
+                        .map_or("-", |b| b.most_likely.as_str())
+                })
+                .collect();
+            self.last = Some((msg.step, names.join(",")));
+        }
+    }
+
     pub fn apply_to(&self, record: &mut EpisodeRecord) {
         record.beliefs = self.beliefs;
         record.beliefs_correct = self.correct;
@@ -403,7 +503,10 @@ impl RunSettings {
 /// What the node must do after an event.
 #[derive(Debug, Clone, PartialEq)]
 pub enum Output {
+    /// The 12-value observation (scenes of one pedestrian only).
     Observation(ObservationMsg),
+    /// The scene of every step.
+    Scene(SceneMsg),
     Status(EpisodeStatus),
     /// An episode ended (or was interrupted): log its line.
     EpisodeDone(EpisodeRecord),
@@ -435,7 +538,7 @@ enum Phase {
 }
 
 /// Counts of a run so far (for the diagnostics).
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
 pub struct SimProgress {
     /// Episodes that ended (interrupted ones included).
     pub episodes_completed: u64,
@@ -444,8 +547,9 @@ pub struct SimProgress {
     pub timeouts: u64,
     /// Missed deadlines of every episode, the running one included.
     pub missed_deadlines: u64,
-    /// (episode, step, true pedestrian model) while an episode runs.
-    pub current: Option<(u32, u32, PedModel)>,
+    /// (episode, step, true pedestrian models as in `pedestrian_model`)
+    /// while an episode runs.
+    pub current: Option<(u32, u32, String)>,
 }
 
 /// Closed episodes that still take late beliefs before they are folded into
@@ -470,8 +574,8 @@ pub struct SimRun {
     /// still arrive ([`LATE_BELIEF_EPISODES`]).
     pending: VecDeque<EpisodeRecord>,
     summary: SummaryBuilder,
-    /// True model of the episodes still taking beliefs.
-    truth: BTreeMap<u32, PedModel>,
+    /// True model of each pedestrian of the episodes still taking beliefs.
+    truth: BTreeMap<u32, Vec<PedestrianModel>>,
     tallies: BTreeMap<u32, BeliefTally>,
     other_episode_commands: u64,
     /// When the last episode ended (before the drain).
@@ -481,8 +585,8 @@ pub struct SimRun {
 }
 
 impl SimRun {
-    /// Checks that every model the schedule can pick builds (a missing
-    /// level-1 model fails here, not mid-run).
+    /// Checks that every model an episode can give a pedestrian builds (a
+    /// missing level-1 model fails here, not mid-run).
     pub fn new(
         p: &SimulatorParams,
         scenario: ScenarioConfig,
@@ -490,7 +594,9 @@ impl SimRun {
     ) -> anyhow::Result<Self> {
         let models = p.models();
         for &m in &models {
-            pedestrian_agent(m, &scenario, level1.as_ref())?;
+            for model in pedestrian_models(&scenario, m) {
+                pedestrian_agent(model, &scenario, level1.as_ref())?;
+            }
         }
         Ok(Self {
             settings: RunSettings::from_params(p),
@@ -544,10 +650,14 @@ impl SimRun {
 
     /// Totals so far, the running episode included.
     pub fn progress(&self) -> SimProgress {
-        let mut p = self.closed;
+        let mut p = self.closed.clone();
         if let Phase::Stepping { .. } = self.phase {
             p.missed_deadlines += u64::from(self.sim.missed_deadlines);
-            p.current = Some((self.sim.episode_id, self.sim.step_index(), self.sim.model));
+            p.current = Some((
+                self.sim.episode_id,
+                self.sim.step_index(),
+                self.sim.record.pedestrian_model.clone(),
+            ));
         }
         p
     }
@@ -565,18 +675,22 @@ impl SimRun {
         let k = self.episode;
         let model = self.schedule.model(k);
         let seed = derive_seed(self.settings.seed, k as u64);
-        // Checked in `new`: every scheduled model builds.
-        let ped = match pedestrian_agent(model, &self.scenario, self.level1.as_ref()) {
-            Ok(p) => p,
+        // Checked in `new`: every model an episode can give builds.
+        let agents: anyhow::Result<Vec<_>> = pedestrian_models(&self.scenario, model)
+            .into_iter()
+            .map(|m| Ok((m, pedestrian_agent(m, &self.scenario, self.level1.as_ref())?)))
+            .collect();
+        let agents = match agents {
+            Ok(a) => a,
             Err(e) => {
                 out.push(Output::Log(tracing::Level::ERROR, format!("{e:#}")));
                 self.phase = Phase::Done;
                 return;
             }
         };
-        self.sim.begin(k, seed, model, ped);
+        self.sim.begin(k, seed, model, agents);
         self.held.clear();
-        self.truth.insert(k, model);
+        self.truth.insert(k, self.sim.models().to_vec());
         out.push(Output::Status(self.sim.status_msg()));
         self.publish_step(now, out, now + self.first_wait());
     }
@@ -590,7 +704,10 @@ impl SimRun {
     }
 
     fn publish_step(&mut self, now: Duration, out: &mut Vec<Output>, deadline: Duration) {
-        out.push(Output::Observation(self.sim.observation_msg()));
+        if let Some(obs) = self.sim.observation_msg() {
+            out.push(Output::Observation(obs));
+        }
+        out.push(Output::Scene(self.sim.scene_msg()));
         self.phase = Phase::Stepping {
             sent: now,
             deadline,
@@ -650,13 +767,30 @@ impl SimRun {
         }
     }
 
-    /// A received belief (tallied against the episode's true model).
+    /// A received belief (tallied against the episode's true model; in
+    /// scenes of several pedestrians the per-track beliefs are tallied).
     pub fn on_belief(&mut self, b: &PedestrianBelief) {
-        if let Some(truth) = self.truth.get(&b.episode_id) {
+        if let Some([truth]) = self.truth.get(&b.episode_id).map(Vec::as_slice) {
             self.tallies
                 .entry(b.episode_id)
                 .or_default()
                 .add(b, truth.name());
+        }
+    }
+
+    /// Received per-track beliefs (tallied per track against each
+    /// pedestrian's model, for scenes of other than one pedestrian: with
+    /// one, the single belief is, as without scenes).
+    pub fn on_beliefs(&mut self, b: &PedestrianBeliefArray) {
+        match self.truth.get(&b.episode_id) {
+            Some(truth) if truth.len() != 1 => {
+                let names: Vec<&str> = truth.iter().map(|m| m.name()).collect();
+                self.tallies
+                    .entry(b.episode_id)
+                    .or_default()
+                    .add_tracks(b, &names);
+            }
+            _ => {}
         }
     }
 

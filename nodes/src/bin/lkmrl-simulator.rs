@@ -27,7 +27,7 @@ use lkmrl_nodes::config::{SimMode, SimulatorParams, INFERENCE_NODE, POLICY_NODE,
 use lkmrl_nodes::diagnostics::{status_prefix, PeerReports, SimView, SimulatorDiagnostics};
 use lkmrl_nodes::logging::LogBudget;
 use lkmrl_nodes::runtime::{self, Startup};
-use lkmrl_nodes::sim_core::{Output, SimProgress, SimRun};
+use lkmrl_nodes::sim_core::{self, Output, SimProgress, SimRun};
 use lkmrl_nodes::{managed, models, ros, LkTopic};
 use ros2_client::{Node, Publisher, Subscription};
 use std::path::PathBuf;
@@ -73,7 +73,7 @@ fn main() -> ExitCode {
 /// file refuses start-up before the node joins the network).
 fn prepare(p: &SimulatorParams) -> anyhow::Result<SimRun> {
     let scenario = models::load_scenario(&p.scenario_file)?;
-    let level1 = if p.uses_level1() {
+    let level1 = if sim_core::uses_level1(p, &scenario) {
         let (net, meta) = models::load_level1_pedestrian(&p.level1_pedestrian_model)?;
         tracing::info!(
             "level-1 pedestrian {} from {}",
