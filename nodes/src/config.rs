@@ -389,7 +389,12 @@ pub struct InferenceParams {
     pub switching_prior: f64,
     /// Smallest probability a hypothesis keeps.
     pub floor: f64,
-    /// Scenario YAML (level-0 type parameters); empty = the SPEC defaults.
+    /// Per-track beliefs of scenes: `max_tracks` (most tracks with a belief
+    /// at once), `keep_unseen_steps` (steps a track may go unseen before
+    /// its belief is dropped).
+    pub tracks: lkmrl_agent::TrackConfig,
+    /// Scenario YAML (level-0 type parameters, the road scenes are checked
+    /// against); empty = the SPEC defaults.
     pub scenario_file: String,
     pub qos_depth: usize,
     /// Configure and activate at start (as Nav2's lifecycle manager would);
@@ -405,6 +410,7 @@ impl Default for InferenceParams {
             level1_pedestrian_model: DEFAULT_LEVEL1_PEDESTRIAN.into(),
             switching_prior: 0.01,
             floor: 1e-4,
+            tracks: lkmrl_agent::TrackConfig::default(),
             scenario_file: String::new(),
             qos_depth: DEFAULT_QOS_DEPTH,
             autostart: true,
@@ -431,12 +437,22 @@ impl Validate for InferenceParams {
                 self.floor
             ));
         }
+        if !(1..=MAX_TRACKS_PARAM).contains(&self.tracks.max_tracks) {
+            return Err(format!(
+                "tracks.max_tracks must be in [1, {MAX_TRACKS_PARAM}], got {}",
+                self.tracks.max_tracks
+            ));
+        }
         if self.qos_depth == 0 {
             return Err("qos_depth must be at least 1".into());
         }
         self.diagnostics.validate()
     }
 }
+
+/// Largest `tracks.max_tracks` (each track holds a copy of the filter and
+/// its hypotheses' models).
+pub const MAX_TRACKS_PARAM: usize = 256;
 
 /// `cola.*` parameters of `lkmrl-policy`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

@@ -571,6 +571,7 @@ impl Reporter<InferenceCore> for InferenceDiagnostics {
             (StateId::Active, Some(core)) => core,
             (state, _) => {
                 out.push(not_active(id, "belief", state));
+                out.push(not_active(id, "tracks", state));
                 return out;
             }
         };
@@ -605,8 +606,57 @@ impl Reporter<InferenceCore> for InferenceDiagnostics {
                 .kv("updates", filter.update_count())
                 .done(),
         );
+        out.push(tracks_status(id, core, &counts, &before));
         out
     }
+}
+
+/// The scene path's per-track beliefs: WARN when pedestrians got no
+/// belief because `tracks.max_tracks` were in use, or scenes were refused.
+fn tracks_status(
+    id: &Identity,
+    core: &InferenceCore,
+    counts: &InferenceCounts,
+    before: &InferenceCounts,
+) -> DiagnosticStatus {
+    let scenes = since(counts.scenes, before.scenes);
+    let refused = since(counts.refused_updates, before.refused_updates);
+    let invalid = since(counts.invalid_scenes, before.invalid_scenes);
+    let config = core.track_beliefs().config();
+    let mut warnings = Vec::new();
+    if refused > 0 {
+        warnings.push(format!(
+            "{refused} pedestrian-steps without a belief: more than tracks.max_tracks ({}) \
+             tracks at once (decided on the uniform prior; the shield sees them all)",
+            config.max_tracks
+        ));
+    }
+    if invalid > 0 {
+        warnings.push(format!("{invalid} invalid scenes: beliefs not updated on them"));
+    }
+    let (level, message) = if !warnings.is_empty() {
+        (WARN, warnings.join("; "))
+    } else if scenes == 0 {
+        (OK, "idle: no scenes in the last period".to_string())
+    } else {
+        (OK, format!("{} tracks with a belief", counts.tracks))
+    };
+    let (episode, step) = core.scene_position().unzip();
+    id.status("tracks")
+        .level(level, message)
+        .kv("scenes", scenes)
+        .kv("scenes_total", counts.scenes)
+        .kv("invalid_scenes", invalid)
+        .kv("invalid_scenes_total", counts.invalid_scenes)
+        .kv("tracks", counts.tracks)
+        .kv("max_tracks", config.max_tracks)
+        .kv("keep_unseen_steps", config.keep_unseen_steps)
+        .kv("refused_updates", refused)
+        .kv("refused_updates_total", counts.refused_updates)
+        .kv("dropped_tracks_total", counts.dropped_tracks)
+        .kv("episode", opt(episode))
+        .kv("step", opt(step))
+        .done()
 }
 
 /// What the simulator is doing (its statuses' context).

@@ -711,21 +711,37 @@ impl PolicyCore {
         }
     }
 
+    /// True when an input of `source` at `(episode, step)` would be the
+    /// copy of a step decided from the other topic: a step decided already
+    /// that this topic has not brought yet (the node skips its belief wait).
+    pub fn is_copy(&self, source: Source, episode: u32, step: u32) -> bool {
+        let own = match source {
+            Source::Observation => &self.observation_order,
+            Source::Scene => &self.scene_order,
+        };
+        matches!(
+            self.order.classify(episode, step),
+            Arrival::Duplicate | Arrival::Stale
+        ) && matches!(
+            own.classify(episode, step),
+            Arrival::Next | Arrival::NewEpisode
+        )
+    }
+
     /// Where an input of `source` at `(episode, step)` stands: to be decided
     /// (with its arrival), or answered at once (`Err`): the other topic's
     /// copy of a decided step, a duplicate (the same command again), an
     /// out-of-order step (BRAKE, nothing changes).
     fn admit(&mut self, source: Source, episode: u32, step: u32) -> Result<Arrival, Answer> {
+        let copy = self.is_copy(source, episode, step);
         let arrival = self.order.classify(episode, step);
         let own = match source {
             Source::Observation => &mut self.observation_order,
             Source::Scene => &mut self.scene_order,
         };
-        let own_arrival = own.classify(episode, step);
-        own.accept(episode, step, own_arrival);
-        let new_for_source = matches!(own_arrival, Arrival::Next | Arrival::NewEpisode);
+        own.accept(episode, step, own.classify(episode, step));
         match arrival {
-            Arrival::Duplicate | Arrival::Stale if new_for_source => {
+            _ if copy => {
                 self.counts.copies_dropped += 1;
                 Err(Answer::Copy)
             }

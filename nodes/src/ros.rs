@@ -1,6 +1,6 @@
 //! ROS 2 plumbing on ros2-client/rustdds shared by the nodes and the bags
 //! tools: the DDS participant (domain from `ROS_DOMAIN_ID`, optional
-//! loopback-only), node creation, the four topics with their QoS, and
+//! loopback-only), node creation, the six topics with their QoS, and
 //! publishing helpers.
 //!
 //! Facts this relies on (see `docs/nodes.md`):
@@ -44,14 +44,21 @@ pub enum LkTopic {
     ControlCommand,
     /// `lkmrl_msgs/msg/EpisodeStatus`, simulator → anyone.
     EpisodeStatus,
+    /// `lkmrl_msgs/msg/Scene`, simulator (or a vehicle's object list) →
+    /// inference, policy.
+    Scene,
+    /// `lkmrl_msgs/msg/PedestrianBeliefArray`, inference → policy (and simulator).
+    PedestrianBeliefs,
 }
 
 impl LkTopic {
-    pub const ALL: [LkTopic; 4] = [
+    pub const ALL: [LkTopic; 6] = [
         LkTopic::Observation,
         LkTopic::PedestrianBelief,
         LkTopic::ControlCommand,
         LkTopic::EpisodeStatus,
+        LkTopic::Scene,
+        LkTopic::PedestrianBeliefs,
     ];
 
     /// Relative topic name.
@@ -61,6 +68,8 @@ impl LkTopic {
             LkTopic::PedestrianBelief => "pedestrian_belief",
             LkTopic::ControlCommand => "control_command",
             LkTopic::EpisodeStatus => "episode_status",
+            LkTopic::Scene => "scene",
+            LkTopic::PedestrianBeliefs => "pedestrian_beliefs",
         }
     }
 
@@ -71,6 +80,8 @@ impl LkTopic {
             LkTopic::PedestrianBelief => lkmrl_msgs::PedestrianBelief::ROS_TYPE,
             LkTopic::ControlCommand => lkmrl_msgs::ControlCommand::ROS_TYPE,
             LkTopic::EpisodeStatus => lkmrl_msgs::EpisodeStatus::ROS_TYPE,
+            LkTopic::Scene => lkmrl_msgs::Scene::ROS_TYPE,
+            LkTopic::PedestrianBeliefs => lkmrl_msgs::PedestrianBeliefArray::ROS_TYPE,
         }
     }
 
@@ -81,6 +92,8 @@ impl LkTopic {
             LkTopic::PedestrianBelief => lkmrl_msgs::PedestrianBelief::DDS_TYPE,
             LkTopic::ControlCommand => lkmrl_msgs::ControlCommand::DDS_TYPE,
             LkTopic::EpisodeStatus => lkmrl_msgs::EpisodeStatus::DDS_TYPE,
+            LkTopic::Scene => lkmrl_msgs::Scene::DDS_TYPE,
+            LkTopic::PedestrianBeliefs => lkmrl_msgs::PedestrianBeliefArray::DDS_TYPE,
         }
     }
 

@@ -1,8 +1,10 @@
 //! `lkmrl-inference`: observation → pedestrian-type belief, on every
 //! observation (the agent crate's Bayesian filter over the configured
-//! hypotheses; reset on each new episode id). A NaN/inf observation leaves
-//! the belief unchanged (published with a `note`, logged); a duplicate gets
-//! the same belief again, an older observation none.
+//! hypotheses; reset on each new episode id), and scene → one belief per
+//! pedestrian track (`pedestrian_beliefs`; at most `tracks.max_tracks`,
+//! beyond it counted and a WARN on `/diagnostics`). A NaN/inf observation
+//! leaves the belief unchanged (published with a `note`, logged); a
+//! duplicate gets the same belief again, an older observation none.
 //!
 //! A managed (lifecycle) node: configure loads the level-1 pedestrian
 //! model, it publishes beliefs only while active (`autostart`, the default,
@@ -11,7 +13,7 @@
 
 use clap::Parser;
 use futures::{FutureExt, StreamExt};
-use lkmrl_msgs::{Observation, PedestrianBelief};
+use lkmrl_msgs::{Observation, PedestrianBelief, PedestrianBeliefArray, Scene};
 use lkmrl_nodes::cli::{args_os, CommonArgs};
 use lkmrl_nodes::config::{InferenceParams, INFERENCE_NODE};
 use lkmrl_nodes::diagnostics::InferenceDiagnostics;
@@ -29,10 +31,12 @@ const PROGRAM: &str = "lkmrl-inference";
 
 /// LK-MRL pedestrian-type inference node.
 ///
-/// Subscribes `observation`, publishes `pedestrian_belief` (relative to
-/// --namespace). Parameters (see config/nodes.yaml, `--print-params`):
-/// hypotheses, level1_pedestrian_model, switching_prior, floor,
-/// scenario_file, qos_depth, autostart, diagnostics.{period_s, hardware_id}.
+/// Subscribes `observation` and `scene`, publishes `pedestrian_belief` and
+/// `pedestrian_beliefs` (relative to --namespace). Parameters (see
+/// config/nodes.yaml, `--print-params`): hypotheses,
+/// level1_pedestrian_model, switching_prior, floor, tracks.{max_tracks,
+/// keep_unseen_steps}, scenario_file, qos_depth, autostart,
+/// diagnostics.{period_s, hardware_id}.
 /// Lifecycle services under the node's name (change_state, get_state, ...).
 #[derive(Debug, Parser)]
 #[command(name = PROGRAM, version)]
@@ -44,6 +48,81 @@ struct Cli {
 fn main() -> ExitCode {
     let cli = Cli::parse_from(args_os());
     runtime::main::<InferenceParams>(PROGRAM, &cli.common, INFERENCE_NODE, run)
+}
+
+/// Logs what the core reported (bad input rate-limited by `bad_input`).
+fn log_events(
+    events: Vec<InferenceEvent>,
+    last_episode: &mut Option<u32>,
+    bad_input: &mut LogBudget,
+) {
+    for event in events {
+        match event {
+            InferenceEvent::NewEpisode { episode } => {
+                match *last_episode {
+                    // Observations and scenes both start it.
+                    Some(prev) if episode == prev => {}
+                    Some(prev) if episode != prev.wrapping_add(1) => {
+                        if let Some(more) = bad_input.allow(Instant::now()) {
+                            tracing::info!(
+                                "episode id {episode} after {prev} (not the next one): \
+                                 new episode, belief reset to the prior{more}"
+                            );
+                        }
+                    }
+                    _ => tracing::debug!("episode {episode}: belief reset to the prior"),
+                }
+                *last_episode = Some(episode);
+            }
+            InferenceEvent::NonFinite {
+                episode,
+                step,
+                reason,
+            } => {
+                if let Some(more) = bad_input.allow(Instant::now()) {
+                    tracing::error!(
+                        "episode {episode} step {step}: {reason}; belief not updated{more}"
+                    );
+                }
+            }
+            InferenceEvent::InvalidScene {
+                episode,
+                step,
+                reason,
+            } => {
+                if let Some(more) = bad_input.allow(Instant::now()) {
+                    tracing::error!(
+                        "episode {episode} step {step}: {reason}; beliefs not updated{more}"
+                    );
+                }
+            }
+            InferenceEvent::TracksRefused {
+                episode,
+                step,
+                refused,
+                max_tracks,
+            } => {
+                if let Some(more) = bad_input.allow(Instant::now()) {
+                    tracing::warn!(
+                        "episode {episode} step {step}: {refused} pedestrian(s) without a belief: \
+                         tracks.max_tracks ({max_tracks}) in use (counted, /diagnostics){more}"
+                    );
+                }
+            }
+            InferenceEvent::OutOfOrder {
+                episode,
+                step,
+                latest: (e, s),
+            } => {
+                if let Some(more) = bad_input.allow(Instant::now()) {
+                    tracing::warn!(
+                        "episode {episode} step {step}: older than episode {e} step {s}, \
+                         already answered; dropped{more}"
+                    );
+                }
+            }
+        }
+    }
 }
 
 fn run(startup: Startup<InferenceParams>) -> anyhow::Result<()> {
@@ -65,19 +144,34 @@ fn run(startup: Startup<InferenceParams>) -> anyhow::Result<()> {
     let obs_sub = ros::create_subscription::<Observation>(node, LkTopic::Observation, p.qos_depth)?;
     let belief_pub =
         ros::create_publisher::<PedestrianBelief>(node, LkTopic::PedestrianBelief, p.qos_depth)?;
+    let scene_sub = ros::create_subscription::<Scene>(node, LkTopic::Scene, p.qos_depth)?;
+    let beliefs_pub = ros::create_publisher::<PedestrianBeliefArray>(
+        node,
+        LkTopic::PedestrianBeliefs,
+        p.qos_depth,
+    )?;
     let lifecycle = LifecycleServer::create(node, &startup.fqn, "beliefs")?;
     let reporter = InferenceDiagnostics::new(&startup.fqn, &p.diagnostics);
     let mut mn = ManagedNode::create(node, &lifecycle, managed, reporter, p.autostart)?;
     let period = Duration::from_secs_f64(p.diagnostics.period_s);
     let shutdown = startup.shutdown.clone();
-    let (mn, lifecycle, obs_sub_ref, belief_pub_ref) = (&mut mn, &lifecycle, &obs_sub, &belief_pub);
+    let (mn, lifecycle, obs_sub_ref, belief_pub_ref, scene_sub_ref, beliefs_pub_ref) = (
+        &mut mn,
+        &lifecycle,
+        &obs_sub,
+        &belief_pub,
+        &scene_sub,
+        &beliefs_pub,
+    );
 
     handle.run(move |_node| async move {
         let (obs_sub, belief_pub) = (obs_sub_ref, belief_pub_ref);
+        let (scene_sub, beliefs_pub) = (scene_sub_ref, beliefs_pub_ref);
         mn.start(lifecycle).await;
         let mut requests = pin!(lifecycle.requests());
         let mut ticks = StreamExt::fuse(smol::Timer::interval(period));
         let mut observations = pin!(obs_sub.async_stream());
+        let mut scenes = pin!(scene_sub.async_stream());
         let mut stop = pin!(shutdown.wait().fuse());
         let mut count: u64 = 0;
         let mut last_episode: Option<u32> = None;
@@ -111,39 +205,28 @@ fn run(startup: Startup<InferenceParams>) -> anyhow::Result<()> {
                         ros::publish(belief_pub, LkTopic::PedestrianBelief, belief).await;
                         count += 1;
                     }
-                    for event in events {
-                        match event {
-                            InferenceEvent::NewEpisode { episode } => {
-                                match last_episode {
-                                    Some(prev) if episode != prev.wrapping_add(1) => {
-                                        if let Some(more) = bad_input.allow(Instant::now()) {
-                                            tracing::info!(
-                                                "episode id {episode} after {prev} (not the next one): \
-                                                 new episode, belief reset to the prior{more}"
-                                            );
-                                        }
-                                    }
-                                    _ => tracing::debug!("episode {episode}: belief reset to the prior"),
-                                }
-                                last_episode = Some(episode);
+                    log_events(events, &mut last_episode, &mut bad_input);
+                }
+                r = scenes.select_next_some() => {
+                    let scene = match r {
+                        Ok((scene, _)) => scene,
+                        Err(e) => {
+                            if let Some(more) = bad_input.allow(Instant::now()) {
+                                tracing::warn!("cannot read a scene: {e:?}{more}");
                             }
-                            InferenceEvent::NonFinite { episode, step, reason } => {
-                                if let Some(more) = bad_input.allow(Instant::now()) {
-                                    tracing::error!(
-                                        "episode {episode} step {step}: {reason}; belief not updated{more}"
-                                    );
-                                }
-                            }
-                            InferenceEvent::OutOfOrder { episode, step, latest: (e, s) } => {
-                                if let Some(more) = bad_input.allow(Instant::now()) {
-                                    tracing::warn!(
-                                        "episode {episode} step {step}: older than episode {e} step {s}, \
-                                         already answered; dropped{more}"
-                                    );
-                                }
-                            }
+                            continue;
                         }
+                    };
+                    let Some(core) = mn.managed.active_mut() else {
+                        mn.ignore_input("scenes");
+                        continue;
+                    };
+                    let (beliefs, events) = core.on_scene(&scene);
+                    if let Some(beliefs) = beliefs {
+                        ros::publish(beliefs_pub, LkTopic::PedestrianBeliefs, beliefs).await;
+                        count += 1;
                     }
+                    log_events(events, &mut last_episode, &mut bad_input);
                 }
             }
         }

@@ -1,4 +1,8 @@
-//! `lkmrl-policy`: observation + latest pedestrian belief → control command.
+//! `lkmrl-policy`: observation + latest pedestrian belief → control
+//! command; scene + latest per-track beliefs → control command. One
+//! command per (episode, step): of a step that comes on both topics (the
+//! simulator publishes both for a scene of one pedestrian), the copy that
+//! arrives second is dropped (counted).
 //!
 //! Runs the level-k base car policy (level 1 or 2), adapted online by COLA
 //! from the belief (reset each episode), or the rule car. Safety: every
@@ -15,14 +19,15 @@
 use clap::Parser;
 use futures::{FutureExt, StreamExt};
 use lkmrl_agent::{Override, ShieldReason};
-use lkmrl_msgs::{ControlCommand, Observation, PedestrianBelief};
+use lkmrl_msgs::{ControlCommand, Observation, PedestrianBelief, PedestrianBeliefArray, Scene};
 use lkmrl_nodes::cli::{args_os, CommonArgs};
 use lkmrl_nodes::config::{PolicyParams, POLICY_NODE};
 use lkmrl_nodes::diagnostics::PolicyDiagnostics;
 use lkmrl_nodes::lifecycle::{self, Managed};
 use lkmrl_nodes::logging::LogBudget;
 use lkmrl_nodes::managed::{LifecycleServer, ManagedNode};
-use lkmrl_nodes::policy_core::{self, PolicyCore, PolicyEvent};
+use lkmrl_nodes::diagnostics::PolicyDiagnostics as Reporter;
+use lkmrl_nodes::policy_core::{self, PolicyCore, PolicyDecision, PolicyEvent, Source};
 use lkmrl_nodes::runtime::{self, Startup};
 use lkmrl_nodes::{ros, LkTopic};
 use ros2_client::{MessageInfo, ReadResult};
@@ -34,10 +39,10 @@ const PROGRAM: &str = "lkmrl-policy";
 
 /// LK-MRL policy node: level-k car policy with COLA online adaptation.
 ///
-/// Subscribes `observation` and `pedestrian_belief`, publishes
-/// `control_command` (all relative to --namespace). Parameters (see
-/// config/nodes.yaml, `--print-params`): base_policy, base_policy_model,
-/// action_selection, seed, hypotheses, belief_timeout_ms,
+/// Subscribes `observation`, `pedestrian_belief`, `scene` and
+/// `pedestrian_beliefs`, publishes `control_command` (all relative to
+/// --namespace). Parameters (see config/nodes.yaml, `--print-params`):
+/// base_policy, base_policy_model, action_selection, combination, seed, hypotheses, belief_timeout_ms,
 /// max_belief_lag_steps, belief_wait_ms, scenario_file, qos_depth,
 /// autostart, cola.{enabled, alpha, window_length, draws, mix_rule, seed,
 /// gradient_buffer}, safety.{enabled, latency_steps, margin_m, tolerance},
@@ -93,6 +98,70 @@ fn log_events(core: &mut PolicyCore, bad_input: &mut LogBudget) {
     }
 }
 
+/// Stores received per-track beliefs (a malformed array is refused with a warning).
+fn take_beliefs(
+    core: &mut PolicyCore,
+    r: ReadResult<(PedestrianBeliefArray, MessageInfo)>,
+    origin: Instant,
+    bad_input: &mut LogBudget,
+) {
+    let problem = match r {
+        Ok((b, _)) => match core.on_beliefs(&b, origin.elapsed()) {
+            Ok(()) => return,
+            Err(e) => format!("ignoring track beliefs: {e}"),
+        },
+        Err(e) => format!("cannot read track beliefs: {e:?}"),
+    };
+    if let Some(more) = bad_input.allow(Instant::now()) {
+        tracing::warn!("{problem}{more}");
+    }
+}
+
+/// What the loop keeps between decisions.
+struct Loop {
+    origin: Instant,
+    decisions: u64,
+    last_episode: Option<u32>,
+    /// Bad input is logged, but a flood of it only at this rate.
+    bad_input: LogBudget,
+}
+
+impl Loop {
+    /// Publishes the command of `decision` (answering an input received at
+    /// `received`) and records it.
+    async fn send(
+        &mut self,
+        core: &mut PolicyCore,
+        reporter: &mut Reporter,
+        cmd_pub: &ros2_client::Publisher<ControlCommand>,
+        decision: PolicyDecision,
+        mut cmd: ControlCommand,
+        received: Instant,
+    ) {
+        if decision.new_episode {
+            match self.last_episode {
+                Some(prev) if cmd.episode_id != prev.wrapping_add(1) => {
+                    if let Some(more) = self.bad_input.allow(Instant::now()) {
+                        tracing::info!(
+                            "episode id {} after {prev} (not the next one): new \
+                             episode, adapter reset{more}",
+                            cmd.episode_id
+                        );
+                    }
+                }
+                _ => tracing::debug!("episode {}: adapter reset", cmd.episode_id),
+            }
+            self.last_episode = Some(cmd.episode_id);
+        }
+        cmd.decision_latency_us = received.elapsed().as_secs_f32() * 1e6;
+        let latency_us = f64::from(cmd.decision_latency_us);
+        ros::publish(cmd_pub, LkTopic::ControlCommand, cmd).await;
+        reporter.record_decision(latency_us, received.duration_since(self.origin));
+        self.decisions += 1;
+        log_events(core, &mut self.bad_input);
+    }
+}
+
 /// Stores a received belief (a malformed one is refused with a warning).
 fn take_belief(
     core: &mut PolicyCore,
@@ -131,6 +200,9 @@ fn run(startup: Startup<PolicyParams>) -> anyhow::Result<()> {
     let obs_sub = ros::create_subscription::<Observation>(node, LkTopic::Observation, depth)?;
     let belief_sub =
         ros::create_subscription::<PedestrianBelief>(node, LkTopic::PedestrianBelief, depth)?;
+    let scene_sub = ros::create_subscription::<Scene>(node, LkTopic::Scene, depth)?;
+    let beliefs_sub =
+        ros::create_subscription::<PedestrianBeliefArray>(node, LkTopic::PedestrianBeliefs, depth)?;
     let cmd_pub = ros::create_publisher::<ControlCommand>(node, LkTopic::ControlCommand, depth)?;
     let lifecycle = LifecycleServer::create(node, &startup.fqn, "commands")?;
     let reporter = PolicyDiagnostics::new(&startup.fqn, &p.diagnostics);
@@ -139,19 +211,25 @@ fn run(startup: Startup<PolicyParams>) -> anyhow::Result<()> {
     let shutdown = startup.shutdown.clone();
     let (mn, lifecycle, obs_sub_ref, belief_sub_ref, cmd_pub_ref) =
         (&mut mn, &lifecycle, &obs_sub, &belief_sub, &cmd_pub);
+    let (scene_sub_ref, beliefs_sub_ref) = (&scene_sub, &beliefs_sub);
 
     handle.run(move |_node| async move {
         let (obs_sub, belief_sub, cmd_pub) = (obs_sub_ref, belief_sub_ref, cmd_pub_ref);
+        let (scene_sub, beliefs_sub) = (scene_sub_ref, beliefs_sub_ref);
         mn.start(lifecycle).await;
         let mut requests = pin!(lifecycle.requests());
         let mut ticks = StreamExt::fuse(smol::Timer::interval(period));
         let mut observations = pin!(obs_sub.async_stream());
         let mut beliefs = pin!(belief_sub.async_stream());
+        let mut scenes = pin!(scene_sub.async_stream());
+        let mut track_beliefs = pin!(beliefs_sub.async_stream());
         let mut stop = pin!(shutdown.wait().fuse());
-        let mut decisions: u64 = 0;
-        let mut last_episode: Option<u32> = None;
-        // Bad input is logged, but a flood of it only at this rate.
-        let mut bad_input = LogBudget::per_second(5);
+        let mut lp = Loop {
+            origin,
+            decisions: 0,
+            last_episode: None,
+            bad_input: LogBudget::per_second(5),
+        };
         loop {
             futures::select_biased! {
                 _ = stop => break,
@@ -166,7 +244,7 @@ fn run(startup: Startup<PolicyParams>) -> anyhow::Result<()> {
                     let obs = match r {
                         Ok((obs, _info)) => obs,
                         Err(e) => {
-                            if let Some(more) = bad_input.allow(Instant::now()) {
+                            if let Some(more) = lp.bad_input.allow(Instant::now()) {
                                 tracing::warn!("cannot read an observation: {e:?}{more}");
                             }
                             continue;
@@ -179,42 +257,65 @@ fn run(startup: Startup<PolicyParams>) -> anyhow::Result<()> {
                     // Take any belief that is already waiting, then wait (at
                     // most belief_wait) for the belief of this very step.
                     while let Some(Some(r)) = beliefs.next().now_or_never() {
-                        take_belief(core, r, origin, &mut bad_input);
+                        take_belief(core, r, origin, &mut lp.bad_input);
                     }
                     let until = received + belief_wait;
-                    while !core.has_belief_for(obs.episode_id, obs.step) {
+                    while !core.is_copy(Source::Observation, obs.episode_id, obs.step)
+                        && !core.has_belief_for(obs.episode_id, obs.step)
+                    {
                         let mut timer = FutureExt::fuse(smol::Timer::at(until));
                         futures::select_biased! {
-                            r = beliefs.select_next_some() => take_belief(core, r, origin, &mut bad_input),
+                            r = beliefs.select_next_some() => take_belief(core, r, origin, &mut lp.bad_input),
                             _ = timer => break,
                         }
                     }
-                    let decision = core.decide(&obs, received.duration_since(origin));
-                    if decision.new_episode {
-                        match last_episode {
-                            Some(prev) if obs.episode_id != prev.wrapping_add(1) => {
-                                if let Some(more) = bad_input.allow(Instant::now()) {
-                                    tracing::info!(
-                                        "episode id {} after {prev} (not the next one): new \
-                                         episode, adapter reset{more}",
-                                        obs.episode_id
-                                    );
-                                }
-                            }
-                            _ => tracing::debug!("episode {}: adapter reset", obs.episode_id),
-                        }
-                        last_episode = Some(obs.episode_id);
+                    let answer = core.on_observation(&obs, received.duration_since(origin));
+                    if let Some(decision) = answer.decision() {
+                        let cmd = decision.to_command(&obs);
+                        lp.send(core, &mut mn.reporter, cmd_pub, decision, cmd, received).await;
                     }
-                    let mut cmd = decision.to_command(&obs);
-                    cmd.decision_latency_us = received.elapsed().as_secs_f32() * 1e6;
-                    let latency_us = f64::from(cmd.decision_latency_us);
-                    ros::publish(cmd_pub, LkTopic::ControlCommand, cmd).await;
-                    mn.reporter.record_decision(latency_us, received.duration_since(origin));
-                    decisions += 1;
-                    log_events(core, &mut bad_input);
+                }
+                r = scenes.select_next_some() => {
+                    let received = Instant::now();
+                    let scene = match r {
+                        Ok((scene, _info)) => scene,
+                        Err(e) => {
+                            if let Some(more) = lp.bad_input.allow(Instant::now()) {
+                                tracing::warn!("cannot read a scene: {e:?}{more}");
+                            }
+                            continue;
+                        }
+                    };
+                    let Some(core) = mn.managed.active_mut() else {
+                        mn.ignore_input("scenes");
+                        continue;
+                    };
+                    // The same wait, for the per-track beliefs of this step.
+                    while let Some(Some(r)) = track_beliefs.next().now_or_never() {
+                        take_beliefs(core, r, origin, &mut lp.bad_input);
+                    }
+                    let until = received + belief_wait;
+                    while !core.is_copy(Source::Scene, scene.episode_id, scene.step)
+                        && !core.has_beliefs_for(scene.episode_id, scene.step)
+                    {
+                        let mut timer = FutureExt::fuse(smol::Timer::at(until));
+                        futures::select_biased! {
+                            r = track_beliefs.select_next_some() => take_beliefs(core, r, origin, &mut lp.bad_input),
+                            _ = timer => break,
+                        }
+                    }
+                    let answer = core.on_scene(&scene, received.duration_since(origin));
+                    if let Some(decision) = answer.decision() {
+                        let cmd = decision.to_scene_command(&scene);
+                        lp.send(core, &mut mn.reporter, cmd_pub, decision, cmd, received).await;
+                    }
                 }
                 r = beliefs.select_next_some() => match mn.managed.core_mut() {
-                    Some(core) => take_belief(core, r, origin, &mut bad_input),
+                    Some(core) => take_belief(core, r, origin, &mut lp.bad_input),
+                    None => mn.ignore_input("beliefs"),
+                },
+                r = track_beliefs.select_next_some() => match mn.managed.core_mut() {
+                    Some(core) => take_beliefs(core, r, origin, &mut lp.bad_input),
                     None => mn.ignore_input("beliefs"),
                 },
             }
@@ -223,8 +324,11 @@ fn run(startup: Startup<PolicyParams>) -> anyhow::Result<()> {
             Some(core) => {
                 let c = core.counts();
                 tracing::info!(
-                    "stopping: {decisions} decisions, {} on the fallback prior, {} safety overrides \
-                     ({} by the shield, {} assumption violations)",
+                    "stopping: {} decisions ({} on scenes, {} copies dropped), {} on the fallback \
+                     prior, {} safety overrides ({} by the shield, {} assumption violations)",
+                    lp.decisions,
+                    c.scene_decisions,
+                    c.copies_dropped,
                     c.fallback_steps,
                     c.safety_overrides,
                     c.shield_overrides,
@@ -232,8 +336,9 @@ fn run(startup: Startup<PolicyParams>) -> anyhow::Result<()> {
                 );
             }
             None => tracing::info!(
-                "stopping ({}): {decisions} decisions",
-                mn.managed.state().label()
+                "stopping ({}): {} decisions",
+                mn.managed.state().label(),
+                lp.decisions
             ),
         }
         mn.finish(origin.elapsed()).await;

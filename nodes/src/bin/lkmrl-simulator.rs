@@ -1,8 +1,11 @@
-//! `lkmrl-simulator`: the jaywalking scenario as a ROS 2 node.
+//! `lkmrl-simulator`: the jaywalking scenario — a street scene of the
+//! scenario file's pedestrians and occluders — as a ROS 2 node.
 //!
-//! Publishes `observation` every step and `episode_status` (RUNNING during
-//! an episode, the outcome at its end), subscribes `control_command` and
-//! `pedestrian_belief` (for the belief-accuracy figure). Two modes:
+//! Publishes `scene` every step (every pedestrian, `observed` from line of
+//! sight), the 12-value `observation` every step when the scene has one
+//! pedestrian, and `episode_status` (RUNNING during an episode, the
+//! outcome at its end); subscribes `control_command`, `pedestrian_belief`
+//! and `pedestrian_beliefs` (for the belief-accuracy figure). Two modes:
 //! - lock-step: publish step t, wait for the command of (episode, t); on
 //!   timeout count a missed deadline and apply `default_action` (BRAKE);
 //! - real-time: step at `rate_hz`, applying the latest command of the
@@ -20,7 +23,8 @@
 use clap::Parser;
 use futures::{FutureExt, StreamExt};
 use lkmrl_msgs::{
-    ControlCommand, DiagnosticArray, EpisodeStatus, Observation, PedestrianBelief, Time,
+    ControlCommand, DiagnosticArray, EpisodeStatus, Observation, PedestrianBelief,
+    PedestrianBeliefArray, Scene, Time,
 };
 use lkmrl_nodes::cli::{args_os, CommonArgs};
 use lkmrl_nodes::config::{SimMode, SimulatorParams, INFERENCE_NODE, POLICY_NODE, SIMULATOR_NODE};
@@ -37,10 +41,12 @@ use std::time::{Duration, Instant};
 
 const PROGRAM: &str = "lkmrl-simulator";
 
-/// LK-MRL simulator node (jaywalking scenario), lock-step or real-time.
+/// LK-MRL simulator node (jaywalking scenario, street scenes), lock-step or real-time.
 ///
-/// Publishes `observation`, `episode_status`; subscribes `control_command`,
-/// `pedestrian_belief` (relative to --namespace). Parameters (see
+/// Publishes `scene`, `observation` (scenes of one pedestrian),
+/// `episode_status`; subscribes `control_command`, `pedestrian_belief`,
+/// `pedestrian_beliefs` (relative to --namespace). A scene file is the
+/// `scenario_file` with `pedestrians:` and `occluders:`. Parameters (see
 /// config/nodes.yaml, `--print-params`): mode, episodes, pedestrian_model,
 /// mix_models, mix_order, seed, rate_hz, step_timeout_ms, default_action,
 /// level1_pedestrian_model, scenario_file, qos_depth, wait_for_subscribers,
@@ -84,6 +90,14 @@ fn prepare(p: &SimulatorParams) -> anyhow::Result<SimRun> {
     } else {
         None
     };
+    if !scenario.pedestrians.is_empty() || !scenario.occluders.is_empty() {
+        tracing::info!(
+            "scene {}: {} pedestrian(s), {} occluder(s)",
+            p.scenario_file,
+            scenario.pedestrians.len().max(1),
+            scenario.occluders.len()
+        );
+    }
     SimRun::new(p, scenario, level1)
 }
 
@@ -96,19 +110,25 @@ fn log(level: tracing::Level, line: &str) {
     }
 }
 
+/// The simulator's publishers.
+struct Writers<'a> {
+    observation: &'a Publisher<Observation>,
+    scene: &'a Publisher<Scene>,
+    status: &'a Publisher<EpisodeStatus>,
+}
+
 /// Publishes (and logs) what the run output.
-async fn perform(
-    out: &mut Vec<Output>,
-    obs_pub: &Publisher<Observation>,
-    status_pub: &Publisher<EpisodeStatus>,
-) {
+async fn perform(out: &mut Vec<Output>, w: &Writers<'_>) {
     for o in out.drain(..) {
         match o {
             Output::Observation(m) => {
-                ros::publish(obs_pub, LkTopic::Observation, m).await;
+                ros::publish(w.observation, LkTopic::Observation, m).await;
+            }
+            Output::Scene(m) => {
+                ros::publish(w.scene, LkTopic::Scene, m).await;
             }
             Output::Status(m) => {
-                ros::publish(status_pub, LkTopic::EpisodeStatus, m).await;
+                ros::publish(w.status, LkTopic::EpisodeStatus, m).await;
             }
             Output::EpisodeDone(r) => tracing::info!("{}", r.line()),
             Output::Log(level, line) => log(level, &line),
@@ -237,10 +257,16 @@ fn run(startup: Startup<SimulatorParams>) -> anyhow::Result<()> {
     let depth = p.qos_depth;
     let node = handle.node_mut();
     let obs_pub = ros::create_publisher::<Observation>(node, LkTopic::Observation, depth)?;
+    let scene_pub = ros::create_publisher::<Scene>(node, LkTopic::Scene, depth)?;
     let status_pub = ros::create_publisher::<EpisodeStatus>(node, LkTopic::EpisodeStatus, depth)?;
     let cmd_sub = ros::create_subscription::<ControlCommand>(node, LkTopic::ControlCommand, depth)?;
     let belief_sub =
         ros::create_subscription::<PedestrianBelief>(node, LkTopic::PedestrianBelief, depth)?;
+    let beliefs_sub = ros::create_subscription::<PedestrianBeliefArray>(
+        node,
+        LkTopic::PedestrianBeliefs,
+        depth,
+    )?;
     let diag_pub = managed::diagnostics_publisher(node)?;
     let peer_diag_sub = if p.print_peer_diagnostics {
         Some(ros::create_named_subscription::<DiagnosticArray>(
@@ -256,8 +282,13 @@ fn run(startup: Startup<SimulatorParams>) -> anyhow::Result<()> {
     let namespace = startup.namespace.clone();
     let period = Duration::from_secs_f64(p.diagnostics.period_s);
     let reporter = SimulatorDiagnostics::new(&startup.fqn, &p.diagnostics);
-    let (sim, obs_pub, status_pub, cmd_sub, belief_sub, p) =
-        (&mut sim, &obs_pub, &status_pub, &cmd_sub, &belief_sub, &p);
+    let writers = Writers {
+        observation: &obs_pub,
+        scene: &scene_pub,
+        status: &status_pub,
+    };
+    let (sim, writers, cmd_sub, belief_sub, beliefs_sub, p) =
+        (&mut sim, &writers, &cmd_sub, &belief_sub, &beliefs_sub, &p);
     let (diag_pub, peer_diag_sub) = (&diag_pub, &peer_diag_sub);
 
     handle.run(move |node| async move {
@@ -298,6 +329,7 @@ fn run(startup: Startup<SimulatorParams>) -> anyhow::Result<()> {
         );
         let mut commands = pin!(cmd_sub.async_stream());
         let mut beliefs = pin!(belief_sub.async_stream());
+        let mut track_beliefs = pin!(beliefs_sub.async_stream());
         let mut ticks = StreamExt::fuse(smol::Timer::interval(period));
         let mut stop = pin!(shutdown.wait().fuse());
         let origin = Instant::now();
@@ -305,7 +337,7 @@ fn run(startup: Startup<SimulatorParams>) -> anyhow::Result<()> {
         // Bad input is logged, but a flood of it only at this rate.
         let mut bad_input = LogBudget::per_second(5);
         sim.start(origin.elapsed(), &mut out);
-        perform(&mut out, obs_pub, status_pub).await;
+        perform(&mut out, writers).await;
         while let Some(deadline) = sim.deadline() {
             let mut timer = FutureExt::fuse(smol::Timer::at(origin + deadline));
             futures::select_biased! {
@@ -329,10 +361,18 @@ fn run(startup: Startup<SimulatorParams>) -> anyhow::Result<()> {
                         }
                     }
                 },
+                r = track_beliefs.select_next_some() => match r {
+                    Ok((b, _)) => sim.on_beliefs(&b),
+                    Err(e) => {
+                        if let Some(more) = bad_input.allow(Instant::now()) {
+                            tracing::warn!("cannot read track beliefs: {e:?}{more}");
+                        }
+                    }
+                },
                 _ = ticks.select_next_some() => diag.publish("running", sim.progress()).await,
                 _ = timer => sim.on_deadline(origin.elapsed(), &mut out),
             }
-            perform(&mut out, obs_pub, status_pub).await;
+            perform(&mut out, writers).await;
         }
         let ended = Time::now();
         diag.publish("finished", sim.progress()).await;
