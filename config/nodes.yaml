@@ -80,13 +80,26 @@ inference:
     switching_prior: 0.01
     # Smallest probability any hypothesis keeps.
     floor: 0.0001
+    # Scenes (the `scene` topic): one belief per pedestrian track, published
+    # on `pedestrian_beliefs`. A track gets a belief (at the prior) the
+    # first step it is seen, is updated every step it is seen, kept
+    # unchanged while unseen, and dropped once unseen for more than
+    # keep_unseen_steps (seen again later, it starts from the prior). At
+    # most max_tracks tracks (1..256) have a belief at once: a pedestrian
+    # beyond them gets none (counted, WARN on /diagnostics "tracks"; the
+    # policy decides on the uniform prior for it, the shield sees it).
+    tracks:
+      max_tracks: 16
+      keep_unseen_steps: 40
     # Managed (lifecycle) node: true = configure + activate at start (a
     # missing model then exits with code 1); false = start unconfigured and
     # wait for lifecycle_msgs change_state (ros2 lifecycle set ... configure).
     autostart: true
     # /diagnostics: "lkmrl_inference: lifecycle" (ERROR unless active),
     # "...: models" (sha256 of the loaded files; ERROR on a failed
-    # configure), "...: belief" (WARN on invalid observations).
+    # configure), "...: belief" (WARN on invalid observations), "...: tracks"
+    # (WARN when pedestrians got no belief beyond tracks.max_tracks, or
+    # scenes were invalid).
     diagnostics:
       period_s: 1.0
       hardware_id: ""
@@ -101,6 +114,12 @@ policy:
     base_policy_model: models/level1_car
     # sample (as trained) | greedy
     action_selection: sample
+    # Scenes of several pedestrians (the network sees each as the paper's
+    # pedestrian): most_restrictive (each one's proposal drawn, the most
+    # cautious wins) | most_critical (only the proposal for the pedestrian
+    # with the smallest time to conflict). COLA adapts to the most critical
+    # pedestrian's belief either way; the shield judges the whole scene.
+    combination: most_restrictive
     # Action sampling: episode k uses derive_seed(seed, k).
     seed: 0
     # Belief hypotheses COLA weighs (matched by name in the belief

@@ -154,7 +154,7 @@ fn scene_cdr_is_byte_exact() {
         "07000000", "1e000000", // episode_id 7, step 30          16
         "00004841", // car_x = 12.5                               24
         "00000041", // car_speed = 8.0                            28
-        "ff", "000000", // car_action = BRAKE + pad               32
+        "ff", "000000",   // car_action = BRAKE + pad               32
         "00007042", // destination_x = 60                         36
         "0000e0bf", // lane_center_y = -1.75                      40
         "00009040", // car_length = 4.5                           44
@@ -163,7 +163,7 @@ fn scene_cdr_is_byte_exact() {
         "0000a040", // far_curb_y = 5                             56
         "01000000", // pedestrians: 1 element                     60
         "02000000", // track_id = 2                               64
-        "01", "000000", // motion = CROSSING_FROM_FAR + pad       68
+        "01", "000000",   // motion = CROSSING_FROM_FAR + pad       68
         "00000442", // line = 33                                  72
         "9a99993e", // radius = 0.3                               76
         "00000442", // x = 33                                     80
@@ -171,7 +171,7 @@ fn scene_cdr_is_byte_exact() {
         "0000a03f", // speed = 1.25                               88
         "00000000", // vx = 0                                     92
         "0000a0bf", // vy = -1.25                                 96
-        "ff", "00", "0000", // action -1, observed false, pad     100
+        "ff", "00", "0000",     // action -1, observed false, pad     100
         "01000000", // occluders: 1 element                       104
         "0000a041", "0000c841", // x_min 20, x_max 25             108
         "000090c0", "9a9939c0", // y_min -4.5, y_max -2.9         116

@@ -352,7 +352,6 @@ impl SimulatorParams {
             PedestrianChoice::Model(m) => vec![m],
         }
     }
-
 }
 
 impl Validate for SimulatorParams {

@@ -632,7 +632,9 @@ fn tracks_status(
         ));
     }
     if invalid > 0 {
-        warnings.push(format!("{invalid} invalid scenes: beliefs not updated on them"));
+        warnings.push(format!(
+            "{invalid} invalid scenes: beliefs not updated on them"
+        ));
     }
     let (level, message) = if !warnings.is_empty() {
         (WARN, warnings.join("; "))

@@ -216,7 +216,9 @@ impl InferenceCore {
                     step,
                     reason,
                 });
-                self.array(&scene.header, episode, step, 0, |_, _| (false, note.clone()))
+                self.array(&scene.header, episode, step, 0, |_, _| {
+                    (false, note.clone())
+                })
             }
             Ok(()) => self.update_tracks(&scene.header, episode, step, &mut events),
         };

@@ -25,8 +25,8 @@ use lkmrl_agent::{
     Override, PolicyNet, Role, ShieldReason,
 };
 use lkmrl_msgs::{
-    ControlCommand, Header, Observation as ObservationMsg, PedestrianBelief,
-    PedestrianBeliefArray, Scene as SceneMsg,
+    ControlCommand, Header, Observation as ObservationMsg, PedestrianBelief, PedestrianBeliefArray,
+    Scene as SceneMsg,
 };
 use lkmrl_sim::{Action, RuleCar, SceneSnapshot, SceneTracker, SceneView};
 use std::time::Duration;
@@ -490,7 +490,12 @@ impl PolicyCore {
     }
 
     fn map_belief(&mut self, msg: &PedestrianBelief) -> Result<(), BeliefError> {
-        self.map_probabilities(msg.episode_id, msg.step, &msg.hypotheses, &msg.probabilities)
+        self.map_probabilities(
+            msg.episode_id,
+            msg.step,
+            &msg.hypotheses,
+            &msg.probabilities,
+        )
     }
 
     /// `probabilities` (of `hypotheses`) in our hypothesis order, normalised,
@@ -511,11 +516,7 @@ impl PolicyCore {
                 probabilities: msg.1.len(),
             });
         }
-        if let Some(&value) = msg
-            .1
-            .iter()
-            .find(|p| !(p.is_finite() && **p >= 0.0))
-        {
+        if let Some(&value) = msg.1.iter().find(|p| !(p.is_finite() && **p >= 0.0)) {
             return Err(BeliefError::BadProbability {
                 episode,
                 step,
@@ -588,7 +589,10 @@ impl PolicyCore {
     /// The stamp of the belief `source` decides with.
     fn stamp(&self, source: Source) -> Option<(u32, u32, Duration)> {
         match source {
-            Source::Observation => self.belief.as_ref().map(|b| (b.episode, b.step, b.received)),
+            Source::Observation => self
+                .belief
+                .as_ref()
+                .map(|b| (b.episode, b.step, b.received)),
             Source::Scene => self
                 .track_beliefs
                 .as_ref()
@@ -658,7 +662,14 @@ impl PolicyCore {
             _ => &self.prior,
         };
         let decision = self.controller.decide(step, &self.view, &[belief][..]);
-        Answer::Decided(self.finish(Source::Observation, episode, step, arrival, decision, belief_use))
+        Answer::Decided(self.finish(
+            Source::Observation,
+            episode,
+            step,
+            arrival,
+            decision,
+            belief_use,
+        ))
     }
 
     /// A scene received at `now`: decided (a malformed one gets BRAKE with
@@ -676,56 +687,81 @@ impl PolicyCore {
                 return answer;
             }
         };
-        let decision = match scene_msg::read_scene(msg, self.controller.scenario(), &mut self.snapshot) {
-            Err(fault) => {
-                self.tracker.reset();
-                self.controller.refuse(Override::InvalidScene(fault))
-            }
-            Ok(()) => {
-                let belief_use = self.belief_use(Source::Scene, episode, step, now);
-                let view = self.tracker.update(self.controller.scenario(), &self.snapshot);
-                let tracks = match (&belief_use, &self.track_beliefs) {
-                    (BeliefUse::Fresh { .. }, Some(b)) => Some(b.tracks.as_slice()),
-                    _ => None,
-                };
-                let beliefs = TrackLookup {
-                    view,
-                    tracks,
-                    prior: &self.prior,
-                };
-                let d = self.controller.decide(step, view, &beliefs);
-                self.counts.scene_decisions += 1;
-                return Answer::Decided(self.finish(Source::Scene, episode, step, arrival, d, belief_use));
-            }
-        };
-        Answer::Decided(self.finish(Source::Scene, episode, step, arrival, decision, BeliefUse::Prior))
+        let decision =
+            match scene_msg::read_scene(msg, self.controller.scenario(), &mut self.snapshot) {
+                Err(fault) => {
+                    self.tracker.reset();
+                    self.controller.refuse(Override::InvalidScene(fault))
+                }
+                Ok(()) => {
+                    let belief_use = self.belief_use(Source::Scene, episode, step, now);
+                    let view = self
+                        .tracker
+                        .update(self.controller.scenario(), &self.snapshot);
+                    let tracks = match (&belief_use, &self.track_beliefs) {
+                        (BeliefUse::Fresh { .. }, Some(b)) => Some(b.tracks.as_slice()),
+                        _ => None,
+                    };
+                    let beliefs = TrackLookup {
+                        view,
+                        tracks,
+                        prior: &self.prior,
+                    };
+                    let d = self.controller.decide(step, view, &beliefs);
+                    self.counts.scene_decisions += 1;
+                    return Answer::Decided(self.finish(
+                        Source::Scene,
+                        episode,
+                        step,
+                        arrival,
+                        d,
+                        belief_use,
+                    ));
+                }
+            };
+        Answer::Decided(self.finish(
+            Source::Scene,
+            episode,
+            step,
+            arrival,
+            decision,
+            BeliefUse::Prior,
+        ))
     }
 
     /// Updates the tracker with a scene that is not decided on.
     fn track(&mut self, msg: &SceneMsg) {
         match scene_msg::read_scene(msg, self.controller.scenario(), &mut self.snapshot) {
             Ok(()) => {
-                self.tracker.update(self.controller.scenario(), &self.snapshot);
+                self.tracker
+                    .update(self.controller.scenario(), &self.snapshot);
             }
             Err(_) => self.tracker.reset(),
         }
     }
 
     /// True when an input of `source` at `(episode, step)` would be the
-    /// copy of a step decided from the other topic: a step decided already
-    /// that this topic has not brought yet (the node skips its belief wait).
+    /// copy of a step decided from the other topic: a step of the episode
+    /// decided so far (or of one left just before) that this topic has not
+    /// brought yet (the node also skips its belief wait then). Step 0 of
+    /// the current episode is a restart only when the topic bringing it
+    /// has been in this episode already.
     pub fn is_copy(&self, source: Source, episode: u32, step: u32) -> bool {
         let own = match source {
             Source::Observation => &self.observation_order,
             Source::Scene => &self.scene_order,
         };
-        matches!(
-            self.order.classify(episode, step),
-            Arrival::Duplicate | Arrival::Stale
-        ) && matches!(
-            own.classify(episode, step),
-            Arrival::Next | Arrival::NewEpisode
-        )
+        let new_for_source = match own.classify(episode, step) {
+            Arrival::Next => true,
+            Arrival::NewEpisode => own.latest().is_none_or(|(e, _)| e != episode),
+            Arrival::Duplicate | Arrival::Stale => false,
+        };
+        let decided = match self.order.classify(episode, step) {
+            Arrival::Duplicate | Arrival::Stale => true,
+            Arrival::NewEpisode => self.order.latest().is_some_and(|(e, _)| e == episode),
+            Arrival::Next => false,
+        };
+        new_for_source && decided
     }
 
     /// Where an input of `source` at `(episode, step)` stands: to be decided
@@ -857,7 +893,8 @@ impl PolicyCore {
                 self.in_fallback = false;
                 if !self.recovery_reported {
                     self.recovery_reported = true;
-                    self.events.push(PolicyEvent::BeliefRecovered { episode, step });
+                    self.events
+                        .push(PolicyEvent::BeliefRecovered { episode, step });
                 }
             }
             _ => {}

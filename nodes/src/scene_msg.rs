@@ -101,7 +101,12 @@ fn pedestrian_msg(p: &SnapshotPedestrian) -> PedestrianMsg {
     }
 }
 
-fn fault(field: &'static str, index: Option<usize>, value: f64, problem: SceneProblem) -> SceneFault {
+fn fault(
+    field: &'static str,
+    index: Option<usize>,
+    value: f64,
+    problem: SceneProblem,
+) -> SceneFault {
     SceneFault {
         field,
         index,

@@ -678,7 +678,12 @@ impl SimRun {
         // Checked in `new`: every model an episode can give builds.
         let agents: anyhow::Result<Vec<_>> = pedestrian_models(&self.scenario, model)
             .into_iter()
-            .map(|m| Ok((m, pedestrian_agent(m, &self.scenario, self.level1.as_ref())?)))
+            .map(|m| {
+                Ok((
+                    m,
+                    pedestrian_agent(m, &self.scenario, self.level1.as_ref())?,
+                ))
+            })
             .collect();
         let agents = match agents {
             Ok(a) => a,

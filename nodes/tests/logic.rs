@@ -498,10 +498,13 @@ fn model_schedule_cycles_or_draws() {
 fn sim_core_runs_an_episode_and_reports_it() {
     let cfg = ScenarioConfig::default();
     let mut sim = SimCore::new(&cfg);
-    let ped = pedestrian_agent(PedModel::Level0Type2, &cfg, None).unwrap();
-    assert!(pedestrian_agent(PedModel::Level1, &cfg, None).is_err());
-    sim.begin(3, 42, PedModel::Level0Type2, ped);
-    let first = sim.observation_msg();
+    let model = PedModel::Level0Type2.sim_model();
+    let ped = pedestrian_agent(model, &cfg, None).unwrap();
+    assert!(pedestrian_agent(PedModel::Level1.sim_model(), &cfg, None).is_err());
+    sim.begin(3, 42, PedModel::Level0Type2, vec![(model, ped)]);
+    let first = sim
+        .observation_msg()
+        .expect("one pedestrian: an observation");
     assert_eq!((first.episode_id, first.step), (3, 0));
     assert_eq!(first.values()[..6], first.values()[6..]);
     let status = sim.status_msg();
@@ -519,8 +522,8 @@ fn sim_core_runs_an_episode_and_reports_it() {
     assert_eq!(record.episode_id, 3);
     assert!(["collision", "arrived", "timeout"].contains(&record.outcome.name()));
     // Seeded: the same episode again gives the same record.
-    let ped = pedestrian_agent(PedModel::Level0Type2, &cfg, None).unwrap();
-    sim.begin(3, 42, PedModel::Level0Type2, ped);
+    let ped = pedestrian_agent(model, &cfg, None).unwrap();
+    sim.begin(3, 42, PedModel::Level0Type2, vec![(model, ped)]);
     while sim.step(Action::Accelerate).is_none() {}
     assert_eq!(sim.finish_record(), record);
 }
@@ -1238,7 +1241,7 @@ mod diagnostics {
             ..view(StateId::Active)
         };
         let s = r.report(&v, Some(&core), Duration::ZERO);
-        assert_eq!(s.len(), 3);
+        assert_eq!(s.len(), 4);
         let b = find(&s, "lkmrl_inference: belief");
         assert_eq!(b.level, OK, "{}", b.message);
         assert_eq!(value(b, "observations"), "2");
@@ -1271,7 +1274,7 @@ mod diagnostics {
                 episodes_completed: 1,
                 collisions: 1,
                 missed_deadlines: 2,
-                current: Some((1, 17, PedModel::Level0Type2)),
+                current: Some((1, 17, "level0_type2".to_string())),
                 ..SimProgress::default()
             },
         };

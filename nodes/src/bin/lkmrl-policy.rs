@@ -23,10 +23,10 @@ use lkmrl_msgs::{ControlCommand, Observation, PedestrianBelief, PedestrianBelief
 use lkmrl_nodes::cli::{args_os, CommonArgs};
 use lkmrl_nodes::config::{PolicyParams, POLICY_NODE};
 use lkmrl_nodes::diagnostics::PolicyDiagnostics;
+use lkmrl_nodes::diagnostics::PolicyDiagnostics as Reporter;
 use lkmrl_nodes::lifecycle::{self, Managed};
 use lkmrl_nodes::logging::LogBudget;
 use lkmrl_nodes::managed::{LifecycleServer, ManagedNode};
-use lkmrl_nodes::diagnostics::PolicyDiagnostics as Reporter;
 use lkmrl_nodes::policy_core::{self, PolicyCore, PolicyDecision, PolicyEvent, Source};
 use lkmrl_nodes::runtime::{self, Startup};
 use lkmrl_nodes::{ros, LkTopic};

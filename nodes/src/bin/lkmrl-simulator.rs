@@ -262,11 +262,8 @@ fn run(startup: Startup<SimulatorParams>) -> anyhow::Result<()> {
     let cmd_sub = ros::create_subscription::<ControlCommand>(node, LkTopic::ControlCommand, depth)?;
     let belief_sub =
         ros::create_subscription::<PedestrianBelief>(node, LkTopic::PedestrianBelief, depth)?;
-    let beliefs_sub = ros::create_subscription::<PedestrianBeliefArray>(
-        node,
-        LkTopic::PedestrianBeliefs,
-        depth,
-    )?;
+    let beliefs_sub =
+        ros::create_subscription::<PedestrianBeliefArray>(node, LkTopic::PedestrianBeliefs, depth)?;
     let diag_pub = managed::diagnostics_publisher(node)?;
     let peer_diag_sub = if p.print_peer_diagnostics {
         Some(ros::create_named_subscription::<DiagnosticArray>(
