@@ -14,6 +14,9 @@
 #      it before importing lkmrl_msgs: it preloads the prefix's libraries
 #      and puts its package first on sys.path, so it wins over any other
 #      lkmrl_msgs, e.g. one an older set-up installed into the venv).
+#   4. the Python package cluster/ (lkmrl_cluster: sweeps and fleet evaluation
+#      on Ray), installed (not editable) into the venv, so
+#      `python -m lkmrl_cluster` works there.
 #
 # Idempotent: the venv keeps a stamp (hash of the requirements), each
 # lkmrl_msgs prefix a completion mark; a second run is a fast no-op. A
@@ -37,6 +40,7 @@ REQ="$REPO/tests/requirements.txt"
 PY="${LKMRL_PYTHON:-python3}"
 REQ_STAMP="$VENV/.lkmrl-requirements.sha256"
 POINTER="$REPO/target/lkmrl_msgs.prefix"
+CLUSTER_STAMP="$VENV/.lkmrl-cluster.sha256"
 START=$SECONDS
 
 log() { echo "setup_python: $*"; }
@@ -67,13 +71,17 @@ use_prefix() {
     touch "$MSGS_DONE"
 }
 
+cluster_hash="$(cd "$REPO/cluster" && hash_of pyproject.toml $(find lkmrl_cluster -name '*.py' | LC_ALL=C sort))"
+cluster_hash="$(printf '%s %s\n' "$cluster_hash" "$req_hash" | sha256sum | cut -d' ' -f1)"
+
 venv_ok() {
     [[ -x "$VENV/bin/python" ]] && "$VENV/bin/python" -c '' 2>/dev/null
 }
 
 # ---- fast path -------------------------------------------------------------
 if [[ "${LKMRL_FORCE:-0}" != 1 && -x "$VENV/bin/python" \
-      && "$(cat "$REQ_STAMP" 2>/dev/null)" == "$req_hash" && -f "$MSGS_DONE" ]]; then
+      && "$(cat "$REQ_STAMP" 2>/dev/null)" == "$req_hash" && -f "$MSGS_DONE" \
+      && "$(cat "$CLUSTER_STAMP" 2>/dev/null)" == "$cluster_hash" ]]; then
     use_prefix
     log "up to date ($VENV, lkmrl_msgs in $MSGS_PREFIX)"
     exit 0
@@ -167,5 +175,18 @@ for d in "$CACHE"/lkmrl_msgs/*/; do
         rm -rf "$d"
     fi
 done
+
+# ---- 4. lkmrl_cluster ------------------------------------------------------
+if [[ "${LKMRL_FORCE:-0}" == 1 || "$(cat "$CLUSTER_STAMP" 2>/dev/null)" != "$cluster_hash" ]]; then
+    log "installing cluster/ (lkmrl_cluster) into $VENV"
+    # Its dependencies are the pins above (--no-deps); the build backend is
+    # pinned in cluster/pyproject.toml.
+    "$VENV/bin/python" -m pip install --disable-pip-version-check --no-input -q \
+        --no-deps --force-reinstall "$REPO/cluster"
+    # pip leaves a build/ folder next to the sources.
+    rm -rf "$REPO/cluster/build" "$REPO/cluster/"*.egg-info
+    "$VENV/bin/python" -c 'import lkmrl_cluster' || { log "lkmrl_cluster installed but does not import"; exit 1; }
+    echo "$cluster_hash" >"$CLUSTER_STAMP"
+fi
 
 log "done in $((SECONDS - START)) s; use $VENV/bin/python"

@@ -15,9 +15,8 @@ use lkmrl_msgs::{
     PedestrianBeliefArray, Scene as SceneMsg, Time,
 };
 use lkmrl_sim::{
-    derive_seed, Action, Agent, GreedyAdversary, Level0Pedestrian, Outcome, PedestrianModel,
-    ScenarioConfig, Scene, ScenePedestrian, SceneSnapshot, ScriptedPedestrian, SimRng,
-    UniformPedestrian, MAX_PEDESTRIANS,
+    derive_seed, Action, Agent, Outcome, PedestrianModel, ScenarioConfig, Scene, ScenePedestrian,
+    SceneSnapshot, SimRng, MAX_PEDESTRIANS,
 };
 use rand::{Rng, SeedableRng};
 use std::collections::{BTreeMap, VecDeque};
@@ -66,21 +65,20 @@ pub fn pedestrian_agent(
     scenario: &ScenarioConfig,
     level1: Option<&PolicyNet>,
 ) -> anyhow::Result<Box<dyn Agent>> {
-    Ok(match model {
-        PedestrianModel::Level0(kind) => Box::new(Level0Pedestrian::new(kind, scenario)),
-        PedestrianModel::Level1 => {
-            let net = level1
-                .ok_or_else(|| anyhow::anyhow!("pedestrian model level1 needs its model file"))?;
-            Box::new(PolicyAgent::new(
-                net.clone(),
-                model.name(),
-                ActionSelection::Sample,
-            ))
-        }
-        PedestrianModel::Adversary => Box::new(GreedyAdversary::new(scenario)),
-        PedestrianModel::Uniform => Box::new(UniformPedestrian),
-        PedestrianModel::Script(script) => Box::new(ScriptedPedestrian::new(script, scenario)),
-    })
+    if model == PedestrianModel::Level1 {
+        let net =
+            level1.ok_or_else(|| anyhow::anyhow!("pedestrian model level1 needs its model file"))?;
+        return Ok(Box::new(PolicyAgent::new(
+            net.clone(),
+            model.name(),
+            ActionSelection::Sample,
+        )));
+    }
+    // Every other model is the sim crate's own agent.
+    match model.agent(scenario) {
+        Some(agent) => Ok(agent),
+        None => anyhow::bail!("pedestrian model {model} has no agent of its own"),
+    }
 }
 
 /// The model of each pedestrian of `scenario`'s scene in an episode whose
@@ -779,7 +777,7 @@ impl SimRun {
             self.tallies
                 .entry(b.episode_id)
                 .or_default()
-                .add(b, truth.name());
+                .add(b, &truth.name());
         }
     }
 
@@ -789,7 +787,8 @@ impl SimRun {
     pub fn on_beliefs(&mut self, b: &PedestrianBeliefArray) {
         match self.truth.get(&b.episode_id) {
             Some(truth) if truth.len() != 1 => {
-                let names: Vec<&str> = truth.iter().map(|m| m.name()).collect();
+                let names: Vec<_> = truth.iter().map(|m| m.name()).collect();
+                let names: Vec<&str> = names.iter().map(|n| n.as_ref()).collect();
                 self.tallies
                     .entry(b.episode_id)
                     .or_default()

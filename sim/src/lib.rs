@@ -1,6 +1,6 @@
 //! The LK-MRL jaywalking scenario (SPEC §2): a car driving along +x and a
-//! pedestrian crossing in front of it, the paper's level-0 agents, and a
-//! batched form for training.
+//! pedestrian crossing in front of it, the paper's level-0 agents, the rule
+//! car, the braking envelope and the stress-test pedestrians.
 //!
 //! This crate knows nothing of ROS or libtorch. Everything here is
 //! deterministic from a seed: [`Env::reset`] takes the episode seed, agents
@@ -20,13 +20,13 @@ mod action;
 mod adversary;
 mod agents;
 pub mod alloc_count;
-mod batch;
 mod config;
 mod env;
 mod envelope;
 mod runner;
 pub mod scene;
 mod seed;
+pub mod street;
 pub mod view;
 pub mod visibility;
 
@@ -34,9 +34,8 @@ pub use action::{sample_action, Action, ActionProbs, ACTION_COUNT};
 pub use adversary::{GreedyAdversary, Script, ScriptedPedestrian, UniformPedestrian};
 pub use agents::{
     one_hot, Agent, Decision, Level0Car, Level0Pedestrian, PedestrianType, RuleCar, RuleCarConfig,
-    SceneCar,
+    SceneCar, Walker,
 };
-pub use batch::{BatchEnv, BatchStep};
 pub use config::{
     CarConfig, CarReward, ConfigError, Level0Config, OccluderSpec, PedestrianConfig,
     PedestrianModel, PedestrianReward, PedestrianSpec, RoadConfig, ScenarioConfig,

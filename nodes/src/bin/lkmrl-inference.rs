@@ -1,10 +1,11 @@
 //! `lkmrl-inference`: observation → pedestrian-type belief, on every
 //! observation (the agent crate's Bayesian filter over the configured
-//! hypotheses; reset on each new episode id), and scene → one belief per
-//! pedestrian track (`pedestrian_beliefs`; at most `tracks.max_tracks`,
-//! beyond it counted and a WARN on `/diagnostics`). A NaN/inf observation
-//! leaves the belief unchanged (published with a `note`, logged); a
-//! duplicate gets the same belief again, an older observation none.
+//! hypotheses; reset on each new episode id; under load the newest of each
+//! episode, `newest_first`), and scene → one belief per pedestrian track
+//! (`pedestrian_beliefs`; at most `tracks.max_tracks`, beyond it counted and
+//! a WARN on `/diagnostics`). A NaN/inf observation leaves the belief
+//! unchanged (published with a `note`, logged); a duplicate gets the same
+//! belief again, an older observation none.
 //!
 //! A managed (lifecycle) node: configure loads the level-1 pedestrian
 //! model, it publishes beliefs only while active (`autostart`, the default,
@@ -21,6 +22,7 @@ use lkmrl_nodes::inference_core::{self, InferenceEvent};
 use lkmrl_nodes::lifecycle::{self, Managed};
 use lkmrl_nodes::logging::LogBudget;
 use lkmrl_nodes::managed::{LifecycleServer, ManagedNode};
+use lkmrl_nodes::newest_first::{NewestFirst, Turn};
 use lkmrl_nodes::runtime::{self, Startup};
 use lkmrl_nodes::{ros, LkTopic};
 use std::pin::pin;
@@ -174,6 +176,7 @@ fn run(startup: Startup<InferenceParams>) -> anyhow::Result<()> {
         let mut scenes = pin!(scene_sub.async_stream());
         let mut stop = pin!(shutdown.wait().fuse());
         let mut count: u64 = 0;
+        let mut waiting = NewestFirst::default();
         let mut last_episode: Option<u32> = None;
         // Bad input is logged, but a flood of it only at this rate.
         let mut bad_input = LogBudget::per_second(5);
@@ -187,25 +190,38 @@ fn run(startup: Startup<InferenceParams>) -> anyhow::Result<()> {
                 }
                 _ = ticks.select_next_some() => mn.on_tick(origin.elapsed()).await,
                 r = observations.select_next_some() => {
-                    let obs = match r {
-                        Ok((obs, _)) => obs,
-                        Err(e) => {
+                    // Newest first: of what has arrived, the newest step of
+                    // each episode gets a belief; the others (superseded) only
+                    // update the filter.
+                    waiting.take_ready(
+                        r,
+                        || observations.next().now_or_never().flatten(),
+                        |(obs, _info)| (obs.episode_id, obs),
+                        |e| {
                             if let Some(more) = bad_input.allow(Instant::now()) {
                                 tracing::warn!("cannot read an observation: {e:?}{more}");
                             }
+                        },
+                    );
+                    while let Some(turn) = waiting.next_turn() {
+                        let Some(core) = mn.managed.active_mut() else {
+                            mn.ignore_input("observations");
                             continue;
+                        };
+                        let (belief, events) = match turn {
+                            Turn::Answer(obs) => core.on_observation(&obs),
+                            Turn::Superseded(obs) => (None, core.absorb(&obs)),
+                        };
+                        if let Some(belief) = belief {
+                            if ros::publish(belief_pub, LkTopic::PedestrianBelief, belief).await {
+                                count += 1;
+                            } else {
+                                mn.reporter.load.record_unpublished();
+                            }
                         }
-                    };
-                    let Some(core) = mn.managed.active_mut() else {
-                        mn.ignore_input("observations");
-                        continue;
-                    };
-                    let (belief, events) = core.on_observation(&obs);
-                    if let Some(belief) = belief {
-                        ros::publish(belief_pub, LkTopic::PedestrianBelief, belief).await;
-                        count += 1;
+                        log_events(events, &mut last_episode, &mut bad_input);
                     }
-                    log_events(events, &mut last_episode, &mut bad_input);
+                    mn.reporter.load.record_superseded_total(waiting.superseded());
                 }
                 r = scenes.select_next_some() => {
                     let scene = match r {
@@ -223,8 +239,11 @@ fn run(startup: Startup<InferenceParams>) -> anyhow::Result<()> {
                     };
                     let (beliefs, events) = core.on_scene(&scene);
                     if let Some(beliefs) = beliefs {
-                        ros::publish(beliefs_pub, LkTopic::PedestrianBeliefs, beliefs).await;
-                        count += 1;
+                        if ros::publish(beliefs_pub, LkTopic::PedestrianBeliefs, beliefs).await {
+                            count += 1;
+                        } else {
+                            mn.reporter.load.record_unpublished();
+                        }
                     }
                     log_events(events, &mut last_episode, &mut bad_input);
                 }

@@ -9,7 +9,8 @@
 //! action passes the runtime safety shield (docs/safety.md); a non-finite
 //! or out-of-range observation gets BRAKE with `safety_override`; a stale
 //! or missing belief falls back to the uniform prior (warned once per
-//! episode) and the node keeps commanding.
+//! episode) and the node keeps commanding. Under load it decides the newest
+//! observation of each episode (`newest_first`).
 //!
 //! A managed (lifecycle) node: configure loads the models, it commands only
 //! while active (`autostart`, the default, configures and activates at
@@ -27,6 +28,7 @@ use lkmrl_nodes::diagnostics::PolicyDiagnostics as Reporter;
 use lkmrl_nodes::lifecycle::{self, Managed};
 use lkmrl_nodes::logging::LogBudget;
 use lkmrl_nodes::managed::{LifecycleServer, ManagedNode};
+use lkmrl_nodes::newest_first::{NewestFirst, Turn};
 use lkmrl_nodes::policy_core::{self, PolicyCore, PolicyDecision, PolicyEvent, Source};
 use lkmrl_nodes::runtime::{self, Startup};
 use lkmrl_nodes::{ros, LkTopic};
@@ -155,7 +157,9 @@ impl Loop {
         }
         cmd.decision_latency_us = received.elapsed().as_secs_f32() * 1e6;
         let latency_us = f64::from(cmd.decision_latency_us);
-        ros::publish(cmd_pub, LkTopic::ControlCommand, cmd).await;
+        if !ros::publish(cmd_pub, LkTopic::ControlCommand, cmd).await {
+            reporter.load.record_unpublished();
+        }
         reporter.record_decision(latency_us, received.duration_since(self.origin));
         self.decisions += 1;
         log_events(core, &mut self.bad_input);
@@ -230,6 +234,7 @@ fn run(startup: Startup<PolicyParams>) -> anyhow::Result<()> {
             last_episode: None,
             bad_input: LogBudget::per_second(5),
         };
+        let mut waiting = NewestFirst::default();
         loop {
             futures::select_biased! {
                 _ = stop => break,
@@ -240,40 +245,49 @@ fn run(startup: Startup<PolicyParams>) -> anyhow::Result<()> {
                 }
                 _ = ticks.select_next_some() => mn.on_tick(origin.elapsed()).await,
                 r = observations.select_next_some() => {
-                    let received = Instant::now();
-                    let obs = match r {
-                        Ok((obs, _info)) => obs,
-                        Err(e) => {
+                    // Newest first: of what has arrived, the newest step of
+                    // each episode is decided (the others are superseded:
+                    // not decided, counted).
+                    waiting.take_ready(
+                        r,
+                        || observations.next().now_or_never().flatten(),
+                        |(obs, _info)| (obs.episode_id, (obs, Instant::now())),
+                        |e| {
                             if let Some(more) = lp.bad_input.allow(Instant::now()) {
                                 tracing::warn!("cannot read an observation: {e:?}{more}");
                             }
+                        },
+                    );
+                    while let Some(turn) = waiting.next_turn() {
+                        let Turn::Answer((obs, received)) = turn else {
                             continue;
+                        };
+                        let Some(core) = mn.managed.active_mut() else {
+                            mn.ignore_input("observations");
+                            continue;
+                        };
+                        // Take any belief that is already waiting, then wait (at
+                        // most belief_wait) for the belief of this very step.
+                        while let Some(Some(r)) = beliefs.next().now_or_never() {
+                            take_belief(core, r, origin, &mut lp.bad_input);
                         }
-                    };
-                    let Some(core) = mn.managed.active_mut() else {
-                        mn.ignore_input("observations");
-                        continue;
-                    };
-                    // Take any belief that is already waiting, then wait (at
-                    // most belief_wait) for the belief of this very step.
-                    while let Some(Some(r)) = beliefs.next().now_or_never() {
-                        take_belief(core, r, origin, &mut lp.bad_input);
-                    }
-                    let until = received + belief_wait;
-                    while !core.is_copy(Source::Observation, obs.episode_id, obs.step)
-                        && !core.has_belief_for(obs.episode_id, obs.step)
-                    {
-                        let mut timer = FutureExt::fuse(smol::Timer::at(until));
-                        futures::select_biased! {
-                            r = beliefs.select_next_some() => take_belief(core, r, origin, &mut lp.bad_input),
-                            _ = timer => break,
+                        let until = received + belief_wait;
+                        while !core.is_copy(Source::Observation, obs.episode_id, obs.step)
+                            && !core.has_belief_for(obs.episode_id, obs.step)
+                        {
+                            let mut timer = FutureExt::fuse(smol::Timer::at(until));
+                            futures::select_biased! {
+                                r = beliefs.select_next_some() => take_belief(core, r, origin, &mut lp.bad_input),
+                                _ = timer => break,
+                            }
+                        }
+                        let answer = core.on_observation(&obs, received.duration_since(origin));
+                        if let Some(decision) = answer.decision() {
+                            let cmd = decision.to_command(&obs);
+                            lp.send(core, &mut mn.reporter, cmd_pub, decision, cmd, received).await;
                         }
                     }
-                    let answer = core.on_observation(&obs, received.duration_since(origin));
-                    if let Some(decision) = answer.decision() {
-                        let cmd = decision.to_command(&obs);
-                        lp.send(core, &mut mn.reporter, cmd_pub, decision, cmd, received).await;
-                    }
+                    mn.reporter.load.record_superseded_total(waiting.superseded());
                 }
                 r = scenes.select_next_some() => {
                     let received = Instant::now();
