@@ -1,10 +1,13 @@
-//! The message types this crate knows: the four `lkmrl_msgs` messages with
+//! The message types this crate knows: the six `lkmrl_msgs` topic messages with
 //! their `ros2msg` schemas (from `lkmrl-msgs`, generated from the .msg
 //! files), type-name helpers, and CDR helpers. Topic names are not here:
 //! they belong to the node suite (`lkmrl_nodes::ros::LkTopic`; the bag tool,
 //! `lkmrl-bag-tool`, takes them from there).
 
-use lkmrl_msgs::{ControlCommand, EpisodeStatus, Observation, PedestrianBelief, RosMessage};
+use lkmrl_msgs::{
+    ControlCommand, EpisodeStatus, Observation, PedestrianBelief, PedestrianBeliefArray,
+    RosMessage, Scene,
+};
 
 /// A message type known to this crate.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -27,12 +30,14 @@ impl KnownType {
     }
 }
 
-/// The lkmrl_msgs types.
-pub const KNOWN_TYPES: [KnownType; 4] = [
+/// The lkmrl_msgs types of the node suite's topics.
+pub const KNOWN_TYPES: [KnownType; 6] = [
     KnownType::of::<Observation>(),
     KnownType::of::<PedestrianBelief>(),
     KnownType::of::<ControlCommand>(),
     KnownType::of::<EpisodeStatus>(),
+    KnownType::of::<Scene>(),
+    KnownType::of::<PedestrianBeliefArray>(),
 ];
 
 /// Looks a type up by its ROS name (`pkg/msg/Name`; `pkg/Name` accepted).
@@ -83,6 +88,8 @@ pub fn cdr_message_len(ros_type: &str, data: &[u8]) -> Option<usize> {
         t if t == PedestrianBelief::ROS_TYPE => len_of::<PedestrianBelief>(data),
         t if t == ControlCommand::ROS_TYPE => len_of::<ControlCommand>(data),
         t if t == EpisodeStatus::ROS_TYPE => len_of::<EpisodeStatus>(data),
+        t if t == Scene::ROS_TYPE => len_of::<Scene>(data),
+        t if t == PedestrianBeliefArray::ROS_TYPE => len_of::<PedestrianBeliefArray>(data),
         _ => None,
     }
 }

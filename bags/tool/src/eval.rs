@@ -1,15 +1,19 @@
 //! Bag playback evaluation (`lkmrl-bag eval`): the recorded observations
-//! go, offline and without DDS, through the same decision code the nodes
-//! run (lkmrl-agent's belief filter, policy network and COLA adapter), and
-//! the result is compared with what was recorded:
+//! and scenes go, offline and without DDS, through the same decision code
+//! the nodes run (the inference and policy nodes' cores: lkmrl-agent's
+//! belief filters, one per pedestrian track of a scene, the policy network,
+//! COLA and the safety shield), and the result is compared with what was
+//! recorded:
 //!
 //! - decisions (action counts) and agreement with the recorded commands
 //!   (same action; total-variation distance of the action probabilities);
 //! - the belief over time against the true pedestrian model reported in
 //!   `episode_status` (accuracy of the most likely hypothesis, probability
-//!   of the truth), for the replayed and for the recorded belief;
+//!   of the truth), for the replayed and for the recorded belief; in a
+//!   scene, each seen track's belief against its pedestrian's model;
 //! - safety margins from the observation values and the scenario geometry:
-//!   minimum car–pedestrian clearance and minimum time to collision;
+//!   minimum car–pedestrian clearance and minimum time to collision (in a
+//!   scene: the clearance to the nearest pedestrian, seen or not);
 //! - COLA updates applied (replayed, and recorded in the commands).
 //!
 //! Output: `report.md`, `summary.json` and PNG plots in the output folder.
@@ -23,21 +27,23 @@ use crate::topics::topic_name;
 use anyhow::{bail, Context as _, Result};
 use lkmrl_agent::ModelPaths;
 use lkmrl_bags::BagReader;
-use lkmrl_msgs::{ControlCommand, EpisodeStatus, Observation, PedestrianBelief, RosMessage};
+use lkmrl_msgs::{
+    ControlCommand, EpisodeStatus, Observation, PedestrianBelief, PedestrianBeliefArray,
+    RosMessage, Scene as SceneMsg, TrackBelief,
+};
 use lkmrl_nodes::config::{
     known_pedestrian_models, BasePolicy, InferenceParams, PolicyParams, LEVEL1, POLICY_NODE,
 };
 use lkmrl_nodes::inference_core::{self, InferenceCore};
 use lkmrl_nodes::params::{self, ParamSources};
-use lkmrl_nodes::policy_core::PolicyDecision;
-use lkmrl_nodes::policy_core::{self, PolicyCore};
+use lkmrl_nodes::policy_core::{self, Answer, PolicyCore, PolicyDecision};
 use lkmrl_nodes::ros::LkTopic;
 use lkmrl_sim::obs;
 use lkmrl_sim::{Action, Envelope, Observation as SimObservation, ScenarioConfig};
 use lkmrl_stats::Proportion;
 use report::{markdown, StepTrace};
 use serde::Serialize;
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 
@@ -52,6 +58,8 @@ pub fn decode_to_json(type_name: &str, data: &[u8]) -> Option<Result<serde_json:
         t if t == PedestrianBelief::ROS_TYPE => Some(go::<PedestrianBelief>(data)),
         t if t == ControlCommand::ROS_TYPE => Some(go::<ControlCommand>(data)),
         t if t == EpisodeStatus::ROS_TYPE => Some(go::<EpisodeStatus>(data)),
+        t if t == SceneMsg::ROS_TYPE => Some(go::<SceneMsg>(data)),
+        t if t == PedestrianBeliefArray::ROS_TYPE => Some(go::<PedestrianBeliefArray>(data)),
         _ => None,
     }
 }
@@ -148,6 +156,26 @@ impl Geometry {
     fn clearance(&self, v: &SimObservation) -> f32 {
         let s = self.envelope.state(v);
         lkmrl_sim::clearance(&self.scenario, s.car_x, s.ped_y)
+    }
+
+    /// Clearance, time to collision and car speed of a step: from the
+    /// observation (the paper's one pedestrian), or from the scene (the
+    /// nearest pedestrian, seen or not; no time to collision).
+    fn margins(&self, input: &Input<'_>) -> (f32, Option<f32>, f32) {
+        match input {
+            Input::Observation(o) => {
+                let v = o.values();
+                (self.clearance(&v), self.ttc(&v), v[obs::CAR_SPEED])
+            }
+            Input::Scene(s) => {
+                let clearance = s
+                    .pedestrians
+                    .iter()
+                    .map(|p| lkmrl_sim::clearance_at(&self.scenario, s.car_x, p.x, p.y, p.radius))
+                    .fold(f32::INFINITY, f32::min);
+                (clearance, None, s.car_speed)
+            }
+        }
     }
 
     /// Time to collision (s) at constant speeds: when the car's passage
@@ -320,38 +348,63 @@ fn model_name(sidecar: &Path) -> Result<String> {
 
 #[derive(Default)]
 struct EpisodeData {
-    /// Log time of the episode's first observation: reports list episodes
-    /// in recording order whatever the file's chunk order.
+    /// Log time of the episode's first observation or scene: reports list
+    /// episodes in recording order whatever the file's chunk order.
     first_seen: Option<u64>,
     observations: BTreeMap<u32, (u64, Observation)>,
+    scenes: BTreeMap<u32, (u64, SceneMsg)>,
     commands: BTreeMap<u32, (u64, ControlCommand)>,
     beliefs: BTreeMap<u32, PedestrianBelief>,
     last_status: Option<EpisodeStatus>,
 }
 
+impl EpisodeData {
+    fn seen_at(&mut self, t: u64) {
+        self.first_seen = Some(self.first_seen.map_or(t, |f| f.min(t)));
+    }
+
+    /// Every step with an input (observation or scene), in step order.
+    fn steps(&self) -> BTreeSet<u32> {
+        self.observations
+            .keys()
+            .chain(self.scenes.keys())
+            .copied()
+            .collect()
+    }
+
+    /// Log times of the inputs.
+    fn input_times(&self) -> impl Iterator<Item = u64> + '_ {
+        let obs = self.observations.values().map(|(t, _)| *t);
+        obs.chain(self.scenes.values().map(|(t, _)| *t))
+    }
+}
+
 /// The recorded streams, by episode in recording order, and every recorded
-/// belief in arrival order.
+/// belief (single and per track) in arrival order.
 struct Recording {
     episodes: Vec<(u32, EpisodeData)>,
     beliefs: Vec<(u64, PedestrianBelief)>,
+    track_beliefs: Vec<(u64, PedestrianBeliefArray)>,
     /// Log time the replay's clock starts at (the first message).
     origin: u64,
-    /// Messages read (of the four lkmrl topics).
+    /// Messages read (of the six lkmrl topics).
     messages: u64,
 }
 
 fn read_recording(bag_path: &Path) -> Result<Recording> {
     let bag = BagReader::open(bag_path)?;
-    let [t_obs, t_cmd, t_bel, t_sta] = [
+    let [t_obs, t_cmd, t_bel, t_sta, t_scene, t_beliefs] = [
         LkTopic::Observation,
         LkTopic::ControlCommand,
         LkTopic::PedestrianBelief,
         LkTopic::EpisodeStatus,
+        LkTopic::Scene,
+        LkTopic::PedestrianBeliefs,
     ]
     .map(topic_name);
-    if bag.connection(&t_obs).is_none() {
+    if bag.connection(&t_obs).is_none() && bag.connection(&t_scene).is_none() {
         bail!(
-            "{}: no {t_obs} topic to evaluate (topics: {})",
+            "{}: no {t_obs} or {t_scene} topic to evaluate (topics: {})",
             bag_path.display(),
             bag.connections()
                 .iter()
@@ -362,8 +415,9 @@ fn read_recording(bag_path: &Path) -> Result<Recording> {
     }
     let mut episodes: BTreeMap<u32, EpisodeData> = BTreeMap::new();
     let mut beliefs = Vec::new();
+    let mut track_beliefs = Vec::new();
     let mut origin = u64::MAX;
-    let topics: Vec<String> = [&t_obs, &t_cmd, &t_bel, &t_sta]
+    let topics: Vec<String> = [&t_obs, &t_cmd, &t_bel, &t_sta, &t_scene, &t_beliefs]
         .into_iter()
         .filter(|t| bag.connection(t).is_some())
         .cloned()
@@ -376,8 +430,16 @@ fn read_recording(bag_path: &Path) -> Result<Recording> {
         if topic == t_obs {
             let obs: Observation = bag.decode(m.connection, m.data, index)?;
             let e = episodes.entry(obs.episode_id).or_default();
-            e.first_seen = Some(e.first_seen.map_or(m.log_time, |t| t.min(m.log_time)));
+            e.seen_at(m.log_time);
             e.observations.insert(obs.step, (m.log_time, obs));
+        } else if topic == t_scene {
+            let scene: SceneMsg = bag.decode(m.connection, m.data, index)?;
+            let e = episodes.entry(scene.episode_id).or_default();
+            e.seen_at(m.log_time);
+            e.scenes.insert(scene.step, (m.log_time, scene));
+        } else if topic == t_beliefs {
+            let b: PedestrianBeliefArray = bag.decode(m.connection, m.data, index)?;
+            track_beliefs.push((m.log_time, b));
         } else if topic == t_cmd {
             let c: ControlCommand = bag.decode(m.connection, m.data, index)?;
             episodes
@@ -404,21 +466,23 @@ fn read_recording(bag_path: &Path) -> Result<Recording> {
     })?;
     let mut ordered: Vec<(u32, EpisodeData)> = episodes
         .into_iter()
-        .filter(|(_, e)| !e.observations.is_empty())
+        .filter(|(_, e)| !e.observations.is_empty() || !e.scenes.is_empty())
         .collect();
     ordered.sort_by_key(|(id, e)| (e.first_seen, *id));
     // Files may store chunks out of order; arrival order is log-time order.
     beliefs.sort_by_key(|(t, _)| *t);
+    track_beliefs.sort_by_key(|(t, _)| *t);
     Ok(Recording {
         episodes: ordered,
         beliefs,
+        track_beliefs,
         origin: if origin == u64::MAX { 0 } else { origin },
         messages: index,
     })
 }
 
 /// The commands the policy node would have published for the bag's
-/// observations with these options, in replay order (`decision_latency_us`
+/// observations and scenes with these options, in replay order (`decision_latency_us`
 /// is 0: a replay has no wall-clock latency). This is what `eval` compares
 /// with the recorded commands.
 pub fn replay_commands(bag_path: &Path, o: &EvalCliOptions) -> Result<Vec<ControlCommand>> {
@@ -547,13 +611,18 @@ pub fn run_cli(bag_path: &Path, o: &EvalCliOptions) -> Result<EvalReport> {
 
 /// A recorded belief's probabilities in `hypotheses` order (0 for missing ones).
 fn reorder(b: &PedestrianBelief, hypotheses: &[String]) -> Vec<f32> {
+    reorder_probabilities(&b.hypotheses, &b.probabilities, hypotheses)
+}
+
+/// `probabilities` (of `names`) in `hypotheses` order (0 for missing ones).
+fn reorder_probabilities(names: &[String], probabilities: &[f32], hypotheses: &[String]) -> Vec<f32> {
     hypotheses
         .iter()
         .map(|h| {
-            b.hypotheses
+            names
                 .iter()
                 .position(|x| x == h)
-                .and_then(|i| b.probabilities.get(i).copied())
+                .and_then(|i| probabilities.get(i).copied())
                 .unwrap_or(0.0)
         })
         .collect()
@@ -563,85 +632,247 @@ fn argmax(p: &[f32]) -> usize {
     (1..p.len()).fold(0, |b, i| if p[i] > p[b] { i } else { b })
 }
 
-/// Position in the recording's belief list up to which beliefs were fed.
+/// Positions in the recording's belief lists up to which beliefs were fed.
 #[derive(Default)]
 struct BeliefFeed {
     next: usize,
+    next_tracks: usize,
+}
+
+impl BeliefFeed {
+    /// Feeds the policy every recorded belief, single and per track, that
+    /// had arrived by `answered`, in arrival order (a malformed one is
+    /// refused, as the node did).
+    fn up_to(
+        &mut self,
+        answered: u64,
+        rec: &Recording,
+        policy: &mut PolicyCore,
+        clock: &dyn Fn(u64) -> Duration,
+    ) {
+        loop {
+            let single = rec.beliefs.get(self.next).filter(|(t, _)| *t <= answered);
+            let tracks = rec
+                .track_beliefs
+                .get(self.next_tracks)
+                .filter(|(t, _)| *t <= answered);
+            match (single, tracks) {
+                (Some((ts, b)), Some((tt, _))) if ts <= tt => {
+                    let _ = policy.on_belief(b, clock(*ts));
+                    self.next += 1;
+                }
+                (_, Some((tt, a))) => {
+                    let _ = policy.on_beliefs(a, clock(*tt));
+                    self.next_tracks += 1;
+                }
+                (Some((ts, b)), None) => {
+                    let _ = policy.on_belief(b, clock(*ts));
+                    self.next += 1;
+                }
+                (None, None) => break,
+            }
+        }
+    }
 }
 
 /// The belief message of the oracle: the true model, one-hot.
 fn oracle_belief(obs: &Observation, hypotheses: &[String], truth: usize) -> PedestrianBelief {
-    let mut probabilities = vec![0.0; hypotheses.len()];
-    probabilities[truth] = 1.0;
+    let (probabilities, most_likely) = one_hot(hypotheses, truth);
     PedestrianBelief {
         header: obs.header.clone(),
         episode_id: obs.episode_id,
         step: obs.step,
         hypotheses: hypotheses.to_vec(),
         probabilities,
-        most_likely: hypotheses[truth].clone(),
+        most_likely,
         oracle: true,
         ..PedestrianBelief::default()
     }
 }
 
-/// One step of the replay: the observation, the belief the inference
-/// core gave for it and the policy core's decision.
+/// The oracle's per-track beliefs of a scene: each observed pedestrian's
+/// true model (`truths[track]`), one-hot.
+fn oracle_beliefs(
+    scene: &SceneMsg,
+    hypotheses: &[String],
+    truths: &[Option<usize>],
+) -> PedestrianBeliefArray {
+    let beliefs = scene
+        .pedestrians
+        .iter()
+        .filter(|p| p.observed)
+        .filter_map(|p| {
+            let truth = truths.get(p.track_id as usize).copied().flatten()?;
+            let (probabilities, most_likely) = one_hot(hypotheses, truth);
+            Some(TrackBelief {
+                track_id: p.track_id,
+                hypotheses: hypotheses.to_vec(),
+                probabilities,
+                most_likely,
+                seen: true,
+                ..TrackBelief::default()
+            })
+        })
+        .collect();
+    PedestrianBeliefArray {
+        header: scene.header.clone(),
+        episode_id: scene.episode_id,
+        step: scene.step,
+        beliefs,
+        ..PedestrianBeliefArray::default()
+    }
+}
+
+fn one_hot(hypotheses: &[String], truth: usize) -> (Vec<f32>, String) {
+    let mut probabilities = vec![0.0; hypotheses.len()];
+    probabilities[truth] = 1.0;
+    (probabilities, hypotheses[truth].clone())
+}
+
+/// The input a step was decided on.
+#[derive(Clone, Copy)]
+enum Input<'a> {
+    Observation(&'a Observation),
+    Scene(&'a SceneMsg),
+}
+
+/// The true models of an episode from its `episode_status`: the single
+/// pedestrian's (`pedestrian_model`), and per track (a scene's status lists
+/// its pedestrians' models in track order, comma-separated).
+struct Truth {
+    name: Option<String>,
+    single: Option<usize>,
+    tracks: Vec<Option<usize>>,
+}
+
+impl Truth {
+    fn of(ep: &EpisodeData, hypotheses: &[String]) -> Self {
+        let name = ep.last_status.as_ref().map(|s| s.pedestrian_model.clone());
+        let index = |m: &str| hypotheses.iter().position(|h| h == m);
+        Truth {
+            single: name.as_deref().and_then(index),
+            tracks: name
+                .as_deref()
+                .map_or(Vec::new(), |m| m.split(',').map(index).collect()),
+            name,
+        }
+    }
+}
+
+/// One step of the replay: the input decided on, the beliefs the inference
+/// core gave for the step's inputs and the policy core's decision.
 struct ReplayedStep<'a> {
     step: u32,
-    obs: &'a Observation,
-    /// The replayed belief, in the policy's hypotheses order.
+    input: Input<'a>,
+    /// The replayed single belief in the policy's hypotheses order, else
+    /// the first seen track's (the plots draw one belief).
     belief: Vec<f32>,
+    /// The replayed per-track beliefs of a scene step.
+    tracks: Option<PedestrianBeliefArray>,
     decision: PolicyDecision,
     command: ControlCommand,
 }
 
-/// Replays an episode's observations in step order through the inference
-/// and the policy core, feeding the policy the belief `o` asks for: the
-/// oracle's (the true model, one-hot), the replayed one, or the recorded
-/// messages in the order the policy node received them.
+/// Replays an episode's steps in step order through the inference and the
+/// policy core, feeding the policy the beliefs `o` asks for: the oracle's
+/// (the true models, one-hot), the replayed ones, or the recorded messages
+/// in the order the policy node received them. A step that came on both
+/// topics (a scene of one pedestrian) is decided on the input that arrived
+/// first; the other is the copy the node dropped.
 fn replay_episode(
     ep: &EpisodeData,
     rec: &Recording,
     feed: &mut BeliefFeed,
     r: &mut Replay,
     o: &EvalCliOptions,
-    truth: Option<usize>,
+    truth: &Truth,
     mut on_step: impl FnMut(ReplayedStep<'_>),
 ) -> Result<()> {
     let hypotheses = r.policy.hypotheses().to_vec();
     let clock = |t: u64| Duration::from_nanos(t.saturating_sub(rec.origin));
-    for (&step, (t, obs)) in &ep.observations {
-        // Steps come sorted and unique here, so every one gets a belief.
-        let Some(belief) = r.inference.on_observation(obs).0 else {
-            continue;
-        };
-        match (truth.filter(|_| o.oracle), o.belief_source) {
-            (Some(tr), _) => r
-                .policy
-                .on_belief(&oracle_belief(obs, &hypotheses, tr), clock(*t))?,
-            (None, BeliefSource::Replayed) => r.policy.on_belief(&belief, clock(*t))?,
-            (None, BeliefSource::Recorded) => {
+    let uniform = vec![1.0 / hypotheses.len() as f32; hypotheses.len()];
+    for step in ep.steps() {
+        let obs = ep.observations.get(&step);
+        let scene = ep.scenes.get(&step);
+        // Steps come sorted and unique here, so each input gets its beliefs.
+        let belief = obs.and_then(|(_, m)| r.inference.on_observation(m).0);
+        let tracks = scene.and_then(|(_, m)| r.inference.on_scene(m).0);
+        if o.oracle {
+            if let (Some((t, m)), Some(tr)) = (obs, truth.single) {
+                r.policy
+                    .on_belief(&oracle_belief(m, &hypotheses, tr), clock(*t))?;
+            }
+            if let Some((t, m)) = scene {
+                let a = oracle_beliefs(m, &hypotheses, &truth.tracks);
+                r.policy.on_beliefs(&a, clock(*t))?;
+            }
+        } else {
+            match o.belief_source {
+                BeliefSource::Replayed => {
+                    if let (Some(b), Some((t, _))) = (&belief, obs) {
+                        r.policy.on_belief(b, clock(*t))?;
+                    }
+                    if let (Some(a), Some((t, _))) = (&tracks, scene) {
+                        r.policy.on_beliefs(a, clock(*t))?;
+                    }
+                }
                 // Everything the policy node had received when it answered
                 // (its command's log time), in arrival order.
-                let answered = ep.commands.get(&step).map_or(*t, |(tc, _)| *tc);
-                while let Some((tb, b)) = rec.beliefs.get(feed.next) {
-                    if *tb > answered {
-                        break;
-                    }
-                    // A malformed recorded belief is refused as the node did.
-                    let _ = r.policy.on_belief(b, clock(*tb));
-                    feed.next += 1;
+                BeliefSource::Recorded => {
+                    let first = obs.map(|(t, _)| *t).into_iter().chain(scene.map(|(t, _)| *t));
+                    let answered = ep
+                        .commands
+                        .get(&step)
+                        .map(|(tc, _)| *tc)
+                        .or(first.min())
+                        .unwrap_or(0);
+                    feed.up_to(answered, rec, &mut r.policy, &clock);
                 }
             }
         }
-        let decision = r.policy.decide(obs, clock(*t));
+        // The inputs in the order the node received them.
+        let mut inputs: Vec<(u64, Input<'_>)> = Vec::with_capacity(2);
+        inputs.extend(obs.map(|(t, m)| (*t, Input::Observation(m))));
+        inputs.extend(scene.map(|(t, m)| (*t, Input::Scene(m))));
+        inputs.sort_by_key(|(t, _)| *t);
+        let mut decided = None;
+        for (t, input) in inputs {
+            let (answer, command) = match input {
+                Input::Observation(m) => {
+                    let a = r.policy.on_observation(m, clock(t));
+                    (a, a.decision().map(|d| d.to_command(m)))
+                }
+                Input::Scene(m) => {
+                    let a = r.policy.on_scene(m, clock(t));
+                    (a, a.decision().map(|d| d.to_scene_command(m)))
+                }
+            };
+            if let (Answer::Decided(d), Some(c), None) = (answer, command, &decided) {
+                decided = Some((input, d, c));
+            }
+        }
+        let Some((input, decision, command)) = decided else {
+            continue;
+        };
+        let shown = match (&belief, &tracks) {
+            (Some(b), _) => reorder(b, &hypotheses),
+            (None, Some(a)) => a
+                .beliefs
+                .iter()
+                .find(|b| b.seen)
+                .map_or_else(
+                    || uniform.clone(),
+                    |b| reorder_probabilities(&b.hypotheses, &b.probabilities, &hypotheses),
+                ),
+            (None, None) => uniform.clone(),
+        };
         on_step(ReplayedStep {
             step,
-            obs,
-            belief: reorder(&belief, &hypotheses),
-            command: decision.to_command(obs),
+            input,
+            belief: shown,
+            tracks,
             decision,
+            command,
         });
     }
     Ok(())
@@ -683,7 +914,7 @@ impl EpisodeStats {
         &mut self,
         s: &ReplayedStep<'_>,
         ep: &EpisodeData,
-        truth: Option<usize>,
+        truth: &Truth,
         hypotheses: &[String],
         g: &Geometry,
     ) {
@@ -713,12 +944,28 @@ impl EpisodeStats {
                 * 0.5;
             self.tv.push(f64::from(tv));
         }
-        if let Some(tr) = truth {
-            let correct = argmax(&s.belief) == tr;
+        let mut judge = |correct: bool| {
             self.belief_correct = self
                 .belief_correct
                 .pooled(Proportion::new(u64::from(correct), 1));
-            self.final_true = Some(f64::from(s.belief[tr]));
+        };
+        match (&s.tracks, truth.single) {
+            // A scene of several pedestrians: each seen track's belief
+            // against its pedestrian's model.
+            (Some(a), None) => {
+                for b in a.beliefs.iter().filter(|b| b.seen) {
+                    if let Some(Some(tr)) = truth.tracks.get(b.track_id as usize) {
+                        judge(b.most_likely == hypotheses[*tr]);
+                    }
+                }
+            }
+            (_, Some(tr)) => {
+                judge(argmax(&s.belief) == tr);
+                self.final_true = Some(f64::from(s.belief[tr]));
+            }
+            (None, None) => {}
+        }
+        if let Some(tr) = truth.single {
             if let Some(b) = ep.beliefs.get(&s.step) {
                 let correct = b.most_likely == hypotheses[tr];
                 self.recorded_belief_correct = self
@@ -726,9 +973,9 @@ impl EpisodeStats {
                     .pooled(Proportion::new(u64::from(correct), 1));
             }
         }
-        let v = s.obs.values();
-        self.min_clearance = self.min_clearance.min(f64::from(g.clearance(&v)));
-        if let Some(x) = g.ttc(&v) {
+        let (clearance, ttc, _) = g.margins(&s.input);
+        self.min_clearance = self.min_clearance.min(f64::from(clearance));
+        if let Some(x) = ttc {
             self.min_ttc = Some(self.min_ttc.map_or(f64::from(x), |m| m.min(f64::from(x))));
         }
         self.cola_updates = u64::from(s.command.cola_updates);
@@ -751,8 +998,8 @@ impl EpisodeStats {
             Some(_) | None => "running",
         };
         let (first, last) = (
-            ep.observations.values().map(|(t, _)| *t).min().unwrap_or(0),
-            ep.observations.values().map(|(t, _)| *t).max().unwrap_or(0),
+            ep.input_times().min().unwrap_or(0),
+            ep.input_times().max().unwrap_or(0),
         );
         EpisodeEval {
             episode_id: id,
@@ -789,16 +1036,16 @@ impl EpisodeStats {
 /// A replayed step as the plots draw it, at simulation time `step × dt`
 /// since the episode's start (in lock-step the log time is wall time).
 fn trace(s: &ReplayedStep<'_>, ep: &EpisodeData, g: &Geometry, hypotheses: &[String]) -> StepTrace {
-    let v = s.obs.values();
+    let (clearance, ttc, speed) = g.margins(&s.input);
     StepTrace {
         t: f64::from(s.step) * f64::from(g.scenario.dt),
         belief: s.belief.clone(),
         recorded_belief: ep.beliefs.get(&s.step).map(|b| reorder(b, hypotheses)),
         action: s.decision.action().code(),
         recorded_action: ep.commands.get(&s.step).map(|(_, c)| c.action),
-        clearance: g.clearance(&v),
-        ttc: g.ttc(&v),
-        speed: v[obs::CAR_SPEED],
+        clearance,
+        ttc,
+        speed,
     }
 }
 
@@ -814,19 +1061,17 @@ fn evaluate_episode(
     o: &EvalCliOptions,
 ) -> Result<(EpisodeEval, Vec<StepTrace>, Vec<ControlCommand>)> {
     let hypotheses = r.policy.hypotheses().to_vec();
-    let true_model = ep.last_status.as_ref().map(|s| s.pedestrian_model.clone());
-    let truth = true_model
-        .as_ref()
-        .and_then(|m| hypotheses.iter().position(|h| h == m));
+    let truth = Truth::of(ep, &hypotheses);
+    let steps = ep.steps().len();
     let mut stats = EpisodeStats::new();
-    let mut traces = Vec::with_capacity(ep.observations.len());
-    let mut commands = Vec::with_capacity(ep.observations.len());
-    replay_episode(ep, rec, feed, r, o, truth, |s| {
-        stats.add(&s, ep, truth, &hypotheses, g);
+    let mut traces = Vec::with_capacity(steps);
+    let mut commands = Vec::with_capacity(steps);
+    replay_episode(ep, rec, feed, r, o, &truth, |s| {
+        stats.add(&s, ep, &truth, &hypotheses, g);
         traces.push(trace(&s, ep, g, &hypotheses));
         commands.push(s.command);
     })?;
     let sim_duration_s = traces.last().map_or(0.0, |t| t.t);
-    let eval = stats.finish(id, ep, ep.observations.len(), true_model, sim_duration_s);
+    let eval = stats.finish(id, ep, steps, truth.name, sim_duration_s);
     Ok((eval, traces, commands))
 }

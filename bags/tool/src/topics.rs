@@ -22,7 +22,7 @@ pub fn topic_name(topic: LkTopic) -> String {
     topic.full_name(DEFAULT_NAMESPACE)
 }
 
-/// The four `/lkmrl` topics (names, types and QoS from `lkmrl-nodes`, the
+/// The six `/lkmrl` topics (names, types and QoS from `lkmrl-nodes`, the
 /// node suite's own definitions): RELIABLE / VOLATILE / KEEP_LAST 10, which
 /// matches rclpy's defaults.
 pub fn default_topics() -> Vec<TopicSpec> {
@@ -62,7 +62,9 @@ mod tests {
                 "/lkmrl/observation",
                 "/lkmrl/pedestrian_belief",
                 "/lkmrl/control_command",
-                "/lkmrl/episode_status"
+                "/lkmrl/episode_status",
+                "/lkmrl/scene",
+                "/lkmrl/pedestrian_beliefs"
             ]
         );
         assert_eq!(topic_name(LkTopic::Observation), names[0]);

@@ -110,7 +110,10 @@ fn eval_refuses_bad_input() {
         "{:#}",
         lkmrl_bag_tool::eval::run_cli(&empty, &opts).unwrap_err()
     );
-    assert!(e.contains("no /lkmrl/observation topic"), "{e}");
+    assert!(
+        e.contains("no /lkmrl/observation or /lkmrl/scene topic"),
+        "{e}"
+    );
     let good = synth_bag(&dir, "good", 1, &WriterOptions::default());
     lkmrl_bag_tool::eval::run_cli(&good, &opts).unwrap();
     opts.policy = Some(dir.join("missing_model").display().to_string());
