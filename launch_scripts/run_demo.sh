@@ -6,6 +6,10 @@
 # accuracy, COLA updates, safety-shield overrides, decision latency p50/p99),
 # then the policy's and the inference node's next /diagnostics report (shield
 # overrides, belief state, models with their SHA-256, latency; docs/nodes.md).
+# Then a block of street-scene episodes (config/scenes/street.yaml: three
+# pedestrians, one stepping out from behind a parked van) through the same
+# nodes on the scene / pedestrian_beliefs topics, and a summary of both
+# blocks (episodes, collisions, arrivals, mean time to destination).
 # Every command passes the runtime safety shield (docs/safety.md).
 #
 # DDS stays on this machine: loopback-only participants on a domain id of
@@ -14,6 +18,8 @@
 #
 # Usage: launch_scripts/run_demo.sh [options]
 #   --episodes-per-type N  episodes per pedestrian type (default 8; 4 types)
+#   --scene-episodes N     episodes of the street-scene block (default 12; 0: none)
+#   --scene FILE           scene of that block (default config/scenes/street.yaml)
 #   --level 1|2            base car policy: models/level1_car or level2_car (default 1)
 #   --policy rule          the rule car instead of a learned policy
 #   --no-cola              the base policy without COLA adaptation
@@ -22,7 +28,8 @@
 #   --seed N               simulator seed (default 0)
 #   --domain-id N          DDS domain (default 87)
 #   --summary-json PATH    also write the summary as JSON (default target/demo/summary.json)
-#   --record-bag DIR       record all four topics into a rosbag2 MCAP bag DIR
+#   --record-bag DIR       record the six /lkmrl topics of both blocks into a
+#                          rosbag2 MCAP bag DIR
 #   --secure               DDS Security (Enforce): makes an SROS2 keystore with
 #                          launch_scripts/make_keystore.sh in a temporary folder
 #                          and gives every node its enclave (docs/security.md)
@@ -33,6 +40,8 @@ source "$(dirname "${BASH_SOURCE[0]}")/common.sh"
 cd "$LKMRL_ROOT"
 
 per_type=8
+scene_episodes=12
+scene_file=config/scenes/street.yaml
 level=1
 base_policy=network
 shield=true
@@ -49,6 +58,8 @@ orig_args=("$@")
 while [[ $# -gt 0 ]]; do
     case "$1" in
         --episodes-per-type) per_type="$2"; shift 2 ;;
+        --scene-episodes) scene_episodes="$2"; shift 2 ;;
+        --scene) scene_file="$2"; shift 2 ;;
         --level) level="$2"; shift 2 ;;
         --no-cola) cola=false; shift ;;
         --policy)
@@ -67,11 +78,13 @@ while [[ $# -gt 0 ]]; do
         --test-models) force_test_models=1; shift ;;
         --secure) secure=1; shift ;;
         --no-build) build=0; shift ;;
-        -h|--help) sed -n '2,31p' "$0" | sed 's/^# \{0,1\}//'; exit 0 ;;
+        -h|--help) sed -n '2,38p' "$0" | sed 's/^# \{0,1\}//'; exit 0 ;;
         *) echo "run_demo.sh: unknown option $1 (see --help)" >&2; exit 2 ;;
     esac
 done
 [[ "$level" == 1 || "$level" == 2 ]] || { echo "run_demo.sh: --level must be 1 or 2" >&2; exit 2; }
+[[ "$scene_episodes" =~ ^[0-9]+$ ]] || { echo "run_demo.sh: --scene-episodes must be a whole number" >&2; exit 2; }
+[[ "$scene_episodes" == 0 || -f "$scene_file" ]] || { echo "run_demo.sh: --scene $scene_file does not exist" >&2; exit 2; }
 # Each car has its own COLA buffer and the α validated for it
 # (docs/results/mode1.md, mode2.md).
 if [[ "$level" == 2 ]]; then
@@ -167,7 +180,7 @@ recorder_pid=""
 if [[ -n "$record_bag" ]]; then
     # ---- HOOK (bags): record the run with the bags crate's recorder. ----
     if [[ -x target/release/lkmrl-bag ]]; then
-        log "recording all four topics into $record_bag"
+        log "recording the /lkmrl topics into $record_bag"
         target/release/lkmrl-bag record --output "$record_bag" --domain-id "$domain" --enclave /lkmrl/bag_record \
             >"$out/logs/recorder.log" 2>&1 &
         recorder_pid=$!
@@ -201,6 +214,52 @@ for a in "${sim_args[@]}"; do sim_arg_opts+=(--sim-arg "$a"); done
 rc=0
 "$LKMRL_ROOT/launch_scripts/run_nodes.sh" --params-file config/nodes.yaml --params-file "$overlay" \
     --domain-id "$domain" --loopback-only --log-dir "$out/logs" --quiet-core "${sim_arg_opts[@]}" || rc=$?
+
+# ---- the street-scene block: the same nodes and models on a scene file ----
+scene_summary="${summary%.json}_scene.json"
+if [[ $rc == 0 && $scene_episodes -gt 0 ]]; then
+    scene_overlay="$out/params_scene.yaml"
+    {
+        echo "# Written by launch_scripts/run_demo.sh (the street-scene block, after $overlay)."
+        for node in simulator inference policy; do
+            echo "$node:"
+            echo "  ros__parameters:"
+            echo "    scenario_file: $scene_file"
+            [[ $node == simulator ]] && echo "    episodes: $scene_episodes"
+        done
+    } >"$scene_overlay"
+    scene_args=()
+    for a in "${sim_args[@]}"; do
+        [[ "$a" == "$summary" ]] && a="$scene_summary"
+        scene_args+=(--sim-arg "$a")
+    done
+    log "street-scene block: $scene_episodes episodes of $scene_file, $car, safety shield $shield"
+    "$LKMRL_ROOT/launch_scripts/run_nodes.sh" --params-file config/nodes.yaml --params-file "$overlay" \
+        --params-file "$scene_overlay" --domain-id "$domain" --loopback-only --log-dir "$out/logs/scene" \
+        --quiet-core "${scene_args[@]}" || rc=$?
+fi
 stop_recorder
+
+# ---- both blocks in one table (from the simulator's summary JSONs) ----
+block_line() {
+    python3 - "$1" "$2" <<'PY'
+import json, sys
+name, path = sys.argv[1], sys.argv[2]
+t = json.load(open(path))["total"]
+mean = t.get("mean_time_to_destination")
+mean = f"{mean:.2f} s" if mean is not None else "-"
+print(f"  {name:<28} {t['episodes']:>8} {t['collisions']:>10} {t['arrivals']:>8} {t['timeouts']:>8}  {mean:>9}")
+PY
+}
+if [[ -f "$summary" ]]; then
+    echo
+    echo "demo summary ($car, safety shield $shield)"
+    printf '  %-28s %8s %10s %8s %8s  %9s\n' block episodes collisions arrivals timeouts "mean time"
+    block_line "one pedestrian (4 types)" "$summary"
+    if [[ $scene_episodes -gt 0 && -f "$scene_summary" ]]; then
+        block_line "scene $(basename "$scene_file")" "$scene_summary"
+    fi
+fi
+[[ $scene_episodes -gt 0 ]] && log "street-scene summary JSON: $scene_summary"
 log "summary JSON: $summary; node logs: $out/logs/"
 exit $rc
