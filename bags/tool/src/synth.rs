@@ -100,19 +100,17 @@ pub fn synthesize(
     };
     let mut w = BagWriter::create(dir, wopts)?;
     let topics = default_topics();
-    let ids: Vec<TopicId> = topics
-        .iter()
-        .map(|t| w.add_known_topic(&t.name, t.ty, std::slice::from_ref(&t.qos)))
-        .collect::<Result<_>>()?;
-    let id_of = |t: LkTopic| {
+    // The four topics of the paper's one pedestrian (no scene topics).
+    let mut add = |t: LkTopic| -> Result<TopicId> {
         let name = topic_name(t);
-        ids[topics.iter().position(|t| t.name == name).expect("topic")]
+        let spec = topics.iter().find(|s| s.name == name).expect("a node-suite topic");
+        w.add_known_topic(&spec.name, spec.ty, std::slice::from_ref(&spec.qos))
     };
     let (t_obs, t_bel, t_cmd, t_sta) = (
-        id_of(LkTopic::Observation),
-        id_of(LkTopic::PedestrianBelief),
-        id_of(LkTopic::ControlCommand),
-        id_of(LkTopic::EpisodeStatus),
+        add(LkTopic::Observation)?,
+        add(LkTopic::PedestrianBelief)?,
+        add(LkTopic::ControlCommand)?,
+        add(LkTopic::EpisodeStatus)?,
     );
     let mut env = Env::new(cfg);
     let mut inference = InferenceCore::new(
