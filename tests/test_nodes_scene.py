@@ -29,9 +29,9 @@ import json
 import time
 
 import pytest
-from conftest import NS, REPO_ROOT, T_CMD, T_STATUS, NodeProcess, Rclpy, next_domain_id
+from conftest import NS, REPO_ROOT, T_CMD, T_OBS, T_STATUS, NodeProcess, Rclpy, next_domain_id
 
-from lkmrl_msgs.msg import ControlCommand, EpisodeStatus, PedestrianBeliefArray, Scene
+from lkmrl_msgs.msg import ControlCommand, EpisodeStatus, Observation, PedestrianBeliefArray, Scene
 
 T_SCENE = f"{NS}/scene"
 T_BELIEFS = f"{NS}/pedestrian_beliefs"
@@ -86,12 +86,14 @@ def street_run(node_models, tmp_path_factory):
                   NodeProcess("lkmrl-policy", domain, tmp, *deep, *scene, models=node_models)]
         subs = {t: ros.subscribe(ty, t, qos=4000) for t, ty in
                 ((T_SCENE, Scene), (T_BELIEFS, PedestrianBeliefArray), (T_CMD, ControlCommand),
-                 (T_STATUS, EpisodeStatus))}
+                 (T_STATUS, EpisodeStatus), (T_OBS, Observation))}
         for t in (T_BELIEFS, T_CMD):
             ros.wait_for(lambda t=t: ros.node.count_publishers(t) >= 1, 30, f"a publisher on {t}")
-        # Both readers of each pair matched before the simulator starts.
         ros.wait_for(lambda: ros.node.count_subscribers(T_SCENE) >= 3, 30, "the scene readers")
         summary = tmp / "summary.json"
+        # The simulator starts once the three observation readers matched
+        # (inference, policy and this echo, which also reads `observation`:
+        # a scene of three has none, so it must stay empty).
         sim = NodeProcess("lkmrl-simulator", domain, tmp, *deep, *scene, "-p", f"episodes:={EPISODES}",
                           "-p", "pedestrian_model:=level0_type1", "-p", "wait_for_subscribers:=3",
                           "--summary-json", str(summary), models=node_models)
@@ -171,6 +173,7 @@ def test_one_belief_per_observed_track_and_a_command_per_step(street_run):
     assert set(scenes) == keys
     assert set(cmds) == keys, "a command for every step"
     assert set(arrays) == keys, "a belief array for every scene"
+    assert r[T_OBS] == [], "no observation for a scene of three"
     unseen_kept = 0
     for k in keys:
         scene, arr = scenes[k], arrays[k]

@@ -66,8 +66,8 @@ pub fn pedestrian_agent(
     level1: Option<&PolicyNet>,
 ) -> anyhow::Result<Box<dyn Agent>> {
     if model == PedestrianModel::Level1 {
-        let net =
-            level1.ok_or_else(|| anyhow::anyhow!("pedestrian model level1 needs its model file"))?;
+        let net = level1
+            .ok_or_else(|| anyhow::anyhow!("pedestrian model level1 needs its model file"))?;
         return Ok(Box::new(PolicyAgent::new(
             net.clone(),
             model.name(),

@@ -615,7 +615,11 @@ fn reorder(b: &PedestrianBelief, hypotheses: &[String]) -> Vec<f32> {
 }
 
 /// `probabilities` (of `names`) in `hypotheses` order (0 for missing ones).
-fn reorder_probabilities(names: &[String], probabilities: &[f32], hypotheses: &[String]) -> Vec<f32> {
+fn reorder_probabilities(
+    names: &[String],
+    probabilities: &[f32],
+    hypotheses: &[String],
+) -> Vec<f32> {
     hypotheses
         .iter()
         .map(|h| {
@@ -819,7 +823,10 @@ fn replay_episode(
                 // Everything the policy node had received when it answered
                 // (its command's log time), in arrival order.
                 BeliefSource::Recorded => {
-                    let first = obs.map(|(t, _)| *t).into_iter().chain(scene.map(|(t, _)| *t));
+                    let first = obs
+                        .map(|(t, _)| *t)
+                        .into_iter()
+                        .chain(scene.map(|(t, _)| *t));
                     let answered = ep
                         .commands
                         .get(&step)
@@ -856,14 +863,10 @@ fn replay_episode(
         };
         let shown = match (&belief, &tracks) {
             (Some(b), _) => reorder(b, &hypotheses),
-            (None, Some(a)) => a
-                .beliefs
-                .iter()
-                .find(|b| b.seen)
-                .map_or_else(
-                    || uniform.clone(),
-                    |b| reorder_probabilities(&b.hypotheses, &b.probabilities, &hypotheses),
-                ),
+            (None, Some(a)) => a.beliefs.iter().find(|b| b.seen).map_or_else(
+                || uniform.clone(),
+                |b| reorder_probabilities(&b.hypotheses, &b.probabilities, &hypotheses),
+            ),
             (None, None) => uniform.clone(),
         };
         on_step(ReplayedStep {

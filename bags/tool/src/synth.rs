@@ -103,7 +103,10 @@ pub fn synthesize(
     // The four topics of the paper's one pedestrian (no scene topics).
     let mut add = |t: LkTopic| -> Result<TopicId> {
         let name = topic_name(t);
-        let spec = topics.iter().find(|s| s.name == name).expect("a node-suite topic");
+        let spec = topics
+            .iter()
+            .find(|s| s.name == name)
+            .expect("a node-suite topic");
         w.add_known_topic(&spec.name, spec.ty, std::slice::from_ref(&spec.qos))
     };
     let (t_obs, t_bel, t_cmd, t_sta) = (

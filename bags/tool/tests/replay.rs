@@ -153,7 +153,8 @@ fn a_scene_bag_replays_through_the_policy_core_bit_for_bit() {
     let models = dir.join("models");
     common::write_test_models(&models, 5).unwrap();
     let model = |name: &str| models.join(name).display().to_string();
-    let street = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config/scenes/street.yaml");
+    let street =
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config/scenes/street.yaml");
     let street_file = street.display().to_string();
     let policy_params = PolicyParams {
         base_policy_model: model("level1_car"),
@@ -244,9 +245,14 @@ fn a_scene_bag_replays_through_the_policy_core_bit_for_bit() {
         }
     }
     w.finish().unwrap();
-    assert!(overrides > 0, "the stream should exercise the shield and the scene check");
     assert!(
-        expected.iter().any(|c| c.episode_id == 2 && c.step == 9 && c.override_reason.contains("pedestrians[1].x")),
+        overrides > 0,
+        "the stream should exercise the shield and the scene check"
+    );
+    assert!(
+        expected.iter().any(|c| c.episode_id == 2
+            && c.step == 9
+            && c.override_reason.contains("pedestrians[1].x")),
         "the malformed scene is braked with the field named"
     );
 
