@@ -1326,7 +1326,10 @@ mod diagnostics {
             ..view(StateId::Active)
         };
         let s = r.report(&v, Some(&core), Duration::ZERO);
-        assert_eq!(s.len(), 4);
+        // lifecycle, models, belief, tracks, load.
+        assert_eq!(s.len(), 5);
+        find(&s, "lkmrl_inference: tracks");
+        find(&s, "lkmrl_inference: load");
         let b = find(&s, "lkmrl_inference: belief");
         assert_eq!(b.level, OK, "{}", b.message);
         assert_eq!(value(b, "observations"), "2");
