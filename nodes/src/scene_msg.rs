@@ -29,6 +29,11 @@ pub const MAX_SCENE_OCCLUDERS: usize = MAX_OCCLUDERS;
 /// publisher that computes them).
 pub const SCENE_TOLERANCE_M: f32 = 1e-3;
 
+/// `|d| <= SCENE_TOLERANCE_M`; false for NaN (a NaN field is refused).
+fn within_tolerance(d: f32) -> bool {
+    d.abs() <= SCENE_TOLERANCE_M
+}
+
 /// The motion code of a [`Motion`].
 pub fn motion_code(motion: &Motion) -> u8 {
     match motion {
@@ -148,7 +153,7 @@ pub fn read_scene(
         ("near_curb_y", msg.near_curb_y, cfg.pedestrian.start_y),
         ("far_curb_y", msg.far_curb_y, cfg.pedestrian.goal_y),
     ] {
-        if !((got - expected).abs() <= SCENE_TOLERANCE_M) {
+        if !within_tolerance(got - expected) {
             return Err(fault(
                 field,
                 None,
@@ -268,7 +273,7 @@ fn read_pedestrian(i: usize, p: &PedestrianMsg) -> Result<SnapshotPedestrian, Sc
     } else {
         ("pedestrians[].y", p.y)
     };
-    if !((on_line - p.line).abs() <= SCENE_TOLERANCE_M) {
+    if !within_tolerance(on_line - p.line) {
         return Err(fault(
             field,
             at,

@@ -93,11 +93,9 @@ pub fn pedestrian_models(scenario: &ScenarioConfig, scheduled: PedModel) -> Vec<
 /// Whether any episode of `p` on `scenario` has a level-1 pedestrian (its
 /// model file must then be loaded).
 pub fn uses_level1(p: &SimulatorParams, scenario: &ScenarioConfig) -> bool {
-    p.models().into_iter().any(|m| {
-        pedestrian_models(scenario, m)
-            .iter()
-            .any(|&m| m == PedestrianModel::Level1)
-    })
+    p.models()
+        .into_iter()
+        .any(|m| pedestrian_models(scenario, m).contains(&PedestrianModel::Level1))
 }
 
 /// `pedestrian_model` of a scene: the models in track order, joined by
