@@ -704,7 +704,7 @@ fn stale_or_missing_track_beliefs_fall_back_to_the_prior() {
     assert!(matches!(uses[0], BeliefUse::Prior));
     assert!(matches!(uses[10], BeliefUse::Fallback(_)), "{:?}", uses[10]);
     assert_eq!(core.counts().fallback_steps, (stream.len() - 10) as u64);
-    assert!(core.has_beliefs_for(0, 0) == false);
+    assert!(!core.has_beliefs_for(0, 0));
     // A fresh array waits for nothing; an old one is stale.
     let mut array = PedestrianBeliefArray {
         episode_id: 0,
@@ -757,7 +757,7 @@ fn a_malformed_scene_gets_brake_with_the_field_named() {
         next.decision.override_reason,
         Some(Override::InvalidScene(_))
     ));
-    assert_eq!(core.counts().safety_overrides >= 1, true);
+    assert!(core.counts().safety_overrides >= 1);
 }
 
 /// The lock-step loop of the three cores without DDS: each scene goes to
@@ -787,7 +787,7 @@ fn run_street(episodes: u32) -> lkmrl_nodes::report::Summary {
     let mut now = Duration::ZERO;
     sim.start(now, &mut out);
     while !sim.is_done() {
-        let batch: Vec<Output> = out.drain(..).collect();
+        let batch: Vec<Output> = std::mem::take(&mut out);
         if batch.is_empty() {
             now = sim.deadline().unwrap();
             sim.on_deadline(now, &mut out);
