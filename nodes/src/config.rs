@@ -53,6 +53,14 @@ impl PedModel {
         Self::ALL.into_iter().find(|m| m.name() == name)
     }
 
+    /// The same model in the sim crate's terms (scene files name models so).
+    pub fn sim_model(self) -> lkmrl_sim::PedestrianModel {
+        match self.level0() {
+            Some(t) => lkmrl_sim::PedestrianModel::Level0(t),
+            None => lkmrl_sim::PedestrianModel::Level1,
+        }
+    }
+
     /// The scripted type, `None` for the level-1 pedestrian.
     pub fn level0(self) -> Option<PedestrianType> {
         match self {
@@ -344,11 +352,6 @@ impl SimulatorParams {
             PedestrianChoice::Model(m) => vec![m],
         }
     }
-
-    /// Does any episode use the level-1 pedestrian?
-    pub fn uses_level1(&self) -> bool {
-        self.models().contains(&PedModel::Level1)
-    }
 }
 
 impl Validate for SimulatorParams {
@@ -385,7 +388,12 @@ pub struct InferenceParams {
     pub switching_prior: f64,
     /// Smallest probability a hypothesis keeps.
     pub floor: f64,
-    /// Scenario YAML (level-0 type parameters); empty = the SPEC defaults.
+    /// Per-track beliefs of scenes: `max_tracks` (most tracks with a belief
+    /// at once), `keep_unseen_steps` (steps a track may go unseen before
+    /// its belief is dropped).
+    pub tracks: lkmrl_agent::TrackConfig,
+    /// Scenario YAML (level-0 type parameters, the road scenes are checked
+    /// against); empty = the SPEC defaults.
     pub scenario_file: String,
     pub qos_depth: usize,
     /// Configure and activate at start (as Nav2's lifecycle manager would);
@@ -401,6 +409,7 @@ impl Default for InferenceParams {
             level1_pedestrian_model: DEFAULT_LEVEL1_PEDESTRIAN.into(),
             switching_prior: 0.01,
             floor: 1e-4,
+            tracks: lkmrl_agent::TrackConfig::default(),
             scenario_file: String::new(),
             qos_depth: DEFAULT_QOS_DEPTH,
             autostart: true,
@@ -427,12 +436,22 @@ impl Validate for InferenceParams {
                 self.floor
             ));
         }
+        if !(1..=MAX_TRACKS_PARAM).contains(&self.tracks.max_tracks) {
+            return Err(format!(
+                "tracks.max_tracks must be in [1, {MAX_TRACKS_PARAM}], got {}",
+                self.tracks.max_tracks
+            ));
+        }
         if self.qos_depth == 0 {
             return Err("qos_depth must be at least 1".into());
         }
         self.diagnostics.validate()
     }
 }
+
+/// Largest `tracks.max_tracks` (each track holds a copy of the filter and
+/// its hypotheses' models).
+pub const MAX_TRACKS_PARAM: usize = 256;
 
 /// `cola.*` parameters of `lkmrl-policy`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -566,6 +585,10 @@ pub struct PolicyParams {
     pub base_policy_model: String,
     /// `sample` (as trained; A3C policies are stochastic) or `greedy`.
     pub action_selection: lkmrl_agent::ActionSelection,
+    /// How a network's proposals for several pedestrians of a scene make
+    /// one: `most_restrictive` or `most_critical` (the agent crate's
+    /// default; docs/design.md).
+    pub combination: lkmrl_agent::Combination,
     /// Seed of action sampling (episode k uses `derive_seed(seed, k)`).
     pub seed: u64,
     /// Belief hypotheses COLA weighs (matched by name against the belief
@@ -598,6 +621,7 @@ impl Default for PolicyParams {
             base_policy: BasePolicy::Network,
             base_policy_model: DEFAULT_LEVEL1_CAR.into(),
             action_selection: lkmrl_agent::ActionSelection::Sample,
+            combination: lkmrl_agent::ControllerConfig::default().combination,
             seed: 0,
             hypotheses: PedModel::ALL.to_vec(),
             belief_timeout_ms: 250,

@@ -352,6 +352,8 @@ fn policy_delta(now: &PolicyCounts, before: &PolicyCounts) -> PolicyCounts {
         duplicates: since(now.duplicates, before.duplicates),
         out_of_order: since(now.out_of_order, before.out_of_order),
         cola_updates: since(now.cola_updates, before.cola_updates),
+        scene_decisions: since(now.scene_decisions, before.scene_decisions),
+        copies_dropped: since(now.copies_dropped, before.copies_dropped),
     }
 }
 
@@ -541,6 +543,8 @@ impl Reporter<PolicyCore> for PolicyDiagnostics {
                 .kv("missed_deadlines", missed)
                 .kv("missed_deadlines_total", self.missed_total)
                 .kv("decisions", d.decisions)
+                .kv("scene_decisions", d.scene_decisions)
+                .kv("copies_dropped_total", counts.copies_dropped)
                 .done(),
         );
 
@@ -636,6 +640,7 @@ impl Reporter<InferenceCore> for InferenceDiagnostics {
             (StateId::Active, Some(core)) => core,
             (state, _) => {
                 out.push(not_active(id, "belief", state));
+                out.push(not_active(id, "tracks", state));
                 out.push(not_active(id, "load", state));
                 return out;
             }
@@ -671,9 +676,60 @@ impl Reporter<InferenceCore> for InferenceDiagnostics {
                 .kv("updates", filter.update_count())
                 .done(),
         );
+        out.push(tracks_status(id, core, &counts, &before));
         out.push(self.load.status(id, v.output));
         out
     }
+}
+
+/// The scene path's per-track beliefs: WARN when pedestrians got no
+/// belief because `tracks.max_tracks` were in use, or scenes were refused.
+fn tracks_status(
+    id: &Identity,
+    core: &InferenceCore,
+    counts: &InferenceCounts,
+    before: &InferenceCounts,
+) -> DiagnosticStatus {
+    let scenes = since(counts.scenes, before.scenes);
+    let refused = since(counts.refused_updates, before.refused_updates);
+    let invalid = since(counts.invalid_scenes, before.invalid_scenes);
+    let config = core.track_beliefs().config();
+    let mut warnings = Vec::new();
+    if refused > 0 {
+        warnings.push(format!(
+            "{refused} pedestrian-steps without a belief: more than tracks.max_tracks ({}) \
+             tracks at once (decided on the uniform prior; the shield sees them all)",
+            config.max_tracks
+        ));
+    }
+    if invalid > 0 {
+        warnings.push(format!(
+            "{invalid} invalid scenes: beliefs not updated on them"
+        ));
+    }
+    let (level, message) = if !warnings.is_empty() {
+        (WARN, warnings.join("; "))
+    } else if scenes == 0 {
+        (OK, "idle: no scenes in the last period".to_string())
+    } else {
+        (OK, format!("{} tracks with a belief", counts.tracks))
+    };
+    let (episode, step) = core.scene_position().unzip();
+    id.status("tracks")
+        .level(level, message)
+        .kv("scenes", scenes)
+        .kv("scenes_total", counts.scenes)
+        .kv("invalid_scenes", invalid)
+        .kv("invalid_scenes_total", counts.invalid_scenes)
+        .kv("tracks", counts.tracks)
+        .kv("max_tracks", config.max_tracks)
+        .kv("keep_unseen_steps", config.keep_unseen_steps)
+        .kv("refused_updates", refused)
+        .kv("refused_updates_total", counts.refused_updates)
+        .kv("dropped_tracks_total", counts.dropped_tracks)
+        .kv("episode", opt(episode))
+        .kv("step", opt(step))
+        .done()
 }
 
 /// What the simulator is doing (its statuses' context).
@@ -711,8 +767,8 @@ impl SimulatorDiagnostics {
         } else {
             v.episodes_planned.to_string()
         };
-        let (episode, step, model) = match p.current {
-            Some((e, s, m)) => (e.to_string(), s.to_string(), m.name()),
+        let (episode, step, model) = match &p.current {
+            Some((e, s, m)) => (e.to_string(), s.to_string(), m.as_str()),
             None => ("none".to_string(), "none".to_string(), "none"),
         };
         let episodes = self

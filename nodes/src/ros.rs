@@ -1,7 +1,7 @@
 //! ROS 2 plumbing on ros2-client/rustdds shared by the nodes and the bags
 //! tools: the DDS participant (domain from `ROS_DOMAIN_ID`, optional
 //! loopback-only, DDS Security from `ROS_SECURITY_*` and the enclave),
-//! node creation, the four topics with their QoS, and publishing helpers.
+//! node creation, the six topics with their QoS, and publishing helpers.
 //!
 //! Facts this relies on (see `docs/nodes.md`):
 //! - ros2-client's `Context::new()` ignores `ROS_DOMAIN_ID`: we build the
@@ -45,14 +45,21 @@ pub enum LkTopic {
     ControlCommand,
     /// `lkmrl_msgs/msg/EpisodeStatus`, simulator → anyone.
     EpisodeStatus,
+    /// `lkmrl_msgs/msg/Scene`, simulator (or a vehicle's object list) →
+    /// inference, policy.
+    Scene,
+    /// `lkmrl_msgs/msg/PedestrianBeliefArray`, inference → policy (and simulator).
+    PedestrianBeliefs,
 }
 
 impl LkTopic {
-    pub const ALL: [LkTopic; 4] = [
+    pub const ALL: [LkTopic; 6] = [
         LkTopic::Observation,
         LkTopic::PedestrianBelief,
         LkTopic::ControlCommand,
         LkTopic::EpisodeStatus,
+        LkTopic::Scene,
+        LkTopic::PedestrianBeliefs,
     ];
 
     /// Relative topic name.
@@ -62,6 +69,8 @@ impl LkTopic {
             LkTopic::PedestrianBelief => "pedestrian_belief",
             LkTopic::ControlCommand => "control_command",
             LkTopic::EpisodeStatus => "episode_status",
+            LkTopic::Scene => "scene",
+            LkTopic::PedestrianBeliefs => "pedestrian_beliefs",
         }
     }
 
@@ -72,6 +81,8 @@ impl LkTopic {
             LkTopic::PedestrianBelief => lkmrl_msgs::PedestrianBelief::ROS_TYPE,
             LkTopic::ControlCommand => lkmrl_msgs::ControlCommand::ROS_TYPE,
             LkTopic::EpisodeStatus => lkmrl_msgs::EpisodeStatus::ROS_TYPE,
+            LkTopic::Scene => lkmrl_msgs::Scene::ROS_TYPE,
+            LkTopic::PedestrianBeliefs => lkmrl_msgs::PedestrianBeliefArray::ROS_TYPE,
         }
     }
 
@@ -82,6 +93,8 @@ impl LkTopic {
             LkTopic::PedestrianBelief => lkmrl_msgs::PedestrianBelief::DDS_TYPE,
             LkTopic::ControlCommand => lkmrl_msgs::ControlCommand::DDS_TYPE,
             LkTopic::EpisodeStatus => lkmrl_msgs::EpisodeStatus::DDS_TYPE,
+            LkTopic::Scene => lkmrl_msgs::Scene::DDS_TYPE,
+            LkTopic::PedestrianBeliefs => lkmrl_msgs::PedestrianBeliefArray::DDS_TYPE,
         }
     }
 

@@ -498,10 +498,13 @@ fn model_schedule_cycles_or_draws() {
 fn sim_core_runs_an_episode_and_reports_it() {
     let cfg = ScenarioConfig::default();
     let mut sim = SimCore::new(&cfg);
-    let ped = pedestrian_agent(PedModel::Level0Type2, &cfg, None).unwrap();
-    assert!(pedestrian_agent(PedModel::Level1, &cfg, None).is_err());
-    sim.begin(3, 42, PedModel::Level0Type2, ped);
-    let first = sim.observation_msg();
+    let model = PedModel::Level0Type2.sim_model();
+    let ped = pedestrian_agent(model, &cfg, None).unwrap();
+    assert!(pedestrian_agent(PedModel::Level1.sim_model(), &cfg, None).is_err());
+    sim.begin(3, 42, PedModel::Level0Type2, vec![(model, ped)]);
+    let first = sim
+        .observation_msg()
+        .expect("one pedestrian: an observation");
     assert_eq!((first.episode_id, first.step), (3, 0));
     assert_eq!(first.values()[..6], first.values()[6..]);
     let status = sim.status_msg();
@@ -526,8 +529,8 @@ fn sim_core_runs_an_episode_and_reports_it() {
     };
     assert_eq!(record.outcome.name(), outcome);
     // Seeded: the same episode again gives the same record.
-    let ped = pedestrian_agent(PedModel::Level0Type2, &cfg, None).unwrap();
-    sim.begin(3, 42, PedModel::Level0Type2, ped);
+    let ped = pedestrian_agent(model, &cfg, None).unwrap();
+    sim.begin(3, 42, PedModel::Level0Type2, vec![(model, ped)]);
     while sim.step(Action::Accelerate).is_none() {}
     assert_eq!(sim.finish_record(), record);
 }
@@ -1323,7 +1326,10 @@ mod diagnostics {
             ..view(StateId::Active)
         };
         let s = r.report(&v, Some(&core), Duration::ZERO);
-        assert_eq!(s.len(), 4);
+        // lifecycle, models, belief, tracks, load.
+        assert_eq!(s.len(), 5);
+        find(&s, "lkmrl_inference: tracks");
+        find(&s, "lkmrl_inference: load");
         let b = find(&s, "lkmrl_inference: belief");
         assert_eq!(b.level, OK, "{}", b.message);
         assert_eq!(value(b, "observations"), "2");
@@ -1356,7 +1362,7 @@ mod diagnostics {
                 episodes_completed: 1,
                 collisions: 1,
                 missed_deadlines: 2,
-                current: Some((1, 17, PedModel::Level0Type2)),
+                current: Some((1, 17, "level0_type2".to_string())),
                 ..SimProgress::default()
             },
         };
