@@ -115,11 +115,12 @@ policy:
     # sample (as trained) | greedy
     action_selection: sample
     # Scenes of several pedestrians (the network sees each as the paper's
-    # pedestrian): most_restrictive (each one's proposal drawn, the most
-    # cautious wins) | most_critical (only the proposal for the pedestrian
-    # with the smallest time to conflict). COLA adapts to the most critical
-    # pedestrian's belief either way; the shield judges the whole scene.
-    combination: most_restrictive
+    # pedestrian): most_critical (the proposal for the pedestrian with the
+    # smallest time to conflict; chosen on the validation seeds,
+    # docs/results/scenes.md) | most_restrictive (each one's proposal drawn,
+    # the most cautious wins). COLA adapts to the most critical pedestrian's
+    # belief either way; the shield judges the whole scene.
+    combination: most_critical
     # Action sampling: episode k uses derive_seed(seed, k).
     seed: 0
     # Belief hypotheses COLA weighs (matched by name in the belief
