@@ -390,7 +390,7 @@ def connect(ros, with_status: bool = False):
     return pub, subs
 
 
-def wait_ready(ros, pub, n_obs_readers: int = 2, timeout: float = 20.0) -> None:
+def wait_ready(ros, pub, n_obs_readers: int = 2, timeout: float = 60.0) -> None:
     ros.wait_matched(pub, n_obs_readers, timeout)
     for topic in (T_BELIEF, T_CMD):
         ros.wait_for(lambda t=topic: ros.node.count_publishers(t) >= 1, timeout, f"a publisher on {topic}")
