@@ -4,8 +4,8 @@
 # SPEC's value: the car drives from x = 0 to x = 60 m in its lane centred
 # at y = -1.75 m, the curbs are at y = -5 (the car's side) and y = +5.
 #
-# A pedestrian's motion is a tagged map: `!crossing {x, from: near|far}` or
-# `!along {x, y, direction: with_traffic|against_traffic}`; `model` (a
+# A pedestrian's motion is a one-key map: `{crossing: {x, from: near|far}}`
+# or `{along: {x, y, direction: with_traffic|against_traffic}}`; `model` (a
 # pedestrian model name) is optional.
 #
 # Three pedestrians and one parked van:
@@ -22,12 +22,12 @@
 # the single-pedestrian ones.
 
 pedestrians:
-  - motion: !crossing { x: 40.0, from: far }
+  - motion: {crossing: {x: 40.0, from: far}}
   - model: level0_type2
-    motion: !crossing { x: 29.6, from: near }
+    motion: {crossing: {x: 29.6, from: near}}
     start_delay: 1.0
   - model: level0_type2
-    motion: !along { x: 44.0, y: -1.75, direction: with_traffic }
+    motion: {along: {x: 44.0, y: -1.75, direction: with_traffic}}
     initial_speed: 1.4
     start_delay: 0.0
 
