@@ -95,7 +95,10 @@ def test_node_suite_messages_reserialize_to_the_recorded_bytes(suite_bag) -> Non
             msg = store.deserialize_cdr(raw, c.msgtype)
             assert store.serialize_cdr(msg, c.msgtype) == raw, (c.msgtype, raw.hex())
             seen[c.msgtype] += 1
-    assert set(seen) == set(TOPICS.values()) and min(seen.values()) >= EPISODES, seen
+    # The simulator publishes its scene every step and the inference node the
+    # per-track beliefs beside the single-pedestrian topics; all are recorded.
+    suite_types = set(TOPICS.values()) | {"lkmrl_msgs/msg/Scene", "lkmrl_msgs/msg/PedestrianBeliefArray"}
+    assert set(seen) == suite_types and min(seen.values()) >= EPISODES, seen
 
 
 def test_eval_on_node_suite_bag_reproduces_the_policy(bag_exe: Path, node_models: Path, suite_bag, tmp_path: Path) -> None:

@@ -154,6 +154,8 @@ def published_topics(ros) -> set[tuple[str, str]]:
 def test_readers_that_never_acknowledge_stall_no_writer(node_procs, ros, domain_id, node_models, tmp_path):
     topics = [(T_OBS, "lkmrl_msgs/msg/Observation"), (T_BELIEF, "lkmrl_msgs/msg/PedestrianBelief"),
               (T_CMD, "lkmrl_msgs/msg/ControlCommand"), (T_STATUS, "lkmrl_msgs/msg/EpisodeStatus"),
+              ("/lkmrl/scene", "lkmrl_msgs/msg/Scene"),
+              ("/lkmrl/pedestrian_beliefs", "lkmrl_msgs/msg/PedestrianBeliefArray"),
               ("/diagnostics", "diagnostic_msgs/msg/DiagnosticArray"), ("/rosout", "rcl_interfaces/msg/Log"),
               ("/lkmrl/inference/transition_event", "lifecycle_msgs/msg/TransitionEvent"),
               ("/lkmrl/policy/transition_event", "lifecycle_msgs/msg/TransitionEvent"),
