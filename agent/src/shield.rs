@@ -450,7 +450,7 @@ impl Shield {
         }
         let fallback = self
             .envelope
-            .fallback_all(&car, peds, held)
+            .fallback_all(&car, peds, held, Some(proposed))
             .or_else(|| previous_plan.map(|p| (p.action(), p)));
         match fallback {
             Some((action, plan)) if action == proposed => ShieldVerdict {

@@ -331,7 +331,7 @@ impl RuleCar {
             return wanted;
         }
         self.envelope
-            .fallback_all(&car, peds, &[])
+            .fallback_all(&car, peds, &[], Some(wanted))
             .map_or(Action::Decelerate, |(action, _)| action)
     }
 }

@@ -44,6 +44,8 @@ use crate::{
     obs, Action, Curb, Motion, Observation, Occluder, PedestrianView, ScenarioConfig, SceneView,
 };
 use serde::{Deserialize, Serialize};
+use std::fmt;
+use std::mem::MaybeUninit;
 
 /// A fallback the car can always follow to stay clear.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
@@ -152,11 +154,8 @@ pub struct CarPoint {
     pub speed: f32,
 }
 
-/// Where a pedestrian's conflict with the car lies. (`repr(u32)`: the
-/// first variant's tag is 0, so `PLACEHOLDER` is all zero bits and an
-/// array of it is set up as one memset.)
+/// Where a pedestrian's conflict with the car lies.
 #[derive(Debug, Clone, Copy, PartialEq)]
-#[repr(u32)]
 enum Geometry {
     /// On a crossing: the car's zone, the band and the curbs along its line.
     Crossing {
@@ -215,10 +214,12 @@ impl PedReach {
     }
 }
 
-/// The pedestrians one check keeps clear of, in a fixed array.
-#[derive(Debug, Clone, Copy)]
+/// The pedestrians one check keeps clear of, in a fixed array whose
+/// unused slots are left uninitialised: a check builds one per call, and
+/// zeroing its ≈ 2.8 KB cost more than the whole check of a quiet street.
+#[derive(Clone, Copy)]
 pub struct ReachSet {
-    items: [PedReach; MAX_REACH],
+    items: [MaybeUninit<PedReach>; MAX_REACH],
     len: usize,
     phantoms: usize,
 }
@@ -229,22 +230,37 @@ impl Default for ReachSet {
     }
 }
 
+impl fmt::Debug for ReachSet {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.debug_struct("ReachSet")
+            .field("items", &self.as_slice())
+            .field("phantoms", &self.phantoms)
+            .finish()
+    }
+}
+
 impl ReachSet {
     pub fn new() -> Self {
         Self {
-            items: [PLACEHOLDER; MAX_REACH],
+            // SAFETY: an array of `MaybeUninit` needs no initialisation (the
+            // idiom of `MaybeUninit`'s docs; `[MaybeUninit::uninit(); N]`
+            // still compiles to a memset here).
+            items: unsafe { MaybeUninit::uninit().assume_init() },
             len: 0,
             phantoms: 0,
         }
     }
 
     pub fn as_slice(&self) -> &[PedReach] {
-        &self.items[..self.len]
+        // SAFETY: `push` is the only writer; it initialises `items[len]`
+        // before counting it, so `items[..len]` are initialised, and
+        // `MaybeUninit<T>` has the layout of `T`.
+        unsafe { std::slice::from_raw_parts(self.items.as_ptr().cast::<PedReach>(), self.len) }
     }
 
     /// The phantoms among them (added last).
     pub fn phantoms(&self) -> &[PedReach] {
-        &self.items[self.len - self.phantoms..self.len]
+        &self.as_slice()[self.len - self.phantoms..]
     }
 
     pub fn len(&self) -> usize {
@@ -260,7 +276,7 @@ impl ReachSet {
         if self.len == MAX_REACH {
             return false;
         }
-        self.items[self.len] = p;
+        self.items[self.len].write(p);
         self.len += 1;
         true
     }
@@ -284,22 +300,6 @@ impl ReachSet {
         self.phantoms = self.len - before;
     }
 }
-
-/// Fills the unused slots of a [`ReachSet`]; never read.
-const PLACEHOLDER: PedReach = PedReach {
-    lo: 0.0,
-    hi: 0.0,
-    v_lo: 0.0,
-    v_hi: 0.0,
-    geometry: Geometry::Crossing {
-        zone_lo: 0.0,
-        zone_hi: 0.0,
-        band_lo: 0.0,
-        band_hi: 0.0,
-        start: 0.0,
-        goal: 0.0,
-    },
-};
 
 #[derive(Debug, Clone, Copy)]
 struct CarBox {
@@ -544,7 +544,7 @@ impl Envelope {
     /// it keeps the clear plan. `None` when no action is admitted.
     pub fn fallback(&self, s: &EnvelopeState, held: &[Action]) -> Option<(Action, Plan)> {
         let (car, ped) = self.single(s);
-        self.fallback_all(&car, &[ped], held)
+        self.fallback_all(&car, &[ped], held, None)
     }
 
     /// The plan under which `action`, applied now, keeps every pedestrian
@@ -569,15 +569,19 @@ impl Envelope {
         })
     }
 
-    /// [`fallback`](Envelope::fallback) for a whole scene.
+    /// [`fallback`](Envelope::fallback) for a whole scene. `refused`: an
+    /// action [`admits_all`](Envelope::admits_all) has just refused in the
+    /// same state (the proposal), not simulated again.
     pub fn fallback_all(
         &self,
         car: &CarPoint,
         peds: &[PedReach],
         held: &[Action],
+        refused: Option<Action>,
     ) -> Option<(Action, Plan)> {
         [Action::Decelerate, Action::Accelerate]
             .into_iter()
+            .filter(|&a| Some(a) != refused)
             .find_map(|a| self.admits_all(car, peds, a, held).map(|plan| (a, plan)))
     }
 
@@ -671,7 +675,9 @@ impl Envelope {
     /// car's path does not depend on the pedestrians, nor one pedestrian's
     /// box on another's, so a plan keeps a whole scene clear when it keeps
     /// each of its pedestrians clear (one at a time: the car and one box
-    /// stay in registers).
+    /// stay in registers). The first `held.len() + 1` steps may apply any
+    /// held command; after them only the plan's action, so that loop has a
+    /// constant acceleration.
     fn plan_is_safe(
         &self,
         start: &CarPoint,
@@ -687,40 +693,54 @@ impl Envelope {
             v_hi: start.speed,
         };
         let mut p = *ped;
-        // After step `held.len()` only the plan's action is applied.
         let committed = held.len();
-        let stops = self.car_min_speed <= 0.0;
-        for i in 0..MAX_PLAN_STEPS as usize {
+        let braking_plan = plan == Plan::Stop && self.car_min_speed <= 0.0;
+        for i in 0..=committed {
             let (a_lo, a_hi) = self.accel_range(i, action, held, plan);
             car = self.step_car(car, a_lo, a_hi);
-            let braking_only = plan == Plan::Stop && i >= committed && stops;
             p = self.step_ped(p);
-            if self.in_conflict(&car, &p) {
-                return false;
+            if let Some(safe) = self.plan_verdict(&car, &p, braking_plan && i >= committed) {
+                return safe;
             }
-            // Continuous braking from the farthest state bounds the discrete
-            // stop point from above (the speed drops before each move).
-            let stop_x = car.x_hi + car.v_hi * car.v_hi / (2.0 * self.car_braking);
-            let (zone_lo, zone_hi) = p.zone();
-            let closed = match p.geometry {
-                Geometry::Crossing { .. } => {
-                    car.x_lo > zone_hi || (braking_only && stop_x < zone_lo)
-                }
-                Geometry::Along { sign, .. } => {
-                    (car.x_lo > zone_hi && (sign < 0.0 || car.v_lo >= self.ped_max_speed))
-                        || (braking_only && sign > 0.0 && stop_x < zone_lo)
-                }
-            };
-            if closed {
-                return true;
-            }
-            if braking_only && car.v_hi <= self.car_min_speed {
-                // Stopped at or in a zone: a pedestrian can always get to
-                // the band eventually.
-                return false;
+        }
+        let a = self.car_accel(plan.action());
+        for _ in committed + 1..MAX_PLAN_STEPS as usize {
+            car = self.step_car(car, a, a);
+            p = self.step_ped(p);
+            if let Some(safe) = self.plan_verdict(&car, &p, braking_plan) {
+                return safe;
             }
         }
         false
+    }
+
+    /// The verdict of a plan after one of its steps, `None` while it is
+    /// still open. `braking_only`: the car can only brake from now on.
+    #[inline(always)]
+    fn plan_verdict(&self, car: &CarBox, p: &PedReach, braking_only: bool) -> Option<bool> {
+        if self.in_conflict(car, p) {
+            return Some(false);
+        }
+        // Continuous braking from the farthest state bounds the discrete
+        // stop point from above (the speed drops before each move).
+        let stop_x = car.x_hi + car.v_hi * car.v_hi / (2.0 * self.car_braking);
+        let (zone_lo, zone_hi) = p.zone();
+        let closed = match p.geometry {
+            Geometry::Crossing { .. } => car.x_lo > zone_hi || (braking_only && stop_x < zone_lo),
+            Geometry::Along { sign, .. } => {
+                (car.x_lo > zone_hi && (sign < 0.0 || car.v_lo >= self.ped_max_speed))
+                    || (braking_only && sign > 0.0 && stop_x < zone_lo)
+            }
+        };
+        if closed {
+            return Some(true);
+        }
+        if braking_only && car.v_hi <= self.car_min_speed {
+            // Stopped at or in a zone: a pedestrian can always get to the
+            // band eventually.
+            return Some(false);
+        }
+        None
     }
 
     /// Can the car (box) be in conflict with pedestrian `p` at this step?
@@ -748,8 +768,8 @@ impl Envelope {
     #[inline]
     fn step_car(&self, c: CarBox, a_lo: f32, a_hi: f32) -> CarBox {
         let dt = self.dt;
-        let v_lo = (c.v_lo + a_lo * dt).clamp(self.car_min_speed, self.car_max_speed);
-        let v_hi = (c.v_hi + a_hi * dt).clamp(self.car_min_speed, self.car_max_speed);
+        let v_lo = clamp(c.v_lo + a_lo * dt, self.car_min_speed, self.car_max_speed);
+        let v_hi = clamp(c.v_hi + a_hi * dt, self.car_min_speed, self.car_max_speed);
         CarBox {
             x_lo: c.x_lo + v_lo * dt,
             x_hi: c.x_hi + v_hi * dt,
@@ -766,8 +786,16 @@ impl Envelope {
             Geometry::Crossing { .. } => self.ped_min_speed,
             Geometry::Along { .. } => self.along_min_speed,
         };
-        let mut v_lo = (p.v_lo - self.ped_deceleration * dt).clamp(min_speed, self.ped_max_speed);
-        let mut v_hi = (p.v_hi + self.ped_acceleration * dt).clamp(min_speed, self.ped_max_speed);
+        let mut v_lo = clamp(
+            p.v_lo - self.ped_deceleration * dt,
+            min_speed,
+            self.ped_max_speed,
+        );
+        let mut v_hi = clamp(
+            p.v_hi + self.ped_acceleration * dt,
+            min_speed,
+            self.ped_max_speed,
+        );
         let mut lo = p.lo + v_lo * dt;
         let mut hi = p.hi + v_hi * dt;
         if let Geometry::Crossing { start, goal, .. } = p.geometry {
@@ -800,5 +828,43 @@ impl Envelope {
             v_hi,
             geometry: p.geometry,
         }
+    }
+}
+
+/// `x.clamp(lo, hi)` without its `lo <= hi` assertion (the envelope's
+/// bounds are validated once, by the scenario): the same value for every
+/// `x`, NaN included, in the plan loop's innermost steps.
+#[inline(always)]
+fn clamp(x: f32, lo: f32, hi: f32) -> f32 {
+    let x = if x < lo { lo } else { x };
+    if x > hi {
+        hi
+    } else {
+        x
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The set hands back exactly what was pushed, in order, refuses the
+    /// `MAX_REACH + 1`-th and counts the phantoms added last: its unused
+    /// slots are never initialised, so `as_slice` must never reach them.
+    #[test]
+    fn reach_set_returns_what_was_pushed_and_refuses_when_full() {
+        let env = Envelope::new(&ScenarioConfig::default(), 0.05);
+        let mut set = ReachSet::new();
+        assert!(set.is_empty() && set.as_slice().is_empty());
+        let item = |i: usize| env.crossing(30.0, 0.3, 1.0, i as f32 * 0.01, 1.0);
+        for i in 0..MAX_REACH {
+            assert!(set.push(item(i)), "slot {i}");
+        }
+        assert!(!set.push(item(MAX_REACH)), "a full set takes no more");
+        assert_eq!(set.len(), MAX_REACH);
+        let lows: Vec<f32> = set.as_slice().iter().map(|p| p.lo).collect();
+        let want: Vec<f32> = (0..MAX_REACH).map(|i| item(i).lo).collect();
+        assert_eq!(lows, want);
+        assert!(set.phantoms().is_empty());
     }
 }
