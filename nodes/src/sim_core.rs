@@ -409,54 +409,81 @@ impl SimCore {
     }
 }
 
+/// Room made for a model name in [`BeliefTally`] (the longest shipped
+/// name, `adversary_greedy`, has 16 bytes).
+pub const NAME_CAPACITY: usize = 32;
+
 /// Belief messages seen per episode (they may arrive after the episode's
-/// record was closed; merged at the end).
+/// record was closed; merged at the end). Tallying a message allocates
+/// nothing once the episode's first has been seen: the newest message's
+/// names are copied into the buffers of the one before, made room for
+/// [`NAME_CAPACITY`] bytes each (longer names grow them once).
 #[derive(Debug, Clone, Default)]
 pub struct BeliefTally {
     pub beliefs: u32,
     pub correct: u32,
-    pub last: Option<(u32, String)>,
+    /// Step of the newest message and its most likely model per track
+    /// (`-` for a track without a belief).
+    last_step: Option<u32>,
+    last: Vec<String>,
 }
 
 impl BeliefTally {
+    /// A single pedestrian's belief against its `truth` model.
     pub fn add(&mut self, msg: &PedestrianBelief, truth: &str) {
         self.beliefs += 1;
         if msg.most_likely == truth {
             self.correct += 1;
         }
-        if self.last.as_ref().is_none_or(|(s, _)| msg.step >= *s) {
-            self.last = Some((msg.step, msg.most_likely.clone()));
+        if self.is_newest(msg.step) {
+            self.set_last(1, |_| msg.most_likely.as_str());
         }
     }
 
     /// The beliefs of a scene: each seen track's against its pedestrian's
     /// model (`truth[track]`); the last is the tracks' most likely models in
-    /// track order, joined like [`models_name`] (`-` for a track without a
-    /// belief), so it equals the episode's `pedestrian_model` when all are right.
-    pub fn add_tracks(&mut self, msg: &PedestrianBeliefArray, truth: &[&str]) {
+    /// track order.
+    pub fn add_tracks(&mut self, msg: &PedestrianBeliefArray, truth: &[String]) {
         for b in msg.beliefs.iter().filter(|b| b.seen) {
             self.beliefs += 1;
-            if truth.get(b.track_id as usize) == Some(&b.most_likely.as_str()) {
+            if truth.get(b.track_id as usize) == Some(&b.most_likely) {
                 self.correct += 1;
             }
         }
-        if self.last.as_ref().is_none_or(|(s, _)| msg.step >= *s) {
-            let names: Vec<&str> = (0..truth.len())
-                .map(|k| {
-                    msg.beliefs
-                        .iter()
-                        .find(|b| b.track_id as usize == k)
-                        .map_or("-", |b| b.most_likely.as_str())
-                })
-                .collect();
-            self.last = Some((msg.step, names.join(",")));
+        if self.is_newest(msg.step) {
+            self.set_last(truth.len(), |k| {
+                msg.beliefs
+                    .iter()
+                    .find(|b| b.track_id as usize == k)
+                    .map_or("-", |b| b.most_likely.as_str())
+            });
         }
     }
 
+    fn is_newest(&mut self, step: u32) -> bool {
+        let newest = self.last_step.is_none_or(|s| step >= s);
+        if newest {
+            self.last_step = Some(step);
+        }
+        newest
+    }
+
+    fn set_last<'a>(&mut self, tracks: usize, name: impl Fn(usize) -> &'a str) {
+        self.last
+            .resize_with(tracks, || String::with_capacity(NAME_CAPACITY));
+        for (k, slot) in self.last.iter_mut().enumerate() {
+            slot.clear();
+            slot.push_str(name(k));
+        }
+    }
+
+    /// The tallies into the episode's record; the final belief is joined
+    /// like [`models_name`], so it equals the episode's `pedestrian_model`
+    /// when every track's is right.
     pub fn apply_to(&self, record: &mut EpisodeRecord) {
         record.beliefs = self.beliefs;
         record.beliefs_correct = self.correct;
-        record.final_belief = self.last.as_ref().map(|(_, m)| m.clone());
+        record.final_belief = self.last_step.map(|_| self.last.join(","));
     }
 }
 
@@ -571,7 +598,8 @@ pub struct SimRun {
     pending: VecDeque<EpisodeRecord>,
     summary: SummaryBuilder,
     /// True model of each pedestrian of the episodes still taking beliefs.
-    truth: BTreeMap<u32, Vec<PedestrianModel>>,
+    /// The true model names of each running episode's pedestrians.
+    truth: BTreeMap<u32, Vec<String>>,
     tallies: BTreeMap<u32, BeliefTally>,
     other_episode_commands: u64,
     /// When the last episode ended (before the drain).
@@ -691,7 +719,8 @@ impl SimRun {
         };
         self.sim.begin(k, seed, model, agents);
         self.held.clear();
-        self.truth.insert(k, self.sim.models().to_vec());
+        let names = self.sim.models().iter().map(|m| m.name().into_owned());
+        self.truth.insert(k, names.collect());
         out.push(Output::Status(self.sim.status_msg()));
         self.publish_step(now, out, now + self.first_wait());
     }
@@ -772,10 +801,7 @@ impl SimRun {
     /// scenes of several pedestrians the per-track beliefs are tallied).
     pub fn on_belief(&mut self, b: &PedestrianBelief) {
         if let Some([truth]) = self.truth.get(&b.episode_id).map(Vec::as_slice) {
-            self.tallies
-                .entry(b.episode_id)
-                .or_default()
-                .add(b, &truth.name());
+            self.tallies.entry(b.episode_id).or_default().add(b, truth);
         }
     }
 
@@ -785,12 +811,10 @@ impl SimRun {
     pub fn on_beliefs(&mut self, b: &PedestrianBeliefArray) {
         match self.truth.get(&b.episode_id) {
             Some(truth) if truth.len() != 1 => {
-                let names: Vec<_> = truth.iter().map(|m| m.name()).collect();
-                let names: Vec<&str> = names.iter().map(|n| n.as_ref()).collect();
                 self.tallies
                     .entry(b.episode_id)
                     .or_default()
-                    .add_tracks(b, &names);
+                    .add_tracks(b, truth);
             }
             _ => {}
         }
