@@ -42,6 +42,7 @@
 use crate::a3c::{actor_loss_gradient, clip_global_norm, A3cConfig, Batch};
 use crate::config::BufferConfig;
 use crate::net::TchNorm;
+use crate::parallel::{run_jobs, THREADS};
 use anyhow::{Context, Result};
 use lkmrl_agent::layout::ACTOR_PARAMS;
 use lkmrl_agent::{GradientBuffer, GradientBufferWriter, GradientDtype, PolicyNet, Shield};
@@ -335,48 +336,27 @@ pub fn collect(job: &BufferJob<'_>) -> Result<Vec<BufferSummary>> {
         let (mut rets, mut collisions, mut norms, mut windows) = (0.0f32, 0usize, Vec::new(), 0);
         for block in (0..cfg.episodes).step_by(BLOCK) {
             let end = (block + BLOCK).min(cfg.episodes);
-            let threads = 2usize;
-            let results: Vec<Result<Vec<(usize, EpisodeGradients)>>> =
-                std::thread::scope(|scope| {
-                    let handles: Vec<_> = (0..threads)
-                        .map(|t| {
-                            let make = &hyp.make;
-                            scope.spawn(move || {
-                                tch::set_num_threads(1);
-                                let norm = TchNorm::new(base.normalization());
-                                let mut ped = make();
-                                let mut out = Vec::new();
-                                for e in (block + t..end).step_by(threads) {
-                                    let g = episode_gradients(
-                                        base,
-                                        ped.as_mut(),
-                                        scenario,
-                                        cfg,
-                                        a3c,
-                                        &norm,
-                                        derive_seed(hseed, e as u64),
-                                    )?;
-                                    out.push((e, g));
-                                }
-                                Ok(out)
-                            })
-                        })
-                        .collect();
-                    handles
-                        .into_iter()
-                        .map(|h| {
-                            h.join().unwrap_or_else(|_| {
-                                Err(anyhow::anyhow!("a buffer thread panicked"))
-                            })
-                        })
-                        .collect()
-                });
-            let mut episodes = Vec::new();
-            for r in results {
-                episodes.extend(r?);
-            }
-            episodes.sort_by_key(|e| e.0);
-            for (_, ep) in episodes {
+            let episodes = run_jobs(
+                THREADS,
+                block..end,
+                "buffer",
+                || {
+                    tch::set_num_threads(1);
+                    Ok((TchNorm::new(base.normalization()), (hyp.make)()))
+                },
+                |(norm, ped), e| {
+                    episode_gradients(
+                        base,
+                        ped.as_mut(),
+                        scenario,
+                        cfg,
+                        a3c,
+                        norm,
+                        derive_seed(hseed, e as u64),
+                    )
+                },
+            )?;
+            for ep in episodes {
                 typed[h].add(&ep.windows);
                 pooled.add(&ep.windows);
                 shuffled[label_rng.random_range(0..hypotheses.len())].add(&ep.windows);

@@ -7,6 +7,7 @@
 //! streams are separate and fixed by the episode seed), split over two
 //! threads; results do not depend on the split.
 
+use crate::parallel::{run_jobs, THREADS};
 use anyhow::{Context, Result};
 use lkmrl_agent::{
     ActionSelection, BeliefConfig, BeliefFilter, CarController, CarPolicy, ColaAdapter, ColaConfig,
@@ -334,39 +335,23 @@ pub fn run_cell(
     seed: u64,
     profiles: bool,
 ) -> Result<Vec<EpisodeRecord>> {
-    let threads = 2;
     let oracle = car.oracle();
-    let parts: Vec<Result<Vec<(usize, EpisodeRecord)>>> = std::thread::scope(|scope| {
-        let handles: Vec<_> = (0..threads)
-            .map(|t| {
-                scope.spawn(move || -> Result<Vec<(usize, EpisodeRecord)>> {
-                    let mut agent = car.build(scenario)?;
-                    let mut peds = ped.agents(scenario);
-                    let mut env = Env::new(scenario);
-                    let mut out = Vec::new();
-                    for e in (t..episodes).step_by(threads) {
-                        let s = derive_seed(seed, e as u64);
-                        let rec = run_one(&mut agent, oracle, &mut peds, &mut env, s, profiles)?;
-                        out.push((e, rec));
-                    }
-                    Ok(out)
-                })
-            })
-            .collect();
-        handles
-            .into_iter()
-            .map(|h| {
-                h.join()
-                    .unwrap_or_else(|_| Err(anyhow::anyhow!("an evaluation thread panicked")))
-            })
-            .collect()
-    });
-    let mut all = Vec::with_capacity(episodes);
-    for p in parts {
-        all.extend(p?);
-    }
-    all.sort_by_key(|e| e.0);
-    Ok(all.into_iter().map(|e| e.1).collect())
+    run_jobs(
+        THREADS,
+        0..episodes,
+        "evaluation",
+        || {
+            Ok((
+                car.build(scenario)?,
+                ped.agents(scenario),
+                Env::new(scenario),
+            ))
+        },
+        |(agent, peds, env), e| {
+            let s = derive_seed(seed, e as u64);
+            run_one(agent, oracle, peds, env, s, profiles)
+        },
+    )
 }
 
 /// The reported figures of one cell.

@@ -18,6 +18,7 @@ pub mod config;
 pub mod eval;
 pub mod experiments;
 pub mod net;
+pub mod parallel;
 pub mod pipeline;
 pub mod plot;
 pub mod protocol;

@@ -12,6 +12,7 @@
 //! is the time the pedestrian cost.
 
 use crate::eval::{CarCell, CarSpec};
+use crate::parallel::{run_jobs, THREADS};
 use crate::pipeline::{load_net, COLA_BUFFER, LEVEL1_CAR, LEVEL1_PEDESTRIAN, LEVEL2_CAR};
 use anyhow::{Context, Result};
 use lkmrl_agent::{ColaConfig, GradientBuffer, OnlineCar, Override};
@@ -449,38 +450,21 @@ pub fn run_all(
         indicatif::ProgressStyle::with_template("{bar:40} {pos}/{len} tests, {elapsed} {msg}")
             .expect("valid template"),
     );
-    let threads = 2;
-    let parts: Vec<Result<Vec<(usize, TestResult)>>> = std::thread::scope(|scope| {
-        let handles: Vec<_> = (0..threads)
-            .map(|t| {
-                let (jobs, bar) = (&jobs, &bar);
-                scope.spawn(move || -> Result<Vec<(usize, TestResult)>> {
-                    let mut out = Vec::new();
-                    for (j, &(c, f)) in jobs.iter().enumerate().skip(t).step_by(threads) {
-                        let r = run_test(&cars[c], &files[f], &[], plan)?;
-                        bar.set_message(format!("{} / {}", r.car, r.test));
-                        bar.inc(1);
-                        out.push((j, r));
-                    }
-                    Ok(out)
-                })
-            })
-            .collect();
-        handles
-            .into_iter()
-            .map(|h| {
-                h.join()
-                    .unwrap_or_else(|_| Err(anyhow::anyhow!("a protocol thread panicked")))
-            })
-            .collect()
-    });
+    let results = run_jobs(
+        THREADS,
+        0..jobs.len(),
+        "protocol",
+        || Ok(()),
+        |_, j| {
+            let (c, f) = jobs[j];
+            let r = run_test(&cars[c], &files[f], &[], plan)?;
+            bar.set_message(format!("{} / {}", r.car, r.test));
+            bar.inc(1);
+            Ok(r)
+        },
+    );
     bar.finish_and_clear();
-    let mut all = Vec::with_capacity(jobs.len());
-    for p in parts {
-        all.extend(p?);
-    }
-    all.sort_by_key(|e| e.0);
-    Ok(all.into_iter().map(|e| e.1).collect())
+    results
 }
 
 /// Euro NCAP-style colour band of one test speed.

@@ -24,6 +24,7 @@
 pub mod report;
 
 use crate::eval::{CarCell, CarSpec};
+use crate::parallel::{run_jobs, THREADS};
 use crate::pipeline::{
     load_net, COLA_BUFFER, COLA_BUFFER_LEVEL2, LEVEL1_CAR, LEVEL1_PEDESTRIAN, LEVEL2_CAR,
 };
@@ -317,43 +318,17 @@ pub fn run_street(
     seed: u64,
     tick: &(dyn Fn() + Sync),
 ) -> Result<Vec<SceneRecord>> {
-    let threads = 2;
-    let parts: Vec<Result<Vec<SceneRecord>>> = std::thread::scope(|scope| {
-        let handles: Vec<_> = (0..threads)
-            .map(|t| {
-                scope.spawn(move || -> Result<Vec<SceneRecord>> {
-                    let mut online = car.build(base)?;
-                    let mut scratch = Scratch::new();
-                    let mut out = Vec::new();
-                    for e in (t..episodes).step_by(threads) {
-                        out.push(play(
-                            &mut online,
-                            base,
-                            street,
-                            seed,
-                            e as u64,
-                            &mut scratch,
-                        )?);
-                        tick();
-                    }
-                    Ok(out)
-                })
-            })
-            .collect();
-        handles
-            .into_iter()
-            .map(|h| {
-                h.join()
-                    .unwrap_or_else(|_| Err(anyhow::anyhow!("a scene evaluation thread panicked")))
-            })
-            .collect()
-    });
-    let mut all = Vec::with_capacity(episodes);
-    for p in parts {
-        all.extend(p?);
-    }
-    all.sort_by_key(|r| r.episode);
-    Ok(all)
+    run_jobs(
+        THREADS,
+        0..episodes,
+        "scene evaluation",
+        || Ok((car.build(base)?, Scratch::new())),
+        |(online, scratch), e| {
+            let record = play(online, base, street, seed, e as u64, scratch)?;
+            tick();
+            Ok(record)
+        },
+    )
 }
 
 /// A mean with the half-width of its 95 % interval.
