@@ -171,6 +171,13 @@ impl InferenceCore {
         self.scene_order.latest()
     }
 
+    /// Updates the tracks on `scene` like [`Self::on_scene`] and drops the
+    /// answer: `scene` was superseded by a newer scene of its episode
+    /// ([`crate::newest_first`]), whose beliefs then include it.
+    pub fn absorb_scene(&mut self, scene: &SceneMsg) -> Vec<InferenceEvent> {
+        self.on_scene(scene).1
+    }
+
     /// Updates each seen pedestrian's track on `scene` and returns the
     /// belief array to publish (header copied from the scene) and what to
     /// log. A duplicate gets the same array again without a second update;

@@ -393,6 +393,21 @@ pub async fn publish<M: Serialize>(publisher: &Publisher<M>, topic: LkTopic, mes
     publish_to(publisher, topic.name(), message).await
 }
 
+/// [`publish`], counting the message in `load` when it could not be
+/// published; true when it was.
+pub async fn publish_counted<M: Serialize>(
+    publisher: &Publisher<M>,
+    topic: LkTopic,
+    message: M,
+    load: &mut crate::diagnostics::LoadCounter,
+) -> bool {
+    let sent = publish(publisher, topic, message).await;
+    if !sent {
+        load.record_unpublished();
+    }
+    sent
+}
+
 /// [`publish`] on any topic (`topic` names it in the log).
 pub async fn publish_to<M: Serialize>(publisher: &Publisher<M>, topic: &str, message: M) -> bool {
     use futures::future::{select, Either};

@@ -31,7 +31,11 @@ fn tallying_beliefs_allocates_nothing_after_the_first_message() {
     };
     let messages: Vec<PedestrianBeliefArray> = (1..=500)
         .map(|step| {
-            let wrong = if step % 2 == 0 { "level0_type2" } else { "level1" };
+            let wrong = if step % 2 == 0 {
+                "level0_type2"
+            } else {
+                "level1"
+            };
             message(step, ["level0_type1", "adversary_greedy", wrong])
         })
         .collect();

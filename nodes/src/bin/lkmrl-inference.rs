@@ -3,7 +3,7 @@
 //! hypotheses; reset on each new episode id; under load the newest of each
 //! episode, `newest_first`), and scene → one belief per pedestrian track
 //! (`pedestrian_beliefs`; at most `tracks.max_tracks`, beyond it counted and
-//! a WARN on `/diagnostics`). A NaN/inf observation leaves the belief
+//! a WARN on `/diagnostics`; newest first under load too). A NaN/inf observation leaves the belief
 //! unchanged (published with a `note`, logged); a duplicate gets the same
 //! belief again, an older observation none.
 //!
@@ -177,6 +177,7 @@ fn run(startup: Startup<InferenceParams>) -> anyhow::Result<()> {
         let mut stop = pin!(shutdown.wait().fuse());
         let mut count: u64 = 0;
         let mut waiting = NewestFirst::default();
+        let mut waiting_scenes = NewestFirst::default();
         let mut last_episode: Option<u32> = None;
         // Bad input is logged, but a flood of it only at this rate.
         let mut bad_input = LogBudget::per_second(5);
@@ -213,39 +214,46 @@ fn run(startup: Startup<InferenceParams>) -> anyhow::Result<()> {
                             Turn::Superseded(obs) => (None, core.absorb(&obs)),
                         };
                         if let Some(belief) = belief {
-                            if ros::publish(belief_pub, LkTopic::PedestrianBelief, belief).await {
-                                count += 1;
-                            } else {
-                                mn.reporter.load.record_unpublished();
-                            }
+                            let topic = LkTopic::PedestrianBelief;
+                            let load = &mut mn.reporter.load;
+                            count += u64::from(ros::publish_counted(belief_pub, topic, belief, load).await);
                         }
                         log_events(events, &mut last_episode, &mut bad_input);
                     }
-                    mn.reporter.load.record_superseded_total(waiting.superseded());
+                    let superseded = waiting.superseded() + waiting_scenes.superseded();
+                    mn.reporter.load.record_superseded_total(superseded);
                 }
                 r = scenes.select_next_some() => {
-                    let scene = match r {
-                        Ok((scene, _)) => scene,
-                        Err(e) => {
+                    // Newest first, as for observations: superseded scenes
+                    // only update the tracks' filters.
+                    waiting_scenes.take_ready(
+                        r,
+                        || scenes.next().now_or_never().flatten(),
+                        |(scene, _info)| (scene.episode_id, scene),
+                        |e| {
                             if let Some(more) = bad_input.allow(Instant::now()) {
                                 tracing::warn!("cannot read a scene: {e:?}{more}");
                             }
+                        },
+                    );
+                    while let Some(turn) = waiting_scenes.next_turn() {
+                        let Some(core) = mn.managed.active_mut() else {
+                            mn.ignore_input("scenes");
                             continue;
+                        };
+                        let (beliefs, events) = match turn {
+                            Turn::Answer(scene) => core.on_scene(&scene),
+                            Turn::Superseded(scene) => (None, core.absorb_scene(&scene)),
+                        };
+                        if let Some(beliefs) = beliefs {
+                            let topic = LkTopic::PedestrianBeliefs;
+                            let load = &mut mn.reporter.load;
+                            count += u64::from(ros::publish_counted(beliefs_pub, topic, beliefs, load).await);
                         }
-                    };
-                    let Some(core) = mn.managed.active_mut() else {
-                        mn.ignore_input("scenes");
-                        continue;
-                    };
-                    let (beliefs, events) = core.on_scene(&scene);
-                    if let Some(beliefs) = beliefs {
-                        if ros::publish(beliefs_pub, LkTopic::PedestrianBeliefs, beliefs).await {
-                            count += 1;
-                        } else {
-                            mn.reporter.load.record_unpublished();
-                        }
+                        log_events(events, &mut last_episode, &mut bad_input);
                     }
-                    log_events(events, &mut last_episode, &mut bad_input);
+                    let superseded = waiting.superseded() + waiting_scenes.superseded();
+                    mn.reporter.load.record_superseded_total(superseded);
                 }
             }
         }
