@@ -6,13 +6,15 @@
 //! from the comment lines above each field), the constants as associated
 //! consts, and an implementation of `RosMessage` (type names, verbatim
 //! definition, full `ros2msg` schema with dependencies, field and constant
-//! lists). `std_msgs/Header` and `builtin_interfaces/Time` come from copies of
-//! their upstream definitions below, so their Rust types and schema text are
-//! generated the same way.
+//! lists). The upstream messages (`std_msgs/Header`, `nav_msgs/Odometry`, ...)
+//! come from verbatim copies of their definitions in `upstream/<pkg>/msg/`
+//! and are generated the same way, one module per package.
 //!
-//! The generator only supports what a .msg file of this package needs, and
-//! stops the build with a clear message on anything else (default values,
-//! wstring, bounded strings, unknown message types, arrays longer than 32).
+//! The generator only supports what these .msg files need, and stops the
+//! build with a clear message on anything else (string or array default
+//! values, wstring, bounded strings, unknown message types). Fixed arrays
+//! longer than 32 (serde's limit, e.g. a `float64[36]` covariance) go through
+//! `crate::big_array`.
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::fmt::Write as _;
@@ -21,272 +23,13 @@ use std::{env, fs};
 
 const PACKAGE: &str = "lkmrl_msgs";
 
-/// Upstream definitions, verbatim from the ROS 2 Kilted packages
-/// (`share/<pkg>/msg/`): those our messages depend on (std_msgs 5.5.1,
-/// builtin_interfaces 2.3.0), and those the nodes publish besides our own
-/// (diagnostic_msgs 5.5.1 for `/diagnostics`, lifecycle_msgs 2.3.0 for the
-/// managed-node interface). tests/test_msgs.py and tests/test_lifecycle.py
-/// check them against the installed files.
-const UPSTREAM: &[(&str, &str, &str)] = &[
-    (
-        "std_msgs",
-        "Header",
-        "# Standard metadata for higher-level stamped data types.
-# This is generally used to communicate timestamped data
-# in a particular coordinate frame.
-
-# Two-integer timestamp that is expressed as seconds and nanoseconds.
-builtin_interfaces/Time stamp
-
-# Transform frame with which this data is associated.
-string frame_id
-",
-    ),
-    (
-        "builtin_interfaces",
-        "Time",
-        "# This message communicates ROS Time defined here:
-# https://design.ros2.org/articles/clock_and_time.html
-
-# The seconds component, valid over all int32 values.
-int32 sec
-
-# The nanoseconds component, valid in the range [0, 1e9).
-uint32 nanosec
-",
-    ),
-    (
-        "diagnostic_msgs",
-        "DiagnosticArray",
-        "# This message is used to send diagnostic information about the state of the robot.
-std_msgs/Header header # for timestamp
-DiagnosticStatus[] status # an array of components being reported on
-",
-    ),
-    (
-        "diagnostic_msgs",
-        "DiagnosticStatus",
-        "# This message holds the status of an individual component of the robot.
-
-# Possible levels of operations.
-byte OK=0
-byte WARN=1
-byte ERROR=2
-byte STALE=3
-
-# Level of operation enumerated above.
-byte level
-# A description of the test/component reporting.
-string name
-# A description of the status.
-string message
-# A hardware unique string.
-string hardware_id
-# An array of values associated with the status.
-KeyValue[] values
-
-",
-    ),
-    (
-        "diagnostic_msgs",
-        "KeyValue",
-        "# What to label this value when viewing.
-string key
-# A value to track over time.
-string value
-",
-    ),
-    (
-        "lifecycle_msgs",
-        "State",
-        "# Primary state definitions as depicted in:
-# http://design.ros2.org/articles/node_lifecycle.html
-
-# These are the primary states. State changes can only be requested when the
-# node is in one of these states.
-
-# Indicates state has not yet been set.
-uint8 PRIMARY_STATE_UNKNOWN = 0
-
-# This is the life cycle state the node is in immediately after being
-# instantiated.
-uint8 PRIMARY_STATE_UNCONFIGURED = 1
-
-# This state represents a node that is not currently performing any processing.
-uint8 PRIMARY_STATE_INACTIVE = 2
-
-# This is the main state of the node's life cycle. While in this state, the node
-# performs any processing, responds to service requests, reads and processes
-# data, produces output, etc.
-uint8 PRIMARY_STATE_ACTIVE = 3
-
-# The finalized state is the state in which the node ends immediately before
-# being destroyed.
-uint8 PRIMARY_STATE_FINALIZED = 4
-
-# Temporary intermediate states. When a transition is requested, the node
-# changes its state into one of these states.
-
-# In this transition state the node's onConfigure callback will be called to
-# allow the node to load its configuration and conduct any required setup.
-uint8 TRANSITION_STATE_CONFIGURING = 10
-
-# In this transition state the node's callback onCleanup will be called to clear
-# all state and return the node to a functionally equivalent state as when
-# first created.
-uint8 TRANSITION_STATE_CLEANINGUP = 11
-
-# In this transition state the callback onShutdown will be executed to do any
-# cleanup necessary before destruction.
-uint8 TRANSITION_STATE_SHUTTINGDOWN = 12
-
-# In this transition state the callback onActivate will be executed to do any
-# final preparations to start executing.
-uint8 TRANSITION_STATE_ACTIVATING = 13
-
-# In this transition state the callback onDeactivate will be executed to do any
-# cleanup to start executing, and reverse the onActivate changes.
-uint8 TRANSITION_STATE_DEACTIVATING = 14
-
-# This transition state is where any error may be cleaned up.
-uint8 TRANSITION_STATE_ERRORPROCESSING = 15
-
-# The state id value from the above definitions.
-uint8 id
-
-# A text label of the state.
-string label
-",
-    ),
-    (
-        "lifecycle_msgs",
-        "Transition",
-        "# Default values for transitions as described in:
-# http://design.ros2.org/articles/node_lifecycle.html
-
-# Reserved [0-9], publicly available transitions.
-# When a node is in one of these primary states, these transitions can be
-# invoked.
-
-# This transition will instantiate the node, but will not run any code beyond
-# the constructor.
-uint8 TRANSITION_CREATE = 0
-
-# The node's onConfigure callback will be called to allow the node to load its
-# configuration and conduct any required setup.
-uint8 TRANSITION_CONFIGURE = 1
-
-# The node's callback onCleanup will be called in this transition to allow the
-# node to load its configuration and conduct any required setup.
-uint8 TRANSITION_CLEANUP = 2
-
-# The node's callback onActivate will be executed to do any final preparations
-# to start executing.
-uint8 TRANSITION_ACTIVATE = 3
-
-# The node's callback onDeactivate will be executed to do any cleanup to start
-# executing, and reverse the onActivate changes.
-uint8 TRANSITION_DEACTIVATE = 4
-
-# This signals shutdown during an unconfigured state, the node's callback
-# onShutdown will be executed to do any cleanup necessary before destruction.
-uint8 TRANSITION_UNCONFIGURED_SHUTDOWN  = 5
-
-# This signals shutdown during an inactive state, the node's callback onShutdown
-# will be executed to do any cleanup necessary before destruction.
-uint8 TRANSITION_INACTIVE_SHUTDOWN = 6
-
-# This signals shutdown during an active state, the node's callback onShutdown
-# will be executed to do any cleanup necessary before destruction.
-uint8 TRANSITION_ACTIVE_SHUTDOWN = 7
-
-# This transition will simply cause the deallocation of the node.
-uint8 TRANSITION_DESTROY = 8
-
-# Reserved [10-69], private transitions
-# These transitions are not publicly available and cannot be invoked by a user.
-# The following transitions are implicitly invoked based on the callback
-# feedback of the intermediate transition states.
-uint8 TRANSITION_ON_CONFIGURE_SUCCESS = 10
-uint8 TRANSITION_ON_CONFIGURE_FAILURE = 11
-uint8 TRANSITION_ON_CONFIGURE_ERROR = 12
-
-uint8 TRANSITION_ON_CLEANUP_SUCCESS = 20
-uint8 TRANSITION_ON_CLEANUP_FAILURE = 21
-uint8 TRANSITION_ON_CLEANUP_ERROR = 22
-
-uint8 TRANSITION_ON_ACTIVATE_SUCCESS = 30
-uint8 TRANSITION_ON_ACTIVATE_FAILURE = 31
-uint8 TRANSITION_ON_ACTIVATE_ERROR = 32
-
-uint8 TRANSITION_ON_DEACTIVATE_SUCCESS = 40
-uint8 TRANSITION_ON_DEACTIVATE_FAILURE = 41
-uint8 TRANSITION_ON_DEACTIVATE_ERROR = 42
-
-uint8 TRANSITION_ON_SHUTDOWN_SUCCESS = 50
-uint8 TRANSITION_ON_SHUTDOWN_FAILURE = 51
-uint8 TRANSITION_ON_SHUTDOWN_ERROR = 52
-
-uint8 TRANSITION_ON_ERROR_SUCCESS = 60
-uint8 TRANSITION_ON_ERROR_FAILURE = 61
-uint8 TRANSITION_ON_ERROR_ERROR = 62
-
-# Reserved [90-99]. Transition callback success values.
-# These return values ought to be set as a return value for each callback.
-# Depending on which return value, the transition will be executed correctly or
-# fallback/error callbacks will be triggered.
-
-# The transition callback successfully performed its required functionality.
-uint8 TRANSITION_CALLBACK_SUCCESS = 97
-
-# The transition callback failed to perform its required functionality.
-uint8 TRANSITION_CALLBACK_FAILURE = 98
-
-# The transition callback encountered an error that requires special cleanup, if
-# possible.
-uint8 TRANSITION_CALLBACK_ERROR = 99
-
-##
-## Fields
-##
-
-# The transition id from above definitions.
-uint8 id
-
-# A text label of the transition.
-string label
-",
-    ),
-    (
-        "lifecycle_msgs",
-        "TransitionDescription",
-        "# The transition id and label of this description.
-Transition transition
-
-# The current state from which this transition transitions.
-State start_state
-
-# The desired target state of this transition.
-State goal_state
-",
-    ),
-    (
-        "lifecycle_msgs",
-        "TransitionEvent",
-        "# The time point at which this event occurred.
-uint64 timestamp
-
-# The id and label of this transition event.
-Transition transition
-
-# The starting state from which this event transitioned.
-State start_state
-
-# The end state of this transition event.
-State goal_state
-",
-    ),
-];
+/// Verbatim copies of the upstream definitions (`upstream/<pkg>/msg/*.msg`,
+/// versions and sources in `upstream/README.md`): the messages ours depend
+/// on, those the nodes publish besides our own (`/diagnostics`, the
+/// managed-node interface) and the standard messages a vehicle stack speaks
+/// (odometry, object lists, control commands, markers). Each package becomes
+/// a module of the crate (`lkmrl_msgs::geometry_msgs::Pose`).
+const UPSTREAM_DIR: &str = "upstream";
 
 const PRIMITIVES: &[(&str, &str)] = &[
     ("bool", "bool"),
@@ -336,6 +79,8 @@ struct Field {
     type_text: String,
     base: Base,
     array: Array,
+    /// Default value as written in the .msg file (numeric or bool only).
+    default: Option<String>,
     doc: Vec<String>,
 }
 
@@ -426,13 +171,8 @@ fn parse_array(file: &str, line_no: usize, suffix: &str) -> Array {
         };
     }
     match suffix.parse::<usize>() {
-        Ok(n) if (1..=32).contains(&n) => Array::Fixed(n),
-        Ok(n) => fail(
-            file,
-            line_no,
-            &format!("fixed array of {n}: serde supports 1..=32 elements"),
-        ),
-        Err(_) => fail(file, line_no, &format!("bad array size `[{suffix}]`")),
+        Ok(n) if n >= 1 => Array::Fixed(n),
+        _ => fail(file, line_no, &format!("bad array size `[{suffix}]`")),
     }
 }
 
@@ -514,11 +254,18 @@ fn parse_msg(file: &str, package: &str, name: &str, text: &str) -> Spec {
         }
         let mut tokens = rest.split_whitespace();
         let fname = tokens.next().unwrap_or_default();
+        let default = tokens.next().map(str::to_string);
         if tokens.next().is_some() {
+            fail(file, line_no, "expected `TYPE NAME [DEFAULT]`");
+        }
+        if default.is_some()
+            && (!matches!(array, Array::None)
+                || !matches!(base, Base::Primitive(p) if p != "string"))
+        {
             fail(
                 file,
                 line_no,
-                "default values are not supported by the generator",
+                "only numeric and bool default values are supported by the generator",
             );
         }
         if !is_field_name(fname) {
@@ -536,33 +283,42 @@ fn parse_msg(file: &str, package: &str, name: &str, text: &str) -> Spec {
             type_text: type_text.to_string(),
             base,
             array,
+            default,
             doc,
         });
     }
     spec
 }
 
-fn rust_base(base: &Base, specs: &BTreeMap<(String, String), Spec>) -> String {
-    match base {
-        Base::Primitive(p) => PRIMITIVES
-            .iter()
-            .find(|(n, _)| n == p)
-            .map(|(_, r)| r.to_string())
-            .unwrap(),
+/// Rust path of a message type: ours at the crate root, upstream ones in the
+/// module of their package.
+fn rust_path(pkg: &str, name: &str) -> String {
+    if pkg == PACKAGE {
+        format!("crate::{name}")
+    } else {
+        format!("crate::{pkg}::{name}")
+    }
+}
+
+/// The Rust type of a field; `path` gives message types their full path (for
+/// the generated code), else their bare name (for `FieldInfo`).
+fn rust_type(field: &Field, specs: &BTreeMap<(String, String), Spec>, path: bool) -> String {
+    let base = match &field.base {
+        Base::Primitive(p) => primitive_rust(p).to_string(),
         Base::Msg(pkg, name) => {
             if !specs.contains_key(&(pkg.clone(), name.clone())) {
                 panic!(
                     "lkmrl-msgs build.rs: unknown message type `{pkg}/{name}`: \
-                     add its definition to UPSTREAM in build.rs"
+                     add its definition to upstream/{pkg}/msg/{name}.msg"
                 );
             }
-            name.clone()
+            if path {
+                rust_path(pkg, name)
+            } else {
+                name.clone()
+            }
         }
-    }
-}
-
-fn rust_type(field: &Field, specs: &BTreeMap<(String, String), Spec>) -> String {
-    let base = rust_base(&field.base, specs);
+    };
     match field.array {
         Array::None => base,
         Array::Fixed(n) => format!("[{base}; {n}]"),
@@ -570,35 +326,42 @@ fn rust_type(field: &Field, specs: &BTreeMap<(String, String), Spec>) -> String 
     }
 }
 
-fn rust_const(c: &Constant, file: &str) -> (String, String) {
-    let rust_ty = PRIMITIVES
+fn primitive_rust(ros: &str) -> &'static str {
+    PRIMITIVES
         .iter()
-        .find(|(n, _)| *n == c.ros_type)
-        .map(|(_, r)| r.to_string())
-        .unwrap();
-    let value = match c.ros_type.as_str() {
-        "bool" => match c.value.as_str() {
+        .find(|(n, _)| *n == ros)
+        .map(|(_, r)| *r)
+        .unwrap()
+}
+
+/// serde implements arrays of at most 32 elements (and `Default` too).
+fn is_big_array(field: &Field) -> bool {
+    matches!(field.array, Array::Fixed(n) if n > 32)
+}
+
+/// A Rust literal of `ros_type` for the value written in a .msg file.
+fn rust_literal(ros_type: &str, value: &str, file: &str) -> String {
+    let rust_ty = primitive_rust(ros_type);
+    match ros_type {
+        "bool" => match value {
             "true" | "True" | "1" => "true".to_string(),
             "false" | "False" | "0" => "false".to_string(),
-            v => fail(file, 0, &format!("bad bool constant `{v}`")),
+            v => fail(file, 0, &format!("bad bool value `{v}`")),
         },
         "float32" | "float64" => {
-            let v: f64 = c
-                .value
+            let v: f64 = value
                 .parse()
-                .unwrap_or_else(|_| fail(file, 0, &format!("bad float `{}`", c.value)));
+                .unwrap_or_else(|_| fail(file, 0, &format!("bad float `{value}`")));
             format!("{v:?}_{rust_ty}")
         }
         _ => {
-            let v: i128 = c
-                .value
+            let v: i128 = value
                 .parse()
-                .unwrap_or_else(|_| fail(file, 0, &format!("bad integer `{}`", c.value)));
+                .unwrap_or_else(|_| fail(file, 0, &format!("bad integer `{value}`")));
             // The Rust compiler rejects out-of-range literals for the type.
             format!("{v}_{rust_ty}")
         }
-    };
-    (rust_ty, value)
+    }
 }
 
 /// Dependencies of a spec as rosbag2 names them (`pkg/Name` as written in the
@@ -670,9 +433,15 @@ fn generate(spec: &Spec, specs: &BTreeMap<(String, String), Spec>, file: &str) -
         let _ = writeln!(out, "///");
         doc_lines(&mut out, "", &spec.doc);
     }
+    // Default values and big arrays need a hand-made `Default`.
+    let manual_default = spec
+        .fields
+        .iter()
+        .any(|f| f.default.is_some() || is_big_array(f));
     let _ = writeln!(
         out,
-        "#[derive(Debug, Clone, Default, PartialEq, serde::Serialize, serde::Deserialize)]"
+        "#[derive(Debug, Clone, {}PartialEq, serde::Serialize, serde::Deserialize)]",
+        if manual_default { "" } else { "Default, " }
     );
     let _ = writeln!(out, "pub struct {} {{", spec.name);
     for f in &spec.fields {
@@ -681,21 +450,40 @@ fn generate(spec: &Spec, specs: &BTreeMap<(String, String), Spec>, file: &str) -
         } else {
             doc_lines(&mut out, "    ", &f.doc);
         }
-        let ident = if RUST_KEYWORDS.contains(&f.name.as_str()) {
-            format!("r#{}", f.name)
-        } else {
-            f.name.clone()
-        };
-        let _ = writeln!(out, "    pub {ident}: {},", rust_type(f, specs));
+        if is_big_array(f) {
+            let _ = writeln!(out, "    #[serde(with = \"crate::big_array\")]");
+        }
+        let _ = writeln!(
+            out,
+            "    pub {}: {},",
+            rust_ident(&f.name),
+            rust_type(f, specs, true)
+        );
     }
     let _ = writeln!(out, "}}\n");
+
+    if manual_default {
+        let _ = writeln!(out, "impl Default for {} {{", spec.name);
+        let _ = writeln!(out, "    fn default() -> Self {{");
+        let _ = writeln!(out, "        Self {{");
+        for f in &spec.fields {
+            let value = match (&f.default, &f.base) {
+                (Some(v), Base::Primitive(p)) => rust_literal(p, v, file),
+                _ if is_big_array(f) => "std::array::from_fn(|_| Default::default())".to_string(),
+                _ => "Default::default()".to_string(),
+            };
+            let _ = writeln!(out, "            {}: {value},", rust_ident(&f.name));
+        }
+        let _ = writeln!(out, "        }}\n    }}\n}}\n");
+    }
 
     if !spec.constants.is_empty() {
         let _ = writeln!(out, "impl {} {{", spec.name);
         for c in &spec.constants {
             doc_lines(&mut out, "    ", &c.doc);
             let _ = writeln!(out, "    /// `{} {}={}`", c.ros_type, c.name, c.value);
-            let (ty, value) = rust_const(c, file);
+            let ty = primitive_rust(&c.ros_type);
+            let value = rust_literal(&c.ros_type, &c.value, file);
             let _ = writeln!(out, "    pub const {}: {ty} = {value};", c.name);
         }
         let _ = writeln!(out, "}}\n");
@@ -723,7 +511,7 @@ fn generate(spec: &Spec, specs: &BTreeMap<(String, String), Spec>, file: &str) -
             "        crate::FieldInfo {{ name: {:?}, ros_type: {:?}, rust_type: {:?} }},",
             f.name,
             f.type_text,
-            rust_type(f, specs)
+            rust_type(f, specs, false)
         );
     }
     let _ = writeln!(out, "    ];");
@@ -745,37 +533,73 @@ fn generate(spec: &Spec, specs: &BTreeMap<(String, String), Spec>, file: &str) -
     out
 }
 
+fn rust_ident(name: &str) -> String {
+    if RUST_KEYWORDS.contains(&name) {
+        format!("r#{name}")
+    } else {
+        name.to_string()
+    }
+}
+
+/// `.msg` files of a folder, sorted by name: (message name, path).
+fn msg_files(dir: &Path) -> Vec<(String, std::path::PathBuf)> {
+    let mut entries: Vec<_> = fs::read_dir(dir)
+        .unwrap_or_else(|e| panic!("lkmrl-msgs build.rs: reading {}: {e}", dir.display()))
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.extension().is_some_and(|x| x == "msg"))
+        .map(|p| (p.file_stem().unwrap().to_str().unwrap().to_string(), p))
+        .collect();
+    entries.sort();
+    for (name, path) in &entries {
+        println!("cargo:rerun-if-changed={}", path.display());
+        if !is_type_name(name) {
+            panic!(
+                "lkmrl-msgs build.rs: {}: message names are CamelCase",
+                path.display()
+            );
+        }
+    }
+    entries
+}
+
 fn main() {
     let manifest_dir = env::var("CARGO_MANIFEST_DIR").unwrap();
     let msg_dir = Path::new(&manifest_dir).join("msg");
+    let upstream_dir = Path::new(&manifest_dir).join(UPSTREAM_DIR);
     println!("cargo:rerun-if-changed=build.rs");
     println!("cargo:rerun-if-changed=msg");
+    println!("cargo:rerun-if-changed={UPSTREAM_DIR}");
 
     let mut specs: BTreeMap<(String, String), Spec> = BTreeMap::new();
     let mut files: BTreeMap<(String, String), String> = BTreeMap::new();
-    for (pkg, name, text) in UPSTREAM {
-        let file = format!("{pkg}/msg/{name}.msg");
-        specs.insert(
-            (pkg.to_string(), name.to_string()),
-            parse_msg(&file, pkg, name, text),
-        );
-        files.insert((pkg.to_string(), name.to_string()), file);
+    let mut packages: Vec<String> = fs::read_dir(&upstream_dir)
+        .unwrap_or_else(|e| {
+            panic!(
+                "lkmrl-msgs build.rs: reading {}: {e}",
+                upstream_dir.display()
+            )
+        })
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.join("msg").is_dir())
+        .map(|p| p.file_name().unwrap().to_str().unwrap().to_string())
+        .collect();
+    packages.sort();
+    for pkg in &packages {
+        println!("cargo:rerun-if-changed={UPSTREAM_DIR}/{pkg}/msg");
+        for (name, path) in msg_files(&upstream_dir.join(pkg).join("msg")) {
+            let file = format!("{UPSTREAM_DIR}/{pkg}/msg/{name}.msg");
+            let text = fs::read_to_string(&path).unwrap();
+            specs.insert(
+                (pkg.clone(), name.clone()),
+                parse_msg(&file, pkg, &name, &text),
+            );
+            files.insert((pkg.clone(), name), file);
+        }
     }
 
     let mut own: Vec<String> = Vec::new();
-    let mut entries: Vec<_> = fs::read_dir(&msg_dir)
-        .unwrap_or_else(|e| panic!("lkmrl-msgs build.rs: reading {}: {e}", msg_dir.display()))
-        .map(|e| e.unwrap().path())
-        .filter(|p| p.extension().is_some_and(|x| x == "msg"))
-        .collect();
-    entries.sort();
-    for path in entries {
-        println!("cargo:rerun-if-changed={}", path.display());
-        let name = path.file_stem().unwrap().to_str().unwrap().to_string();
+    for (name, path) in msg_files(&msg_dir) {
         let file = format!("msg/{name}.msg");
-        if !is_type_name(&name) {
-            panic!("lkmrl-msgs build.rs: {file}: message names are CamelCase");
-        }
         let text = fs::read_to_string(&path).unwrap();
         specs.insert(
             (PACKAGE.to_string(), name.clone()),
@@ -791,10 +615,31 @@ fn main() {
         );
     }
 
-    let mut out =
-        String::from("// @generated by msgs/build.rs from msgs/msg/*.msg. Do not edit.\n\n");
-    for (key, spec) in &specs {
-        out.push_str(&generate(spec, &specs, &files[key]));
+    let mut out = String::from(
+        "// @generated by msgs/build.rs from msgs/msg/*.msg and msgs/upstream/. Do not edit.\n\n",
+    );
+    for name in &own {
+        let key = (PACKAGE.to_string(), name.clone());
+        out.push_str(&generate(&specs[&key], &specs, &files[&key]));
+    }
+    for pkg in &packages {
+        let _ = writeln!(
+            out,
+            "/// Messages of the upstream ROS 2 package `{pkg}` (verbatim definitions in \
+             `msgs/{UPSTREAM_DIR}/{pkg}/msg/`)."
+        );
+        let _ = writeln!(out, "pub mod {pkg} {{");
+        for ((p, _), spec) in specs.range((pkg.clone(), String::new())..) {
+            if p != pkg {
+                break;
+            }
+            out.push_str(&generate(
+                spec,
+                &specs,
+                &files[&(p.clone(), spec.name.clone())],
+            ));
+        }
+        let _ = writeln!(out, "}}\n");
     }
     let _ = writeln!(
         out,
@@ -803,6 +648,15 @@ fn main() {
     let _ = writeln!(out, "pub const MESSAGE_TYPES: &[&str] = &[");
     for name in &own {
         let _ = writeln!(out, "    \"{PACKAGE}/msg/{name}\",");
+    }
+    let _ = writeln!(out, "];\n");
+    let _ = writeln!(
+        out,
+        "/// ROS type names of the upstream messages with a Rust type here, by package."
+    );
+    let _ = writeln!(out, "pub const UPSTREAM_MESSAGE_TYPES: &[&str] = &[");
+    for (pkg, name) in specs.keys().filter(|(p, _)| p != PACKAGE) {
+        let _ = writeln!(out, "    \"{pkg}/msg/{name}\",");
     }
     let _ = writeln!(out, "];\n");
     let _ = writeln!(
@@ -820,13 +674,13 @@ fn main() {
     let _ = writeln!(
         out,
         "/// Calls `$m!(Type)` for each upstream message with a Rust type here \
-         (`std_msgs/Header`, `diagnostic_msgs/DiagnosticArray`, ...)."
+         (`std_msgs/Header`, `nav_msgs/Odometry`, ...)."
     );
     let _ = writeln!(out, "#[macro_export]");
     let _ = writeln!(out, "macro_rules! for_each_upstream_message {{");
     let _ = writeln!(out, "    ($m:ident) => {{");
-    for (_, name, _) in UPSTREAM {
-        let _ = writeln!(out, "        $m!($crate::{name});");
+    for (pkg, name) in specs.keys().filter(|(p, _)| p != PACKAGE) {
+        let _ = writeln!(out, "        $m!($crate::{pkg}::{name});");
     }
     let _ = writeln!(out, "    }};");
     let _ = writeln!(out, "}}");

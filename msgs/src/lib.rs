@@ -15,17 +15,81 @@
 //! rclpy (Fast DDS) use. With the `ros2-client` feature each message also
 //! implements `ros2_client::Message`, so it can be published directly.
 //!
-//! Besides our own messages the crate has the upstream types the nodes use,
-//! generated the same way from verbatim copies of their `.msg` files:
-//! `std_msgs/Header`, `builtin_interfaces/Time`, `diagnostic_msgs`
-//! (`DiagnosticArray`, `DiagnosticStatus`, `KeyValue`) and `lifecycle_msgs`
-//! (`State`, `Transition`, `TransitionDescription`, `TransitionEvent`), and
-//! in [`srv`] the `lifecycle_msgs` services.
+//! Besides our own messages the crate has the upstream types the suite
+//! uses, generated the same way from verbatim copies of their `.msg` files
+//! (`upstream/<pkg>/msg/`, versions in `upstream/README.md`), one module per
+//! ROS package: `std_msgs`, `builtin_interfaces`, `diagnostic_msgs`,
+//! `lifecycle_msgs` (the nodes' `/diagnostics` and managed-node interface),
+//! and for a vehicle stack `geometry_msgs`, `nav_msgs` (`Odometry`, `Path`),
+//! `visualization_msgs` (`MarkerArray`), `autoware_perception_msgs`
+//! (`PredictedObjects`), `autoware_control_msgs` (`Control`), `vision_msgs`
+//! (`Detection3DArray`), `ackermann_msgs` (`AckermannDriveStamped`),
+//! `unique_identifier_msgs`, `sensor_msgs`. The ones the suite used first
+//! (`Header`, `Time`, the diagnostic and lifecycle messages) are re-exported
+//! at the crate root; in [`srv`] the `lifecycle_msgs` services.
 
 use byteorder::{BigEndian, LittleEndian};
 use serde::{de::DeserializeOwned, Serialize};
 
 include!(concat!(env!("OUT_DIR"), "/generated.rs"));
+
+// The upstream types the suite used before they moved into per-package
+// modules, at the crate root as before.
+pub use builtin_interfaces::Time;
+pub use diagnostic_msgs::{DiagnosticArray, DiagnosticStatus, KeyValue};
+pub use lifecycle_msgs::{State, Transition, TransitionDescription, TransitionEvent};
+pub use std_msgs::Header;
+
+/// serde for fixed arrays longer than serde's 32 (a `float64[36]`
+/// covariance): a tuple of N elements, which CDR writes as N elements without
+/// a length, like `[T; N]` of up to 32. Deserializes without allocating.
+#[doc(hidden)]
+pub mod big_array {
+    use std::fmt;
+    use std::marker::PhantomData;
+
+    use serde::de::{Deserialize, Deserializer, Error, SeqAccess, Visitor};
+    use serde::ser::{Serialize, SerializeTuple, Serializer};
+
+    /// Writes the N elements as a tuple.
+    pub fn serialize<S: Serializer, T: Serialize, const N: usize>(
+        array: &[T; N],
+        serializer: S,
+    ) -> Result<S::Ok, S::Error> {
+        let mut tuple = serializer.serialize_tuple(N)?;
+        for element in array {
+            tuple.serialize_element(element)?;
+        }
+        tuple.end()
+    }
+
+    /// Reads exactly N elements.
+    pub fn deserialize<'de, D, T, const N: usize>(deserializer: D) -> Result<[T; N], D::Error>
+    where
+        D: Deserializer<'de>,
+        T: Deserialize<'de> + Default + Copy,
+    {
+        struct ArrayVisitor<T, const N: usize>(PhantomData<T>);
+        impl<'de, T: Deserialize<'de> + Default + Copy, const N: usize> Visitor<'de>
+            for ArrayVisitor<T, N>
+        {
+            type Value = [T; N];
+            fn expecting(&self, f: &mut fmt::Formatter) -> fmt::Result {
+                write!(f, "an array of {N} elements")
+            }
+            fn visit_seq<A: SeqAccess<'de>>(self, mut seq: A) -> Result<[T; N], A::Error> {
+                let mut array = [T::default(); N];
+                for (i, slot) in array.iter_mut().enumerate() {
+                    *slot = seq
+                        .next_element()?
+                        .ok_or_else(|| A::Error::invalid_length(i, &self))?;
+                }
+                Ok(array)
+            }
+        }
+        deserializer.deserialize_tuple(N, ArrayVisitor::<T, N>(PhantomData))
+    }
+}
 
 pub mod srv;
 

@@ -39,21 +39,45 @@ fn parse(text: &str) -> Parsed {
                 value.trim().to_string(),
             ));
         } else {
-            p.fields.push((ty.to_string(), rest.to_string()));
+            // A field may carry a default value after its name.
+            let name = rest.split_whitespace().next().unwrap();
+            p.fields.push((ty.to_string(), name.to_string()));
         }
     }
     p
 }
 
-fn msg_files() -> BTreeMap<String, Parsed> {
-    let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("msg");
-    let mut out = BTreeMap::new();
-    for entry in std::fs::read_dir(&dir).unwrap() {
+/// The .msg files of `dir`, keyed by ROS type name `package/msg/Name`.
+fn read_msg_dir(dir: &std::path::Path, package: &str, out: &mut BTreeMap<String, Parsed>) {
+    for entry in std::fs::read_dir(dir).unwrap() {
         let path = entry.unwrap().path();
         if path.extension().is_some_and(|e| e == "msg") {
             let name = path.file_stem().unwrap().to_str().unwrap().to_string();
             let text = std::fs::read_to_string(&path).unwrap();
-            out.insert(format!("lkmrl_msgs/msg/{name}"), parse(&text));
+            out.insert(format!("{package}/msg/{name}"), parse(&text));
+        }
+    }
+}
+
+fn msg_files() -> BTreeMap<String, Parsed> {
+    let mut out = BTreeMap::new();
+    read_msg_dir(
+        &PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("msg"),
+        "lkmrl_msgs",
+        &mut out,
+    );
+    out
+}
+
+/// `upstream/<pkg>/msg/*.msg`.
+fn upstream_msg_files() -> BTreeMap<String, Parsed> {
+    let root = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("upstream");
+    let mut out = BTreeMap::new();
+    for entry in std::fs::read_dir(&root).unwrap() {
+        let dir = entry.unwrap().path();
+        if dir.join("msg").is_dir() {
+            let package = dir.file_name().unwrap().to_str().unwrap().to_string();
+            read_msg_dir(&dir.join("msg"), &package, &mut out);
         }
     }
     out
@@ -142,6 +166,48 @@ fn generated_types_match_msg_files() {
     }
     lkmrl_msgs::for_each_message!(check_one);
     assert_eq!(checked, files.len());
+}
+
+#[test]
+fn upstream_types_match_their_msg_files() {
+    let files = upstream_msg_files();
+    let listed: Vec<&str> = files.keys().map(String::as_str).collect();
+    assert_eq!(
+        lkmrl_msgs::UPSTREAM_MESSAGE_TYPES,
+        listed.as_slice(),
+        "set of upstream messages is stale"
+    );
+    let mut checked = 0;
+    macro_rules! check_one {
+        ($t:ty) => {
+            check::<$t>(&files);
+            checked += 1;
+        };
+    }
+    lkmrl_msgs::for_each_upstream_message!(check_one);
+    assert_eq!(checked, files.len());
+}
+
+#[test]
+fn default_values_and_long_arrays() {
+    use lkmrl_msgs::geometry_msgs::{PoseWithCovariance, Quaternion};
+    use lkmrl_msgs::{from_cdr, to_cdr};
+    // `float64 w 1`: the identity rotation, as rclpy constructs it.
+    assert_eq!(Quaternion::default().w, 1.0);
+    assert_eq!(Quaternion::default().x, 0.0);
+    let mut pose = PoseWithCovariance::default();
+    for (i, c) in pose.covariance.iter_mut().enumerate() {
+        *c = i as f64;
+    }
+    pose.pose.position.x = -2.5;
+    let bytes = to_cdr(&pose).unwrap();
+    // Header, 7 pose doubles, 36 covariance doubles (no length prefix).
+    assert_eq!(bytes.len(), 4 + 7 * 8 + 36 * 8);
+    assert_eq!(&bytes[4 + 7 * 8..4 + 8 * 8], &0.0f64.to_le_bytes());
+    assert_eq!(&bytes[bytes.len() - 8..], &35.0f64.to_le_bytes());
+    assert_eq!(from_cdr::<PoseWithCovariance>(&bytes).unwrap(), pose);
+    // One double short: an error, not a zero.
+    assert!(from_cdr::<PoseWithCovariance>(&bytes[..bytes.len() - 8]).is_err());
 }
 
 #[test]
