@@ -14,6 +14,12 @@
 #      it before importing lkmrl_msgs: it preloads the prefix's libraries
 #      and puts its package first on sys.path, so it wins over any other
 #      lkmrl_msgs, e.g. one an older set-up installed into the venv).
+#   3b. the upstream interface packages of msgs/upstream/ that have no wheel
+#      (vision_msgs, ackermann_msgs, autoware_perception_msgs,
+#      autoware_control_msgs), built the same way from their verbatim .msg
+#      files into one prefix keyed by their hash:
+#      ${LKMRL_CACHE}/upstream_msgs/<hash>/ (pointer target/upstream_msgs.prefix,
+#      read by tests/lkmrl_msgs_env.py's activate_upstream()).
 #   4. the Python package cluster/ (lkmrl_cluster: sweeps and fleet evaluation
 #      on Ray), installed (not editable) into the venv, so
 #      `python -m lkmrl_cluster` works there.
@@ -56,7 +62,7 @@ hash_of() { sha256sum "$@" | sha256sum | cut -d' ' -f1; }
 
 req_hash="$(hash_of "$REQ")"
 msgs_inputs=(CMakeLists.txt package.xml)
-while IFS= read -r f; do msgs_inputs+=("$f"); done < <(cd "$REPO/msgs" && find msg -type f | LC_ALL=C sort)
+while IFS= read -r f; do msgs_inputs+=("$f"); done < <(cd "$REPO/msgs" && find msg cmake -type f | LC_ALL=C sort)
 msgs_hash="$(cd "$REPO/msgs" && hash_of "${msgs_inputs[@]}")"
 # The msgs build depends on the venv contents too.
 msgs_hash="$(printf '%s %s\n' "$msgs_hash" "$req_hash" | sha256sum | cut -d' ' -f1)"
@@ -64,11 +70,27 @@ MSGS_PREFIX="$CACHE/lkmrl_msgs/${msgs_hash:0:16}"
 BUILD="$CACHE/build/lkmrl_msgs-${msgs_hash:0:16}"
 MSGS_DONE="$MSGS_PREFIX/.lkmrl-complete"
 
-# Records this tree's prefix for tests/lkmrl_msgs_env.py and marks it used.
+# Upstream packages without a wheel: the folders of msgs/upstream/ with a
+# CMakeLists.txt of ours.
+UPSTREAM_PKGS=()
+while IFS= read -r f; do UPSTREAM_PKGS+=("$(basename "$(dirname "$f")")"); done \
+    < <(cd "$REPO/msgs/upstream" && find . -mindepth 2 -maxdepth 2 -name CMakeLists.txt | LC_ALL=C sort)
+upstream_inputs=(cmake/wheel_include_dirs.cmake upstream/rosidl_package.cmake)
+while IFS= read -r f; do upstream_inputs+=("$f"); done \
+    < <(cd "$REPO/msgs" && for p in "${UPSTREAM_PKGS[@]}"; do find "upstream/$p" -type f; done | LC_ALL=C sort)
+upstream_hash="$(cd "$REPO/msgs" && hash_of "${upstream_inputs[@]}")"
+upstream_hash="$(printf '%s %s\n' "$upstream_hash" "$req_hash" | sha256sum | cut -d' ' -f1)"
+UPSTREAM_PREFIX="$CACHE/upstream_msgs/${upstream_hash:0:16}"
+UPSTREAM_DONE="$UPSTREAM_PREFIX/.lkmrl-complete"
+UPSTREAM_POINTER="$REPO/target/upstream_msgs.prefix"
+
+# Records this tree's prefixes for tests/lkmrl_msgs_env.py and marks them used.
 use_prefix() {
     mkdir -p "$(dirname "$POINTER")"
     printf '%s\n' "$MSGS_PREFIX" >"$POINTER.tmp" && mv "$POINTER.tmp" "$POINTER"
     touch "$MSGS_DONE"
+    printf '%s\n' "$UPSTREAM_PREFIX" >"$UPSTREAM_POINTER.tmp" && mv "$UPSTREAM_POINTER.tmp" "$UPSTREAM_POINTER"
+    touch "$UPSTREAM_DONE"
 }
 
 cluster_hash="$(cd "$REPO/cluster" && hash_of pyproject.toml $(find lkmrl_cluster -name '*.py' | LC_ALL=C sort))"
@@ -80,7 +102,7 @@ venv_ok() {
 
 # ---- fast path -------------------------------------------------------------
 if [[ "${LKMRL_FORCE:-0}" != 1 && -x "$VENV/bin/python" \
-      && "$(cat "$REQ_STAMP" 2>/dev/null)" == "$req_hash" && -f "$MSGS_DONE" \
+      && "$(cat "$REQ_STAMP" 2>/dev/null)" == "$req_hash" && -f "$MSGS_DONE" && -f "$UPSTREAM_DONE" \
       && "$(cat "$CLUSTER_STAMP" 2>/dev/null)" == "$cluster_hash" ]]; then
     use_prefix
     log "up to date ($VENV, lkmrl_msgs in $MSGS_PREFIX)"
@@ -127,33 +149,42 @@ if [[ "$(cat "$REQ_STAMP" 2>/dev/null)" != "$req_hash" ]]; then
     log "packages installed in $((SECONDS - t)) s"
 fi
 
+# Builds and installs the ROS 2 interface package in $1 with plain cmake
+# (build dir $2, install prefix $3) against the venv's wheels.
+cmake_install() {
+    local src="$1" build="$2" prefix="$3"
+    mkdir -p "$build"
+    (
+        export VIRTUAL_ENV="$VENV"
+        export PATH="$VENV/bin:$PATH"
+        # Else "No 'rosidl_typesupport_c' found"; the prefix for packages
+        # built into it before.
+        export AMENT_PREFIX_PATH="$VENV:$prefix"
+        unset CMAKE_PREFIX_PATH PYTHONPATH
+        # RPATH (not RUNPATH): the prefix's libraries find each other before
+        # anything on LD_LIBRARY_PATH (the ROS wheels put the venv's lib there).
+        cmake -S "$src" -B "$build" \
+            -DCMAKE_BUILD_TYPE=Release \
+            -DCMAKE_INSTALL_PREFIX="$prefix" \
+            -DCMAKE_INSTALL_RPATH="$prefix/lib" \
+            -DCMAKE_SHARED_LINKER_FLAGS=-Wl,--disable-new-dtags \
+            -DCMAKE_MODULE_LINKER_FLAGS=-Wl,--disable-new-dtags \
+            -DPython3_EXECUTABLE="$VENV/bin/python" \
+            -DBUILD_TESTING=OFF >"$build/configure.log" 2>&1 \
+            || { tail -40 "$build/configure.log"; exit 1; }
+        cmake --build "$build" -j"$(nproc)" >"$build/build.log" 2>&1 \
+            || { tail -40 "$build/build.log"; exit 1; }
+        cmake --install "$build" >"$build/install.log" 2>&1 \
+            || { tail -40 "$build/install.log"; exit 1; }
+    )
+}
+
 # ---- 3. lkmrl_msgs ---------------------------------------------------------
 if [[ "${LKMRL_FORCE:-0}" == 1 || ! -f "$MSGS_DONE" ]]; then
     log "building msgs/ (lkmrl_msgs) with cmake into $MSGS_PREFIX (build dir $BUILD)"
     t=$SECONDS
     rm -rf "$BUILD" "$MSGS_PREFIX"
-    mkdir -p "$BUILD"
-    (
-        export VIRTUAL_ENV="$VENV"
-        export PATH="$VENV/bin:$PATH"
-        export AMENT_PREFIX_PATH="$VENV"   # else "No 'rosidl_typesupport_c' found"
-        unset CMAKE_PREFIX_PATH PYTHONPATH
-        # RPATH (not RUNPATH): the prefix's libraries find each other before
-        # anything on LD_LIBRARY_PATH (the ROS wheels put the venv's lib there).
-        cmake -S "$REPO/msgs" -B "$BUILD" \
-            -DCMAKE_BUILD_TYPE=Release \
-            -DCMAKE_INSTALL_PREFIX="$MSGS_PREFIX" \
-            -DCMAKE_INSTALL_RPATH="$MSGS_PREFIX/lib" \
-            -DCMAKE_SHARED_LINKER_FLAGS=-Wl,--disable-new-dtags \
-            -DCMAKE_MODULE_LINKER_FLAGS=-Wl,--disable-new-dtags \
-            -DPython3_EXECUTABLE="$VENV/bin/python" \
-            -DBUILD_TESTING=OFF >"$BUILD/configure.log" 2>&1 \
-            || { tail -40 "$BUILD/configure.log"; exit 1; }
-        cmake --build "$BUILD" -j"$(nproc)" >"$BUILD/build.log" 2>&1 \
-            || { tail -40 "$BUILD/build.log"; exit 1; }
-        cmake --install "$BUILD" >"$BUILD/install.log" 2>&1 \
-            || { tail -40 "$BUILD/install.log"; exit 1; }
-    )
+    cmake_install "$REPO/msgs" "$BUILD" "$MSGS_PREFIX"
     "$VENV/bin/python" -c "
 import sys; from pathlib import Path; sys.path.insert(0, '$REPO/tests')
 import lkmrl_msgs_env; lkmrl_msgs_env.activate(Path('$MSGS_PREFIX'))
@@ -165,11 +196,36 @@ serialize_message(Scene())" \
     touch "$MSGS_DONE"
     log "lkmrl_msgs built and installed in $((SECONDS - t)) s"
 fi
+
+# ---- 3b. upstream interface packages without a wheel -------------------------
+if [[ "${LKMRL_FORCE:-0}" == 1 || ! -f "$UPSTREAM_DONE" ]]; then
+    log "building ${UPSTREAM_PKGS[*]} (msgs/upstream) into $UPSTREAM_PREFIX"
+    t=$SECONDS
+    rm -rf "$UPSTREAM_PREFIX"
+    for pkg in "${UPSTREAM_PKGS[@]}"; do
+        build="$CACHE/build/$pkg-${upstream_hash:0:16}"
+        rm -rf "$build"
+        cmake_install "$REPO/msgs/upstream/$pkg" "$build" "$UPSTREAM_PREFIX"
+        rm -rf "$build"
+    done
+    "$VENV/bin/python" -c "
+import sys; from pathlib import Path; sys.path.insert(0, '$REPO/tests')
+import lkmrl_msgs_env; lkmrl_msgs_env.activate_upstream(Path('$UPSTREAM_PREFIX'))
+from rclpy.serialization import serialize_message
+from vision_msgs.msg import Detection3DArray
+from ackermann_msgs.msg import AckermannDriveStamped
+from autoware_perception_msgs.msg import PredictedObjects
+from autoware_control_msgs.msg import Control
+for m in (Detection3DArray, AckermannDriveStamped, PredictedObjects, Control): serialize_message(m())" \
+        || { log "upstream messages built but do not import"; exit 1; }
+    touch "$UPSTREAM_DONE"
+    log "upstream messages built and installed in $((SECONDS - t)) s"
+fi
 use_prefix
 # Builds of other sources nobody has set up for two weeks (by their mark).
-for d in "$CACHE"/lkmrl_msgs/*/; do
+for d in "$CACHE"/lkmrl_msgs/*/ "$CACHE"/upstream_msgs/*/; do
     d="${d%/}"
-    [[ "$d" == "$MSGS_PREFIX" ]] && continue
+    [[ "$d" == "$MSGS_PREFIX" || "$d" == "$UPSTREAM_PREFIX" ]] && continue
     if [[ -z "$(find "$d/.lkmrl-complete" -newermt '-14 days' 2>/dev/null)" ]]; then
         log "removing $d (unused for 14 days)"
         rm -rf "$d"
