@@ -23,6 +23,12 @@ pub struct CommonArgs {
     #[arg(long, default_value = DEFAULT_NAMESPACE, value_name = "NS")]
     pub namespace: String,
 
+    /// Topic remapping `FROM:=TO` (or `NODE:FROM:=TO`), as ROS 2's
+    /// `--ros-args -r`: names relative to the namespace, absolute or `~/`;
+    /// repeatable, the first matching rule wins.
+    #[arg(long = "remap", value_name = "FROM:=TO")]
+    pub remaps: Vec<String>,
+
     /// Node name (default: the node's own, e.g. `policy`).
     #[arg(long = "node-name", value_name = "NAME")]
     pub node_name: Option<String>,
@@ -98,15 +104,13 @@ impl CommonArgs {
 /// | `--ros-args`, `--` (closing it) | dropped |
 /// | `-r __ns:=/x`, `--remap __ns:=/x` | `--namespace /x` |
 /// | `-r __node:=n`, `-r __name:=n` | `--node-name n` |
+/// | `-r from:=to`, `-r node:from:=to` (topics) | `--remap from:=to` (see [`crate::remap`]) |
 /// | `--params-file f` | unchanged |
 /// | `--enclave /e`, `-e /e` | `--enclave /e` |
 /// | `-p a:=b`, `--param a:=b` | unchanged |
 /// | `--log-level l` | unchanged (`--log-level name:=l` takes `l`) |
 /// | `--enable-rosout-logs` / `--disable-rosout-logs` | dropped / `--no-rosout` |
 /// | `--disable-stdout-logs`, `--enable-stdout-logs` | dropped |
-///
-/// Other remappings (`-r from:=to`) are refused: topic names are fixed
-/// relative names (use `--namespace`).
 pub fn translate_ros_args<I: IntoIterator<Item = String>>(args: I) -> Result<Vec<String>, String> {
     let mut out = Vec::new();
     let mut it = args.into_iter().peekable();
@@ -126,8 +130,8 @@ pub fn translate_ros_args<I: IntoIterator<Item = String>>(args: I) -> Result<Vec
                     .split_once(":=")
                     .ok_or_else(|| format!("bad remapping `{value}` (expected FROM:=TO)"))?;
                 // A node-specific remapping `node:__ns:=...` applies to us too.
-                let from = from.rsplit(':').next().unwrap_or(from);
-                match from {
+                let special = from.rsplit(':').next().unwrap_or(from);
+                match special {
                     "__ns" => {
                         out.push("--namespace".into());
                         out.push(to.to_string());
@@ -136,12 +140,10 @@ pub fn translate_ros_args<I: IntoIterator<Item = String>>(args: I) -> Result<Vec
                         out.push("--node-name".into());
                         out.push(to.to_string());
                     }
+                    // Checked when the node starts (remap::Remappings::parse).
                     _ => {
-                        return Err(format!(
-                            "remapping `{value}` is not supported: topic names are fixed relative \
-                             names (observation, pedestrian_belief, control_command, episode_status); \
-                             use --namespace"
-                        ))
+                        out.push("--remap".into());
+                        out.push(value.clone());
                     }
                 }
             }

@@ -895,3 +895,106 @@ pub fn render_statuses(statuses: &[DiagnosticStatus]) -> String {
     }
     out
 }
+
+/// The vehicle bridge's statuses: lifecycle, models (none), vehicle.
+pub struct BridgeDiagnostics {
+    id: Identity,
+    last: crate::bridge_core::BridgeCounts,
+    /// Unpublished scenes and commands.
+    pub load: LoadCounter,
+}
+
+impl BridgeDiagnostics {
+    pub fn new(fqn: &str, p: &DiagnosticsParams) -> Self {
+        Self {
+            id: Identity::new(fqn, &p.hardware_id),
+            last: Default::default(),
+            load: LoadCounter::default(),
+        }
+    }
+}
+
+impl Reporter<crate::bridge_core::BridgeCore> for BridgeDiagnostics {
+    /// `<node>: vehicle`: ERROR while the bridge brakes on its own (the
+    /// reason), WARN when inputs were refused or objects dropped for
+    /// capacity in the period, else OK; the counters of the period and
+    /// totals.
+    fn report(
+        &mut self,
+        v: &ManagedView,
+        core: Option<&crate::bridge_core::BridgeCore>,
+        _now: Duration,
+    ) -> Vec<DiagnosticStatus> {
+        let id = &self.id;
+        let mut out = vec![lifecycle_status(id, v), models_status(id, v)];
+        let core = match (v.state, core) {
+            (StateId::Active, Some(core)) => core,
+            (state, _) => {
+                out.push(not_active(id, "vehicle", state));
+                return out;
+            }
+        };
+        let c = *core.counts();
+        let b = self.last;
+        self.last = c;
+        let refused = since(c.refused_frame, b.refused_frame)
+            + since(c.refused_non_finite, b.refused_non_finite)
+            + since(c.refused_paths, b.refused_paths);
+        let too_many = since(c.dropped_too_many, b.dropped_too_many);
+        let (level, message) = match core.fallback() {
+            Some(why) => (ERROR, format!("braking (fallback): {why}")),
+            None if refused > 0 => (WARN, format!("{refused} input messages refused")),
+            None if too_many > 0 => (
+                WARN,
+                format!("{too_many} objects beyond what a scene holds, dropped"),
+            ),
+            None if c.scenes == b.scenes => (OK, "idle: no scenes in the last period".into()),
+            None => (OK, "forwarding policy commands".into()),
+        };
+        let (episode, step) = core.position();
+        let mut s = id.status("vehicle").level(level, message);
+        for (key, now, before) in [
+            ("odometry", c.odometry, b.odometry),
+            ("objects", c.objects, b.objects),
+            ("scenes", c.scenes, b.scenes),
+            ("commands", c.commands, b.commands),
+            (
+                "fallback_commands",
+                c.fallback_commands,
+                b.fallback_commands,
+            ),
+            ("refused_frame", c.refused_frame, b.refused_frame),
+            (
+                "refused_non_finite",
+                c.refused_non_finite,
+                b.refused_non_finite,
+            ),
+            ("refused_paths", c.refused_paths, b.refused_paths),
+            ("time_jumps", c.time_jumps, b.time_jumps),
+            ("late_commands", c.late_commands, b.late_commands),
+            ("dropped_class", c.dropped_class, b.dropped_class),
+            (
+                "dropped_out_of_range",
+                c.dropped_out_of_range,
+                b.dropped_out_of_range,
+            ),
+            ("dropped_too_many", c.dropped_too_many, b.dropped_too_many),
+            ("dropped_vehicles", c.dropped_vehicles, b.dropped_vehicles),
+        ] {
+            s = s
+                .kv(key, since(now, before))
+                .kv(&format!("{key}_total"), now);
+        }
+        out.push(
+            s.kv("fallbacks_total", c.fallbacks)
+                .kv("pedestrians_total", c.pedestrians)
+                .kv("occluders_total", c.occluders)
+                .kv("episode", episode)
+                .kv("step", step)
+                .kv("frame_id", &core.params().frame_id)
+                .done(),
+        );
+        out.push(self.load.status(id, v.output));
+        out
+    }
+}

@@ -7,6 +7,7 @@
 //! - [`params`]: ROS 2 parameter files (`--params-file`) and `-p` overrides
 //!   into serde structs; [`config`]: the nodes' parameter structs;
 //! - [`cli`]: the options every node takes (and `--ros-args` translation);
+//!   [`remap`]: topic remapping (`-r from:=to`);
 //! - [`logging`]: tracing to stdout and `/rosout`; [`shutdown`]: SIGINT/SIGTERM;
 //! - [`runtime`]: start-up of a node binary;
 //! - [`sim_core`], [`inference_core`], [`policy_core`]: the node logic
@@ -16,11 +17,14 @@
 //!   [`report`]: the simulator's episode lines and summary;
 //! - [`lifecycle`]: the managed-node state machine without DDS, and
 //!   [`managed`]: its lifecycle services and `transition_event` topic;
-//! - [`diagnostics`]: what each node reports on `/diagnostics`, without DDS.
+//! - [`diagnostics`]: what each node reports on `/diagnostics`, without DDS;
+//! - [`bridge_core`]: the vehicle bridge (Odometry and object lists in,
+//!   Control / AckermannDriveStamped out) without DDS.
 //!
 //! The binaries `lkmrl-simulator`, `lkmrl-inference` and `lkmrl-policy` are
 //! thin async loops over these; see `docs/nodes.md`.
 
+pub mod bridge_core;
 pub mod cli;
 pub mod config;
 pub mod diagnostics;
@@ -32,6 +36,7 @@ pub mod models;
 pub mod newest_first;
 pub mod params;
 pub mod policy_core;
+pub mod remap;
 pub mod report;
 pub mod ros;
 pub mod runtime;

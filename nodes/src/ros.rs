@@ -307,13 +307,25 @@ fn topic_of<M: RosMessage>(
     depth: usize,
 ) -> anyhow::Result<ros2_client::dds::rustdds::Topic> {
     debug_assert_eq!(M::ROS_TYPE, topic.ros_type());
-    let name = Name::new("", topic.name()).expect("topic names are valid");
+    let name = remapped_name(node, topic.name())?;
     node.create_topic(
         &name,
         MessageTypeName::new(M::PACKAGE, M::NAME),
         &topic_qos(topic, depth),
     )
     .map_err(|e| anyhow::anyhow!("cannot create topic {}: {e:?}", topic.name()))
+}
+
+/// The topic name `name` (relative to the node's namespace, or absolute)
+/// after the process's remapping rules (`-r from:=to`), fully qualified.
+fn remapped_name(node: &Node, name: &str) -> anyhow::Result<Name> {
+    let fqn = node.fully_qualified_name();
+    let node_name = fqn.rsplit('/').next().unwrap_or_default();
+    let full = crate::remap::global().resolve(node.namespace(), node_name, name);
+    if full != crate::remap::expand(node.namespace(), node_name, name) {
+        tracing::info!("topic {name} of node {fqn} remapped to {full}");
+    }
+    Name::parse(&full).map_err(|e| anyhow::anyhow!("bad topic name {full:?}: {e:?}"))
 }
 
 /// A publisher of `M` on `topic` (relative to the node's namespace).
@@ -344,10 +356,19 @@ fn named_topic<M: RosMessage>(
     name: &str,
     qos: &QosProfile,
 ) -> anyhow::Result<ros2_client::dds::rustdds::Topic> {
-    let topic_name = Name::new(namespace, name)
-        .map_err(|e| anyhow::anyhow!("bad topic name {namespace:?} / {name:?}: {e}"))?;
+    let topic_name = remapped_name(node, &fully_qualified(namespace, name))?;
     node.create_topic(&topic_name, MessageTypeName::new(M::PACKAGE, M::NAME), qos)
         .map_err(|e| anyhow::anyhow!("cannot create topic {namespace}/{name}: {e:?}"))
+}
+
+/// A topic name given as a parameter, as (namespace, name) for
+/// [`create_named_publisher`] / [`create_named_subscription`]: absolute
+/// (`/a/b` → `/`, `a/b`) or relative to the node's `namespace`.
+pub fn split_topic<'a>(namespace: &'a str, topic: &'a str) -> (&'a str, &'a str) {
+    match topic.strip_prefix('/') {
+        Some(name) => ("/", name),
+        None => (namespace, topic),
+    }
 }
 
 /// A publisher of `M` on a topic outside the four lkmrl ones, by absolute

@@ -4,6 +4,7 @@
 use crate::cli::CommonArgs;
 use crate::logging::{self, RosoutHandle};
 use crate::params::{self, FlatParams, Validate};
+use crate::remap;
 use crate::ros::{self, DdsOptions};
 use crate::shutdown::Shutdown;
 use ros2_client::{Context, Node, Parameter};
@@ -41,6 +42,7 @@ where
     let fqn = common.fqn(default_name);
     let sources = common.param_sources();
     let loaded = params::load::<P>(&fqn, &sources)?;
+    remap::set_global(remap::Remappings::parse(&common.remaps)?);
     if common.print_params {
         print!("{}", params::to_params_file(&fqn, &loaded.flat));
         return Ok(None);

@@ -283,10 +283,34 @@ fn ros_args_translation() {
             "/lkmrl/other",
         ])
     );
+    // Topic remappings, node-specific ones too, become --remap (checked by
+    // lkmrl_nodes::remap at start-up).
+    assert_eq!(
+        translate_ros_args(args(&[
+            "prog",
+            "--ros-args",
+            "-r",
+            "observation:=/vehicle/obs",
+            "--remap",
+            "policy:control_command:=cmd",
+            "-r",
+            "policy:__ns:=/v",
+        ]))
+        .unwrap(),
+        args(&[
+            "prog",
+            "--remap",
+            "observation:=/vehicle/obs",
+            "--remap",
+            "policy:control_command:=cmd",
+            "--namespace",
+            "/v"
+        ])
+    );
     assert!(
-        translate_ros_args(args(&["prog", "--ros-args", "-r", "observation:=obs"]))
+        translate_ros_args(args(&["prog", "--ros-args", "-r", "observation"]))
             .unwrap_err()
-            .contains("not supported")
+            .contains("expected FROM:=TO")
     );
     assert_eq!(normalize_namespace("lkmrl/"), "/lkmrl");
     assert_eq!(fully_qualified("/", "policy"), "/policy");
