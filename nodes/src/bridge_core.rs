@@ -699,17 +699,25 @@ impl BridgeCore {
             car_x: along + self.p.ego_center_offset_m * heading_offset.cos(),
             speed: msg.twist.twist.linear.x,
         });
-        let due = self
-            .last_scene_stamp_ns
-            .is_none_or(|last| (stamp - last) as f64 * 1e-9 >= 0.9 * self.cfg.dt as f64);
-        if !due || self.input_fallback(now).is_some() {
-            return Ok(None);
-        }
-        Ok(Some(self.scene(msg.header.stamp.clone(), now)))
+        Ok(self.due_scene(now))
     }
 
-    fn scene(&mut self, stamp: Time, now: Duration) -> Scene {
-        let ego = self.ego.expect("scene only with odometry");
+    /// The scene of the latest odometry, when it has none yet (at least 0.9
+    /// dt of odometry time after the previous scene) and the inputs are
+    /// usable: on the odometry, or on the objects when they come after it.
+    fn due_scene(&mut self, now: Duration) -> Option<Scene> {
+        let ego = self.ego?;
+        let due = self
+            .last_scene_stamp_ns
+            .is_none_or(|last| (ego.stamp_ns - last) as f64 * 1e-9 >= 0.9 * self.cfg.dt as f64);
+        if !due || self.input_fallback(now).is_some() {
+            return None;
+        }
+        Some(self.scene(ego, now))
+    }
+
+    fn scene(&mut self, ego: Ego, now: Duration) -> Scene {
+        let stamp = Time::from_nanos(ego.stamp_ns);
         let objects = self.objects.as_ref().expect("scene only with objects");
         let c = &self.cfg;
         let scene = Scene {
@@ -728,7 +736,7 @@ impl BridgeCore {
             pedestrians: objects.pedestrians.clone(),
             occluders: objects.occluders.clone(),
         };
-        self.last_scene_stamp_ns = Some(stamp_ns(&stamp));
+        self.last_scene_stamp_ns = Some(ego.stamp_ns);
         if self.awaiting.is_none() {
             self.awaiting = Some((self.step, now));
         }
@@ -737,8 +745,13 @@ impl BridgeCore {
         scene
     }
 
-    /// An object list (its objects replace the previous list's).
-    pub fn on_objects(&mut self, msg: &ObjectList, now: Duration) -> Result<(), Refusal> {
+    /// An object list (its objects replace the previous list's); the scene
+    /// of the latest odometry when it waited for these objects.
+    pub fn on_objects(
+        &mut self,
+        msg: &ObjectList,
+        now: Duration,
+    ) -> Result<Option<Scene>, Refusal> {
         match msg {
             ObjectList::Autoware(m) => self.on_predicted_objects(m, now),
             ObjectList::Vision(m) => self.on_detections(m, now),
@@ -749,7 +762,7 @@ impl BridgeCore {
         &mut self,
         msg: &PredictedObjects,
         now: Duration,
-    ) -> Result<(), Refusal> {
+    ) -> Result<Option<Scene>, Refusal> {
         self.check_frame("objects", &msg.header.frame_id)?;
         let mut objects = std::mem::take(&mut self.scratch);
         objects.clear();
@@ -794,10 +807,14 @@ impl BridgeCore {
             });
         }
         self.ingest(objects, stamp_ns(&msg.header.stamp), now);
-        Ok(())
+        Ok(self.due_scene(now))
     }
 
-    pub fn on_detections(&mut self, msg: &Detection3DArray, now: Duration) -> Result<(), Refusal> {
+    pub fn on_detections(
+        &mut self,
+        msg: &Detection3DArray,
+        now: Duration,
+    ) -> Result<Option<Scene>, Refusal> {
         self.check_frame("objects", &msg.header.frame_id)?;
         for d in &msg.detections {
             if !d.header.frame_id.is_empty() {
@@ -841,10 +858,10 @@ impl BridgeCore {
             });
         }
         self.ingest(objects, stamp_ns(&msg.header.stamp), now);
-        Ok(())
+        Ok(self.due_scene(now))
     }
 
-    fn refuse_objects(&mut self, field: String) -> Result<(), Refusal> {
+    fn refuse_objects(&mut self, field: String) -> Result<Option<Scene>, Refusal> {
         self.counts.refused_non_finite += 1;
         self.objects_fault = Some(field.clone());
         Err(Refusal::NonFinite {

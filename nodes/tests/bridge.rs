@@ -378,8 +378,13 @@ fn a_time_jump_back_starts_a_new_episode_after_fresh_objects() {
     ));
     assert!(b.tick(51 * MS).unwrap().fallback);
     assert_eq!(b.fallback(), Some(&Fallback::Missing("objects")));
-    let scene = step(&mut b, 1.05, 60 * MS, vec![]);
+    // Fresh objects after that odometry: its scene comes with them.
+    let scene = b
+        .on_predicted_objects(&objects(1.0, vec![]), 60 * MS)
+        .unwrap()
+        .expect("the odometry's scene, once objects are in");
     assert_eq!((scene.episode_id, scene.step), (1, 0));
+    assert_eq!(scene.header.stamp, Time::from_secs_f64(1.0));
     assert!(answer(&mut b, &scene, ControlCommand::CRUISE, 61 * MS).is_some());
     // A jump forward beyond max_time_jump_s also drops the objects.
     b.on_odometry(&odometry(5.0, 100.0, 200.0, NORTH, 5.0), 70 * MS)
@@ -413,7 +418,7 @@ fn detections_get_velocities_from_successive_positions() {
             detections: vec![d],
         }
     };
-    b.on_detections(&detections(1.0, 102.0), MS).unwrap();
+    assert_eq!(b.on_detections(&detections(1.0, 102.0), MS).unwrap(), None);
     let first = b
         .on_odometry(&odometry(1.0, 100.0, 210.0, NORTH, 8.0), MS)
         .unwrap()

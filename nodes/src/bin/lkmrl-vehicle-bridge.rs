@@ -211,11 +211,15 @@ fn run(startup: Startup<BridgeParams>) -> anyhow::Result<()> {
                     (_, None) => mn.ignore_input("odometry"),
                 },
                 r = objects.select_next_some() => match (r, mn.managed.active_mut()) {
-                    (Ok(msg), Some(core)) => {
-                        if let Err(e) = core.on_objects(&msg, origin.elapsed()) {
-                            refused("objects", &e);
+                    (Ok(msg), Some(core)) => match core.on_objects(&msg, origin.elapsed()) {
+                        Ok(Some(scene)) => {
+                            if !ros::publish(scene_ref, LkTopic::Scene, scene).await {
+                                mn.reporter.load.record_unpublished();
+                            }
                         }
-                    }
+                        Ok(None) => {}
+                        Err(e) => refused("objects", &e),
+                    },
                     (Err(e), _) => refused("cannot read objects", &format!("{e:?}")),
                     (_, None) => mn.ignore_input("objects"),
                 },

@@ -1,0 +1,22 @@
+"""The LK-MRL nodes behind lkmrl-vehicle-bridge on the Autoware topics:
+vehicle.launch.py with stack:=autoware (docs/vehicle.md). Not run by the tests
+(no ros2 launch in the test environment).
+
+    ros2 launch launch_scripts/vehicle_autoware.launch.py
+"""
+
+import os
+
+from launch import LaunchDescription
+from launch.actions import IncludeLaunchDescription
+from launch.launch_description_sources import PythonLaunchDescriptionSource
+
+
+def generate_launch_description() -> LaunchDescription:
+    here = os.path.dirname(os.path.abspath(__file__))
+    return LaunchDescription([
+        IncludeLaunchDescription(
+            PythonLaunchDescriptionSource(os.path.join(here, "vehicle.launch.py")),
+            launch_arguments={"stack": "autoware"}.items(),
+        )
+    ])
