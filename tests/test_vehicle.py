@@ -36,7 +36,7 @@ from autoware_perception_msgs.msg import (  # noqa: E402
     PredictedObjects,
 )
 from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
-from lkmrl_msgs.msg import ControlCommand, Scene  # noqa: E402
+from lkmrl_msgs.msg import ControlCommand, Observation, Scene  # noqa: E402
 from nav_msgs.msg import Odometry  # noqa: E402
 from vision_msgs.msg import Detection3D, Detection3DArray, ObjectHypothesisWithPose  # noqa: E402
 
@@ -132,6 +132,7 @@ def drive(ros, node_procs, domain, node_models, *, vision: bool) -> dict:
     vehicle_cmds = ros.subscribe(cmd_type, topics["cmd"])
     ros.subscribe(ControlCommand, "/lkmrl/control_command")
     scenes = ros.subscribe(Scene, "/lkmrl/scene")
+    ros.subscribe(Observation, "/lkmrl/observation")
     odom_pub = ros.publisher(Odometry, topics["odom"])
     objects_pub = ros.publisher(Detection3DArray if vision else PredictedObjects, topics["objects"])
     ros.wait_matched(odom_pub, 1, 60)
@@ -168,6 +169,7 @@ def drive(ros, node_procs, domain, node_models, *, vision: bool) -> dict:
         trace.append((k, x, v, accel, ped_y + LANE_Y))
         assert not collides(x, ped_y + LANE_Y), f"collision at step {k}: car x {x:.2f}, trace {trace[-5:]}"
     return {"trace": trace, "scenes": ros.messages("/lkmrl/scene"), "cmds": ros.messages(topics["cmd"]),
+            "observations": ros.messages("/lkmrl/observation"),
             "policy": ros.messages("/lkmrl/control_command"), "bridge": bridge}
 
 
@@ -180,6 +182,16 @@ def check_drive(seen: dict) -> None:
     p = walking[-1].pedestrians[0]
     assert abs(p.x - PED_X) < 1e-3 and p.line == p.x and p.motion == 0, p
     assert abs(p.speed - PED_SPEED) < 0.05, p
+    # One pedestrian on the scenario's crossing line (x 30), no occluders:
+    # the 12-value observation of every scene too, d_c = 60 - x_c and
+    # d_p = 5 - y_p (the SPEC's frame).
+    observations = {(o.episode_id, o.step): o for o in seen["observations"]}
+    assert len(observations) == len(scenes)
+    for s in scenes[::10]:
+        o = observations[(s.episode_id, s.step)]
+        assert abs(o.car_distance_to_destination - (60.0 - s.car_x)) < 1e-3
+        assert abs(o.ped_distance_to_far_curb - (5.0 - s.pedestrians[0].y)) < 1e-3
+        assert o.car_speed == s.car_speed and o.ped_speed == s.pedestrians[0].speed
     # The pedestrian crossed the car's lane while the car was coming: it
     # braked (commanded -BRAKING).
     braked = [k for k, _x, _v, a, _y in trace if abs(a + BRAKING) < 1e-6]

@@ -34,7 +34,10 @@ use lkmrl_msgs::autoware_perception_msgs::{ObjectClassification, PredictedObject
 use lkmrl_msgs::geometry_msgs::Quaternion;
 use lkmrl_msgs::nav_msgs::{Odometry, Path};
 use lkmrl_msgs::vision_msgs::Detection3DArray;
-use lkmrl_msgs::{ControlCommand, Header, Occluder as OccluderMsg, Scene, ScenePedestrian, Time};
+use lkmrl_msgs::{
+    ControlCommand, Header, Observation, Occluder as OccluderMsg, Scene, ScenePedestrian, Time,
+    OBSERVATION_LEN,
+};
 use lkmrl_sim::ScenarioConfig;
 use serde::{Deserialize, Serialize};
 use std::time::Duration;
@@ -527,6 +530,8 @@ pub struct BridgeCore {
     awaiting: Option<(u32, Duration)>,
     last_action: i8,
     fallback: Option<Fallback>,
+    /// (track, episode, step, six values) of the last observation.
+    last_six: Option<(u32, u32, u32, [f32; 6])>,
     counts: BridgeCounts,
     events: Vec<BridgeEvent>,
     scratch: Vec<Object>,
@@ -560,6 +565,7 @@ impl BridgeCore {
             awaiting: None,
             last_action: ControlCommand::CRUISE,
             fallback: None,
+            last_six: None,
             counts: BridgeCounts::default(),
             events: Vec::new(),
             scratch: Vec::new(),
@@ -743,6 +749,57 @@ impl BridgeCore {
         self.step = self.step.wrapping_add(1);
         self.counts.scenes += 1;
         scene
+    }
+
+    /// The 12-value `Observation` of `scene` (published after it), only in
+    /// the paper's case, the one the message can describe: one pedestrian,
+    /// crossing from the near curb on the scenario's crossing line, no
+    /// occluders (the message has neither a crossing position nor
+    /// occluders). The t-1 half repeats t unless the previous scene had the
+    /// same track one step earlier.
+    pub fn observation_for(&mut self, scene: &Scene) -> Option<Observation> {
+        let crossing_x = self.cfg.pedestrian.crossing_x;
+        let one = match scene.pedestrians.as_slice() {
+            [p] if p.motion == ScenePedestrian::CROSSING_FROM_NEAR
+                && (p.line - crossing_x).abs() <= crate::scene_msg::SCENE_TOLERANCE_M
+                && scene.occluders.is_empty() =>
+            {
+                Some(p)
+            }
+            _ => None,
+        };
+        let Some(p) = one else {
+            self.last_six = None;
+            return None;
+        };
+        let six = [
+            scene.destination_x - scene.car_x,
+            scene.far_curb_y - p.y,
+            scene.car_speed,
+            p.speed,
+            scene.car_action as f32,
+            p.action as f32,
+        ];
+        let previous = match self.last_six {
+            Some((track, episode, step, v))
+                if track == p.track_id
+                    && episode == scene.episode_id
+                    && step.wrapping_add(1) == scene.step =>
+            {
+                v
+            }
+            _ => six,
+        };
+        self.last_six = Some((p.track_id, scene.episode_id, scene.step, six));
+        let mut values = [0.0; OBSERVATION_LEN];
+        values[..6].copy_from_slice(&six);
+        values[6..].copy_from_slice(&previous);
+        Some(Observation::from_values(
+            scene.header.clone(),
+            scene.episode_id,
+            scene.step,
+            &values,
+        ))
     }
 
     /// An object list (its objects replace the previous list's); the scene

@@ -21,8 +21,9 @@
 //! - [`bridge_core`]: the vehicle bridge (Odometry and object lists in,
 //!   Control / AckermannDriveStamped out) without DDS.
 //!
-//! The binaries `lkmrl-simulator`, `lkmrl-inference` and `lkmrl-policy` are
-//! thin async loops over these; see `docs/nodes.md`.
+//! The binaries `lkmrl-simulator`, `lkmrl-inference`, `lkmrl-policy` and
+//! `lkmrl-vehicle-bridge` are thin async loops over these; see
+//! `docs/nodes.md` and `docs/vehicle.md`.
 
 pub mod bridge_core;
 pub mod cli;

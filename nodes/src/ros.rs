@@ -371,6 +371,28 @@ pub fn split_topic<'a>(namespace: &'a str, topic: &'a str) -> (&'a str, &'a str)
     }
 }
 
+/// A subscription to a topic given as a parameter (see [`split_topic`]).
+pub fn create_topic_subscription<M: RosMessage + DeserializeOwned>(
+    node: &mut Node,
+    namespace: &str,
+    topic: &str,
+    depth: usize,
+) -> anyhow::Result<Subscription<M>> {
+    let (namespace, name) = split_topic(namespace, topic);
+    create_named_subscription(node, namespace, name, depth)
+}
+
+/// A publisher on a topic given as a parameter (see [`split_topic`]).
+pub fn create_topic_publisher<M: RosMessage + Serialize>(
+    node: &mut Node,
+    namespace: &str,
+    topic: &str,
+    depth: usize,
+) -> anyhow::Result<Publisher<M>> {
+    let (namespace, name) = split_topic(namespace, topic);
+    create_named_publisher(node, namespace, name, depth)
+}
+
 /// A publisher of `M` on a topic outside the four lkmrl ones, by absolute
 /// namespace and name (`/` + `diagnostics`, `/lkmrl/policy` +
 /// `transition_event`), with [`default_qos`].

@@ -494,3 +494,62 @@ fn bad_parameters_are_refused_with_their_name() {
     };
     assert!(p.validate().unwrap_err().contains("max_input_age_ms"));
 }
+
+#[test]
+fn one_pedestrian_on_the_scenario_crossing_also_gives_the_observation() {
+    let mut b = core(BridgeParams::default());
+    // Path along +x from the origin: road x = map x, road y = -1.75 + map y.
+    let ped = |y: f64| object(1, PEDESTRIAN, 30.0, y, NORTH, 1.2, (0.5, 0.5));
+    b.on_predicted_objects(&objects(1.0, vec![ped(-3.25)]), MS)
+        .unwrap();
+    let s0 = b
+        .on_odometry(&odometry(1.0, 10.0, 0.0, 0.0, 8.0), MS)
+        .unwrap()
+        .unwrap();
+    let o0 = b.observation_for(&s0).expect("the paper's case");
+    let near = |a: &[f32], b: &[f32]| a.iter().zip(b).all(|(x, y)| (x - y).abs() < 1e-4);
+    // d_c = 60 - 10, d_p = 5 - (-5), v_c, v_p, a_c (CRUISE before any command), a_p.
+    assert!(
+        near(&o0.values()[..6], &[50.0, 10.0, 8.0, 1.2, 0.0, 0.0]),
+        "{:?}",
+        o0.values()
+    );
+    assert_eq!(
+        o0.values()[..6],
+        o0.values()[6..],
+        "step 0 repeats t at t-1"
+    );
+    assert_eq!(
+        (o0.episode_id, o0.step, &o0.header),
+        (s0.episode_id, s0.step, &s0.header)
+    );
+    b.on_predicted_objects(&objects(1.05, vec![ped(-3.19)]), 50 * MS)
+        .unwrap();
+    let s1 = b
+        .on_odometry(&odometry(1.05, 10.4, 0.0, 0.0, 8.0), 50 * MS)
+        .unwrap()
+        .unwrap();
+    let o1 = b.observation_for(&s1).unwrap();
+    assert_eq!(
+        o1.values()[6..],
+        o0.values()[..6],
+        "t-1 is the previous step"
+    );
+    assert!((o1.values()[1] - 9.94).abs() < 1e-4);
+    // Not the case the message can describe: another crossing line, or an occluder.
+    let mut other = s1.clone();
+    other.pedestrians[0].x = 40.0;
+    other.pedestrians[0].line = 40.0;
+    assert_eq!(b.observation_for(&other), None);
+    let mut occluded = s1.clone();
+    occluded.occluders.push(lkmrl_msgs::Occluder {
+        x_min: 20.0,
+        x_max: 25.0,
+        y_min: -6.0,
+        y_max: -4.0,
+    });
+    assert_eq!(b.observation_for(&occluded), None);
+    // After a gap the history restarts.
+    let o = b.observation_for(&s1).unwrap();
+    assert_eq!(o.values()[..6], o.values()[6..]);
+}

@@ -15,7 +15,7 @@ use lkmrl_msgs::autoware_control_msgs::Control;
 use lkmrl_msgs::autoware_perception_msgs::PredictedObjects;
 use lkmrl_msgs::nav_msgs::{Odometry, Path};
 use lkmrl_msgs::vision_msgs::Detection3DArray;
-use lkmrl_msgs::{ControlCommand, RosMessage, Scene};
+use lkmrl_msgs::{ControlCommand, Observation, Scene};
 use lkmrl_nodes::bridge_core::{
     self, BridgeCore, BridgeEvent, BridgeParams, ObjectList, VehicleCommand, BRIDGE_NODE,
 };
@@ -26,8 +26,7 @@ use lkmrl_nodes::logging::LogBudget;
 use lkmrl_nodes::managed::{LifecycleServer, ManagedNode};
 use lkmrl_nodes::runtime::{self, Startup};
 use lkmrl_nodes::{ros, LkTopic};
-use ros2_client::{Node, Publisher, Subscription};
-use serde::de::DeserializeOwned;
+use ros2_client::Publisher;
 use std::pin::pin;
 use std::process::ExitCode;
 use std::time::{Duration, Instant};
@@ -37,15 +36,8 @@ const PROGRAM: &str = "lkmrl-vehicle-bridge";
 /// LK-MRL vehicle bridge: Odometry + PredictedObjects or Detection3DArray
 /// in, `scene` out; `control_command` in, Control or AckermannDriveStamped out.
 ///
-/// Parameters (see config/vehicle_bridge.yaml, `--print-params`):
-/// scenario_file, frame_id, objects_type, output_type, command_frame_id,
-/// topics.{odometry, objects, path, control, ackermann}, path.{start_x,
-/// start_y, heading_rad, max_deviation_m}, ego_center_offset_m,
-/// max_input_age_ms, max_command_age_ms, max_time_jump_s,
-/// pedestrian_classes, vehicle_classes, standing_speed_mps,
-/// min_pedestrian_radius_m, range_{behind,ahead,lateral}_m,
-/// action_threshold_mps2, qos_depth, autostart, diagnostics.{period_s,
-/// hardware_id}. Topics remap with `--ros-args -r from:=to`.
+/// Parameters: config/vehicle_bridge.yaml documents each (`--print-params`
+/// prints the effective set). Topics remap with `--ros-args -r from:=to`.
 #[derive(Debug, Parser)]
 #[command(name = PROGRAM, version)]
 struct Cli {
@@ -56,17 +48,6 @@ struct Cli {
 fn main() -> ExitCode {
     let cli = Cli::parse_from(args_os());
     runtime::main::<BridgeParams>(PROGRAM, &cli.common, BRIDGE_NODE, run)
-}
-
-/// A subscription to a topic parameter (absolute or relative to `ns`).
-fn subscribe<M: RosMessage + DeserializeOwned>(
-    node: &mut Node,
-    ns: &str,
-    topic: &str,
-    depth: usize,
-) -> anyhow::Result<Subscription<M>> {
-    let (ns, name) = ros::split_topic(ns, topic);
-    ros::create_named_subscription(node, ns, name, depth)
 }
 
 /// The vehicle's command topic, of the type `output_type` names.
@@ -112,38 +93,37 @@ fn run(startup: Startup<BridgeParams>) -> anyhow::Result<()> {
     let mut handle = startup.create_node()?;
     let node = handle.node_mut();
     let (ns, depth, t) = (startup.namespace.as_str(), p.qos_depth, &p.topics);
-    let odom_sub = subscribe::<Odometry>(node, ns, &t.odometry, depth)?;
+    let odom_sub = ros::create_topic_subscription::<Odometry>(node, ns, &t.odometry, depth)?;
     let (autoware_sub, vision_sub) = match p.objects_type.as_str() {
         "vision" => (
             None,
-            Some(subscribe::<Detection3DArray>(node, ns, &t.objects, depth)?),
+            Some(ros::create_topic_subscription::<Detection3DArray>(
+                node, ns, &t.objects, depth,
+            )?),
         ),
         _ => (
-            Some(subscribe::<PredictedObjects>(node, ns, &t.objects, depth)?),
+            Some(ros::create_topic_subscription::<PredictedObjects>(
+                node, ns, &t.objects, depth,
+            )?),
             None,
         ),
     };
     let path_sub = (!t.path.is_empty())
-        .then(|| subscribe::<Path>(node, ns, &t.path, depth))
+        .then(|| ros::create_topic_subscription::<Path>(node, ns, &t.path, depth))
         .transpose()?;
     let cmd_sub = ros::create_subscription::<ControlCommand>(node, LkTopic::ControlCommand, depth)?;
     let scene_pub = ros::create_publisher::<Scene>(node, LkTopic::Scene, depth)?;
+    let obs_pub = ros::create_publisher::<Observation>(node, LkTopic::Observation, depth)?;
     let output = match p.output_type.as_str() {
         "ackermann" => Output::Ackermann(
-            {
-                let (tns, name) = ros::split_topic(ns, &t.ackermann);
-                ros::create_named_publisher(node, tns, name, depth)?
-            },
+            ros::create_topic_publisher(node, ns, &t.ackermann, depth)?,
             t.ackermann.clone(),
             p.command_frame_id.clone(),
         ),
-        _ => {
-            let (tns, name) = ros::split_topic(ns, &t.control);
-            Output::Control(
-                ros::create_named_publisher(node, tns, name, depth)?,
-                t.control.clone(),
-            )
-        }
+        _ => Output::Control(
+            ros::create_topic_publisher(node, ns, &t.control, depth)?,
+            t.control.clone(),
+        ),
     };
     let lifecycle = LifecycleServer::create(node, &startup.fqn, "commands")?;
     let reporter = BridgeDiagnostics::new(&startup.fqn, &p.diagnostics);
@@ -153,7 +133,7 @@ fn run(startup: Startup<BridgeParams>) -> anyhow::Result<()> {
     let check_period = Duration::from_millis(25);
     let shutdown = startup.shutdown.clone();
     let (mn, lifecycle, output) = (&mut mn, &lifecycle, &output);
-    let (odom_ref, cmd_ref, scene_ref) = (&odom_sub, &cmd_sub, &scene_pub);
+    let (odom_ref, cmd_ref, scene_ref, obs_ref) = (&odom_sub, &cmd_sub, &scene_pub, &obs_pub);
     let (autoware_ref, vision_ref, path_ref) = (&autoware_sub, &vision_sub, &path_sub);
 
     handle.run(move |_node| async move {
@@ -188,7 +168,7 @@ fn run(startup: Startup<BridgeParams>) -> anyhow::Result<()> {
             }
         };
         loop {
-            let mut out: Option<VehicleCommand> = None;
+            let (mut out, mut scene): (Option<VehicleCommand>, Option<Scene>) = (None, None);
             futures::select_biased! {
                 _ = stop => break,
                 r = requests.select_next_some() => {
@@ -199,12 +179,7 @@ fn run(startup: Startup<BridgeParams>) -> anyhow::Result<()> {
                 _ = ticks.select_next_some() => mn.on_tick(origin.elapsed()).await,
                 r = odometry.select_next_some() => match (r, mn.managed.active_mut()) {
                     (Ok((msg, _)), Some(core)) => match core.on_odometry(&msg, origin.elapsed()) {
-                        Ok(Some(scene)) => {
-                            if !ros::publish(scene_ref, LkTopic::Scene, scene).await {
-                                mn.reporter.load.record_unpublished();
-                            }
-                        }
-                        Ok(None) => {}
+                        Ok(s) => scene = s,
                         Err(e) => refused("odometry", &e),
                     },
                     (Err(e), _) => refused("cannot read odometry", &format!("{e:?}")),
@@ -212,12 +187,7 @@ fn run(startup: Startup<BridgeParams>) -> anyhow::Result<()> {
                 },
                 r = objects.select_next_some() => match (r, mn.managed.active_mut()) {
                     (Ok(msg), Some(core)) => match core.on_objects(&msg, origin.elapsed()) {
-                        Ok(Some(scene)) => {
-                            if !ros::publish(scene_ref, LkTopic::Scene, scene).await {
-                                mn.reporter.load.record_unpublished();
-                            }
-                        }
-                        Ok(None) => {}
+                        Ok(s) => scene = s,
                         Err(e) => refused("objects", &e),
                     },
                     (Err(e), _) => refused("cannot read objects", &format!("{e:?}")),
@@ -241,6 +211,17 @@ fn run(startup: Startup<BridgeParams>) -> anyhow::Result<()> {
                     if let Some(core) = mn.managed.active_mut() {
                         out = core.tick(origin.elapsed());
                     }
+                }
+            }
+            if let (Some(core), Some(scene)) = (mn.managed.active_mut(), scene) {
+                // The scene first: the policy decides on whichever comes first.
+                let observation = core.observation_for(&scene);
+                let mut sent = ros::publish(scene_ref, LkTopic::Scene, scene).await;
+                if let Some(o) = observation {
+                    sent &= ros::publish(obs_ref, LkTopic::Observation, o).await;
+                }
+                if !sent {
+                    mn.reporter.load.record_unpublished();
                 }
             }
             if let Some(core) = mn.managed.active_mut() {
