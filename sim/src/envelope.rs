@@ -145,6 +145,15 @@ pub struct EnvelopeState {
     pub ped_speed: f32,
 }
 
+/// An axis-aligned box in the road frame (x along the road, y across), m.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RoadBox {
+    pub x_lo: f32,
+    pub x_hi: f32,
+    pub y_lo: f32,
+    pub y_hi: f32,
+}
+
 /// The car: centre position and speed.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct CarPoint {
@@ -158,7 +167,8 @@ pub struct CarPoint {
 #[derive(Debug, Clone, Copy, PartialEq)]
 #[repr(u32)]
 enum Geometry {
-    /// On a crossing: the car's zone, the band and the curbs along its line.
+    /// On a crossing: the car's zone, the band and the curbs along its line,
+    /// and `sign` mapping its line position to y (+1 from the near curb).
     Crossing {
         zone_lo: f32,
         zone_hi: f32,
@@ -166,6 +176,7 @@ enum Geometry {
         band_hi: f32,
         start: f32,
         goal: f32,
+        sign: f32,
     },
     /// Walking in the lane along the road: `sign` maps its line position to
     /// x; the car body grown by `zone_half` must not overlap it.
@@ -298,6 +309,7 @@ const PLACEHOLDER: PedReach = PedReach {
         band_hi: 0.0,
         start: 0.0,
         goal: 0.0,
+        sign: 1.0,
     },
 };
 
@@ -435,6 +447,7 @@ impl Envelope {
             band_hi,
             start,
             goal,
+            sign,
         }
     }
 
@@ -624,6 +637,48 @@ impl Envelope {
         }
     }
 
+    /// Continuous braking from `x` at speed `v` bounds the discrete stop
+    /// point from above (the speed drops before each move), m.
+    #[inline]
+    fn stop_bound(&self, x: f32, v: f32) -> f32 {
+        x + v * v / (2.0 * self.car_braking)
+    }
+
+    /// Where the car's centre comes to rest at the latest if it brakes
+    /// every step from now (the point the stop plan checks against the
+    /// conflict zones), m.
+    pub fn stopping_x(&self, car: &CarPoint) -> f32 {
+        self.stop_bound(car.x, car.speed.max(0.0))
+    }
+
+    /// Where pedestrian `p` can be now, as a box in the road frame (m; for
+    /// drawing it): a crossing's positions along its line (y) by its
+    /// conflict zone's x range less the car's half length (its disk's x
+    /// extent grown by the margin; a phantom's covers all its lines); a
+    /// walker in the lane, its positions grown the same way (x) by the
+    /// car's lane (y).
+    pub fn footprint(&self, p: &PedReach) -> RoadBox {
+        let (zone_lo, zone_hi) = p.zone();
+        let (x_lo, x_hi) = (zone_lo + self.half_length, zone_hi - self.half_length);
+        match p.geometry {
+            Geometry::Crossing { sign, .. } => {
+                let (a, b) = (sign * p.lo, sign * p.hi);
+                RoadBox {
+                    x_lo,
+                    x_hi,
+                    y_lo: a.min(b),
+                    y_hi: a.max(b),
+                }
+            }
+            Geometry::Along { .. } => RoadBox {
+                x_lo,
+                x_hi,
+                y_lo: self.lane_center_y - self.half_width,
+                y_hi: self.lane_center_y + self.half_width,
+            },
+        }
+    }
+
     /// Advances a box by one step of every admissible motion (a track that
     /// is no longer seen).
     #[inline]
@@ -698,9 +753,7 @@ impl Envelope {
             if self.in_conflict(&car, &p) {
                 return false;
             }
-            // Continuous braking from the farthest state bounds the discrete
-            // stop point from above (the speed drops before each move).
-            let stop_x = car.x_hi + car.v_hi * car.v_hi / (2.0 * self.car_braking);
+            let stop_x = self.stop_bound(car.x_hi, car.v_hi);
             let (zone_lo, zone_hi) = p.zone();
             let closed = match p.geometry {
                 Geometry::Crossing { .. } => {
@@ -800,5 +853,50 @@ impl Envelope {
             v_hi,
             geometry: p.geometry,
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn footprints_map_line_positions_to_the_road_frame() {
+        let cfg = ScenarioConfig::default();
+        let e = Envelope::new(&cfg, 0.05);
+        // From the near curb, 1 m short of the road centre: y = -1.
+        let near = e.crossing(30.0, 0.3, 1.0, -1.0, 1.0);
+        let b = e.footprint(&near);
+        assert_eq!((b.y_lo, b.y_hi), (-1.0, -1.0));
+        assert!(
+            (b.x_lo - 29.65).abs() < 1e-5 && (b.x_hi - 30.35).abs() < 1e-5,
+            "{b:?}"
+        );
+        // From the far curb, q = -y: at q = 2 the pedestrian is at y = -2.
+        let mut far = e.crossing(40.0, 0.3, -1.0, 2.0, 1.0);
+        e.advance(&mut far);
+        let b = e.footprint(&far);
+        assert!(far.lo < far.hi && b.y_hi < -2.0, "{far:?} {b:?}");
+        assert!((b.y_lo + far.hi).abs() < 1e-6 && (b.y_hi + far.lo).abs() < 1e-6);
+        // A walker in the lane spans the car's lane.
+        let w = e.walker(-1.75, 0.3, 1.0, 44.0, 1.4).unwrap();
+        let b = e.footprint(&w);
+        assert_eq!((b.y_lo, b.y_hi), (-1.75 - 0.9, -1.75 + 0.9));
+        assert!(
+            (b.x_lo - 43.65).abs() < 1e-5 && (b.x_hi - 44.35).abs() < 1e-5,
+            "{b:?}"
+        );
+    }
+
+    #[test]
+    fn stopping_point_is_the_continuous_braking_distance() {
+        let e = Envelope::new(&ScenarioConfig::default(), 0.05);
+        let car = CarPoint {
+            x: 10.0,
+            speed: 10.0,
+        };
+        // 10 m/s at 5 m/s²: 10 m.
+        assert!((e.stopping_x(&car) - 20.0).abs() < 1e-5);
+        assert_eq!(e.stopping_x(&CarPoint { x: 3.0, speed: 0.0 }), 3.0);
     }
 }

@@ -49,8 +49,8 @@ pub use env::{
     pedestrian_step_between, Env, Observation, Outcome, StepResult, WorldState, OBS_DIM,
 };
 pub use envelope::{
-    CarPoint, Envelope, EnvelopeState, PedReach, PhantomBounds, Plan, ReachSet, MAX_LATENCY_STEPS,
-    MAX_REACH,
+    CarPoint, Envelope, EnvelopeState, PedReach, PhantomBounds, Plan, ReachSet, RoadBox,
+    MAX_LATENCY_STEPS, MAX_REACH,
 };
 pub use protocol::{ImpactLimit, NominalImpact, ProtocolTest};
 pub use runner::{run_episode, run_episode_with, EpisodeSummary, StepRecord};

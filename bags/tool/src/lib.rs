@@ -7,6 +7,7 @@
 //! - [`topics`]: the node suite's topics (from `lkmrl_nodes::ros::LkTopic`);
 //! - [`eval`]: bag playback evaluation through the nodes' decision cores
 //!   (`lkmrl_nodes::policy_core`, `inference_core`);
+//! - [`render`]: an episode drawn top-down as an animated GIF;
 //! - [`synth`]: simulator episodes written as a bag, without DDS;
 //! - [`args`]: the command line's value parsers (numbers checked before use).
 //!
@@ -17,5 +18,6 @@ pub mod dds;
 pub mod eval;
 pub mod play;
 pub mod record;
+pub mod render;
 pub mod synth;
 pub mod topics;

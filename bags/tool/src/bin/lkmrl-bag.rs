@@ -45,6 +45,8 @@ enum Command {
     Eval(Box<EvalArgs>),
     /// Write simulator episodes as a bag (for tests, benchmarks and demos).
     Synth(SynthArgs),
+    /// Draw an episode top-down as an animated GIF (scene, shield's reach, belief, command per step).
+    Render(RenderArgs),
     /// Print every message as a JSON line (for tests and scripting).
     #[command(hide = true)]
     Dump(DumpArgs),
@@ -212,6 +214,61 @@ struct SynthArgs {
 }
 
 #[derive(Args, Debug)]
+#[command(
+    long_about = "Draw one episode of a bag top-down as an animated GIF, one frame per \
+    recorded step: road, occluders, the ego car coloured by the command (green accelerate, \
+    yellow cruise, red brake) with its braking stop point (dashed), each pedestrian with its \
+    track id, velocity and most likely type (hollow: hidden from the car), and what the safety \
+    shield keeps clear of (orange: seen or remembered pedestrians' reachable boxes and conflict \
+    zones; purple: phantoms behind occluders), recomputed with the policy node's shield over \
+    the recorded scenes and commands. Below: the command, the override reason and each track's \
+    belief. Reads /lkmrl/scene (else /lkmrl/observation), control_command, \
+    pedestrian_beliefs (else pedestrian_belief) and episode_status. docs/visualization.md."
+)]
+struct RenderArgs {
+    /// Bag directory, .mcap file or .db3 file.
+    bag: PathBuf,
+    /// Output GIF file.
+    #[arg(short, long)]
+    out: PathBuf,
+    /// Episode id to draw (default: the lowest in the bag).
+    #[arg(short, long)]
+    episode: Option<u32>,
+    /// The recording's scenario YAML (default: the built-in SPEC §2 scenario;
+    /// a street scene's file, e.g. config/scenes/street.yaml, for its bags).
+    #[arg(long)]
+    scenario: Option<PathBuf>,
+    /// The recording policy node's safety.latency_steps (commands held by a real-time vehicle).
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..=8))]
+    latency_steps: u32,
+    /// Frame size in pixels, WIDTHxHEIGHT.
+    #[arg(long, default_value = "1000x330", value_parser = frame_size)]
+    size: (u32, u32),
+    /// Display time of each frame in milliseconds (50 = real time).
+    #[arg(long, default_value_t = 50, value_parser = clap::value_parser!(u32).range(10..=10_000))]
+    frame_ms: u32,
+    /// Also write the frame of this step as a PNG (with --png).
+    #[arg(long, requires = "png")]
+    png_step: Option<u32>,
+    /// PNG file for --png-step.
+    #[arg(long, requires = "png_step")]
+    png: Option<PathBuf>,
+}
+
+fn frame_size(text: &str) -> Result<(u32, u32), String> {
+    let err = || format!("expected WIDTHxHEIGHT from 320x200 to 4000x4000, got {text:?}");
+    let (w, h) = text.split_once('x').ok_or_else(err)?;
+    let (w, h): (u32, u32) = (
+        w.trim().parse().map_err(|_| err())?,
+        h.trim().parse().map_err(|_| err())?,
+    );
+    if !(320..=4000).contains(&w) || !(200..=4000).contains(&h) {
+        return Err(err());
+    }
+    Ok((w, h))
+}
+
+#[derive(Args, Debug)]
 struct DumpArgs {
     /// Bag directory, .mcap file or .db3 file.
     bag: PathBuf,
@@ -262,6 +319,7 @@ fn main() {
         Command::Recover(a) => cmd_recover(a),
         Command::Eval(a) => cmd_eval(*a),
         Command::Synth(a) => cmd_synth(a),
+        Command::Render(a) => cmd_render(a),
         Command::Dump(a) => cmd_dump(a),
     };
     if let Err(e) = result {
@@ -327,6 +385,48 @@ fn cmd_synth(a: SynthArgs) -> Result<()> {
         report.episodes,
         report.steps,
         report.messages
+    );
+    Ok(())
+}
+
+fn cmd_render(a: RenderArgs) -> Result<()> {
+    let scenario = match &a.scenario {
+        Some(p) => lkmrl_sim::ScenarioConfig::from_file(p)?,
+        None => lkmrl_sim::ScenarioConfig::default(),
+    };
+    let opts = lkmrl_bag_tool::render::RenderOptions {
+        episode: a.episode,
+        scenario,
+        shield: lkmrl_agent::ShieldConfig {
+            latency_steps: a.latency_steps,
+            ..Default::default()
+        },
+        size: a.size,
+        frame_ms: a.frame_ms,
+        png: a.png_step.zip(a.png.clone()),
+    };
+    let pb = bar(0, "frames");
+    let report = lkmrl_bag_tool::render::render(&a.bag, &a.out, &opts, |done, total| {
+        pb.set_length(total);
+        pb.set_position(done);
+    })?;
+    pb.finish_and_clear();
+    println!(
+        "wrote {}: episode {} ({} frames, from {}; episodes in the bag: {})",
+        a.out.display(),
+        report.episode,
+        report.frames,
+        if report.from_scene {
+            "/lkmrl/scene"
+        } else {
+            "/lkmrl/observation"
+        },
+        report
+            .episodes
+            .iter()
+            .map(u32::to_string)
+            .collect::<Vec<_>>()
+            .join(", ")
     );
     Ok(())
 }
