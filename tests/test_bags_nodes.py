@@ -9,7 +9,8 @@
   belief;
 - every message the nodes published re-serializes to the recorded bytes with
   a rosbags typestore built from msgs/msg/*.msg;
-- the recorded bag round-trips through `play` -> `record` unchanged.
+- the recorded bag round-trips through `play` -> `record` unchanged;
+- `lkmrl-bag render` draws an episode of it, one GIF frame per scene.
 
 Loopback-only participants, a DDS domain per test (see conftest.py); the
 README's test command also runs this inside a loopback-only network namespace.
@@ -27,6 +28,7 @@ from pathlib import Path
 import pytest
 from conftest import NodeProcess, next_domain_id
 
+from PIL import Image
 from rosbags.highlevel import AnyReader
 from rosbags.rosbag2 import Reader
 
@@ -157,3 +159,17 @@ def test_node_suite_bag_roundtrips_through_play_and_record(bag_exe: Path, suite_
     # topics within one step may swap places, as in any recording.
     obs = lambda ms: [m["data"] for m in ms if m["topic"] == "/lkmrl/observation"]  # noqa: E731
     assert obs(replayed) == obs(original)
+
+
+def test_node_suite_bag_renders_one_frame_per_scene(bag_exe: Path, suite_bag, tmp_path: Path) -> None:
+    """`lkmrl-bag render` draws an episode of the node suite's bag from its
+    scenes: one GIF frame per recorded scene of that episode, of the asked
+    size (the frames themselves are described in docs/visualization.md)."""
+    bag, _ = suite_bag
+    scenes = Counter(m["decoded"]["episode_id"] for m in dump(bag_exe, bag, "--decode", "--topics", "scene"))
+    assert set(scenes) == set(range(EPISODES))
+    out = tmp_path / "episode1.gif"
+    proc = run(bag_exe, "render", bag, "--out", out, "--episode", "1", "--size", "480x200")
+    assert f"episode 1 ({scenes[1]} frames, from /lkmrl/scene;" in proc.stdout, proc.stdout
+    with Image.open(out) as im:
+        assert (im.format, im.size, im.n_frames) == ("GIF", (480, 200), scenes[1])

@@ -17,7 +17,9 @@
 //! what the node's shield saw as far as the scenario (`--scenario`) and the
 //! shield settings are the recording's. A bag of the single-pedestrian
 //! topics (`/lkmrl/observation`, e.g. from `lkmrl-bag synth`) is drawn from
-//! its observations: the SPEC pedestrian, no occluders.
+//! its observations: the SPEC pedestrian, no occluders. A bag holding
+//! several simulator runs (episode ids starting at 0 again) is split into
+//! runs; `--run` picks one.
 
 use crate::topics::topic_name;
 use anyhow::{bail, Context as _, Result};
@@ -42,8 +44,10 @@ use std::path::{Path, PathBuf};
 /// What to draw and how.
 #[derive(Debug, Clone)]
 pub struct RenderOptions {
-    /// Episode id to draw (`None`: the lowest in the bag).
+    /// Episode id to draw (`None`: the lowest of the run).
     pub episode: Option<u32>,
+    /// Which simulator run of the bag, from 0 (see [`render`]).
+    pub run: u32,
     /// The recording's scenario: road constants (checked against each
     /// scene), car and pedestrian dynamics (the shield's reach).
     pub scenario: ScenarioConfig,
@@ -61,6 +65,7 @@ impl Default for RenderOptions {
     fn default() -> Self {
         Self {
             episode: None,
+            run: 0,
             scenario: ScenarioConfig::default(),
             shield: ShieldConfig::default(),
             size: (1000, 330),
@@ -78,8 +83,10 @@ pub struct RenderReport {
     pub frames: u32,
     /// Drawn from `/lkmrl/scene` (else from `/lkmrl/observation`).
     pub from_scene: bool,
-    /// Every episode id the bag has steps of.
+    /// Every episode id the run has steps of.
     pub episodes: Vec<u32>,
+    /// Simulator runs in the bag.
+    pub runs: u32,
 }
 
 /// One step's scene as recorded.
@@ -120,8 +127,14 @@ impl EpisodeMessages {
     }
 }
 
-/// Reads the episodes of the bag (decoding every node-suite message).
-fn read_episodes(bag_path: &Path, wanted: Option<u32>) -> Result<BTreeMap<u32, EpisodeMessages>> {
+/// The episodes of one recording, by episode id.
+type Run = BTreeMap<u32, EpisodeMessages>;
+
+/// Reads the bag in log-time order, split into runs: a bag can hold
+/// several simulator runs whose episode ids start again at 0 (e.g.
+/// `run_demo.sh`'s two blocks); a scene or observation of a step the
+/// current run has already had starts the next run.
+fn read_runs(bag_path: &Path) -> Result<Vec<Run>> {
     let bag = BagReader::open(bag_path)
         .with_context(|| format!("cannot read the bag {}", bag_path.display()))?;
     let [t_scene, t_obs, t_cmd, t_beliefs, t_bel, t_sta] = [
@@ -149,70 +162,85 @@ fn read_episodes(bag_path: &Path, wanted: Option<u32>) -> Result<BTreeMap<u32, E
         .filter(|t| bag.connection(t).is_some())
         .cloned()
         .collect();
-    let mut episodes: BTreeMap<u32, EpisodeMessages> = BTreeMap::new();
-    let keep = |e: u32| wanted.is_none_or(|w| w == e);
-    let mut index = 0u64;
-    bag.for_each_message::<anyhow::Error, _>(Some(&topics), |m| {
-        index += 1;
-        let topic = m.connection.topic.as_str();
+    let messages = bag
+        .read_all_sorted(Some(&topics))
+        .with_context(|| format!("cannot read the bag {}", bag_path.display()))?;
+    let mut runs: Vec<Run> = vec![Run::new()];
+    for (i, m) in messages.iter().enumerate() {
+        let connection = &bag.connections()[m.connection];
+        let topic = connection.topic.as_str();
+        let index = i as u64 + 1;
+        let decode_err = || format!("message {index} on {topic}");
+        let run = runs.last_mut().expect("one run at least");
         if topic == t_scene {
-            let s: SceneMsg = bag.decode(m.connection, m.data, index)?;
-            if keep(s.episode_id) {
-                episodes
-                    .entry(s.episode_id)
-                    .or_default()
-                    .scenes
-                    .insert(s.step, s);
+            let s: SceneMsg = bag
+                .decode(connection, &m.data, index)
+                .with_context(decode_err)?;
+            if run
+                .get(&s.episode_id)
+                .is_some_and(|e| e.scenes.contains_key(&s.step))
+            {
+                runs.push(Run::new());
             }
+            let run = runs.last_mut().expect("one run at least");
+            run.entry(s.episode_id)
+                .or_default()
+                .scenes
+                .insert(s.step, s);
         } else if topic == t_obs {
-            let o: Observation = bag.decode(m.connection, m.data, index)?;
-            if keep(o.episode_id) {
-                let e = episodes.entry(o.episode_id).or_default();
-                e.observations.insert(o.step, o);
+            let o: Observation = bag
+                .decode(connection, &m.data, index)
+                .with_context(decode_err)?;
+            if run
+                .get(&o.episode_id)
+                .is_some_and(|e| e.observations.contains_key(&o.step))
+            {
+                runs.push(Run::new());
             }
+            let run = runs.last_mut().expect("one run at least");
+            run.entry(o.episode_id)
+                .or_default()
+                .observations
+                .insert(o.step, o);
         } else if topic == t_cmd {
-            let c: ControlCommand = bag.decode(m.connection, m.data, index)?;
-            if keep(c.episode_id) {
-                episodes
-                    .entry(c.episode_id)
-                    .or_default()
-                    .commands
-                    .insert(c.step, c);
-            }
+            let c: ControlCommand = bag
+                .decode(connection, &m.data, index)
+                .with_context(decode_err)?;
+            run.entry(c.episode_id)
+                .or_default()
+                .commands
+                .insert(c.step, c);
         } else if topic == t_beliefs {
-            let b: PedestrianBeliefArray = bag.decode(m.connection, m.data, index)?;
-            if keep(b.episode_id) {
-                let e = episodes.entry(b.episode_id).or_default();
-                e.track_beliefs.insert(b.step, b);
-            }
+            let b: PedestrianBeliefArray = bag
+                .decode(connection, &m.data, index)
+                .with_context(decode_err)?;
+            run.entry(b.episode_id)
+                .or_default()
+                .track_beliefs
+                .insert(b.step, b);
         } else if topic == t_bel {
-            let b: PedestrianBelief = bag.decode(m.connection, m.data, index)?;
-            if keep(b.episode_id) {
-                episodes
-                    .entry(b.episode_id)
-                    .or_default()
-                    .beliefs
-                    .insert(b.step, b);
-            }
+            let b: PedestrianBelief = bag
+                .decode(connection, &m.data, index)
+                .with_context(decode_err)?;
+            run.entry(b.episode_id)
+                .or_default()
+                .beliefs
+                .insert(b.step, b);
         } else if topic == t_sta {
-            let s: EpisodeStatus = bag.decode(m.connection, m.data, index)?;
-            if keep(s.episode_id) {
-                let e = episodes.entry(s.episode_id).or_default();
-                if e.last_status.as_ref().is_none_or(|p| p.step <= s.step) {
-                    e.last_status = Some(s);
-                }
+            let s: EpisodeStatus = bag
+                .decode(connection, &m.data, index)
+                .with_context(decode_err)?;
+            let e = run.entry(s.episode_id).or_default();
+            if e.last_status.as_ref().is_none_or(|p| p.step <= s.step) {
+                e.last_status = Some(s);
             }
         }
-        Ok(())
-    })
-    .with_context(|| format!("cannot read the bag {}", bag_path.display()))?;
-    episodes.retain(|_, e| e.has_steps());
-    Ok(episodes)
-}
-
-/// Episode ids of a bag that have steps to draw.
-pub fn episodes_of(bag_path: &Path) -> Result<Vec<u32>> {
-    Ok(read_episodes(bag_path, None)?.into_keys().collect())
+    }
+    for run in &mut runs {
+        run.retain(|_, e| e.has_steps());
+    }
+    runs.retain(|r| !r.is_empty());
+    Ok(runs)
 }
 
 /// Draws one episode of the bag at `bag_path` into the GIF `out`;
@@ -223,22 +251,32 @@ pub fn render(
     opts: &RenderOptions,
     mut progress: impl FnMut(u64, u64),
 ) -> Result<RenderReport> {
-    let mut all = read_episodes(bag_path, None)?;
-    let ids: Vec<u32> = all.keys().copied().collect();
+    let mut runs = read_runs(bag_path)?;
+    let run_count = runs.len() as u32;
+    if opts.run >= run_count {
+        bail!(
+            "{}: no run {} (the bag holds {run_count} run{} of the simulator)",
+            bag_path.display(),
+            opts.run,
+            if run_count == 1 { "" } else { "s" }
+        );
+    }
+    let mut run = runs.swap_remove(opts.run as usize);
+    drop(runs);
+    let ids: Vec<u32> = run.keys().copied().collect();
     let id = match opts.episode {
         Some(e) => e,
-        None => *ids
-            .first()
-            .with_context(|| format!("{}: no episode with steps to draw", bag_path.display()))?,
+        None => ids[0],
     };
-    let Some(mut ep) = all.remove(&id) else {
+    let Some(mut ep) = run.remove(&id) else {
         bail!(
-            "{}: no episode {id} (episodes: {})",
+            "{}: no episode {id} in run {} (episodes: {})",
             bag_path.display(),
+            opts.run,
             list(&ids)
         );
     };
-    drop(all);
+    drop(run);
     let inputs = ep.inputs();
     let from_scene = matches!(inputs.first(), Some((_, StepInput::Scene(_))));
     let total = inputs.len() as u64;
@@ -281,6 +319,7 @@ pub fn render(
         frames: total as u32,
         from_scene,
         episodes: ids,
+        runs: run_count,
     })
 }
 

@@ -8,7 +8,8 @@ mod common;
 
 use common::*;
 use lkmrl_bag_tool::render::{render, RenderOptions};
-use lkmrl_bags::{BagReader, WriterOptions};
+use lkmrl_bag_tool::synth::{synthesize, SynthOptions};
+use lkmrl_bags::{BagReader, BagWriter, WriterOptions};
 use lkmrl_msgs::Observation;
 use std::path::Path;
 
@@ -130,7 +131,7 @@ fn bad_inputs_are_named() {
     )
     .unwrap_err();
     assert!(
-        format!("{e:#}").ends_with("no episode 7 (episodes: 0)"),
+        format!("{e:#}").ends_with("no episode 7 in run 0 (episodes: 0)"),
         "{e:#}"
     );
     let e = render(
@@ -162,5 +163,69 @@ fn bad_inputs_are_named() {
     assert!(
         e.contains("truncated") && e.contains("lkmrl-bag recover"),
         "{e}"
+    );
+}
+
+/// Two simulator runs recorded into one bag (episode ids start at 0 again,
+/// as in run_demo.sh's two blocks): `run` picks one, and each run's
+/// episode has its own frames.
+#[test]
+fn runs_of_one_bag_are_told_apart() {
+    let dir = tmp("render_runs");
+    let synth = |name: &str, seed: u64, episodes: u32, start_ns: u64| {
+        let bag = dir.join(name);
+        synthesize(
+            &bag,
+            &SynthOptions {
+                episodes,
+                seed,
+                start_ns,
+                ..Default::default()
+            },
+            &WriterOptions::default(),
+            |_| {},
+        )
+        .unwrap();
+        bag
+    };
+    let t0 = 1_700_000_000_000_000_000;
+    let first = synth("first", 1, 2, t0);
+    let second = synth("second", 9, 1, t0 + 3_600_000_000_000);
+    let both = dir.join("both");
+    let mut w = BagWriter::create(&both, &WriterOptions::default()).unwrap();
+    for src in [&first, &second] {
+        let r = BagReader::open(src).unwrap();
+        let ids: Vec<_> = r
+            .connections()
+            .iter()
+            .map(|c| {
+                let s = c.schema.as_ref().unwrap();
+                w.add_topic(&c.topic, &c.type_name, &s.text, &c.offered_qos_profiles)
+                    .unwrap()
+            })
+            .collect();
+        for m in r.read_all_sorted(None).unwrap() {
+            w.write_raw(ids[m.connection], m.log_time, m.publish_time, &m.data)
+                .unwrap();
+        }
+    }
+    w.finish().unwrap();
+    let out = dir.join("r.gif");
+    let r0 = render(&both, &out, &small(), |_, _| {}).unwrap();
+    assert_eq!(
+        (r0.runs, r0.episodes.clone(), r0.frames),
+        (2, vec![0, 1], steps_of(&first, 0))
+    );
+    let r1 = render(&both, &out, &RenderOptions { run: 1, ..small() }, |_, _| {}).unwrap();
+    assert_eq!(
+        (r1.episodes.clone(), r1.frames),
+        (vec![0], steps_of(&second, 0))
+    );
+    assert_ne!(r0.frames, r1.frames, "runs of equal length prove little");
+    assert_eq!(frames(&out).2.len() as u32, r1.frames);
+    let e = render(&both, &out, &RenderOptions { run: 2, ..small() }, |_, _| {}).unwrap_err();
+    assert!(
+        format!("{e:#}").ends_with("no run 2 (the bag holds 2 runs of the simulator)"),
+        "{e:#}"
     );
 }

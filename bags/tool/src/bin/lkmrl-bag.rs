@@ -231,9 +231,13 @@ struct RenderArgs {
     /// Output GIF file.
     #[arg(short, long)]
     out: PathBuf,
-    /// Episode id to draw (default: the lowest in the bag).
+    /// Episode id to draw (default: the lowest of the run).
     #[arg(short, long)]
     episode: Option<u32>,
+    /// Which simulator run of the bag, from 0: a bag can hold several runs
+    /// whose episode ids start at 0 again (run_demo.sh records two blocks).
+    #[arg(long, default_value_t = 0)]
+    run: u32,
     /// The recording's scenario YAML (default: the built-in SPEC §2 scenario;
     /// a street scene's file, e.g. config/scenes/street.yaml, for its bags).
     #[arg(long)]
@@ -396,6 +400,7 @@ fn cmd_render(a: RenderArgs) -> Result<()> {
     };
     let opts = lkmrl_bag_tool::render::RenderOptions {
         episode: a.episode,
+        run: a.run,
         scenario,
         shield: lkmrl_agent::ShieldConfig {
             latency_steps: a.latency_steps,
@@ -412,7 +417,7 @@ fn cmd_render(a: RenderArgs) -> Result<()> {
     })?;
     pb.finish_and_clear();
     println!(
-        "wrote {}: episode {} ({} frames, from {}; episodes in the bag: {})",
+        "wrote {}: episode {} ({} frames, from {}; episodes of run {} of {}: {})",
         a.out.display(),
         report.episode,
         report.frames,
@@ -421,6 +426,8 @@ fn cmd_render(a: RenderArgs) -> Result<()> {
         } else {
             "/lkmrl/observation"
         },
+        a.run,
+        report.runs,
         report
             .episodes
             .iter()
