@@ -174,6 +174,12 @@ policy:
       # Smallest radius of a hidden pedestrian (m; a child): the first line
       # past an occluder's end on which one can step out.
       phantom_min_radius_m: 0.2
+    # The scene and the decision as a visualization_msgs/MarkerArray on
+    # /lkmrl/markers for RViz and Foxglove (docs/visualization.md), built on
+    # each decided scene, at most one per period_ms.
+    markers:
+      enabled: true
+      period_ms: 100
     # The rule car (base_policy: rule).
     rule:
       # Speed it drives at when the envelope lets it, m/s.

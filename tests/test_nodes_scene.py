@@ -18,7 +18,12 @@ control_command and episode_status checks:
 - one PedestrianBeliefArray per scene, with a belief marked seen for exactly
   the observed tracks;
 - one command per scene step, for every step of every episode;
-- the episode outcomes on episode_status: no collision.
+- the episode outcomes on episode_status: no collision;
+- the policy's markers (visualization_msgs/MarkerArray on /lkmrl/markers,
+  nodes/src/markers.rs): rate limited, each array the car, its command, the
+  van, the three pedestrians with their belief texts, the stop point, and
+  per member of the shield's set a zone and a box, phantoms while the van
+  hides the view.
 
 No timing is asserted; the timeouts are generous for a loaded machine.
 """
@@ -32,9 +37,11 @@ import pytest
 from conftest import NS, REPO_ROOT, T_CMD, T_OBS, T_STATUS, NodeProcess, Rclpy, next_domain_id
 
 from lkmrl_msgs.msg import ControlCommand, EpisodeStatus, Observation, PedestrianBeliefArray, Scene
+from visualization_msgs.msg import Marker, MarkerArray
 
 T_SCENE = f"{NS}/scene"
 T_BELIEFS = f"{NS}/pedestrian_beliefs"
+T_MARKERS = f"{NS}/markers"
 STREET = REPO_ROOT / "config" / "scenes" / "street.yaml"
 EPISODES = 3
 # The van of street.yaml (x_min, x_max, y_min, y_max).
@@ -86,8 +93,8 @@ def street_run(node_models, tmp_path_factory):
                   NodeProcess("lkmrl-policy", domain, tmp, *deep, *scene, models=node_models)]
         subs = {t: ros.subscribe(ty, t, qos=4000) for t, ty in
                 ((T_SCENE, Scene), (T_BELIEFS, PedestrianBeliefArray), (T_CMD, ControlCommand),
-                 (T_STATUS, EpisodeStatus), (T_OBS, Observation))}
-        for t in (T_BELIEFS, T_CMD):
+                 (T_STATUS, EpisodeStatus), (T_OBS, Observation), (T_MARKERS, MarkerArray))}
+        for t in (T_BELIEFS, T_CMD, T_MARKERS):
             ros.wait_for(lambda t=t: ros.node.count_publishers(t) >= 1, 30, f"a publisher on {t}")
         ros.wait_for(lambda: ros.node.count_subscribers(T_SCENE) >= 3, 30, "the scene readers")
         summary = tmp / "summary.json"
@@ -198,3 +205,37 @@ def test_one_belief_per_observed_track_and_a_command_per_step(street_run):
     print(f"street over DDS: {len(keys)} steps in {len(f)} episodes, {shield} shield overrides, "
           f"{unseen_kept} kept beliefs of unseen tracks")
     assert shield > 0, "the random test car must have needed the shield"
+
+
+def test_markers_show_the_scene_and_the_shield(street_run):
+    r = street_run
+    arrays = r[T_MARKERS]
+    # At most one per markers.period_ms (100 ms); lock-step runs far faster.
+    assert 0 < len(arrays) < len(r[T_SCENE]) / 2, (len(arrays), len(r[T_SCENE]))
+    actions = {ControlCommand.ACCELERATE: "ACCELERATE", ControlCommand.CRUISE: "CRUISE", ControlCommand.BRAKE: "BRAKE"}
+    phantom_counts = []
+    for a in arrays:
+        first, rest = a.markers[0], a.markers[1:]
+        assert first.action == Marker.DELETEALL
+        assert all(m.header.frame_id == "road" for m in a.markers)
+        by_ns = {}
+        for m in rest:
+            by_ns.setdefault(m.ns, []).append(m)
+        count = {ns: len(ms) for ns, ms in by_ns.items()}
+        assert count["ego"] == count["command"] == count["occluders"] == count["stop_point"] == count["road"] == 1, count
+        assert sorted(m.id for m in by_ns["pedestrians"]) == [0, 1, 2]
+        assert sorted(m.id for m in by_ns["beliefs"]) == [0, 1, 2]
+        assert all(m.text.startswith(f"#{m.id} ") for m in by_ns["beliefs"])
+        van = by_ns["occluders"][0]
+        assert (van.pose.position.x, van.scale.x) == pytest.approx((26.25, 5.5))
+        # The car is coloured by the command its text names.
+        text = by_ns["command"][0].text
+        assert text.split(" ")[0] in actions.values(), text
+        brake = text.startswith("BRAKE")
+        ego = by_ns["ego"][0].color
+        assert (ego.r > 0.7 and ego.g < 0.1) == brake, (text, ego)
+        assert count.get("conflict_zones", 0) == count.get("reach", 0)
+        assert count.get("phantom_zones", 0) == count.get("phantoms", 0)
+        phantom_counts.append(count.get("phantoms", 0))
+    # Phantoms while the van hides the crossing behind it, none once the car is past.
+    assert max(phantom_counts) > 0 and min(phantom_counts) == 0, phantom_counts

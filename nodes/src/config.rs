@@ -546,6 +546,27 @@ impl SafetyParams {
     }
 }
 
+/// `markers.*` parameters of `lkmrl-policy`: the scene and the decision as
+/// a `visualization_msgs/MarkerArray` on `markers` (RViz, Foxglove).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct MarkerParams {
+    /// Publish the markers (on scenes; off: no publisher is created).
+    pub enabled: bool,
+    /// At most one array per this many ms (the scene of a decided step
+    /// comes every 50 ms; viewers need far less).
+    pub period_ms: u64,
+}
+
+impl Default for MarkerParams {
+    fn default() -> Self {
+        Self {
+            enabled: true,
+            period_ms: 100,
+        }
+    }
+}
+
 /// `rule.*` parameters of `lkmrl-policy` (used with `base_policy: rule`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -612,6 +633,7 @@ pub struct PolicyParams {
     pub cola: ColaParams,
     pub safety: SafetyParams,
     pub rule: RuleParams,
+    pub markers: MarkerParams,
     pub diagnostics: PolicyDiagnosticsParams,
 }
 
@@ -633,6 +655,7 @@ impl Default for PolicyParams {
             cola: ColaParams::default(),
             safety: SafetyParams::default(),
             rule: RuleParams::default(),
+            markers: MarkerParams::default(),
             diagnostics: PolicyDiagnosticsParams::default(),
         }
     }
@@ -669,6 +692,9 @@ impl Validate for PolicyParams {
         if let Some(shield) = self.safety.shield() {
             let scenario = lkmrl_sim::ScenarioConfig::default();
             lkmrl_agent::Shield::new(&scenario, shield).map_err(|e| e.to_string())?;
+        }
+        if self.markers.period_ms == 0 {
+            return Err("markers.period_ms must be at least 1".into());
         }
         positive("rule.target_speed", self.rule.target_speed as f64)?;
         if !(self.rule.margin_m.is_finite() && self.rule.margin_m >= 0.0) {

@@ -16,7 +16,8 @@
 //!   [`report`]: the simulator's episode lines and summary;
 //! - [`lifecycle`]: the managed-node state machine without DDS, and
 //!   [`managed`]: its lifecycle services and `transition_event` topic;
-//! - [`diagnostics`]: what each node reports on `/diagnostics`, without DDS.
+//! - [`diagnostics`]: what each node reports on `/diagnostics`, without DDS;
+//! - [`markers`]: the scene and the decision as a MarkerArray (RViz, Foxglove).
 //!
 //! The binaries `lkmrl-simulator`, `lkmrl-inference` and `lkmrl-policy` are
 //! thin async loops over these; see `docs/nodes.md`.
@@ -28,6 +29,7 @@ pub mod inference_core;
 pub mod lifecycle;
 pub mod logging;
 pub mod managed;
+pub mod markers;
 pub mod models;
 pub mod newest_first;
 pub mod params;

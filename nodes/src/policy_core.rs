@@ -377,6 +377,21 @@ impl PolicyCore {
         }
     }
 
+    /// The view of the newest scene (its tracker's), e.g. for drawing what
+    /// the shield keeps clear of in it.
+    pub fn scene_view(&self) -> &SceneView {
+        self.tracker.view()
+    }
+
+    /// The newest stored belief of `track`: its most likely hypothesis and
+    /// that one's probability.
+    pub fn track_label(&self, track: u32) -> Option<(&str, f32)> {
+        let stored = self.track_beliefs.as_ref()?;
+        let (_, probs) = stored.tracks.iter().find(|(t, _)| *t == track)?;
+        let (i, p) = probs.iter().enumerate().max_by(|a, b| a.1.total_cmp(b.1))?;
+        Some((self.hypotheses.get(i)?.as_str(), *p))
+    }
+
     pub fn hypotheses(&self) -> &[String] {
         &self.hypotheses
     }

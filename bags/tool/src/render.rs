@@ -345,24 +345,21 @@ const PHANTOM: RGBColor = RGBColor(150, 60, 200);
 const HIDDEN: RGBColor = RGBColor(110, 110, 110);
 const NO_BELIEF: RGBColor = RGBColor(160, 160, 160);
 
+/// A colour of the policy node's markers (`lkmrl_nodes::markers`), so that
+/// the GIF and RViz / Foxglove agree.
+fn plot_color(c: lkmrl_msgs::std_msgs::ColorRGBA) -> RGBColor {
+    let byte = |v: f32| (v.clamp(0.0, 1.0) * 255.0).round() as u8;
+    RGBColor(byte(c.r), byte(c.g), byte(c.b))
+}
+
 /// The colour of a pedestrian type (a hypothesis name).
-pub fn type_color(hypothesis: &str) -> RGBColor {
-    match hypothesis {
-        "level0_type1" => RGBColor(31, 119, 180),
-        "level0_type2" => RGBColor(44, 160, 44),
-        "level0_type3" => RGBColor(23, 190, 207),
-        "level1" => RGBColor(214, 39, 40),
-        _ => RGBColor(140, 86, 75),
-    }
+fn type_color(hypothesis: &str) -> RGBColor {
+    plot_color(lkmrl_nodes::markers::type_color(hypothesis))
 }
 
 /// The colour of a command.
 fn action_color(action: Action) -> RGBColor {
-    match action {
-        Action::Accelerate => RGBColor(0, 150, 60),
-        Action::Cruise => RGBColor(220, 170, 0),
-        Action::Decelerate => RGBColor(200, 0, 0),
-    }
+    plot_color(lkmrl_nodes::markers::action_color(Some(action)))
 }
 
 /// A track's belief as drawn: most likely type and its probability.

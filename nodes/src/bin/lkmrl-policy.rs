@@ -20,6 +20,7 @@
 use clap::Parser;
 use futures::{FutureExt, StreamExt};
 use lkmrl_agent::{Override, ShieldReason};
+use lkmrl_msgs::visualization_msgs::MarkerArray;
 use lkmrl_msgs::{ControlCommand, Observation, PedestrianBelief, PedestrianBeliefArray, Scene};
 use lkmrl_nodes::cli::{args_os, CommonArgs};
 use lkmrl_nodes::config::{PolicyParams, POLICY_NODE};
@@ -28,6 +29,7 @@ use lkmrl_nodes::diagnostics::PolicyDiagnostics as Reporter;
 use lkmrl_nodes::lifecycle::{self, Managed};
 use lkmrl_nodes::logging::LogBudget;
 use lkmrl_nodes::managed::{LifecycleServer, ManagedNode};
+use lkmrl_nodes::markers::{self, ShieldPicture, TrackLabel};
 use lkmrl_nodes::newest_first::{NewestFirst, Turn};
 use lkmrl_nodes::policy_core::{self, PolicyCore, PolicyDecision, PolicyEvent, Source};
 use lkmrl_nodes::runtime::{self, Startup};
@@ -42,13 +44,13 @@ const PROGRAM: &str = "lkmrl-policy";
 /// LK-MRL policy node: level-k car policy with COLA online adaptation.
 ///
 /// Subscribes `observation`, `pedestrian_belief`, `scene` and
-/// `pedestrian_beliefs`, publishes `control_command` (all relative to
-/// --namespace). Parameters (see config/nodes.yaml, `--print-params`):
+/// `pedestrian_beliefs`, publishes `control_command` and `markers` (a
+/// visualization_msgs/MarkerArray; all relative to --namespace). Parameters (see config/nodes.yaml, `--print-params`):
 /// base_policy, base_policy_model, action_selection, combination, seed, hypotheses, belief_timeout_ms,
 /// max_belief_lag_steps, belief_wait_ms, scenario_file, qos_depth,
 /// autostart, cola.{enabled, alpha, window_length, draws, mix_rule, seed,
 /// gradient_buffer}, safety.{enabled, latency_steps, margin_m, tolerance},
-/// rule.{target_speed, margin_m}, diagnostics.{period_s, hardware_id,
+/// rule.{target_speed, margin_m}, markers.{enabled, period_ms}, diagnostics.{period_s, hardware_id,
 /// belief_stale_warn_ms, deadline_ms, latency_p99_warn_ms}. Lifecycle
 /// services under the node's name (change_state, get_state, ...).
 #[derive(Debug, Parser)]
@@ -126,6 +128,58 @@ struct Loop {
     last_episode: Option<u32>,
     /// Bad input is logged, but a flood of it only at this rate.
     bad_input: LogBudget,
+    /// The last command sent (for the markers; kept only with them on).
+    last_command: Option<ControlCommand>,
+}
+
+/// The `markers` publisher (parameters `markers.*`): on a decided scene, at
+/// most one array per period, after the command went out.
+struct Markers {
+    publisher: ros2_client::Publisher<MarkerArray>,
+    period: Duration,
+    last: Option<Instant>,
+    array: MarkerArray,
+}
+
+impl Markers {
+    async fn publish(
+        &mut self,
+        core: &PolicyCore,
+        scene: &Scene,
+        command: Option<&ControlCommand>,
+    ) {
+        let now = Instant::now();
+        if self
+            .last
+            .is_some_and(|t| now.duration_since(t) < self.period)
+        {
+            return;
+        }
+        self.last = Some(now);
+        let command = command.filter(|c| c.episode_id == scene.episode_id && c.step == scene.step);
+        let mut reach = lkmrl_sim::ReachSet::new();
+        let shield = core.controller().shield();
+        // An assumption violation leaves no reach to draw (the command says why).
+        let drawn = shield.is_some_and(|s| s.reach(core.scene_view(), &mut reach).is_ok());
+        let picture = shield.filter(|_| drawn).map(|shield| ShieldPicture {
+            shield,
+            reach: &reach,
+        });
+        markers::scene_markers(
+            scene,
+            picture.as_ref(),
+            |track| {
+                core.track_label(track)
+                    .map(|(most_likely, probability)| TrackLabel {
+                        most_likely,
+                        probability,
+                    })
+            },
+            command,
+            &mut self.array,
+        );
+        ros::publish_to(&self.publisher, "markers", std::mem::take(&mut self.array)).await;
+    }
 }
 
 impl Loop {
@@ -157,6 +211,9 @@ impl Loop {
         }
         cmd.decision_latency_us = received.elapsed().as_secs_f32() * 1e6;
         let latency_us = f64::from(cmd.decision_latency_us);
+        if let Some(last) = &mut self.last_command {
+            last.clone_from(&cmd);
+        }
         if !ros::publish(cmd_pub, LkTopic::ControlCommand, cmd).await {
             reporter.load.record_unpublished();
         }
@@ -208,6 +265,20 @@ fn run(startup: Startup<PolicyParams>) -> anyhow::Result<()> {
     let beliefs_sub =
         ros::create_subscription::<PedestrianBeliefArray>(node, LkTopic::PedestrianBeliefs, depth)?;
     let cmd_pub = ros::create_publisher::<ControlCommand>(node, LkTopic::ControlCommand, depth)?;
+    let mut markers = match p.markers.enabled {
+        true => Some(Markers {
+            publisher: ros::create_named_publisher::<MarkerArray>(
+                node,
+                &startup.namespace,
+                "markers",
+                depth,
+            )?,
+            period: Duration::from_millis(p.markers.period_ms),
+            last: None,
+            array: MarkerArray::default(),
+        }),
+        false => None,
+    };
     let lifecycle = LifecycleServer::create(node, &startup.fqn, "commands")?;
     let reporter = PolicyDiagnostics::new(&startup.fqn, &p.diagnostics);
     let mut mn = ManagedNode::create(node, &lifecycle, managed, reporter, p.autostart)?;
@@ -233,6 +304,7 @@ fn run(startup: Startup<PolicyParams>) -> anyhow::Result<()> {
             decisions: 0,
             last_episode: None,
             bad_input: LogBudget::per_second(5),
+            last_command: markers.as_ref().map(|_| ControlCommand::default()),
         };
         let mut waiting = NewestFirst::default();
         loop {
@@ -322,6 +394,10 @@ fn run(startup: Startup<PolicyParams>) -> anyhow::Result<()> {
                     if let Some(decision) = answer.decision() {
                         let cmd = decision.to_scene_command(&scene);
                         lp.send(core, &mut mn.reporter, cmd_pub, decision, cmd, received).await;
+                    }
+                    // A scene of a step decided from its observation too.
+                    if let Some(m) = markers.as_mut() {
+                        m.publish(core, &scene, lp.last_command.as_ref()).await;
                     }
                 }
                 r = beliefs.select_next_some() => match mn.managed.core_mut() {
