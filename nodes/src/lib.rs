@@ -20,6 +20,7 @@
 //! - [`diagnostics`]: what each node reports on `/diagnostics`, without DDS;
 //! - [`bridge_core`]: the vehicle bridge (Odometry and object lists in,
 //!   Control / AckermannDriveStamped out) without DDS.
+//! - [`markers`]: the scene and the decision as a MarkerArray (RViz, Foxglove).
 //!
 //! The binaries `lkmrl-simulator`, `lkmrl-inference`, `lkmrl-policy` and
 //! `lkmrl-vehicle-bridge` are thin async loops over these; see
@@ -33,6 +34,7 @@ pub mod inference_core;
 pub mod lifecycle;
 pub mod logging;
 pub mod managed;
+pub mod markers;
 pub mod models;
 pub mod newest_first;
 pub mod params;
