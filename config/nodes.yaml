@@ -16,6 +16,10 @@
     qos_depth: 10
     # Scenario YAML in the sim crate's format; empty = the SPEC defaults.
     scenario_file: ""
+    # A protocol run (docs/protocol.md): a car test speed of scenario_file's
+    # `test:` section, km/h; every node then uses the scene of that speed
+    # (the scene lkmrl-train protocol drives). 0 = not a protocol run.
+    test_speed_kmh: 0.0
 
 simulator:
   ros__parameters:
@@ -107,7 +111,10 @@ inference:
 policy:
   ros__parameters:
     # network: the learned base_policy_model (with COLA if cola.enabled);
-    # rule: the rule car (rule.target_speed within the braking envelope).
+    # rule: the rule car (rule.target_speed within the braking envelope);
+    # autoware: the Autoware-style crosswalk car (autoware.target_speed).
+    # In a protocol run (test_speed_kmh > 0) both scripted cars hold the
+    # test speed instead of their target_speed.
     base_policy: network
     # Base car policy model: models/level1_car (level-1) or models/level2_car
     # (then use cola.gradient_buffer models/cola_buffer_level2.safetensors).
@@ -180,6 +187,11 @@ policy:
       target_speed: 13.9
       # Margin of its own braking envelope, m.
       margin_m: 0.05
+    # The Autoware-style car (base_policy: autoware; its other settings are
+    # the named constants of sim/src/autoware_car.rs, docs/protocol.md).
+    autoware:
+      # Speed when nothing is in the way (the map's speed limit), m/s.
+      target_speed: 13.9
     # /diagnostics (docs/nodes.md lists every status and key): lifecycle,
     # models, belief, safety shield, deadlines, decision latency, cola.
     diagnostics:

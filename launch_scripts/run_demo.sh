@@ -11,6 +11,11 @@
 # nodes on the scene / pedestrian_beliefs topics, and a summary of both
 # blocks (episodes, collisions, arrivals, mean time to destination).
 # Every command passes the runtime safety shield (docs/safety.md).
+# With --protocol, instead: the standard pedestrian test protocol
+# (scenarios/*.yaml, docs/protocol.md) through the same nodes, one node-suite
+# run per car, test and speed (the simulator plays the test's scene at that
+# speed, then the empty road), printed per test and speed with the columns
+# of `lkmrl-train protocol`.
 #
 # DDS stays on this machine: loopback-only participants on a domain id of
 # the demo's own, and, when the user may create network namespaces (root),
@@ -35,6 +40,20 @@
 #                          and gives every node its enclave (docs/security.md)
 #   --test-models          use seeded random test models even if trained ones exist
 #   --no-build             skip `cargo build --release`
+#   --protocol             run the protocol (below) instead of the two blocks
+#   --protocol-all         every test speed of every file (default: each
+#                          file's lowest, middle and highest speed)
+#   --protocol-cars LIST   comma separated, of rule, autoware, level1, level2
+#                          (default rule,autoware)
+#   --protocol-scenario F  only this scenario file (repeatable)
+#   --protocol-speeds LIST only these test speeds, km/h (comma separated;
+#                          each file runs those on its grid)
+#   --protocol-repeats N   runs per speed of a learned car (default 1; the
+#                          scripted cars are deterministic and run once)
+#   --protocol-seed N      run r is seeded derive_seed(N, r) (default 2024,
+#                          lkmrl-train protocol's --eval-seed)
+#   --protocol-json PATH   also write every run's records as JSON
+#   --out DIR              parameter files, logs and summaries (default target/demo)
 set -euo pipefail
 source "$(dirname "${BASH_SOURCE[0]}")/common.sh"
 cd "$LKMRL_ROOT"
@@ -54,6 +73,15 @@ record_bag=""
 force_test_models=0
 build=1
 secure=0
+protocol=0
+protocol_all=0
+protocol_cars=rule,autoware
+protocol_files=()
+protocol_speeds=""
+protocol_repeats=1
+protocol_seed=2024
+protocol_json=""
+out=target/demo
 orig_args=("$@")
 while [[ $# -gt 0 ]]; do
     case "$1" in
@@ -78,13 +106,38 @@ while [[ $# -gt 0 ]]; do
         --test-models) force_test_models=1; shift ;;
         --secure) secure=1; shift ;;
         --no-build) build=0; shift ;;
-        -h|--help) sed -n '2,38p' "$0" | sed 's/^# \{0,1\}//'; exit 0 ;;
+        --protocol) protocol=1; shift ;;
+        --protocol-all) protocol_all=1; shift ;;
+        --protocol-cars) protocol_cars="$2"; shift 2 ;;
+        --protocol-scenario) protocol_files+=("$2"); shift 2 ;;
+        --protocol-speeds) protocol_speeds="$2"; shift 2 ;;
+        --protocol-repeats) protocol_repeats="$2"; shift 2 ;;
+        --protocol-seed) protocol_seed="$2"; shift 2 ;;
+        --protocol-json) protocol_json="$2"; shift 2 ;;
+        --out) out="$2"; shift 2 ;;
+        -h|--help) sed -n '2,58p' "$0" | sed 's/^# \{0,1\}//'; exit 0 ;;
         *) echo "run_demo.sh: unknown option $1 (see --help)" >&2; exit 2 ;;
     esac
 done
 [[ "$level" == 1 || "$level" == 2 ]] || { echo "run_demo.sh: --level must be 1 or 2" >&2; exit 2; }
 [[ "$scene_episodes" =~ ^[0-9]+$ ]] || { echo "run_demo.sh: --scene-episodes must be a whole number" >&2; exit 2; }
 [[ "$scene_episodes" == 0 || -f "$scene_file" ]] || { echo "run_demo.sh: --scene $scene_file does not exist" >&2; exit 2; }
+if [[ $protocol == 1 ]]; then
+    [[ "$protocol_repeats" =~ ^[1-9][0-9]*$ ]] || { echo "run_demo.sh: --protocol-repeats must be a positive whole number" >&2; exit 2; }
+    [[ "$protocol_seed" =~ ^[0-9]+$ ]] || { echo "run_demo.sh: --protocol-seed must be a whole number" >&2; exit 2; }
+    for c in ${protocol_cars//,/ }; do
+        case "$c" in
+            rule|autoware|level1|level2) ;;
+            *) echo "run_demo.sh: --protocol-cars: unknown car $c (known: rule, autoware, level1, level2)" >&2; exit 2 ;;
+        esac
+    done
+    [[ ${#protocol_files[@]} -gt 0 ]] || protocol_files=(scenarios/*.yaml)
+    for f in "${protocol_files[@]}"; do
+        [[ -f "$f" ]] || { echo "run_demo.sh: --protocol-scenario $f does not exist" >&2; exit 2; }
+    done
+    # The learned cars read both cars' models (checked below).
+    [[ ",$protocol_cars," == *",level2,"* ]] && level=2
+fi
 # Each car has its own COLA buffer and the α validated for it
 # (docs/results/mode1.md, mode2.md).
 if [[ "$level" == 2 ]]; then
@@ -128,8 +181,117 @@ if [[ -z "${LKMRL_DEMO_INNER:-}" ]] && unshare -n true 2>/dev/null; then
     exit $?
 fi
 
-out=target/demo
 mkdir -p "$out/logs" "$(dirname "$summary")"
+
+# ---- the protocol (--protocol): one node-suite run per car, test and speed ----
+if [[ $protocol == 1 ]]; then
+    pdir="$out/protocol"
+    rm -rf "$pdir"
+    mkdir -p "$pdir/logs"
+    # A file's test speeds: all of them, the ones asked for, or its lowest,
+    # middle and highest.
+    file_speeds() {
+        local all
+        all=$(sed -n 's/^ *speeds_kmh: *\[\(.*\)\]/\1/p' "$1" | tr -d ' ')
+        if [[ -n "$protocol_speeds" ]]; then
+            local v
+            for v in ${protocol_speeds//,/ }; do
+                [[ ",$all," == *",$v,"* ]] && printf '%s ' "$v"
+            done
+            echo
+        elif [[ $protocol_all == 1 ]]; then
+            echo "${all//,/ }"
+        else
+            local a=(${all//,/ })
+            local n=${#a[@]}
+            printf '%s\n' "${a[0]}" "${a[$((n / 2))]}" "${a[$((n - 1))]}" | uniq | tr '\n' ' '
+        fi
+    }
+    car_params() { # car -> the policy's parameters of that car
+        case "$1" in
+            rule) echo "    base_policy: rule" ;;
+            autoware) echo "    base_policy: autoware" ;;
+            level1) printf '    base_policy: network\n    base_policy_model: %s\n    cola:\n      enabled: true\n      alpha: 0.01\n      gradient_buffer: %s\n' \
+                "$models/level1_car" "$models/cola_buffer.safetensors" ;;
+            level2) printf '    base_policy: network\n    base_policy_model: %s\n    cola:\n      enabled: false\n' "$models/level2_car" ;;
+        esac
+    }
+    log "protocol through the node suite: cars $protocol_cars, safety shield $shield, models $models, domain $domain"
+    rc=0
+    for f in "${protocol_files[@]}"; do
+        stem=$(basename "$f" .yaml)
+        for v in $(file_speeds "$f"); do
+            for c in ${protocol_cars//,/ }; do
+                runs=1
+                [[ $c == level1 || $c == level2 ]] && runs=$protocol_repeats
+                run="${stem}_${v}_${c}"
+                {
+                    echo "# Written by launch_scripts/run_demo.sh --protocol ($f at $v km/h, car $c)."
+                    echo "/**:"
+                    echo "  ros__parameters:"
+                    echo "    scenario_file: $f"
+                    echo "    test_speed_kmh: $v"
+                    echo "simulator:"
+                    echo "  ros__parameters:"
+                    echo "    episodes: $((2 * runs))"
+                    echo "    seed: $protocol_seed"
+                    echo "    level1_pedestrian_model: $models/level1_pedestrian"
+                    echo "    status_period_steps: 0"
+                    echo "inference:"
+                    echo "  ros__parameters:"
+                    echo "    level1_pedestrian_model: $models/level1_pedestrian"
+                    echo "policy:"
+                    echo "  ros__parameters:"
+                    car_params "$c"
+                    echo "    action_selection: $selection"
+                    echo "    safety:"
+                    echo "      enabled: $shield"
+                } >"$pdir/$run.yaml"
+                "$LKMRL_ROOT/launch_scripts/run_nodes.sh" --params-file config/nodes.yaml \
+                    --params-file "$pdir/$run.yaml" --domain-id "$domain" --loopback-only \
+                    --log-dir "$pdir/logs/$run" --quiet-core --sim-arg --summary-json \
+                    --sim-arg "$pdir/$run.json" >"$pdir/logs/$run.out" 2>&1 || {
+                    rc=$?
+                    log "protocol run $run failed (exit $rc); its output: $pdir/logs/$run.out"
+                    break 3
+                }
+                echo "  $run done"
+            done
+        done
+    done
+    python3 - "$pdir" "${protocol_json:-}" <<'PY'
+import glob, json, os, sys
+
+pdir, out = sys.argv[1], sys.argv[2]
+cars = {"rule": "rule car", "autoware": "Autoware-style car", "level1": "level-1 car + COLA", "level2": "level-2 car"}
+rows = []
+for path in sorted(glob.glob(os.path.join(pdir, "*.json"))):
+    stem, speed, car = os.path.basename(path)[:-5].rsplit("_", 2)
+    episodes = json.load(open(path))["episodes"]
+    tests = [e for e in episodes if e["pedestrian_model"] != "empty_road"]
+    empty = [e for e in episodes if e["pedestrian_model"] == "empty_road"]
+    rows.append({"scenario": stem, "speed_kmh": float(speed), "car": car, "tests": tests, "empty_road": empty})
+rows.sort(key=lambda r: (r["scenario"], r["speed_kmh"], list(cars).index(r["car"])))
+print(f"\n{'test':<18} {'km/h':>5}  {'car':<20} {'avoided':>7} {'impact':>7} {'reduct.':>7} {'min clr':>8} {'time lost':>9} {'overrides':>9}")
+for r in rows:
+    t = r["tests"]
+    avoided = sum(e["outcome"] != "collision" for e in t)
+    impact = max([e.get("impact_speed_kmh") or 0.0 for e in t], default=0.0)
+    clearance = min(e.get("min_clearance", float("inf")) for e in t)
+    # As lkmrl-train protocol: the mean over runs that arrived on both roads.
+    lost = [a["time_to_destination"] - b["time_to_destination"] for a, b in zip(t, r["empty_road"])
+            if a["time_to_destination"] is not None and b["time_to_destination"] is not None]
+    timeouts = sum(e["outcome"] == "timeout" for e in t)
+    lost = "timeout" if not lost else f"{sum(lost) / len(lost):.2f} s" + (f" ({timeouts} timeout)" if timeouts else "")
+    overrides = sum(e["shield_overrides"] for e in t) / max(len(t), 1)
+    print(f"{r['scenario']:<18} {r['speed_kmh']:>5g}  {cars[r['car']]:<20} {avoided:>3}/{len(t):<3} {impact:>7.1f} "
+          f"{r['speed_kmh'] - impact:>7.1f} {clearance:>6.2f} m {lost:>9} {overrides:>9.1f}")
+if out:
+    json.dump(rows, open(out, "w"), indent=1)
+PY
+    log "protocol node-suite runs: $pdir (parameter files, summaries, logs)"
+    exit $rc
+fi
 episodes=$((per_type * 4))
 overlay="$out/params.yaml"
 cat >"$overlay" <<YAML

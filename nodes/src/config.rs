@@ -285,6 +285,11 @@ pub struct SimulatorParams {
     pub level1_pedestrian_model: String,
     /// Scenario YAML (sim crate format); empty = the SPEC defaults.
     pub scenario_file: String,
+    /// A protocol run (docs/protocol.md): the car test speed, km/h, of the
+    /// scenario file's `test:` section (0 = not a protocol run). Episodes
+    /// then come in pairs on the seeds `derive_seed(seed, r)`: the test at
+    /// that speed, then the same road empty (the time-lost reference).
+    pub test_speed_kmh: f32,
     /// History depth of every topic.
     pub qos_depth: usize,
     /// Observation subscribers to wait for before the first episode
@@ -328,6 +333,7 @@ impl Default for SimulatorParams {
             default_action: DefaultAction::Brake,
             level1_pedestrian_model: DEFAULT_LEVEL1_PEDESTRIAN.into(),
             scenario_file: String::new(),
+            test_speed_kmh: 0.0,
             qos_depth: DEFAULT_QOS_DEPTH,
             wait_for_subscribers: 2,
             wait_for_command_publisher: true,
@@ -372,6 +378,14 @@ impl Validate for SimulatorParams {
                 self.start_timeout_s
             ));
         }
+        test_speed(self.test_speed_kmh)?;
+        if self.test_speed_kmh > 0.0 && (self.episodes == 0 || self.episodes % 2 != 0) {
+            return Err(format!(
+                "episodes must be even and at least 2 in a protocol run (test_speed_kmh {}: \
+                 each run is the test and its empty road), got {}",
+                self.test_speed_kmh, self.episodes
+            ));
+        }
         self.diagnostics.validate()
     }
 }
@@ -395,6 +409,8 @@ pub struct InferenceParams {
     /// Scenario YAML (level-0 type parameters, the road scenes are checked
     /// against); empty = the SPEC defaults.
     pub scenario_file: String,
+    /// A protocol run: the test speed of `scenario_file`, km/h (0 = none).
+    pub test_speed_kmh: f32,
     pub qos_depth: usize,
     /// Configure and activate at start (as Nav2's lifecycle manager would);
     /// false: start unconfigured and wait for `change_state`.
@@ -411,6 +427,7 @@ impl Default for InferenceParams {
             floor: 1e-4,
             tracks: lkmrl_agent::TrackConfig::default(),
             scenario_file: String::new(),
+            test_speed_kmh: 0.0,
             qos_depth: DEFAULT_QOS_DEPTH,
             autostart: true,
             diagnostics: DiagnosticsParams::default(),
@@ -445,7 +462,20 @@ impl Validate for InferenceParams {
         if self.qos_depth == 0 {
             return Err("qos_depth must be at least 1".into());
         }
+        test_speed(self.test_speed_kmh)?;
         self.diagnostics.validate()
+    }
+}
+
+/// `test_speed_kmh` of every node: 0 (no protocol run) or a positive speed
+/// (whether the scenario file has it is checked when the file is loaded).
+fn test_speed(kmh: f32) -> Result<(), String> {
+    if kmh.is_finite() && kmh >= 0.0 {
+        Ok(())
+    } else {
+        Err(format!(
+            "test_speed_kmh must be 0 (no protocol run) or a test speed of the scenario file, got {kmh}"
+        ))
     }
 }
 
@@ -498,6 +528,9 @@ pub enum BasePolicy {
     Network,
     /// The rule car: `rule.target_speed` within the braking envelope.
     Rule,
+    /// The Autoware-style crosswalk car (`lkmrl_sim::AutowareStyleCar`,
+    /// docs/protocol.md): `autoware.target_speed`.
+    Autoware,
 }
 
 /// `safety.*` parameters of `lkmrl-policy`: the runtime safety shield.
@@ -575,11 +608,39 @@ impl RuleParams {
     }
 }
 
+/// `autoware.*` parameters of `lkmrl-policy` (with `base_policy:
+/// autoware`); the car's other settings are the named constants of
+/// `sim/src/autoware_car.rs`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct AutowareParams {
+    /// Speed when nothing is in the way (the map's speed limit), m/s.
+    pub target_speed: f32,
+}
+
+impl Default for AutowareParams {
+    fn default() -> Self {
+        Self {
+            target_speed: lkmrl_sim::AutowareStyleConfig::default().target_speed,
+        }
+    }
+}
+
+impl AutowareParams {
+    pub fn config(&self) -> lkmrl_sim::AutowareStyleConfig {
+        lkmrl_sim::AutowareStyleConfig {
+            target_speed: self.target_speed,
+            ..lkmrl_sim::AutowareStyleConfig::default()
+        }
+    }
+}
+
 /// Parameters of `lkmrl-policy`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct PolicyParams {
-    /// `network` (the model below, with COLA if enabled) or `rule`.
+    /// `network` (the model below, with COLA if enabled), `rule` or
+    /// `autoware`.
     pub base_policy: BasePolicy,
     /// Base car policy model: `models/level1_car` or `models/level2_car`.
     pub base_policy_model: String,
@@ -605,6 +666,10 @@ pub struct PolicyParams {
     pub belief_wait_ms: u64,
     /// Scenario YAML (observation ranges of the safety gate); empty = SPEC defaults.
     pub scenario_file: String,
+    /// A protocol run: the test speed of `scenario_file`, km/h (0 = none);
+    /// the rule and Autoware-style cars then hold the test speed (as in
+    /// `lkmrl-train protocol`) instead of their `target_speed`.
+    pub test_speed_kmh: f32,
     pub qos_depth: usize,
     /// Configure and activate at start (as Nav2's lifecycle manager would);
     /// false: start unconfigured and wait for `change_state`.
@@ -612,6 +677,7 @@ pub struct PolicyParams {
     pub cola: ColaParams,
     pub safety: SafetyParams,
     pub rule: RuleParams,
+    pub autoware: AutowareParams,
     pub diagnostics: PolicyDiagnosticsParams,
 }
 
@@ -628,11 +694,13 @@ impl Default for PolicyParams {
             max_belief_lag_steps: 10,
             belief_wait_ms: 5,
             scenario_file: String::new(),
+            test_speed_kmh: 0.0,
             qos_depth: DEFAULT_QOS_DEPTH,
             autostart: true,
             cola: ColaParams::default(),
             safety: SafetyParams::default(),
             rule: RuleParams::default(),
+            autoware: AutowareParams::default(),
             diagnostics: PolicyDiagnosticsParams::default(),
         }
     }
@@ -671,6 +739,8 @@ impl Validate for PolicyParams {
             lkmrl_agent::Shield::new(&scenario, shield).map_err(|e| e.to_string())?;
         }
         positive("rule.target_speed", self.rule.target_speed as f64)?;
+        positive("autoware.target_speed", self.autoware.target_speed as f64)?;
+        test_speed(self.test_speed_kmh)?;
         if !(self.rule.margin_m.is_finite() && self.rule.margin_m >= 0.0) {
             return Err(format!(
                 "rule.margin_m must be >= 0, got {}",

@@ -401,7 +401,7 @@ impl InferenceCore {
 /// pedestrian model when `level1` is a hypothesis). Bag playback builds its
 /// replayed belief with this too.
 pub fn build(p: &InferenceParams) -> anyhow::Result<InferenceCore> {
-    let scenario = models::load_scenario(&p.scenario_file)?;
+    let scenario = models::load_node_scenario(&p.scenario_file, p.test_speed_kmh)?;
     let level1 = if p.hypotheses.contains(&PedModel::Level1) {
         let (net, meta) = models::load_level1_pedestrian(&p.level1_pedestrian_model)?;
         tracing::info!(

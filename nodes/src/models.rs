@@ -61,6 +61,26 @@ pub fn load_scenario(path: &str) -> anyhow::Result<ScenarioConfig> {
     ScenarioConfig::from_file(Path::new(path)).map_err(|e| anyhow::anyhow!("{e}"))
 }
 
+/// The scenario of a node: [`load_scenario`], or with `test_speed_kmh` > 0
+/// (a protocol run, docs/protocol.md) the scene of that test speed of the
+/// file's `test:` section — the same scene `lkmrl-train protocol` drives
+/// (`ScenarioConfig::at_test_speed`). A file without a test section or a
+/// speed not on its grid is refused, naming the file and the field.
+pub fn load_node_scenario(path: &str, test_speed_kmh: f32) -> anyhow::Result<ScenarioConfig> {
+    let scenario = load_scenario(path)?;
+    if test_speed_kmh == 0.0 {
+        return Ok(scenario);
+    }
+    anyhow::ensure!(
+        !path.trim().is_empty(),
+        "test_speed_kmh is {test_speed_kmh}, but no scenario_file names the protocol test \
+         (e.g. scenarios/cpna-25.yaml)"
+    );
+    scenario
+        .at_test_speed(test_speed_kmh)
+        .map_err(|e| anyhow::anyhow!("{}", e.in_file(path)))
+}
+
 /// SHA-256 of a file's content, lower-case hex.
 pub fn sha256_file(path: &Path) -> std::io::Result<String> {
     let mut file = std::fs::File::open(path)?;

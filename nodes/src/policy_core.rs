@@ -28,7 +28,7 @@ use lkmrl_msgs::{
     ControlCommand, Header, Observation as ObservationMsg, PedestrianBelief, PedestrianBeliefArray,
     Scene as SceneMsg,
 };
-use lkmrl_sim::{Action, RuleCar, SceneSnapshot, SceneTracker, SceneView};
+use lkmrl_sim::{Action, AutowareStyleCar, RuleCar, SceneSnapshot, SceneTracker, SceneView};
 use std::time::Duration;
 
 /// Settings of [`PolicyCore`] besides the controller.
@@ -933,14 +933,28 @@ impl PolicyCore {
 /// and the COLA buffer (every failure names the file), builds the shield.
 /// Bag playback builds its replay with this too.
 pub fn build(p: &PolicyParams) -> anyhow::Result<PolicyCore> {
-    let scenario = models::load_scenario(&p.scenario_file)?;
+    let scenario = models::load_node_scenario(&p.scenario_file, p.test_speed_kmh)?;
+    // A protocol run: the scripted cars hold the test speed, as the
+    // offline runner sets them (`lkmrl-train protocol`, docs/protocol.md).
+    let test_speed = (p.test_speed_kmh > 0.0).then(|| p.test_speed_kmh / 3.6);
+    if p.base_policy != BasePolicy::Network && p.cola.enabled {
+        tracing::info!("COLA does not apply to a scripted car; ignored");
+    }
     let policy = match p.base_policy {
         BasePolicy::Rule => {
-            tracing::info!("base policy: rule car, target {} m/s", p.rule.target_speed);
-            if p.cola.enabled {
-                tracing::info!("COLA does not apply to the rule car; ignored");
-            }
-            CarPolicy::Scripted(Box::new(RuleCar::new(&scenario, &p.rule.config())))
+            let mut rule = p.rule.config();
+            rule.target_speed = test_speed.unwrap_or(rule.target_speed);
+            tracing::info!("base policy: rule car, target {} m/s", rule.target_speed);
+            CarPolicy::Scripted(Box::new(RuleCar::new(&scenario, &rule)))
+        }
+        BasePolicy::Autoware => {
+            let mut config = p.autoware.config();
+            config.target_speed = test_speed.unwrap_or(config.target_speed);
+            tracing::info!(
+                "base policy: Autoware-style car, target {} m/s",
+                config.target_speed
+            );
+            CarPolicy::Scripted(Box::new(AutowareStyleCar::new(&scenario, &config)))
         }
         BasePolicy::Network => {
             let (net, meta) = models::load_policy(&p.base_policy_model, "base policy", Role::Car)?;
@@ -996,7 +1010,7 @@ pub fn build(p: &PolicyParams) -> anyhow::Result<PolicyCore> {
 
 /// The model files `p` makes the policy load (none for the rule car).
 pub fn model_files(p: &PolicyParams) -> anyhow::Result<Vec<ModelFile>> {
-    if p.base_policy == BasePolicy::Rule {
+    if p.base_policy != BasePolicy::Network {
         return Ok(Vec::new());
     }
     let mut files = models::model_pair_files("base_policy_model", &p.base_policy_model)?;

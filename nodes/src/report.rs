@@ -70,6 +70,14 @@ pub struct EpisodeRecord {
     pub time_to_destination: Option<f64>,
     pub mean_car_speed: f64,
     pub min_distance: f64,
+    /// The car's speed at the collision step, km/h (only on a collision).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub impact_speed_kmh: Option<f64>,
+    /// The smallest car–pedestrian gap of the episode as the sim crate
+    /// measures it, m: negative after a collision (`min_distance` is it
+    /// clamped at 0); infinite with no pedestrian, then left out.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub min_clearance: Option<f64>,
     pub missed_deadlines: u32,
     /// Belief messages received for this episode.
     pub beliefs: u32,

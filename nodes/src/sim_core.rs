@@ -192,14 +192,33 @@ pub struct SimCore {
     models: Vec<PedestrianModel>,
     snapshot: SceneSnapshot,
     outcome: Option<Outcome>,
+    /// The scenario's road without pedestrians and parked vehicles (a
+    /// protocol run's time-lost reference).
+    empty_road: bool,
     pub missed_deadlines: u32,
     pub record: EpisodeRecord,
     sim_time_ns: i64,
 }
 
+/// `pedestrian_model` of an empty-road episode (a protocol run's
+/// reference drive: no pedestrians).
+pub const EMPTY_ROAD: &str = "empty_road";
+
 impl SimCore {
     pub fn new(scenario: &ScenarioConfig) -> Self {
-        let scene = Scene::new(scenario);
+        Self::with_scene(scenario, Scene::new(scenario), false)
+    }
+
+    /// `scenario`'s road without pedestrians and parked vehicles — the
+    /// empty road `lkmrl-train protocol` times the car on.
+    pub fn empty_road(scenario: &ScenarioConfig) -> Self {
+        let mut bare = scenario.clone();
+        bare.occluders.clear();
+        let scene = Scene::with_layout(&bare, Vec::new());
+        Self::with_scene(&bare, scene, true)
+    }
+
+    fn with_scene(scenario: &ScenarioConfig, scene: Scene, empty_road: bool) -> Self {
         Self {
             scenario: scenario.clone(),
             pedestrians: Vec::with_capacity(scene.len()),
@@ -211,6 +230,7 @@ impl SimCore {
             model: PedModel::Level0Type1,
             snapshot: SceneSnapshot::default(),
             outcome: None,
+            empty_road,
             missed_deadlines: 0,
             record: EpisodeRecord::default(),
             sim_time_ns: 0,
@@ -260,7 +280,11 @@ impl SimCore {
         self.record = EpisodeRecord {
             episode_id,
             seed,
-            pedestrian_model: models_name(&self.models),
+            pedestrian_model: if self.empty_road {
+                EMPTY_ROAD.into()
+            } else {
+                models_name(&self.models)
+            },
             ..EpisodeRecord::default()
         };
     }
@@ -404,6 +428,11 @@ impl SimCore {
             .then_some(status.time_to_destination as f64);
         r.mean_car_speed = status.mean_car_speed as f64;
         r.min_distance = status.min_distance as f64;
+        // km/h as the offline runner computes it (f32), for equal figures.
+        r.impact_speed_kmh = (self.outcome == Some(Outcome::Collision))
+            .then(|| (self.scene.car().speed * 3.6) as f64);
+        let clearance = self.scene.min_clearance();
+        r.min_clearance = clearance.is_finite().then_some(clearance as f64);
         r.missed_deadlines = self.missed_deadlines;
         r.clone()
     }
@@ -562,6 +591,9 @@ pub struct SimRun {
     level1: Option<PolicyNet>,
     schedule: ModelSchedule,
     sim: SimCore,
+    /// A protocol run (`test_speed_kmh`): the other road of the episode
+    /// pairs (test scene, empty road), swapped with `sim` per episode.
+    other_road: Option<SimCore>,
     held: HeldCommand,
     phase: Phase,
     /// Index of the episode in progress (or the next one).
@@ -598,6 +630,7 @@ impl SimRun {
             settings: RunSettings::from_params(p),
             schedule: ModelSchedule::new(models, p.mix_order, p.seed),
             sim: SimCore::new(&scenario),
+            other_road: (p.test_speed_kmh > 0.0).then(|| SimCore::empty_road(&scenario)),
             scenario,
             level1,
             held: HeldCommand::default(),
@@ -670,9 +703,25 @@ impl SimRun {
     fn begin_episode(&mut self, now: Duration, out: &mut Vec<Output>) {
         let k = self.episode;
         let model = self.schedule.model(k);
-        let seed = derive_seed(self.settings.seed, k as u64);
+        // A protocol run: run r is episode 2r on its test scene and 2r + 1
+        // on the empty road, both seeded as the offline runner's run r.
+        let (run, empty_road) = match &mut self.other_road {
+            Some(other) => {
+                if self.sim.empty_road != (k % 2 == 1) {
+                    std::mem::swap(&mut self.sim, other);
+                }
+                (k / 2, self.sim.empty_road)
+            }
+            None => (k, false),
+        };
+        let seed = derive_seed(self.settings.seed, run as u64);
+        let models = if empty_road {
+            Vec::new()
+        } else {
+            pedestrian_models(&self.scenario, model)
+        };
         // Checked in `new`: every model an episode can give builds.
-        let agents: anyhow::Result<Vec<_>> = pedestrian_models(&self.scenario, model)
+        let agents: anyhow::Result<Vec<_>> = models
             .into_iter()
             .map(|m| {
                 Ok((
@@ -705,7 +754,11 @@ impl SimRun {
     }
 
     fn publish_step(&mut self, now: Duration, out: &mut Vec<Output>, deadline: Duration) {
-        if let Some(obs) = self.sim.observation_msg() {
+        // A protocol run publishes scenes only: the policy then decides on
+        // the scene view (parked vehicles included) the offline runner
+        // decides on, not on the paper's 12 values of its one pedestrian.
+        let protocol = self.other_road.is_some();
+        if let Some(obs) = self.sim.observation_msg().filter(|_| !protocol) {
             out.push(Output::Observation(obs));
         }
         out.push(Output::Scene(self.sim.scene_msg()));

@@ -829,3 +829,115 @@ fn the_street_scene_through_the_three_cores_has_no_collision() {
         .iter()
         .all(|r| r.pedestrian_model.ends_with(",level0_type2,level0_type2")));
 }
+
+/// A protocol run (`test_speed_kmh`) through the three cores: the scene of
+/// that test speed, then the empty road on the same seed; scenes only (no
+/// 12-value observation); the car's speed recorded at a collision.
+fn run_protocol(file: &str, kmh: f32, policy: PolicyParams) -> lkmrl_nodes::report::Summary {
+    let scene_file = repo().join(file).display().to_string();
+    let params = SimulatorParams {
+        scenario_file: scene_file.clone(),
+        test_speed_kmh: kmh,
+        episodes: 2,
+        seed: 2024,
+        final_drain_ms: 0,
+        ..SimulatorParams::default()
+    };
+    let scenario = lkmrl_nodes::models::load_node_scenario(&scene_file, kmh).unwrap();
+    let mut sim = SimRun::new(&params, scenario, None).unwrap();
+    let mut policy = policy_core::build(&PolicyParams {
+        scenario_file: scene_file.clone(),
+        test_speed_kmh: kmh,
+        ..policy
+    })
+    .unwrap();
+    let mut infer = inference_core::build(&InferenceParams {
+        test_speed_kmh: kmh,
+        ..shipped_inference_params(&scene_file)
+    })
+    .unwrap();
+    let mut out = Vec::new();
+    let mut now = Duration::ZERO;
+    let mut pedestrians = std::collections::BTreeMap::new();
+    sim.start(now, &mut out);
+    while !sim.is_done() {
+        let batch: Vec<Output> = std::mem::take(&mut out);
+        if batch.is_empty() {
+            now = sim.deadline().unwrap();
+            sim.on_deadline(now, &mut out);
+            continue;
+        }
+        for o in batch {
+            match o {
+                Output::Scene(scene) => {
+                    pedestrians.insert(
+                        scene.episode_id,
+                        (scene.pedestrians.len(), scene.occluders.len()),
+                    );
+                    let beliefs = infer.on_scene(&scene).0.unwrap();
+                    sim.on_beliefs(&beliefs);
+                    policy.on_beliefs(&beliefs, now).unwrap();
+                    let d = policy.on_scene(&scene, now).decision().unwrap();
+                    sim.on_command(&d.to_scene_command(&scene), now, &mut out);
+                }
+                Output::Observation(_) => panic!("a protocol run publishes scenes only"),
+                _ => {}
+            }
+        }
+    }
+    // The file's pedestrians and parked vehicles, then the empty road.
+    let test = ScenarioConfig::from_file(Path::new(&scene_file)).unwrap();
+    assert_eq!(
+        pedestrians,
+        [
+            (0, (test.pedestrians.len(), test.occluders.len())),
+            (1, (0, 0))
+        ]
+        .into()
+    );
+    sim.summary(1.0)
+}
+
+#[test]
+fn a_protocol_run_pairs_the_test_with_the_empty_road_on_one_seed() {
+    let autoware = PolicyParams {
+        base_policy: lkmrl_nodes::config::BasePolicy::Autoware,
+        ..PolicyParams::default()
+    };
+    let s = run_protocol("scenarios/cpnco-50.yaml", 40.0, autoware);
+    let [test, empty] = &s.episodes[..] else {
+        panic!("{:?}", s.episodes)
+    };
+    assert_eq!(test.seed, empty.seed);
+    assert_eq!(test.seed, lkmrl_sim::derive_seed(2024, 0));
+    assert_eq!(test.pedestrian_model, "walk_5kmh");
+    assert_eq!(empty.pedestrian_model, lkmrl_nodes::sim_core::EMPTY_ROAD);
+    assert_eq!(empty.outcome, lkmrl_nodes::report::EpisodeOutcome::Arrived);
+    assert_eq!(empty.impact_speed_kmh, None);
+    assert_eq!(test.missed_deadlines + empty.missed_deadlines, 0);
+    // The shielded Autoware-style car stops for the hidden child and loses
+    // time against the empty road.
+    assert_eq!(test.outcome, lkmrl_nodes::report::EpisodeOutcome::Arrived);
+    assert!(test.time_to_destination.unwrap() > empty.time_to_destination.unwrap());
+}
+
+#[test]
+fn an_unshielded_autoware_car_hits_the_hidden_child_and_the_impact_is_recorded() {
+    // Unshielded, the Autoware-style car keeps 40 km/h past the parked cars
+    // (no occlusion slow-down: their far end is not within its TTC reach
+    // soon enough) and cannot stop for the child stepping out.
+    let autoware = PolicyParams {
+        base_policy: lkmrl_nodes::config::BasePolicy::Autoware,
+        safety: lkmrl_nodes::config::SafetyParams {
+            enabled: false,
+            ..Default::default()
+        },
+        ..PolicyParams::default()
+    };
+    let s = run_protocol("scenarios/cpnco-50.yaml", 40.0, autoware);
+    let test = &s.episodes[0];
+    assert_eq!(test.outcome, lkmrl_nodes::report::EpisodeOutcome::Collision);
+    let impact = test.impact_speed_kmh.unwrap();
+    assert!(impact > 0.0 && impact <= 40.0 + 1e-3, "{impact}");
+    assert_eq!(test.min_distance, 0.0);
+}

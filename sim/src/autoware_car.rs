@@ -85,6 +85,16 @@ pub const MIN_ACC_PREFERRED: f32 = 1.0;
 /// `pass_judge.no_stop_decision.min_acc`: a stop needing more deceleration
 /// than this is cancelled, m/s² (the [`AutowareStyleConfig`] default).
 pub const NO_STOP_DECELERATION: f32 = 1.5;
+/// The car's speed when nothing is in the way (the map's speed limit in
+/// Autoware), m/s: chosen on the validation seeds of the paper's mixture
+/// by `lkmrl-train autoware-validation`
+/// (`docs/results/autoware_validation.md`); the protocol replaces it by the
+/// test speed.
+pub const VALIDATED_TARGET_SPEED: f32 = 13.9;
+/// The no-stop deceleration the car uses (the [`AutowareStyleConfig`]
+/// default), m/s²: chosen with [`VALIDATED_TARGET_SPEED`] among
+/// [`NO_STOP_DECELERATION`] (Autoware's) and harder ones.
+pub const VALIDATED_NO_STOP_DECELERATION: f32 = 1.5;
 /// `slow_down.no_relax_velocity`: slower than this the car always stops
 /// (no no-stop decision), m/s.
 pub const NO_RELAX_VELOCITY: f32 = 2.78;
@@ -124,14 +134,14 @@ pub struct AutowareStyleConfig {
 }
 
 impl Default for AutowareStyleConfig {
-    /// Autoware's defaults; the target speed is the rule car's, picked on
-    /// the validation seeds (`docs/results/mode1.md`), so that both
-    /// baselines drive the same speed limit (`docs/protocol.md`, "The
-    /// Autoware-style car"). The protocol sets it to the test speed.
+    /// The target speed and no-stop deceleration chosen on the validation
+    /// seeds ([`VALIDATED_TARGET_SPEED`], [`VALIDATED_NO_STOP_DECELERATION`],
+    /// `docs/protocol.md`, "The Autoware-style car"), Autoware's default
+    /// slow-down speed. The protocol sets the target to the test speed.
     fn default() -> Self {
         Self {
-            target_speed: 13.9,
-            no_stop_deceleration: NO_STOP_DECELERATION,
+            target_speed: VALIDATED_TARGET_SPEED,
+            no_stop_deceleration: VALIDATED_NO_STOP_DECELERATION,
             slow_down_velocity: SLOW_DOWN_VELOCITY,
         }
     }

@@ -38,7 +38,9 @@ pub use agents::{
     one_hot, Agent, Decision, Level0Car, Level0Pedestrian, PedestrianType, RuleCar, RuleCarConfig,
     SceneCar, Walker,
 };
-pub use autoware_car::{AutowareStyleCar, AutowareStyleConfig};
+pub use autoware_car::{
+    AutowareStyleCar, AutowareStyleConfig, VALIDATED_NO_STOP_DECELERATION, VALIDATED_TARGET_SPEED,
+};
 pub use config::{
     CarConfig, CarReward, ConfigError, Level0Config, OccluderSpec, PedestrianConfig,
     PedestrianModel, PedestrianReward, PedestrianSpec, RoadConfig, ScenarioConfig,

@@ -16,7 +16,9 @@ use crate::pipeline::{
 };
 use anyhow::{Context, Result};
 use lkmrl_agent::{ActionSelection, ColaConfig, GradientBuffer, PolicyNet, ShieldConfig};
-use lkmrl_sim::{Outcome, PedestrianType, RuleCarConfig, ScenarioConfig, Script};
+use lkmrl_sim::{
+    AutowareStyleConfig, Outcome, PedestrianType, RuleCarConfig, ScenarioConfig, Script,
+};
 use serde::Serialize;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -858,6 +860,13 @@ fn safety_cars(o: &SafetyOptions) -> Result<Vec<(CarCell, bool)>> {
     );
     Ok(vec![
         (cell("rule car", CarSpec::Rule(o.rule.clone())), false),
+        (
+            cell(
+                "Autoware-style car",
+                CarSpec::Autoware(AutowareStyleConfig::default()),
+            ),
+            false,
+        ),
         (cell("level-0 car", CarSpec::Level0), true),
         (
             cell(

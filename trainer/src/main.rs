@@ -4,8 +4,8 @@
 use anyhow::Result;
 use clap::{Parser, Subcommand};
 use lkmrl_trainer::commands::{
-    self, BenchArgs, BufferArgs, EvaluateArgs, ExperimentsArgs, ProtocolArgs, SafetyArgs,
-    ScenesArgs, Session,
+    self, AutowareValidationArgs, BenchArgs, BufferArgs, EvaluateArgs, ExperimentsArgs,
+    ProtocolArgs, SafetyArgs, ScenesArgs, Session,
 };
 use lkmrl_trainer::pipeline::Stage;
 use std::path::PathBuf;
@@ -73,6 +73,10 @@ enum Command {
     /// → docs/results/protocol.md (+ PNGs). A refused scenario file or test
     /// speed exits with status 2.
     Protocol(ProtocolArgs),
+    /// The Autoware-style car's target speed and no-stop deceleration,
+    /// chosen on the validation seeds of the paper's mixture →
+    /// docs/results/autoware_validation.md.
+    AutowareValidation(AutowareValidationArgs),
     /// Street scenes: every car, shielded, on random streets of 1, 2, 4 and
     /// 8 pedestrians without and with parked vans (and a pedestrian hidden
     /// behind one) → docs/results/scenes.md (+ PNGs, scenes.json). The
@@ -131,6 +135,9 @@ fn main() -> Result<()> {
                 }
                 return Err(e);
             }
+        }
+        Command::AutowareValidation(a) => {
+            commands::autoware_validation(&session()?, a, &command_line, out)?
         }
         Command::Scenes(a) => commands::scenes(&session()?, a, &command_line, out)?,
         Command::Bench(a) if a.update_only => return commands::bench(&session()?, a, out),

@@ -31,8 +31,8 @@ use anyhow::{Context, Result};
 use lkmrl_agent::{ColaConfig, Combination, GradientBuffer, OnlineCar};
 use lkmrl_sim::street::StreetSpec;
 use lkmrl_sim::{
-    derive_seed, Action, Agent, Outcome, PedestrianModel, PedestrianType, PhantomBounds,
-    RuleCarConfig, ScenarioConfig, Scene, SceneSnapshot, SceneTracker, SimRng,
+    derive_seed, Action, Agent, AutowareStyleConfig, Outcome, PedestrianModel, PedestrianType,
+    PhantomBounds, RuleCarConfig, ScenarioConfig, Scene, SceneSnapshot, SceneTracker, SimRng,
 };
 use lkmrl_stats::{paired_difference, wilson95, Summary};
 use rand::SeedableRng;
@@ -525,6 +525,9 @@ pub fn paired(a: &[SceneRecord], b: &[SceneRecord], dt: f32) -> Result<ScenePair
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize)]
 pub enum Driver {
     Rule,
+    /// The Autoware-style crosswalk car (its validated defaults,
+    /// `docs/protocol.md`).
+    Autoware,
     /// The paper's level-0 car (10 m/s, blind; the shield does the rest).
     Level0,
     /// The shipped level-1 car with COLA (its buffer, inferred per-track
@@ -538,6 +541,7 @@ impl Driver {
     pub fn label(self) -> &'static str {
         match self {
             Driver::Rule => "rule car",
+            Driver::Autoware => "Autoware-style car",
             Driver::Level0 => "level-0 car",
             Driver::Level1Cola => "level-1 car + COLA",
             Driver::Level2Cola => "level-2 car + COLA",
@@ -601,10 +605,19 @@ impl Cars {
             },
             oracle: false,
         };
-        let mut cells = vec![(
-            Driver::Rule,
-            CarCell::new(Driver::Rule.label(), CarSpec::Rule(o.rule.clone())),
-        )];
+        let mut cells = vec![
+            (
+                Driver::Rule,
+                CarCell::new(Driver::Rule.label(), CarSpec::Rule(o.rule.clone())),
+            ),
+            (
+                Driver::Autoware,
+                CarCell::new(
+                    Driver::Autoware.label(),
+                    CarSpec::Autoware(AutowareStyleConfig::default()),
+                ),
+            ),
+        ];
         if o.level0 {
             cells.push((
                 Driver::Level0,

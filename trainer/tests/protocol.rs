@@ -139,6 +139,25 @@ fn bad_scenarios_and_speeds_exit_2_naming_the_file_and_field() {
         "{err}"
     );
 
+    // A negative test speed, a test speed beyond the car's top speed, a
+    // pedestrian starting inside the car: each refused naming the field.
+    for (replace, with, field) in [
+        ("speeds_kmh: [10,", "speeds_kmh: [-10,", "test.speeds_kmh[0]"),
+        ("55, 60]", "55, 90]", "test.speeds_kmh[10]"),
+        (
+            "from: near}}\n",
+            "from: near}}\n  - model: walk_5kmh\n    motion: {along: {x: 1.0, y: -1.75, direction: with_traffic}}\n",
+            "pedestrians[1].motion",
+        ),
+    ] {
+        assert!(text.contains(replace), "{replace}");
+        std::fs::write(&bad, text.replacen(replace, with, 1)).unwrap();
+        let o = protocol(&["--scenario", bad.to_str().unwrap(), "--cars", "rule"]);
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert_eq!(o.status.code(), Some(2), "{err}");
+        assert!(err.contains("bad.yaml") && err.contains(field), "{err}");
+    }
+
     let o = protocol(&[
         "--scenario",
         "scenarios/cpna-25.yaml",

@@ -78,7 +78,7 @@ fn main() -> ExitCode {
 /// The run from the parameters: scenario, models (a missing or corrupt
 /// file refuses start-up before the node joins the network).
 fn prepare(p: &SimulatorParams) -> anyhow::Result<SimRun> {
-    let scenario = models::load_scenario(&p.scenario_file)?;
+    let scenario = models::load_node_scenario(&p.scenario_file, p.test_speed_kmh)?;
     let level1 = if sim_core::uses_level1(p, &scenario) {
         let (net, meta) = models::load_level1_pedestrian(&p.level1_pedestrian_model)?;
         tracing::info!(
