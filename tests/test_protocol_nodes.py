@@ -17,8 +17,8 @@ learned cars sample their actions from streams seeded differently in the
 two runners, so their outcomes are not expected to be equal run by run.
 The points cover an avoided crossing (CPNA-75 at 30 km/h), a child hidden
 behind parked cars (CPNCO-50 at 40 km/h: the occluders, the shield's
-phantom pedestrian; and without the shield, where the Autoware-style car
-hits the child: impact speed compared) and a walker along the lane
+phantom pedestrian; and at 30 km/h without the shield, where the
+Autoware-style car hits the child: impact speed compared) and a walker along the lane
 (CPLA-25 at 80 km/h). No timing is asserted;
 the timeouts are generous for a loaded machine.
 """
@@ -35,7 +35,7 @@ from conftest import REPO_ROOT, next_domain_id, release_binary
 
 # (scenario, test speed km/h, shield on): the unshielded point is where the
 # Autoware-style car hits the hidden child (docs/results/protocol.md).
-POINTS = [("cpna-75", 30, True), ("cpnco-50", 40, True), ("cpnco-50", 40, False), ("cpla-25", 80, True)]
+POINTS = [("cpna-75", 30, True), ("cpnco-50", 40, True), ("cpnco-50", 30, False), ("cpla-25", 80, True)]
 CARS = {"rule": "rule car", "autoware": "Autoware-style car"}
 SEED = 2024
 

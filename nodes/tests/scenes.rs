@@ -923,9 +923,8 @@ fn a_protocol_run_pairs_the_test_with_the_empty_road_on_one_seed() {
 
 #[test]
 fn an_unshielded_autoware_car_hits_the_hidden_child_and_the_impact_is_recorded() {
-    // Unshielded, the Autoware-style car keeps 40 km/h past the parked cars
-    // (no occlusion slow-down: their far end is not within its TTC reach
-    // soon enough) and cannot stop for the child stepping out.
+    // Unshielded at 30 km/h, the Autoware-style car cannot stop for the
+    // child stepping out (docs/results/protocol.md: impact at 30 km/h).
     let autoware = PolicyParams {
         base_policy: lkmrl_nodes::config::BasePolicy::Autoware,
         safety: lkmrl_nodes::config::SafetyParams {
@@ -934,10 +933,11 @@ fn an_unshielded_autoware_car_hits_the_hidden_child_and_the_impact_is_recorded()
         },
         ..PolicyParams::default()
     };
-    let s = run_protocol("scenarios/cpnco-50.yaml", 40.0, autoware);
+    let s = run_protocol("scenarios/cpnco-50.yaml", 30.0, autoware);
     let test = &s.episodes[0];
     assert_eq!(test.outcome, lkmrl_nodes::report::EpisodeOutcome::Collision);
     let impact = test.impact_speed_kmh.unwrap();
-    assert!(impact > 0.0 && impact <= 40.0 + 1e-3, "{impact}");
+    assert!(impact > 0.0 && impact <= 30.0 + 1e-3, "{impact}");
+    assert!(test.min_clearance.unwrap() <= 0.0);
     assert_eq!(test.min_distance, 0.0);
 }

@@ -94,7 +94,7 @@ pub const VALIDATED_TARGET_SPEED: f32 = 13.9;
 /// The no-stop deceleration the car uses (the [`AutowareStyleConfig`]
 /// default), m/s²: chosen with [`VALIDATED_TARGET_SPEED`] among
 /// [`NO_STOP_DECELERATION`] (Autoware's) and harder ones.
-pub const VALIDATED_NO_STOP_DECELERATION: f32 = 1.5;
+pub const VALIDATED_NO_STOP_DECELERATION: f32 = 4.5;
 /// `slow_down.no_relax_velocity`: slower than this the car always stops
 /// (no no-stop decision), m/s.
 pub const NO_RELAX_VELOCITY: f32 = 2.78;

@@ -25,6 +25,15 @@ fn scenario() -> ScenarioConfig {
     cfg
 }
 
+/// The cases below are computed by hand with Autoware's own no-stop
+/// deceleration (the car's default is the validated one).
+fn autoware() -> AutowareStyleConfig {
+    AutowareStyleConfig {
+        no_stop_deceleration: lkmrl_sim::autoware_car::NO_STOP_DECELERATION,
+        ..AutowareStyleConfig::default()
+    }
+}
+
 fn car(config: AutowareStyleConfig) -> AutowareStyleCar {
     AutowareStyleCar::new(
         &scenario(),
@@ -80,7 +89,7 @@ const FAR_Y: f32 = -12.75;
 #[test]
 fn passes_first_when_its_time_to_the_conflict_point_is_4_5_s_below_the_pedestrians() {
     // TTC = (70 + 0.3 − 47.75) / 10 = 2.255 s; 2.255 + 4 + 0.5 = 6.755 < 7.914.
-    let mut c = car(AutowareStyleConfig::default());
+    let mut c = car(autoware());
     assert_eq!(c.wanted_speed(&view(10.0, Some(70.0), FAR_Y)), TARGET);
 }
 
@@ -90,7 +99,7 @@ fn yields_with_a_stop_at_the_stop_line_when_one_m_s2_suffices() {
     // = 9.864 > 7.914 and 7.914 + 13.5 > 5.364: yield. Stop line 3.5 m
     // before the crosswalk's edge (85 − 0.3): 84.7 − 3.5 − 52.25 = 28.95 m,
     // at 1 m/s² from sqrt(2 · 1 · 28.95) = 7.609 m/s ≥ 7: that speed.
-    let mut c = car(AutowareStyleConfig::default());
+    let mut c = car(autoware());
     close(c.wanted_speed(&view(7.0, Some(85.0), FAR_Y)), 7.609);
 }
 
@@ -101,11 +110,11 @@ fn cancels_a_stop_that_needs_more_than_the_no_stop_deceleration() {
     // the edge: 29.45 m at 1.5 m/s² allows sqrt(88.35) = 9.399 m/s, plus
     // one step's braking (0.25) < 10: the no-stop decision.
     let v = view(10.0, Some(85.0), FAR_Y);
-    assert_eq!(car(AutowareStyleConfig::default()).wanted_speed(&v), TARGET);
+    assert_eq!(car(autoware()).wanted_speed(&v), TARGET);
     // Allowed 2 m/s²: sqrt(2 · 2 · 29.45) = 10.854 m/s ≥ 10: it stops there.
     let mut firmer = car(AutowareStyleConfig {
         no_stop_deceleration: 2.0,
-        ..AutowareStyleConfig::default()
+        ..autoware()
     });
     close(firmer.wanted_speed(&v), 10.854);
 }
@@ -117,9 +126,9 @@ fn keeps_passing_first_within_the_additional_margin() {
     // 52.25 = 20.9 m, sqrt(2 · 1.5 · 20.9) = 7.918 m/s, within 8 − 0.25),
     // but 3.625 + 4.0 = 7.625 < 7.914 keeps a pass-first judgement.
     let later = view(8.0, Some(76.45), FAR_Y);
-    let mut fresh = car(AutowareStyleConfig::default());
+    let mut fresh = car(autoware());
     close(fresh.wanted_speed(&later), 7.918);
-    let mut passing = car(AutowareStyleConfig::default());
+    let mut passing = car(autoware());
     assert_eq!(passing.wanted_speed(&view(10.0, Some(70.0), FAR_Y)), TARGET);
     assert_eq!(passing.wanted_speed(&later), TARGET);
 }
@@ -131,16 +140,16 @@ fn passes_later_when_the_pedestrian_is_13_5_s_ahead() {
     // later, no limit. At x = 70: TTC = 11.275 < 13.5: yield, stop line
     // 69.7 − 3.5 − 52.25 = 13.95 m, sqrt(2 · 1 · 13.95) = 5.282 m/s.
     let in_path = -1.75;
-    let mut c = car(AutowareStyleConfig::default());
+    let mut c = car(autoware());
     assert_eq!(c.wanted_speed(&view(1.0, Some(80.0), in_path)), TARGET);
-    let mut c = car(AutowareStyleConfig::default());
+    let mut c = car(autoware());
     close(c.wanted_speed(&view(1.0, Some(70.0), in_path)), 5.282);
 }
 
 #[test]
 fn ignores_a_pedestrian_whose_line_the_car_has_passed() {
     // Rear at 47.75 > 47 + 0.3.
-    let mut c = car(AutowareStyleConfig::default());
+    let mut c = car(autoware());
     assert_eq!(c.wanted_speed(&view(3.0, Some(47.0), -1.75)), TARGET);
 }
 
@@ -158,7 +167,7 @@ fn slows_for_an_occluded_crossing_after_half_a_second() {
         y_min: -5.47,
         y_max: -3.65,
     });
-    let mut c = car(AutowareStyleConfig::default());
+    let mut c = car(autoware());
     for _ in 0..9 {
         assert_eq!(c.wanted_speed(&v), TARGET);
     }
@@ -166,7 +175,7 @@ fn slows_for_an_occluded_crossing_after_half_a_second() {
     // Ending at x = 65: TTC = 1.275 s → 1.275 m < 1.9 m: not occluded.
     v.occluders[0].x_max = 65.0;
     v.occluders[0].x_min = 60.5;
-    let mut c = car(AutowareStyleConfig::default());
+    let mut c = car(autoware());
     for _ in 0..20 {
         assert_eq!(c.wanted_speed(&v), TARGET);
     }
@@ -189,7 +198,7 @@ fn stops_before_the_crosswalk_in_cpna_25_at_15_kmh_without_a_shield() {
         &cfg,
         &AutowareStyleConfig {
             target_speed: 15.0 / 3.6,
-            ..AutowareStyleConfig::default()
+            ..autoware()
         },
     );
     let mut scene = Scene::new(&cfg);
