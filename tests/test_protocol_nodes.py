@@ -121,3 +121,27 @@ def test_the_points_cover_a_collision_and_an_avoided_test(node_rows):
     rows, stdout = node_rows
     outcomes = {e["outcome"] for row in rows.values() for e in row["tests"]}
     assert "collision" in outcomes and "arrived" in outcomes, (outcomes, stdout[-3000:])
+
+
+@pytest.mark.parametrize("binary", ["lkmrl-simulator", "lkmrl-inference", "lkmrl-policy"])
+@pytest.mark.parametrize("args,names", [
+    # A speed not on the file's grid: the file and the field named.
+    (["scenario_file:=scenarios/cpna-25.yaml", "test_speed_kmh:=12"], ["cpna-25.yaml", "test.speeds_kmh", "12 km/h"]),
+    # A file without a test section.
+    (["scenario_file:=config/scenes/street.yaml", "test_speed_kmh:=40"], ["street.yaml", "`test` is missing"]),
+    # No file at all.
+    (["test_speed_kmh:=40"], ["test_speed_kmh is 40", "no scenario_file"]),
+    # A negative speed.
+    (["scenario_file:=scenarios/cpna-25.yaml", "test_speed_kmh:=-5"], ["test_speed_kmh", "-5"]),
+])
+def test_a_bad_protocol_input_refuses_to_start_naming_it(binary, args, names):
+    """Refused before the node joins the network (no peers needed)."""
+    cmd = [str(release_binary(binary)), "--params-file", str(REPO_ROOT / "config" / "nodes.yaml"),
+           "--loopback-only", "--domain-id", str(next_domain_id())]
+    for a in args + (["episodes:=2"] if binary == "lkmrl-simulator" else []):
+        cmd += ["-p", a]
+    r = subprocess.run(cmd, cwd=REPO_ROOT, capture_output=True, text=True, timeout=60)
+    assert r.returncode != 0, r.stdout + r.stderr
+    err = r.stdout + r.stderr
+    for name in names:
+        assert name in err, err

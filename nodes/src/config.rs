@@ -379,7 +379,7 @@ impl Validate for SimulatorParams {
             ));
         }
         test_speed(self.test_speed_kmh)?;
-        if self.test_speed_kmh > 0.0 && (self.episodes == 0 || self.episodes % 2 != 0) {
+        if self.test_speed_kmh > 0.0 && (self.episodes == 0 || !self.episodes.is_multiple_of(2)) {
             return Err(format!(
                 "episodes must be even and at least 2 in a protocol run (test_speed_kmh {}: \
                  each run is the test and its empty road), got {}",
