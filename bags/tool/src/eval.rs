@@ -296,6 +296,7 @@ fn node_params(o: &EvalCliOptions) -> Result<(PolicyParams, InferenceParams)> {
         hypotheses: policy.hypotheses.clone(),
         level1_pedestrian_model: ped,
         scenario_file: policy.scenario_file.clone(),
+        test_speed_kmh: policy.test_speed_kmh,
         ..InferenceParams::default()
     };
     Ok((policy, inference))
@@ -310,6 +311,7 @@ fn build_replay(o: &EvalCliOptions) -> Result<Replay> {
     let (p, i) = node_params(o)?;
     let name = match p.base_policy {
         BasePolicy::Rule => "rule_car".to_string(),
+        BasePolicy::Autoware => "autoware_style_car".to_string(),
         BasePolicy::Network => {
             let paths = ModelPaths::resolve(&p.base_policy_model);
             for f in [&paths.weights, &paths.sidecar] {
