@@ -115,7 +115,7 @@ while [[ $# -gt 0 ]]; do
         --protocol-seed) protocol_seed="$2"; shift 2 ;;
         --protocol-json) protocol_json="$2"; shift 2 ;;
         --out) out="$2"; shift 2 ;;
-        -h|--help) sed -n '2,58p' "$0" | sed 's/^# \{0,1\}//'; exit 0 ;;
+        -h|--help) sed -n '2,56p' "$0" | sed 's/^# \{0,1\}//'; exit 0 ;;
         *) echo "run_demo.sh: unknown option $1 (see --help)" >&2; exit 2 ;;
     esac
 done
