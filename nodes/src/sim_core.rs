@@ -15,8 +15,8 @@ use lkmrl_msgs::{
     PedestrianBeliefArray, Scene as SceneMsg, Time,
 };
 use lkmrl_sim::{
-    derive_seed, Action, Agent, Outcome, PedestrianModel, ScenarioConfig, Scene, ScenePedestrian,
-    SceneSnapshot, SimRng, MAX_PEDESTRIANS,
+    derive_seed, Action, Agent, Curb, Motion, Outcome, PedestrianModel, ScenarioConfig, Scene,
+    ScenePedestrian, SceneSnapshot, SimRng, MAX_PEDESTRIANS,
 };
 use rand::{Rng, SeedableRng};
 use std::collections::{BTreeMap, VecDeque};
@@ -320,10 +320,28 @@ impl SimCore {
         Header::new(Time::from_nanos(self.sim_time_ns), "road")
     }
 
-    /// The 12-value observation message of the current step: only for a
-    /// scene of one pedestrian (the paper's, seen as the paper's).
+    /// The 12-value observation message of the current step: only for the
+    /// paper's scene, the one those values describe completely (one
+    /// pedestrian crossing from the near curb on the scenario's crossing
+    /// line, no larger than the scenario's pedestrian, no parked vehicles).
+    /// In any other scene a policy deciding on them would not see the parked
+    /// vehicles (nor the phantoms behind them), the line or the size: only
+    /// the scene message is published.
     pub fn observation_msg(&self) -> Option<ObservationMsg> {
-        (self.scene.len() == 1).then(|| {
+        let paper_scene = match self.scene.pedestrians() {
+            [p] => {
+                let spec = &self.scenario.pedestrian;
+                p.motion
+                    == (Motion::Crossing {
+                        x: spec.crossing_x,
+                        from: Curb::Near,
+                    })
+                    && p.radius <= spec.radius
+                    && self.scene.occluders().is_empty()
+            }
+            _ => false,
+        };
+        paper_scene.then(|| {
             ObservationMsg::from_values(
                 self.header(),
                 self.episode_id,

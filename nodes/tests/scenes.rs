@@ -281,6 +281,75 @@ fn a_one_pedestrian_scene_is_the_single_pedestrian_simulator() {
     assert_eq!(sim.status_msg().car_return, env.car_return());
 }
 
+/// The 12 values stand for a scene only where they describe it all: one
+/// pedestrian on the scenario's crossing from the near curb, no parked
+/// vehicle. A van, the far curb, another line or a larger pedestrian leave
+/// only the scene message (a policy deciding on the 12 values would not see
+/// them, nor the phantoms behind the van).
+#[test]
+fn the_observation_is_published_only_for_the_papers_scene() {
+    let model = PedestrianModel::Level0(lkmrl_sim::PedestrianType::Type1);
+    let publishes_observation = |cfg: &ScenarioConfig| {
+        let mut sim = SimCore::new(cfg);
+        sim.begin(
+            0,
+            1,
+            PedModel::Level0Type1,
+            vec![(model, pedestrian_agent(model, cfg, None).unwrap())],
+        );
+        sim.observation_msg().is_some()
+    };
+    let paper = ScenarioConfig::default();
+    assert!(publishes_observation(&paper));
+    let spec = lkmrl_sim::PedestrianSpec::spec_default(&paper);
+    let one = |spec: lkmrl_sim::PedestrianSpec| ScenarioConfig {
+        pedestrians: vec![spec],
+        ..paper.clone()
+    };
+    assert!(
+        publishes_observation(&one(spec.clone())),
+        "the SPEC pedestrian, listed"
+    );
+    let with_van = ScenarioConfig {
+        occluders: street().occluders,
+        ..one(spec.clone())
+    };
+    assert!(!with_van.occluders.is_empty());
+    assert!(!publishes_observation(&with_van), "a parked van");
+    let far = lkmrl_sim::PedestrianSpec {
+        motion: lkmrl_sim::Motion::Crossing {
+            x: paper.pedestrian.crossing_x,
+            from: lkmrl_sim::Curb::Far,
+        },
+        ..spec.clone()
+    };
+    assert!(!publishes_observation(&one(far)), "from the far curb");
+    let elsewhere = lkmrl_sim::PedestrianSpec {
+        motion: lkmrl_sim::Motion::Crossing {
+            x: paper.pedestrian.crossing_x + 5.0,
+            from: lkmrl_sim::Curb::Near,
+        },
+        ..spec.clone()
+    };
+    assert!(
+        !publishes_observation(&one(elsewhere)),
+        "another crossing line"
+    );
+    let larger = lkmrl_sim::PedestrianSpec {
+        radius: Some(paper.pedestrian.radius + 0.1),
+        ..spec.clone()
+    };
+    assert!(!publishes_observation(&one(larger)), "a larger pedestrian");
+    let child = lkmrl_sim::PedestrianSpec {
+        radius: Some(paper.pedestrian.radius - 0.1),
+        ..spec
+    };
+    assert!(
+        publishes_observation(&one(child)),
+        "a smaller one is covered by the SPEC radius"
+    );
+}
+
 fn inference(cfg: &ScenarioConfig, tracks: TrackConfig) -> InferenceCore {
     let filter = build_filter(&PedModel::ALL[..3], None, BeliefConfig::default(), cfg).unwrap();
     InferenceCore::with_scenes(filter, cfg, tracks)
