@@ -83,7 +83,12 @@ fn scenes_plays_every_cell_and_the_report_adds_up() {
     // The grid: streets × cars, each with the episodes asked for.
     let streets = Street::grid(&[1, 2]);
     assert_eq!(streets.len(), 4, "two counts, without and with occluders");
-    let drivers = [Driver::Rule, Driver::Level1Cola, Driver::Level2Cola];
+    let drivers = [
+        Driver::Rule,
+        Driver::Autoware,
+        Driver::Level1Cola,
+        Driver::Level2Cola,
+    ];
     assert_eq!(r.grid.cells.len(), streets.len() * drivers.len());
     for &street in &streets {
         for driver in drivers {
@@ -131,8 +136,13 @@ fn scenes_plays_every_cell_and_the_report_adds_up() {
                 .map(|r| r.street)
                 .collect::<Vec<_>>()
         };
-        assert_eq!(fingerprints(Driver::Rule), fingerprints(Driver::Level1Cola));
-        assert_eq!(fingerprints(Driver::Rule), fingerprints(Driver::Level2Cola));
+        for other in &drivers[1..] {
+            assert_eq!(
+                fingerprints(Driver::Rule),
+                fingerprints(*other),
+                "{other:?}"
+            );
+        }
     }
 
     // Validation: both rules for both learned cars on the streets with
@@ -156,7 +166,10 @@ fn scenes_plays_every_cell_and_the_report_adds_up() {
     // The JSON carries the same cells.
     let json: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(out.join("scenes.json")).unwrap()).unwrap();
-    assert_eq!(json["grid"]["cells"].as_array().unwrap().len(), 12);
+    assert_eq!(
+        json["grid"]["cells"].as_array().unwrap().len(),
+        streets.len() * drivers.len()
+    );
     assert_eq!(
         json["combination_choice"]["chosen"],
         serde_json::to_value(r.choice.chosen).unwrap()
