@@ -23,7 +23,7 @@
 #   NS/simulator   publishes observation, scene, episode_status; reads commands,
 #                  beliefs and /diagnostics (the demo prints peers' reports)
 #   NS/inference   publishes pedestrian_belief(s); reads observation, scene
-#   NS/policy      publishes control_command (the only one); reads observation,
+#   NS/policy      publishes control_command (the only one) and markers; reads observation,
 #                  scene, pedestrian_belief(s)
 #   NS/bridge      the vehicle bridge: the simulator's rights
 #   NS/bag_record  `lkmrl-bag record`: reads the suite's topics, publishes none
@@ -95,7 +95,7 @@ topics_of() {
             sub="rt/${t}observation rt/${t}scene $(node_common_sub "$node")" ;;
         "${ns}/policy")
             node="${ns%/}/policy"
-            pub="rt/${t}control_command rt${node}/transition_event $(node_common_pub "$node")"
+            pub="rt/${t}control_command rt/${t}markers rt${node}/transition_event $(node_common_pub "$node")"
             sub="rt/${t}observation rt/${t}scene rt/${t}pedestrian_belief rt/${t}pedestrian_beliefs $(node_common_sub "$node")" ;;
         "${ns}/bag_record")
             # The recorder's node is /lkmrl_bag_recorder (bags/tool/src/record.rs).

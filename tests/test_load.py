@@ -156,6 +156,7 @@ def test_readers_that_never_acknowledge_stall_no_writer(node_procs, ros, domain_
               (T_CMD, "lkmrl_msgs/msg/ControlCommand"), (T_STATUS, "lkmrl_msgs/msg/EpisodeStatus"),
               ("/lkmrl/scene", "lkmrl_msgs/msg/Scene"),
               ("/lkmrl/pedestrian_beliefs", "lkmrl_msgs/msg/PedestrianBeliefArray"),
+              ("/lkmrl/markers", "visualization_msgs/msg/MarkerArray"),
               ("/diagnostics", "diagnostic_msgs/msg/DiagnosticArray"), ("/rosout", "rcl_interfaces/msg/Log"),
               ("/lkmrl/inference/transition_event", "lifecycle_msgs/msg/TransitionEvent"),
               ("/lkmrl/policy/transition_event", "lifecycle_msgs/msg/TransitionEvent"),
