@@ -482,7 +482,7 @@ impl BeliefTally {
         if msg.most_likely == truth {
             self.correct += 1;
         }
-        if self.is_newest(msg.step) {
+        if self.take_if_newest(msg.step) {
             self.set_last(1, |_| msg.most_likely.as_str());
         }
     }
@@ -497,7 +497,7 @@ impl BeliefTally {
                 self.correct += 1;
             }
         }
-        if self.is_newest(msg.step) {
+        if self.take_if_newest(msg.step) {
             self.set_last(truth.len(), |k| {
                 msg.beliefs
                     .iter()
@@ -507,7 +507,8 @@ impl BeliefTally {
         }
     }
 
-    fn is_newest(&mut self, step: u32) -> bool {
+    /// Whether `step` is the newest seen so far; if so, remembers it.
+    fn take_if_newest(&mut self, step: u32) -> bool {
         let newest = self.last_step.is_none_or(|s| step >= s);
         if newest {
             self.last_step = Some(step);

@@ -214,9 +214,7 @@ impl Loop {
         if let Some(last) = &mut self.last_command {
             last.clone_from(&cmd);
         }
-        if !ros::publish(cmd_pub, LkTopic::ControlCommand, cmd).await {
-            reporter.load.record_unpublished();
-        }
+        ros::publish_counted(cmd_pub, LkTopic::ControlCommand, cmd, &mut reporter.load).await;
         reporter.record_decision(latency_us, received.duration_since(self.origin));
         self.decisions += 1;
         log_events(core, &mut self.bad_input);
