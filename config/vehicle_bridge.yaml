@@ -6,6 +6,9 @@ vehicle_bridge:
   ros__parameters:
     # Road constants and the car's acceleration / braking; empty = SPEC defaults.
     scenario_file: ""
+    # A protocol run (docs/protocol.md): the scene of this test speed of
+    # scenario_file's `test:` section, km/h; 0 = not a protocol run.
+    test_speed_kmh: 0.0
     # The one frame every input must be in (anything else is refused, counted).
     frame_id: map
     # autoware (autoware_perception_msgs/PredictedObjects) or vision (vision_msgs/Detection3DArray).

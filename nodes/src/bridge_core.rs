@@ -124,6 +124,10 @@ pub struct BridgeParams {
     /// Scenario YAML: the road constants of the scene and the car's
     /// acceleration and braking; empty = the SPEC defaults.
     pub scenario_file: String,
+    /// A protocol run (docs/protocol.md): the scene of this test speed of
+    /// `scenario_file`'s `test:` section, km/h; 0 = not a protocol run.
+    /// Shared with the other nodes (the `/**` section of config/nodes.yaml).
+    pub test_speed_kmh: f32,
     /// The one frame of every input (`map` in Autoware).
     pub frame_id: String,
     /// `autoware` (PredictedObjects) or `vision` (Detection3DArray).
@@ -169,6 +173,7 @@ impl Default for BridgeParams {
     fn default() -> Self {
         Self {
             scenario_file: String::new(),
+            test_speed_kmh: 0.0,
             frame_id: "map".into(),
             objects_type: "autoware".into(),
             output_type: "autoware".into(),
@@ -198,6 +203,7 @@ impl Default for BridgeParams {
 
 impl Validate for BridgeParams {
     fn validate(&self) -> Result<(), String> {
+        crate::config::validate_test_speed(self.test_speed_kmh)?;
         if !matches!(self.objects_type.as_str(), "autoware" | "vision") {
             return Err(format!(
                 "objects_type must be `autoware` or `vision`, got `{}`",
@@ -1277,7 +1283,7 @@ fn footprint(x: f64, y: f64, rel_yaw: f64, length: f64, width: f64) -> OccluderM
 
 /// The lifecycle's configure: the scenario's road and car parameters.
 pub fn configure(p: &BridgeParams) -> anyhow::Result<crate::lifecycle::Configured<BridgeCore>> {
-    let cfg = crate::models::load_scenario(&p.scenario_file)?;
+    let cfg = crate::models::load_node_scenario(&p.scenario_file, p.test_speed_kmh)?;
     Ok(crate::lifecycle::Configured {
         core: BridgeCore::new(p.clone(), cfg),
         models: Vec::new(),

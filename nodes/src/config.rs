@@ -378,7 +378,7 @@ impl Validate for SimulatorParams {
                 self.start_timeout_s
             ));
         }
-        test_speed(self.test_speed_kmh)?;
+        validate_test_speed(self.test_speed_kmh)?;
         if self.test_speed_kmh > 0.0 && (self.episodes == 0 || !self.episodes.is_multiple_of(2)) {
             return Err(format!(
                 "episodes must be even and at least 2 in a protocol run (test_speed_kmh {}: \
@@ -462,14 +462,14 @@ impl Validate for InferenceParams {
         if self.qos_depth == 0 {
             return Err("qos_depth must be at least 1".into());
         }
-        test_speed(self.test_speed_kmh)?;
+        validate_test_speed(self.test_speed_kmh)?;
         self.diagnostics.validate()
     }
 }
 
 /// `test_speed_kmh` of every node: 0 (no protocol run) or a positive speed
 /// (whether the scenario file has it is checked when the file is loaded).
-fn test_speed(kmh: f32) -> Result<(), String> {
+pub(crate) fn validate_test_speed(kmh: f32) -> Result<(), String> {
     if kmh.is_finite() && kmh >= 0.0 {
         Ok(())
     } else {
@@ -766,7 +766,7 @@ impl Validate for PolicyParams {
         }
         positive("rule.target_speed", self.rule.target_speed as f64)?;
         positive("autoware.target_speed", self.autoware.target_speed as f64)?;
-        test_speed(self.test_speed_kmh)?;
+        validate_test_speed(self.test_speed_kmh)?;
         if !(self.rule.margin_m.is_finite() && self.rule.margin_m >= 0.0) {
             return Err(format!(
                 "rule.margin_m must be >= 0, got {}",

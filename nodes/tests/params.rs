@@ -1,5 +1,6 @@
 //! Parameter files, `-p` overrides and the `--ros-args` translation (no DDS).
 
+use lkmrl_nodes::bridge_core::BridgeParams;
 use lkmrl_nodes::cli::translate_ros_args;
 use lkmrl_nodes::config::{InferenceParams, PedModel, PolicyParams, SimMode, SimulatorParams};
 use lkmrl_nodes::params::{self, node_pattern_matches, ParamError, ParamSources};
@@ -67,6 +68,37 @@ fn shipped_config_parses_for_every_node_and_equals_the_defaults() {
     for (all, set) in defaults {
         assert_eq!(all, set, "config/nodes.yaml must list every parameter");
     }
+}
+
+/// The bridge reads its own file, and the shared (`/**`) section of
+/// config/nodes.yaml when it runs beside the suite (the test harness and
+/// the launch files pass both): every shared parameter must be one of its.
+#[test]
+fn shipped_configs_parse_for_the_vehicle_bridge() {
+    let config = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../config");
+    let own = params::load::<BridgeParams>(
+        "/lkmrl/vehicle_bridge",
+        &sources(vec![config.join("vehicle_bridge.yaml")], &[]),
+    )
+    .unwrap();
+    assert_eq!(own.params, BridgeParams::default());
+    assert_eq!(
+        own.flat.len(),
+        own.set_names.len(),
+        "config/vehicle_bridge.yaml must list every parameter"
+    );
+    let beside_the_suite = params::load::<BridgeParams>(
+        "/lkmrl/vehicle_bridge",
+        &sources(
+            vec![
+                config.join("nodes.yaml"),
+                config.join("vehicle_bridge.yaml"),
+            ],
+            &[],
+        ),
+    )
+    .unwrap();
+    assert_eq!(beside_the_suite.params, BridgeParams::default());
 }
 
 #[test]

@@ -167,6 +167,10 @@ impl Sink for DryRunSink {
 /// Failed publications warned about individually; the rest are counted.
 const WARN_FAILURES: u64 = 10;
 
+/// How long the player waits, after the last message, for every reliable
+/// reader to acknowledge everything.
+const TAIL_ACK_TIMEOUT: Duration = Duration::from_secs(10);
+
 /// Hands every scheduled message to `sink`, waiting for its due time
 /// unless `wait` is false, until the end (again from the start when
 /// looped) or a stop request.
@@ -318,13 +322,29 @@ pub fn play(opts: &PlayOptions) -> Result<PlayReport> {
             opts.bag.display()
         );
         let report = dispatch(&s, &mut sink, opts, opts.rate > 0.0, Some(&shutdown)).await;
-        // Let reliable readers acknowledge the tail before the writers go.
-        for w in sink.writers.iter().flatten() {
-            let _ = futures::future::select(
+        // Let reliable readers acknowledge the tail (a loaded reader may
+        // need a repair round) before the writers go; bounded, so that a
+        // reader that never acknowledges cannot hold the player.
+        let deadline = Instant::now() + TAIL_ACK_TIMEOUT;
+        let mut unacknowledged = Vec::new();
+        for (ci, w) in sink.writers.iter().enumerate() {
+            let Some(w) = w else { continue };
+            let left = deadline.saturating_duration_since(Instant::now());
+            let acked = futures::future::select(
                 Box::pin(w.async_wait_for_acknowledgments()),
-                smol::Timer::after(Duration::from_secs(2)),
+                smol::Timer::after(left),
             )
             .await;
+            if !matches!(acked, futures::future::Either::Left((Ok(true), _))) {
+                unacknowledged.push(bag.connections()[ci].topic.as_str());
+            }
+        }
+        if !unacknowledged.is_empty() {
+            tracing::warn!(
+                "after {} s not every reader has acknowledged the end of {}: they may miss its last messages",
+                TAIL_ACK_TIMEOUT.as_secs(),
+                unacknowledged.join(", ")
+            );
         }
         report
     });

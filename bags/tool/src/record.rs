@@ -11,6 +11,8 @@ use lkmrl_bags::qos::subscription_qos;
 use lkmrl_bags::types::strip_cdr_padding;
 use lkmrl_bags::{BagWriter, TopicId, WriterOptions};
 use lkmrl_nodes::shutdown::Shutdown;
+use ros2_client::dds::rustdds::dds::ReadResult;
+use ros2_client::dds::rustdds::no_key::DeserializedCacheChange;
 use ros2_client::dds::rustdds::QosPolicies;
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
@@ -107,27 +109,9 @@ pub fn record(opts: &RecordOptions) -> Result<RecordReport> {
             futures::select! {
                 item = merged.next() => {
                     let Some((i, sample)) = item else { break };
-                    match sample {
-                        Ok(dcc) => {
-                            let log = now_ns();
-                            let publish = dcc
-                                .source_timestamp()
-                                .map(|t| crate::dds::ticks_to_ns(t.to_ticks()))
-                                .unwrap_or(log);
-                            let RawCdr(data) = dcc.into_value();
-                            // The payload as published, minus the DDS padding.
-                            let data = strip_cdr_padding(opts.topics[i].ty.ros_type, &data);
-                            writer.write_raw(ids[i], log, publish, data)?;
-                            if opts.max_messages > 0 && writer.message_count() >= opts.max_messages {
-                                break;
-                            }
-                        }
-                        Err(e) => {
-                            errors += 1;
-                            if errors <= 10 {
-                                tracing::warn!(topic = %opts.topics[i].name, "dropped a sample that could not be read: {e:?}");
-                            }
-                        }
+                    record_sample(&mut writer, &ids, &opts.topics, i, sample, &mut errors)?;
+                    if opts.max_messages > 0 && writer.message_count() >= opts.max_messages {
+                        break;
                     }
                 }
                 _ = futures::FutureExt::fuse(tick.next()) => {}
@@ -151,6 +135,23 @@ pub fn record(opts: &RecordOptions) -> Result<RecordReport> {
             }
         }
         spinner.finish_and_clear();
+        drop(merged);
+        // Samples that arrived before the stop but were not taken yet go
+        // into the bag too: a stop right after a burst loses nothing.
+        let under_limit =
+            |w: &BagWriter| opts.max_messages == 0 || w.message_count() < opts.max_messages;
+        for (i, reader) in readers.iter().enumerate() {
+            while under_limit(&writer) {
+                let Some(sample) = reader.try_take_one().transpose() else {
+                    break;
+                };
+                let unreadable = sample.is_err();
+                record_sample(&mut writer, &ids, &opts.topics, i, sample, &mut errors)?;
+                if unreadable {
+                    break;
+                }
+            }
+        }
         Ok(())
     });
     let per_topic = writer
@@ -168,4 +169,37 @@ pub fn record(opts: &RecordOptions) -> Result<RecordReport> {
         messages,
         per_topic,
     })
+}
+
+/// Writes one received sample of `topics[i]` into the bag (log time: now;
+/// publish time: the writer's source timestamp), or counts and warns about
+/// one that could not be read.
+fn record_sample(
+    writer: &mut BagWriter,
+    ids: &[TopicId],
+    topics: &[TopicSpec],
+    i: usize,
+    sample: ReadResult<DeserializedCacheChange<RawCdr>>,
+    errors: &mut u64,
+) -> Result<()> {
+    match sample {
+        Ok(dcc) => {
+            let log = now_ns();
+            let publish = dcc
+                .source_timestamp()
+                .map(|t| crate::dds::ticks_to_ns(t.to_ticks()))
+                .unwrap_or(log);
+            let RawCdr(data) = dcc.into_value();
+            // The payload as published, minus the DDS padding.
+            let data = strip_cdr_padding(topics[i].ty.ros_type, &data);
+            writer.write_raw(ids[i], log, publish, data)?;
+        }
+        Err(e) => {
+            *errors += 1;
+            if *errors <= 10 {
+                tracing::warn!(topic = %topics[i].name, "dropped a sample that could not be read: {e:?}");
+            }
+        }
+    }
+    Ok(())
 }
