@@ -149,9 +149,9 @@ policy:
       # COLA online adaptation on/off (off = the base policy as trained).
       enabled: true
       # theta <- theta - (alpha / D) * sum of D drawn gradients, every L steps.
-      # 0.01 was chosen on validation seeds for the level-1 car, 0.001 for the
-      # level-2 car (docs/results/mode1.md, mode2.md); the paper uses 0.001.
-      alpha: 0.01
+      # 0.001 was chosen on the validation seeds for the level-1 and the
+      # level-2 car (docs/results/mode1.md, mode2.md), the paper's value.
+      alpha: 0.001
       # L (must equal the gradient buffer's window length).
       window_length: 10
       # D

@@ -143,7 +143,7 @@ fi
 if [[ "$level" == 2 ]]; then
     buffer=cola_buffer_level2.safetensors; alpha=0.001
 else
-    buffer=cola_buffer.safetensors; alpha=0.01
+    buffer=cola_buffer.safetensors; alpha=0.001
 fi
 
 if [[ $build == 1 && -z "${LKMRL_DEMO_INNER:-}" ]]; then
@@ -211,7 +211,7 @@ if [[ $protocol == 1 ]]; then
         case "$1" in
             rule) echo "    base_policy: rule" ;;
             autoware) echo "    base_policy: autoware" ;;
-            level1) printf '    base_policy: network\n    base_policy_model: %s\n    cola:\n      enabled: true\n      alpha: 0.01\n      gradient_buffer: %s\n' \
+            level1) printf '    base_policy: network\n    base_policy_model: %s\n    cola:\n      enabled: true\n      alpha: 0.001\n      gradient_buffer: %s\n' \
                 "$models/level1_car" "$models/cola_buffer.safetensors" ;;
             level2) printf '    base_policy: network\n    base_policy_model: %s\n    cola:\n      enabled: false\n' "$models/level2_car" ;;
         esac

@@ -316,7 +316,7 @@ def test_set_parameters_is_refused_with_the_reason(node_procs, ros, domain_id, n
     assert get.wait_for_service(timeout_sec=10)
     fut = get.call_async(GetParameters.Request(names=["cola.alpha"]))
     ros.wait_for(fut.done, 10, "get_parameters reply")
-    assert fut.result().values[0].double_value == 0.01, "unchanged"
+    assert fut.result().values[0].double_value == 0.001, "unchanged (config/nodes.yaml)"
 
 
 def test_a_non_utf8_argument_is_refused_with_exit_2():

@@ -145,7 +145,7 @@ def test_graph_nodes_topics_types_parameters(node_procs, ros, domain_id, node_mo
     fut = client.call_async(GetParameters.Request(names=["cola.alpha", "base_policy_model", "cola.window_length"]))
     ros.wait_for(fut.done, 10, "get_parameters reply")
     values = fut.result().values
-    assert values[0].double_value == pytest.approx(0.01)  # config/nodes.yaml
+    assert values[0].double_value == pytest.approx(0.001)  # config/nodes.yaml
     assert values[1].string_value.endswith("level1_car")
     assert values[2].integer_value == 10
     client = ros.node.create_client(ListParameters, f"{NS}/inference/list_parameters")

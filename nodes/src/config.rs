@@ -351,6 +351,29 @@ impl Default for SimulatorParams {
 }
 
 impl SimulatorParams {
+    /// The run in one line: mode, episodes, pedestrian model(s).
+    pub fn run_description(&self) -> String {
+        let episodes = match self.episodes {
+            0 => "unlimited".to_string(),
+            n => n.to_string(),
+        };
+        let mix = match self.pedestrian_model {
+            PedestrianChoice::Mix => {
+                format!(
+                    " {:?} ({:?})",
+                    model_names(&self.mix_models),
+                    self.mix_order
+                )
+            }
+            _ => String::new(),
+        };
+        format!(
+            "{} mode, {episodes} episodes of {}{mix}",
+            self.mode.name(),
+            String::from(self.pedestrian_model)
+        )
+    }
+
     /// The models episodes can use.
     pub fn models(&self) -> Vec<PedModel> {
         match self.pedestrian_model {
@@ -510,7 +533,7 @@ impl Default for ColaParams {
             enabled: true,
             // Chosen on the validation seeds for the level-1 car
             // (docs/results/mode1.md); the paper's is 1e-3.
-            alpha: 1e-2,
+            alpha: 1e-3,
             window_length: 10,
             draws: 200,
             mix_rule: lkmrl_agent::MixRule::Belief,

@@ -268,7 +268,7 @@ impl LatencyWindow {
 pub const LATENCY_WINDOW: usize = 4096;
 
 /// Load of a node that answers observations (policy, inference): the
-/// observations superseded by newer ones before their turn (newest first,
+/// observations (and scenes) superseded by newer ones before their turn (newest first,
 /// [`crate::newest_first`]) and the answers that could not be published
 /// within [`crate::ros::PUBLISH_WAIT_LIMIT`]. Fed per turn by the node
 /// (counter increments, no allocation); reported as `<node>: load`.
@@ -276,16 +276,21 @@ pub const LATENCY_WINDOW: usize = 4096;
 pub struct LoadCounter {
     superseded: u64,
     superseded_total: u64,
+    superseded_scenes: u64,
+    superseded_scenes_total: u64,
     unpublished: u64,
     unpublished_total: u64,
 }
 
 impl LoadCounter {
-    /// The total of superseded observations so far (a monotonic count, as
-    /// [`crate::newest_first::NewestFirst::superseded`] gives it).
-    pub fn record_superseded_total(&mut self, total: u64) {
-        self.superseded += total.saturating_sub(self.superseded_total);
-        self.superseded_total = total;
+    /// The totals of superseded observations and scenes so far (monotonic
+    /// counts, as [`crate::newest_first::NewestFirst::superseded`] gives
+    /// them; a node that answers every scene passes 0).
+    pub fn record_superseded_totals(&mut self, observations: u64, scenes: u64) {
+        self.superseded += observations.saturating_sub(self.superseded_total);
+        self.superseded_total = observations;
+        self.superseded_scenes += scenes.saturating_sub(self.superseded_scenes_total);
+        self.superseded_scenes_total = scenes;
     }
 
     /// One answer that could not be published.
@@ -298,13 +303,15 @@ impl LoadCounter {
     /// names what the node publishes (`commands`, `beliefs`).
     fn status(&mut self, id: &Identity, output: &str) -> DiagnosticStatus {
         let superseded = std::mem::take(&mut self.superseded);
+        let superseded_scenes = std::mem::take(&mut self.superseded_scenes);
         let unpublished = std::mem::take(&mut self.unpublished);
         let mut problems = Vec::new();
-        if superseded > 0 {
-            problems.push(format!(
-                "{superseded} observations superseded by newer ones before their turn \
-                 (answering the newest)"
-            ));
+        for (n, what) in [(superseded, "observations"), (superseded_scenes, "scenes")] {
+            if n > 0 {
+                problems.push(format!(
+                    "{n} {what} superseded by newer ones before their turn (answering the newest)"
+                ));
+            }
         }
         if unpublished > 0 {
             problems.push(format!("{unpublished} {output} not published"));
@@ -318,6 +325,8 @@ impl LoadCounter {
             .level(level, message)
             .kv("superseded_observations", superseded)
             .kv("superseded_observations_total", self.superseded_total)
+            .kv("superseded_scenes", superseded_scenes)
+            .kv("superseded_scenes_total", self.superseded_scenes_total)
             .kv(&format!("unpublished_{output}"), unpublished)
             .kv(
                 &format!("unpublished_{output}_total"),

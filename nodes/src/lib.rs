@@ -14,6 +14,7 @@
 //!   without DDS; [`scene_msg`]: the `Scene` message to and from the sim
 //!   crate's snapshot, checked; [`step_order`]: duplicate / out-of-order messages;
 //!   [`newest_first`]: the newest observation per episode under load;
+//!   [`policy_io`], [`sim_io`]: the policy's and the simulator's I/O around their cores;
 //!   [`report`]: the simulator's episode lines and summary;
 //! - [`lifecycle`]: the managed-node state machine without DDS, and
 //!   [`managed`]: its lifecycle services and `transition_event` topic;
@@ -39,6 +40,7 @@ pub mod models;
 pub mod newest_first;
 pub mod params;
 pub mod policy_core;
+pub mod policy_io;
 pub mod remap;
 pub mod report;
 pub mod ros;
@@ -47,6 +49,7 @@ pub mod scene_msg;
 pub mod security;
 pub mod shutdown;
 pub mod sim_core;
+pub mod sim_io;
 pub mod step_order;
 
 pub use ros::{LkTopic, DEFAULT_NAMESPACE};

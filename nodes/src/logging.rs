@@ -175,6 +175,13 @@ impl LogBudget {
         }
     }
 
+    /// A warning about bad input, if the budget allows it now.
+    pub fn warn(&mut self, line: std::fmt::Arguments<'_>) {
+        if let Some(more) = self.allow(std::time::Instant::now()) {
+            tracing::warn!("{line}{more}");
+        }
+    }
+
     /// `Some(suffix)` when a line may be written now (the suffix names the
     /// lines held back since the last one, or is empty); `None` to hold it.
     pub fn allow(&mut self, now: std::time::Instant) -> Option<String> {
@@ -196,6 +203,50 @@ impl LogBudget {
         } else {
             format!(" ({held} similar lines held back before this one)")
         })
+    }
+}
+
+/// Writes `line` at `level` (tracing's macros take the level statically).
+pub fn log_at(level: tracing::Level, line: &str) {
+    match level {
+        tracing::Level::ERROR => tracing::error!("{line}"),
+        tracing::Level::WARN => tracing::warn!("{line}"),
+        tracing::Level::INFO => tracing::info!("{line}"),
+        _ => tracing::debug!("{line}"),
+    }
+}
+
+/// The episode ids a node's inputs start: an id that is not the next one
+/// (a restarted or a second simulator, lost episodes) is said, rate-limited
+/// like bad input; the next one is a debug line. `reset` names what the
+/// node resets on a new episode.
+#[derive(Debug, Clone)]
+pub struct EpisodeLog {
+    last: Option<u32>,
+    reset: &'static str,
+}
+
+impl EpisodeLog {
+    pub fn new(reset: &'static str) -> Self {
+        Self { last: None, reset }
+    }
+
+    /// A new episode started (the same id again — both input topics start
+    /// it, or a restart that reuses it — is a debug line).
+    pub fn started(&mut self, episode: u32, budget: &mut LogBudget) {
+        let reset = self.reset;
+        match self.last {
+            Some(prev) if episode != prev && episode != prev.wrapping_add(1) => {
+                if let Some(more) = budget.allow(std::time::Instant::now()) {
+                    tracing::info!(
+                        "episode id {episode} after {prev} (not the next one): new episode, \
+                         {reset}{more}"
+                    );
+                }
+            }
+            _ => tracing::debug!("episode {episode}: {reset}"),
+        }
+        self.last = Some(episode);
     }
 }
 

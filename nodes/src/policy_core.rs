@@ -36,6 +36,9 @@ use std::time::Duration;
 pub struct PolicyCoreConfig {
     pub belief_timeout: Duration,
     pub max_belief_lag_steps: u32,
+    /// How long an input may wait for the belief of its own step
+    /// ([`PolicyCore::belief_deadline`]); zero: decide at once.
+    pub belief_wait: Duration,
 }
 
 /// Why the belief was not used for a decision.
@@ -240,6 +243,24 @@ pub struct PolicyCounts {
     pub copies_dropped: u64,
 }
 
+impl std::fmt::Display for PolicyCounts {
+    /// The node's stop line.
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "{} decisions ({} on scenes, {} copies dropped), {} on the fallback prior, {} safety \
+             overrides ({} by the shield, {} assumption violations)",
+            self.decisions,
+            self.scene_decisions,
+            self.copies_dropped,
+            self.fallback_steps,
+            self.safety_overrides,
+            self.shield_overrides,
+            self.assumption_violations
+        )
+    }
+}
+
 /// The newest stored belief: which step it is of and when it arrived.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct BeliefStamp {
@@ -271,6 +292,33 @@ struct StoredTracks {
 pub enum Source {
     Observation,
     Scene,
+}
+
+/// A belief message the core stores: the single pedestrian's belief (read
+/// by observations) or the per-track beliefs (read by scenes).
+pub trait BeliefInput {
+    /// The input topic whose decisions read it.
+    const FOR: Source;
+    /// What it is, in log lines.
+    const NAME: &'static str;
+    /// [`PolicyCore::on_belief`] or [`PolicyCore::on_beliefs`].
+    fn store(&self, core: &mut PolicyCore, now: Duration) -> Result<(), BeliefError>;
+}
+
+impl BeliefInput for PedestrianBelief {
+    const FOR: Source = Source::Observation;
+    const NAME: &'static str = "belief";
+    fn store(&self, core: &mut PolicyCore, now: Duration) -> Result<(), BeliefError> {
+        core.on_belief(self, now)
+    }
+}
+
+impl BeliefInput for PedestrianBeliefArray {
+    const FOR: Source = Source::Scene;
+    const NAME: &'static str = "track beliefs";
+    fn store(&self, core: &mut PolicyCore, now: Duration) -> Result<(), BeliefError> {
+        core.on_beliefs(self, now)
+    }
 }
 
 /// What the core did with an input.
@@ -615,16 +663,26 @@ impl PolicyCore {
         }
     }
 
-    /// True when the stored belief is of this episode and at least `step`
-    /// (the node waits for it, up to `belief_wait_ms`, before deciding an
-    /// observation).
-    pub fn has_belief_for(&self, episode: u32, step: u32) -> bool {
-        self.has_for(Source::Observation, episode, step)
-    }
-
-    /// The same for the per-track beliefs (before deciding a scene).
-    pub fn has_beliefs_for(&self, episode: u32, step: u32) -> bool {
-        self.has_for(Source::Scene, episode, step)
+    /// The belief wait, sans IO: until when an input of `source` at
+    /// `(episode, step)`, received at `received`, should wait for the
+    /// belief of its own step before it is decided — `None` when it should
+    /// be decided now: that belief (or a later one of the episode) is here,
+    /// the input is the copy of a step decided from the other topic (no
+    /// decision is coming), or `belief_wait` is zero. Past the deadline it
+    /// is decided with what is stored (and [`Self::on_observation`] judges
+    /// that belief's staleness). The node waits on its belief stream until
+    /// then; bag eval replays the recorded arrivals with the same rule.
+    pub fn belief_deadline(
+        &self,
+        source: Source,
+        episode: u32,
+        step: u32,
+        received: Duration,
+    ) -> Option<Duration> {
+        let wait = !self.cfg.belief_wait.is_zero()
+            && !self.is_copy(source, episode, step)
+            && !self.has_for(source, episode, step);
+        wait.then(|| received + self.cfg.belief_wait)
     }
 
     fn has_for(&self, source: Source, episode: u32, step: u32) -> bool {
@@ -1019,6 +1077,7 @@ pub fn build(p: &PolicyParams) -> anyhow::Result<PolicyCore> {
         PolicyCoreConfig {
             belief_timeout: Duration::from_millis(p.belief_timeout_ms),
             max_belief_lag_steps: p.max_belief_lag_steps,
+            belief_wait: Duration::from_millis(p.belief_wait_ms),
         },
     ))
 }

@@ -462,6 +462,13 @@ pub struct Summary {
 }
 
 impl Summary {
+    /// Writes the summary as pretty JSON (what `--summary-json` names).
+    pub fn write_json(&self, path: &std::path::Path) -> anyhow::Result<()> {
+        let json = serde_json::to_string_pretty(self)?;
+        std::fs::write(path, json + "\n")
+            .map_err(|e| anyhow::anyhow!("cannot write the summary to {}: {e}", path.display()))
+    }
+
     pub fn new(mode: &str, wall_time_s: f64, episodes: Vec<EpisodeRecord>) -> Summary {
         let mut b = SummaryBuilder::default();
         for e in episodes {

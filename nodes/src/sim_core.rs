@@ -1068,3 +1068,29 @@ impl SimRun {
         s
     }
 }
+
+/// The run from the parameters: scenario, models (a missing or corrupt
+/// file refuses start-up before the node joins the network).
+pub fn prepare(p: &SimulatorParams) -> anyhow::Result<SimRun> {
+    let scenario = crate::models::load_node_scenario(&p.scenario_file, p.test_speed_kmh)?;
+    let level1 = if uses_level1(p, &scenario) {
+        let (net, meta) = crate::models::load_level1_pedestrian(&p.level1_pedestrian_model)?;
+        tracing::info!(
+            "level-1 pedestrian {} from {}",
+            meta.name,
+            p.level1_pedestrian_model
+        );
+        Some(net)
+    } else {
+        None
+    };
+    if !scenario.pedestrians.is_empty() || !scenario.occluders.is_empty() {
+        tracing::info!(
+            "scene {}: {} pedestrian(s), {} occluder(s)",
+            p.scenario_file,
+            scenario.pedestrians.len().max(1),
+            scenario.occluders.len()
+        );
+    }
+    SimRun::new(p, scenario, level1)
+}

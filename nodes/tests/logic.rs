@@ -12,7 +12,7 @@ use lkmrl_msgs::{ControlCommand, Header, Observation as ObsMsg, PedestrianBelief
 use lkmrl_nodes::config::{MixOrder, PedModel};
 use lkmrl_nodes::inference_core::{build_filter, InferenceCore, InferenceEvent};
 use lkmrl_nodes::policy_core::{
-    BeliefError, BeliefUse, PolicyCore, PolicyCoreConfig, PolicyEvent, Staleness,
+    BeliefError, BeliefUse, PolicyCore, PolicyCoreConfig, PolicyEvent, Source, Staleness,
 };
 use lkmrl_nodes::report::{percentile, Summary};
 use lkmrl_nodes::sim_core::{
@@ -37,6 +37,10 @@ fn hyps() -> Vec<String> {
 }
 
 fn core(cola: Option<ColaAdapter>) -> PolicyCore {
+    core_waiting(cola, BELIEF_WAIT)
+}
+
+fn core_waiting(cola: Option<ColaAdapter>, belief_wait: Duration) -> PolicyCore {
     let controller = CarController::new(
         CarPolicy::Network {
             net: net([0.0, 0.0, 3.0]),
@@ -57,6 +61,7 @@ fn core(cola: Option<ColaAdapter>) -> PolicyCore {
         PolicyCoreConfig {
             belief_timeout: Duration::from_millis(100),
             max_belief_lag_steps: 3,
+            belief_wait,
         },
     )
 }
@@ -403,25 +408,42 @@ fn duplicate_and_out_of_order_observations_change_nothing() {
     assert!(c.decide(&obs(5, 0), t).new_episode);
 }
 
+const BELIEF_WAIT: Duration = Duration::from_millis(5);
+
 #[test]
 fn a_belief_is_waited_for_by_step() {
     let mut c = core(None);
-    let t = Duration::ZERO;
-    assert!(!c.has_belief_for(0, 0));
+    let t = Duration::from_millis(700);
+    // Until when an observation received at t waits (None: decide now).
+    let deadline =
+        |c: &PolicyCore, episode, step| c.belief_deadline(Source::Observation, episode, step, t);
+    let waits = Some(t + BELIEF_WAIT);
+    assert_eq!(deadline(&c, 0, 0), waits);
     c.on_belief(&belief(0, 3, [0.25; 4]), t).unwrap();
-    assert!(c.has_belief_for(0, 3) && c.has_belief_for(0, 2));
-    assert!(!c.has_belief_for(0, 4) && !c.has_belief_for(1, 0));
+    assert_eq!((deadline(&c, 0, 3), deadline(&c, 0, 2)), (None, None));
+    assert_eq!((deadline(&c, 0, 4), deadline(&c, 1, 0)), (waits, waits));
+    // The scene topic waits for the per-track beliefs, not for this one.
+    assert_eq!(c.belief_deadline(Source::Scene, 0, 3, t), waits);
     // A simulator restarted with the same episode id: the old run's belief
     // of step 3 is not the new run's belief of step 0.
     for step in 0..4 {
         c.decide(&obs(0, step), t);
     }
-    assert!(!c.has_belief_for(0, 0));
+    assert_eq!(deadline(&c, 0, 0), waits);
     let d = c.decide(&obs(0, 0), t);
     assert!(d.new_episode);
     assert_eq!(d.belief, BeliefUse::Prior);
     c.on_belief(&belief(0, 0, [0.25; 4]), t).unwrap();
-    assert!(c.has_belief_for(0, 0));
+    assert_eq!(deadline(&c, 0, 0), None);
+    // The scene of a step decided from its observation is a copy: no
+    // decision is coming, nothing to wait for.
+    assert_eq!(c.belief_deadline(Source::Scene, 0, 1, t), waits);
+    c.decide(&obs(0, 1), t);
+    assert_eq!(c.belief_deadline(Source::Scene, 0, 1, t), None);
+    assert_eq!(c.belief_deadline(Source::Scene, 0, 2, t), waits);
+    // No wait configured: every input is decided at once.
+    let c = core_waiting(None, Duration::ZERO);
+    assert_eq!(deadline(&c, 0, 0), None);
 }
 
 #[test]
@@ -1290,22 +1312,26 @@ mod diagnostics {
             (l.level, l.message.as_str()),
             (OK, "keeping up: every observation answered")
         );
-        r.load.record_superseded_total(7);
-        r.load.record_superseded_total(9);
+        r.load.record_superseded_totals(7, 0);
+        r.load.record_superseded_totals(9, 2);
         r.load.record_unpublished();
         let l = load(&mut r);
         assert_eq!(l.level, WARN);
         assert_eq!(
             l.message,
             "9 observations superseded by newer ones before their turn (answering the newest); \
+             2 scenes superseded by newer ones before their turn (answering the newest); \
              1 commands not published"
         );
         assert_eq!(value(&l, "superseded_observations"), "9");
+        assert_eq!(value(&l, "superseded_scenes"), "2");
         assert_eq!(value(&l, "unpublished_commands"), "1");
-        r.load.record_superseded_total(12);
+        r.load.record_superseded_totals(12, 2);
         let l = load(&mut r);
         assert_eq!(value(&l, "superseded_observations"), "3");
         assert_eq!(value(&l, "superseded_observations_total"), "12");
+        assert_eq!(value(&l, "superseded_scenes"), "0");
+        assert_eq!(value(&l, "superseded_scenes_total"), "2");
         assert_eq!(value(&l, "unpublished_commands"), "0");
         assert_eq!(value(&l, "unpublished_commands_total"), "1");
         let l = load(&mut r);

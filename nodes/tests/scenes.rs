@@ -541,6 +541,7 @@ fn rule_core(cfg: &ScenarioConfig) -> PolicyCore {
         PolicyCoreConfig {
             belief_timeout: Duration::from_millis(250),
             max_belief_lag_steps: 10,
+            belief_wait: Duration::from_millis(5),
         },
     )
 }
@@ -773,7 +774,11 @@ fn stale_or_missing_track_beliefs_fall_back_to_the_prior() {
     assert!(matches!(uses[0], BeliefUse::Prior));
     assert!(matches!(uses[10], BeliefUse::Fallback(_)), "{:?}", uses[10]);
     assert_eq!(core.counts().fallback_steps, (stream.len() - 10) as u64);
-    assert!(!core.has_beliefs_for(0, 0));
+    let waits = |core: &PolicyCore, step| {
+        let t = Duration::from_secs(10);
+        core.belief_deadline(Source::Scene, 0, step, t) == Some(t + Duration::from_millis(5))
+    };
+    assert!(waits(&core, 0));
     // A fresh array waits for nothing; an old one is stale.
     let mut array = PedestrianBeliefArray {
         episode_id: 0,
@@ -781,7 +786,7 @@ fn stale_or_missing_track_beliefs_fall_back_to_the_prior() {
         ..Default::default()
     };
     core.on_beliefs(&array, Duration::from_secs(10)).unwrap();
-    assert!(core.has_beliefs_for(0, 39) && !core.has_beliefs_for(0, 40));
+    assert!(!waits(&core, 39) && waits(&core, 40));
     array.beliefs.push(lkmrl_msgs::TrackBelief {
         track_id: 0,
         hypotheses: vec!["level0_type1".into()],

@@ -397,7 +397,7 @@ pub struct SafetyArgs {
     pub buffer: Option<PathBuf>,
     /// COLA's α (the value validated for the level-1 car,
     /// docs/results/mode1.md).
-    #[arg(long, default_value_t = 0.01)]
+    #[arg(long, default_value_t = 0.001)]
     pub alpha: f32,
     /// Output directory of the report and plot.
     #[arg(long, default_value = "docs/results")]
@@ -469,7 +469,7 @@ pub struct ProtocolArgs {
     #[arg(long)]
     pub buffer: Option<PathBuf>,
     /// COLA's α for the level-1 car (docs/results/mode1.md).
-    #[arg(long, default_value_t = 0.01)]
+    #[arg(long, default_value_t = 0.001)]
     pub alpha: f32,
     /// Episodes of the paper's mixture per shielded car for the speed
     /// comparison (0: skip it).
@@ -729,7 +729,7 @@ pub struct ScenesArgs {
     #[arg(long, value_delimiter = ',', default_value = "1,2,4,8")]
     pub counts: Vec<usize>,
     /// COLA's α of the level-1 car (validated in mode 1).
-    #[arg(long, default_value_t = 0.01)]
+    #[arg(long, default_value_t = 0.001)]
     pub alpha_level1: f32,
     /// COLA's α of the level-2 car (validated in mode 2).
     #[arg(long, default_value_t = 0.001)]

@@ -95,6 +95,9 @@ pub enum Belief {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize)]
 pub enum Car {
     Rule,
+    /// The Autoware-style crosswalk car with its validated settings
+    /// (`AutowareStyleConfig::default()`, docs/results/autoware_validation.md).
+    Autoware,
     Level0,
     Learned(Model),
     Cola {
@@ -108,6 +111,7 @@ impl Car {
     pub fn label(&self) -> String {
         match *self {
             Car::Rule => "rule car".into(),
+            Car::Autoware => "Autoware-style car".into(),
             Car::Level0 => "level-0 car".into(),
             Car::Learned(m) => m.label().into(),
             Car::Cola {
@@ -135,7 +139,7 @@ impl Car {
 
     /// Whether the car depends on a training seed.
     pub fn learned(&self) -> bool {
-        !matches!(self, Car::Rule | Car::Level0)
+        !matches!(self, Car::Rule | Car::Autoware | Car::Level0)
     }
 }
 
@@ -462,6 +466,7 @@ fn car_spec(
     };
     Ok(match car {
         Car::Rule => CarSpec::Rule(rule.clone()),
+        Car::Autoware => CarSpec::Autoware(AutowareStyleConfig::default()),
         Car::Level0 => CarSpec::Level0,
         Car::Learned(m) => CarSpec::Network(net(m)?),
         Car::Cola {
@@ -657,10 +662,15 @@ pub fn test_plan(setup: &Setup, t: &Tuning) -> Vec<Job> {
                 alpha,
             })
         };
-    // Mode 1 references (no training seed): rule (shielded), level-0 car
-    // with and without the shield.
+    // Mode 1 references (no training seed): the scripted cars (shielded),
+    // the level-0 car with and without the shield.
     for ped in Ped::MODE1 {
-        for (car, shield) in [(Car::Rule, true), (Car::Level0, true), (Car::Level0, false)] {
+        for (car, shield) in [
+            (Car::Rule, true),
+            (Car::Autoware, true),
+            (Car::Level0, true),
+            (Car::Level0, false),
+        ] {
             put(car, None, ped, shield, dep, 0.0);
         }
     }
@@ -695,6 +705,7 @@ pub fn test_plan(setup: &Setup, t: &Tuning) -> Vec<Job> {
             put(car, seed, Ped::Level1, false, dep, l2);
         }
         put(Car::Rule, seed, Ped::Level1, true, dep, l2);
+        put(Car::Autoware, seed, Ped::Level1, true, dep, l2);
         put(
             Car::Learned(Model::Level2),
             seed,
@@ -1008,11 +1019,12 @@ mod tests {
             BUFFER_CHECKS.map(|b| (Some(2), b)).to_vec(),
             "the buffer checks, on the shipped seed only"
         );
-        // The references once, the seeded cells per seed.
+        // The references (rule, Autoware-style, level-0 with and without
+        // the shield) once, the seeded cells per seed.
         let per_seed = |s: u64| plan.iter().filter(|j| j.key.seed == Some(s)).count();
         assert_eq!(
             plan.iter().filter(|j| j.key.seed.is_none()).count(),
-            3 * Ped::MODE1.len()
+            4 * Ped::MODE1.len()
         );
         assert_eq!(per_seed(1), per_seed(3));
         assert_eq!(per_seed(2), per_seed(1) + BUFFER_CHECKS.len());
@@ -1039,11 +1051,14 @@ mod tests {
             assert!(
                 has(Car::Learned(Model::Level2), s, Ped::Level1, true)
                     && has(Car::Rule, s, Ped::Level1, true)
+                    && has(Car::Autoware, s, Ped::Level1, true)
             );
             assert!(has(Car::Learned(Model::Control), s, Ped::Level1, true));
         }
         assert!(
-            has(Car::Rule, None, Ped::Mixture, true) && has(Car::Level0, None, Ped::Mixture, false)
+            has(Car::Rule, None, Ped::Mixture, true)
+                && has(Car::Autoware, None, Ped::Mixture, true)
+                && has(Car::Level0, None, Ped::Mixture, false)
         );
         // α follows the mode.
         for j in &plan {

@@ -396,7 +396,7 @@ fn cola(model: Model, belief: Belief) -> Car {
 }
 
 /// `mode1.md`: the level-1 car (A3C and COLA) against the level-0
-/// pedestrians, beside the rule car and the level-0 car.
+/// pedestrians, beside the scripted cars (rule, Autoware-style) and the level-0 car.
 pub fn mode1(ctx: &Context<'_>, out: &Path) -> Result<String> {
     let dep = ctx.dep();
     let a3c = Car::Learned(Model::Level1);
@@ -404,6 +404,7 @@ pub fn mode1(ctx: &Context<'_>, out: &Path) -> Result<String> {
     let oracle = cola(Model::Level1, Belief::Oracle);
     let rows = [
         (Car::Rule, true, dep),
+        (Car::Autoware, true, dep),
         (Car::Level0, true, dep),
         (Car::Level0, false, dep),
         (a3c, true, dep),
@@ -431,6 +432,20 @@ pub fn mode1(ctx: &Context<'_>, out: &Path) -> Result<String> {
                 Ped::Mixture,
                 true,
                 "level-1 car + COLA ≥ rule car",
+            ),
+            Claim::new(
+                a3c,
+                Car::Autoware,
+                Ped::Mixture,
+                true,
+                "level-1 car ≥ Autoware-style car",
+            ),
+            Claim::new(
+                inferred,
+                Car::Autoware,
+                Ped::Mixture,
+                true,
+                "level-1 car + COLA ≥ Autoware-style car",
             ),
         ],
     )?;
@@ -507,6 +522,7 @@ pub fn mode1(ctx: &Context<'_>, out: &Path) -> Result<String> {
         &Ped::MODE1,
         &[
             (Car::Rule, true),
+            (Car::Autoware, true),
             (a3c, true),
             (inferred, true),
             (a3c, false),
@@ -644,6 +660,7 @@ pub fn mode2(ctx: &Context<'_>, out: &Path) -> Result<String> {
     let control = Car::Learned(Model::Control);
     let rows = [
         (Car::Rule, true, dep),
+        (Car::Autoware, true, dep),
         (Car::Level0, true, dep),
         (Car::Level0, false, dep),
         (l1, true, dep),
@@ -723,6 +740,13 @@ pub fn mode2(ctx: &Context<'_>, out: &Path) -> Result<String> {
                 true,
                 "the level-2 car vs the rule car",
             ),
+            Claim::new(
+                l2,
+                Car::Autoware,
+                Ped::Level1,
+                true,
+                "the level-2 car vs the Autoware-style car",
+            ),
         ],
     )?;
     let _ = writeln!(
@@ -745,6 +769,7 @@ pub fn mode2(ctx: &Context<'_>, out: &Path) -> Result<String> {
             (l2, true),
             (l2c, true),
             (Car::Rule, true),
+            (Car::Autoware, true),
         ],
     )?;
     std::fs::write(out.join("mode2.md"), &md)?;

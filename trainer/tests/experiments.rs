@@ -82,7 +82,7 @@ fn validation_test_and_reports_run_on_every_cell_of_the_plan() {
     let mode1 = report::mode1(&ctx, &out).unwrap();
     let mode2 = report::mode2(&ctx, &out).unwrap();
     // Each claim found its cells on both seeds.
-    for (md, claims) in [(&mode1, 9), (&mode2, 6)] {
+    for (md, claims) in [(&mode1, 11), (&mode2, 7)] {
         let found = md
             .lines()
             .filter(|l| l.contains("seeds") && l.contains("better in"))

@@ -36,7 +36,7 @@ use lkmrl_nodes::config::{
 };
 use lkmrl_nodes::inference_core::{self, InferenceCore};
 use lkmrl_nodes::params::{self, ParamSources};
-use lkmrl_nodes::policy_core::{self, Answer, PolicyCore, PolicyDecision};
+use lkmrl_nodes::policy_core::{self, Answer, PolicyCore, PolicyDecision, Source};
 use lkmrl_nodes::ros::LkTopic;
 use lkmrl_sim::obs;
 use lkmrl_sim::{Action, Envelope, Observation as SimObservation, ScenarioConfig};
@@ -647,7 +647,7 @@ struct BeliefFeed {
 
 impl BeliefFeed {
     /// Feeds the policy every recorded belief, single and per track, that
-    /// had arrived by `answered`, in arrival order (a malformed one is
+    /// had arrived by `answered` (a log time), in arrival order (a malformed one is
     /// refused, as the node did).
     fn up_to(
         &mut self,
@@ -677,6 +677,40 @@ impl BeliefFeed {
                 }
                 (None, None) => break,
             }
+        }
+    }
+
+    /// Feeds the next recorded belief of the kind `source` reads, if it had
+    /// arrived by `limit`; false when there is none.
+    fn next_of(
+        &mut self,
+        source: Source,
+        limit: u64,
+        rec: &Recording,
+        policy: &mut PolicyCore,
+        clock: &dyn Fn(u64) -> Duration,
+    ) -> bool {
+        match source {
+            Source::Observation => match rec.beliefs.get(self.next).filter(|(t, _)| *t <= limit) {
+                Some((t, b)) => {
+                    let _ = policy.on_belief(b, clock(*t));
+                    self.next += 1;
+                    true
+                }
+                None => false,
+            },
+            Source::Scene => match rec
+                .track_beliefs
+                .get(self.next_tracks)
+                .filter(|(t, _)| *t <= limit)
+            {
+                Some((t, a)) => {
+                    let _ = policy.on_beliefs(a, clock(*t));
+                    self.next_tracks += 1;
+                    true
+                }
+                None => false,
+            },
         }
     }
 }
@@ -740,6 +774,16 @@ fn one_hot(hypotheses: &[String], truth: usize) -> (Vec<f32>, String) {
 enum Input<'a> {
     Observation(&'a Observation),
     Scene(&'a SceneMsg),
+}
+
+impl Input<'_> {
+    /// The policy core's input topic and the (episode, step) it brings.
+    fn source(&self) -> (Source, (u32, u32)) {
+        match self {
+            Input::Observation(m) => (Source::Observation, (m.episode_id, m.step)),
+            Input::Scene(m) => (Source::Scene, (m.episode_id, m.step)),
+        }
+    }
 }
 
 /// The true models of an episode from its `episode_status`: the single
@@ -822,23 +866,13 @@ fn replay_episode(
                         r.policy.on_beliefs(a, clock(*t))?;
                     }
                 }
-                // Everything the policy node had received when it answered
-                // (its command's log time), in arrival order.
-                BeliefSource::Recorded => {
-                    let first = obs
-                        .map(|(t, _)| *t)
-                        .into_iter()
-                        .chain(scene.map(|(t, _)| *t));
-                    let answered = ep
-                        .commands
-                        .get(&step)
-                        .map(|(tc, _)| *tc)
-                        .or(first.min())
-                        .unwrap_or(0);
-                    feed.up_to(answered, rec, &mut r.policy, &clock);
-                }
+                // Fed per input below, as the node received them.
+                BeliefSource::Recorded => {}
             }
         }
+        let recorded = !o.oracle && o.belief_source == BeliefSource::Recorded;
+        // When the node answered this step (its command's log time).
+        let answered = ep.commands.get(&step).map(|(tc, _)| *tc);
         // The inputs in the order the node received them.
         let mut inputs: Vec<(u64, Input<'_>)> = Vec::with_capacity(2);
         inputs.extend(obs.map(|(t, m)| (*t, Input::Observation(m))));
@@ -846,6 +880,18 @@ fn replay_episode(
         inputs.sort_by_key(|(t, _)| *t);
         let mut decided = None;
         for (t, input) in inputs {
+            if recorded {
+                // What had arrived with the input; then the node's belief
+                // wait (the core's rule), which ended at its answer.
+                feed.up_to(t, rec, &mut r.policy, &clock);
+                let (source, at) = input.source();
+                while let Some(until) = r.policy.belief_deadline(source, at.0, at.1, clock(t)) {
+                    let limit = answered.unwrap_or(rec.origin + until.as_nanos() as u64);
+                    if !feed.next_of(source, limit, rec, &mut r.policy, &clock) {
+                        break;
+                    }
+                }
+            }
             let (answer, command) = match input {
                 Input::Observation(m) => {
                     let a = r.policy.on_observation(m, clock(t));

@@ -140,6 +140,7 @@ pub fn synthesize(
         PolicyCoreConfig {
             belief_timeout: Duration::from_secs(1),
             max_belief_lag_steps: 0,
+            belief_wait: Duration::ZERO,
         },
     );
     let mut report = SynthReport::default();

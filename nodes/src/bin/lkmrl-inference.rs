@@ -20,7 +20,7 @@ use lkmrl_nodes::config::{InferenceParams, INFERENCE_NODE};
 use lkmrl_nodes::diagnostics::InferenceDiagnostics;
 use lkmrl_nodes::inference_core::{self, InferenceEvent};
 use lkmrl_nodes::lifecycle::{self, Managed};
-use lkmrl_nodes::logging::LogBudget;
+use lkmrl_nodes::logging::{EpisodeLog, LogBudget};
 use lkmrl_nodes::managed::{LifecycleServer, ManagedNode};
 use lkmrl_nodes::newest_first::{NewestFirst, Turn};
 use lkmrl_nodes::runtime::{self, Startup};
@@ -53,29 +53,10 @@ fn main() -> ExitCode {
 }
 
 /// Logs what the core reported (bad input rate-limited by `bad_input`).
-fn log_events(
-    events: Vec<InferenceEvent>,
-    last_episode: &mut Option<u32>,
-    bad_input: &mut LogBudget,
-) {
+fn log_events(events: Vec<InferenceEvent>, episodes: &mut EpisodeLog, bad_input: &mut LogBudget) {
     for event in events {
         match event {
-            InferenceEvent::NewEpisode { episode } => {
-                match *last_episode {
-                    // Observations and scenes both start it.
-                    Some(prev) if episode == prev => {}
-                    Some(prev) if episode != prev.wrapping_add(1) => {
-                        if let Some(more) = bad_input.allow(Instant::now()) {
-                            tracing::info!(
-                                "episode id {episode} after {prev} (not the next one): \
-                                 new episode, belief reset to the prior{more}"
-                            );
-                        }
-                    }
-                    _ => tracing::debug!("episode {episode}: belief reset to the prior"),
-                }
-                *last_episode = Some(episode);
-            }
+            InferenceEvent::NewEpisode { episode } => episodes.started(episode, bad_input),
             InferenceEvent::NonFinite {
                 episode,
                 step,
@@ -178,7 +159,7 @@ fn run(startup: Startup<InferenceParams>) -> anyhow::Result<()> {
         let mut count: u64 = 0;
         let mut waiting = NewestFirst::default();
         let mut waiting_scenes = NewestFirst::default();
-        let mut last_episode: Option<u32> = None;
+        let mut episodes = EpisodeLog::new("belief reset to the prior");
         // Bad input is logged, but a flood of it only at this rate.
         let mut bad_input = LogBudget::per_second(5);
         loop {
@@ -199,9 +180,7 @@ fn run(startup: Startup<InferenceParams>) -> anyhow::Result<()> {
                         || observations.next().now_or_never().flatten(),
                         |(obs, _info)| (obs.episode_id, obs),
                         |e| {
-                            if let Some(more) = bad_input.allow(Instant::now()) {
-                                tracing::warn!("cannot read an observation: {e:?}{more}");
-                            }
+                            bad_input.warn(format_args!("cannot read an observation: {e:?}"));
                         },
                     );
                     while let Some(turn) = waiting.next_turn() {
@@ -218,10 +197,10 @@ fn run(startup: Startup<InferenceParams>) -> anyhow::Result<()> {
                             let load = &mut mn.reporter.load;
                             count += u64::from(ros::publish_counted(belief_pub, topic, belief, load).await);
                         }
-                        log_events(events, &mut last_episode, &mut bad_input);
+                        log_events(events, &mut episodes, &mut bad_input);
                     }
-                    let superseded = waiting.superseded() + waiting_scenes.superseded();
-                    mn.reporter.load.record_superseded_total(superseded);
+                    let superseded = (waiting.superseded(), waiting_scenes.superseded());
+                    mn.reporter.load.record_superseded_totals(superseded.0, superseded.1);
                 }
                 r = scenes.select_next_some() => {
                     // Newest first, as for observations: superseded scenes
@@ -231,9 +210,7 @@ fn run(startup: Startup<InferenceParams>) -> anyhow::Result<()> {
                         || scenes.next().now_or_never().flatten(),
                         |(scene, _info)| (scene.episode_id, scene),
                         |e| {
-                            if let Some(more) = bad_input.allow(Instant::now()) {
-                                tracing::warn!("cannot read a scene: {e:?}{more}");
-                            }
+                            bad_input.warn(format_args!("cannot read a scene: {e:?}"));
                         },
                     );
                     while let Some(turn) = waiting_scenes.next_turn() {
@@ -250,10 +227,10 @@ fn run(startup: Startup<InferenceParams>) -> anyhow::Result<()> {
                             let load = &mut mn.reporter.load;
                             count += u64::from(ros::publish_counted(beliefs_pub, topic, beliefs, load).await);
                         }
-                        log_events(events, &mut last_episode, &mut bad_input);
+                        log_events(events, &mut episodes, &mut bad_input);
                     }
-                    let superseded = waiting.superseded() + waiting_scenes.superseded();
-                    mn.reporter.load.record_superseded_total(superseded);
+                    let superseded = (waiting.superseded(), waiting_scenes.superseded());
+                    mn.reporter.load.record_superseded_totals(superseded.0, superseded.1);
                 }
             }
         }

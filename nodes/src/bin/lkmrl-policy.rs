@@ -19,22 +19,19 @@
 
 use clap::Parser;
 use futures::{FutureExt, StreamExt};
-use lkmrl_agent::{Override, ShieldReason};
 use lkmrl_msgs::visualization_msgs::MarkerArray;
 use lkmrl_msgs::{ControlCommand, Observation, PedestrianBelief, PedestrianBeliefArray, Scene};
 use lkmrl_nodes::cli::{args_os, CommonArgs};
 use lkmrl_nodes::config::{PolicyParams, POLICY_NODE};
-use lkmrl_nodes::diagnostics::PolicyDiagnostics;
 use lkmrl_nodes::diagnostics::PolicyDiagnostics as Reporter;
 use lkmrl_nodes::lifecycle::{self, Managed};
-use lkmrl_nodes::logging::LogBudget;
+use lkmrl_nodes::logging::{EpisodeLog, LogBudget};
 use lkmrl_nodes::managed::{LifecycleServer, ManagedNode};
-use lkmrl_nodes::markers::{self, ShieldPicture, TrackLabel};
 use lkmrl_nodes::newest_first::{NewestFirst, Turn};
-use lkmrl_nodes::policy_core::{self, PolicyCore, PolicyDecision, PolicyEvent, Source};
+use lkmrl_nodes::policy_core::{self, PolicyCore, PolicyDecision};
+use lkmrl_nodes::policy_io::{await_belief, log_policy_events, take_belief, MarkerPublisher};
 use lkmrl_nodes::runtime::{self, Startup};
 use lkmrl_nodes::{ros, LkTopic};
-use ros2_client::{MessageInfo, ReadResult};
 use std::pin::pin;
 use std::process::ExitCode;
 use std::time::{Duration, Instant};
@@ -65,121 +62,15 @@ fn main() -> ExitCode {
     runtime::main::<PolicyParams>(PROGRAM, &cli.common, POLICY_NODE, run)
 }
 
-fn log_events(core: &mut PolicyCore, bad_input: &mut LogBudget) {
-    for event in core.drain_events() {
-        match event {
-            PolicyEvent::FallbackStarted { episode, step, why } => tracing::warn!(
-                "episode {episode} step {step}: {why}; falling back to the uniform prior \
-                 (said once per episode), still commanding"
-            ),
-            PolicyEvent::BeliefRecovered { episode, step } => {
-                tracing::info!("episode {episode} step {step}: fresh belief again")
-            }
-            PolicyEvent::FirstOverride {
-                episode,
-                step,
-                action,
-                reason,
-            } => {
-                let action = action.car_command_name();
-                let line = format!(
-                    "episode {episode} step {step}: {action} (safety override): {reason} \
-                     (later ones of this kind this episode are counted, not logged)"
-                );
-                // The envelope braking for a pedestrian is the shield doing
-                // its job; broken bounds are a warning; bad input an error.
-                match reason {
-                    Override::Shield(ShieldReason::Envelope { .. }) => tracing::info!("{line}"),
-                    Override::Shield(_) => tracing::warn!("{line}"),
-                    _ => {
-                        if let Some(more) = bad_input.allow(Instant::now()) {
-                            tracing::error!("{line}{more}")
-                        }
-                    }
-                }
-            }
-        }
-    }
-}
-
-/// Stores received per-track beliefs (a malformed array is refused with a warning).
-fn take_beliefs(
-    core: &mut PolicyCore,
-    r: ReadResult<(PedestrianBeliefArray, MessageInfo)>,
-    origin: Instant,
-    bad_input: &mut LogBudget,
-) {
-    let problem = match r {
-        Ok((b, _)) => match core.on_beliefs(&b, origin.elapsed()) {
-            Ok(()) => return,
-            Err(e) => format!("ignoring track beliefs: {e}"),
-        },
-        Err(e) => format!("cannot read track beliefs: {e:?}"),
-    };
-    if let Some(more) = bad_input.allow(Instant::now()) {
-        tracing::warn!("{problem}{more}");
-    }
-}
-
 /// What the loop keeps between decisions.
 struct Loop {
     origin: Instant,
     decisions: u64,
-    last_episode: Option<u32>,
+    episodes: EpisodeLog,
     /// Bad input is logged, but a flood of it only at this rate.
     bad_input: LogBudget,
     /// The last command sent (for the markers; kept only with them on).
     last_command: Option<ControlCommand>,
-}
-
-/// The `markers` publisher (parameters `markers.*`): on a decided scene, at
-/// most one array per period, after the command went out.
-struct Markers {
-    publisher: ros2_client::Publisher<MarkerArray>,
-    period: Duration,
-    last: Option<Instant>,
-    array: MarkerArray,
-}
-
-impl Markers {
-    async fn publish(
-        &mut self,
-        core: &PolicyCore,
-        scene: &Scene,
-        command: Option<&ControlCommand>,
-    ) {
-        let now = Instant::now();
-        if self
-            .last
-            .is_some_and(|t| now.duration_since(t) < self.period)
-        {
-            return;
-        }
-        self.last = Some(now);
-        let command = command.filter(|c| c.episode_id == scene.episode_id && c.step == scene.step);
-        let mut reach = lkmrl_sim::ReachSet::new();
-        let shield = core.controller().shield();
-        // An assumption violation leaves no reach to draw (the command says why).
-        let drawn = shield.is_some_and(|s| s.reach(core.scene_view(), &mut reach).is_ok());
-        let picture = shield.filter(|_| drawn).map(|shield| ShieldPicture {
-            shield,
-            reach: &reach,
-        });
-        markers::scene_markers(
-            scene,
-            picture.as_ref(),
-            |track| {
-                core.track_label(track)
-                    .map(|(most_likely, probability)| TrackLabel {
-                        most_likely,
-                        probability,
-                    })
-            },
-            command,
-            &mut self.array,
-        );
-        ros::publish_to(&self.publisher, "markers", std::mem::take(&mut self.array)).await;
-    }
 }
 
 impl Loop {
@@ -195,19 +86,7 @@ impl Loop {
         received: Instant,
     ) {
         if decision.new_episode {
-            match self.last_episode {
-                Some(prev) if cmd.episode_id != prev.wrapping_add(1) => {
-                    if let Some(more) = self.bad_input.allow(Instant::now()) {
-                        tracing::info!(
-                            "episode id {} after {prev} (not the next one): new \
-                             episode, adapter reset{more}",
-                            cmd.episode_id
-                        );
-                    }
-                }
-                _ => tracing::debug!("episode {}: adapter reset", cmd.episode_id),
-            }
-            self.last_episode = Some(cmd.episode_id);
+            self.episodes.started(cmd.episode_id, &mut self.bad_input);
         }
         cmd.decision_latency_us = received.elapsed().as_secs_f32() * 1e6;
         let latency_us = f64::from(cmd.decision_latency_us);
@@ -217,26 +96,7 @@ impl Loop {
         ros::publish_counted(cmd_pub, LkTopic::ControlCommand, cmd, &mut reporter.load).await;
         reporter.record_decision(latency_us, received.duration_since(self.origin));
         self.decisions += 1;
-        log_events(core, &mut self.bad_input);
-    }
-}
-
-/// Stores a received belief (a malformed one is refused with a warning).
-fn take_belief(
-    core: &mut PolicyCore,
-    r: ReadResult<(PedestrianBelief, MessageInfo)>,
-    origin: Instant,
-    bad_input: &mut LogBudget,
-) {
-    let problem = match r {
-        Ok((b, _)) => match core.on_belief(&b, origin.elapsed()) {
-            Ok(()) => return,
-            Err(e) => format!("ignoring belief: {e}"),
-        },
-        Err(e) => format!("cannot read a belief: {e:?}"),
-    };
-    if let Some(more) = bad_input.allow(Instant::now()) {
-        tracing::warn!("{problem}{more}");
+        log_policy_events(core, &mut self.bad_input);
     }
 }
 
@@ -252,7 +112,6 @@ fn run(startup: Startup<PolicyParams>) -> anyhow::Result<()> {
         tracing::info!("autostart off: unconfigured until change_state configure, activate");
     }
     let origin = Instant::now();
-    let belief_wait = Duration::from_millis(p.belief_wait_ms);
     let mut handle = startup.create_node()?;
     let node = handle.node_mut();
     let depth = p.qos_depth;
@@ -264,21 +123,14 @@ fn run(startup: Startup<PolicyParams>) -> anyhow::Result<()> {
         ros::create_subscription::<PedestrianBeliefArray>(node, LkTopic::PedestrianBeliefs, depth)?;
     let cmd_pub = ros::create_publisher::<ControlCommand>(node, LkTopic::ControlCommand, depth)?;
     let mut markers = match p.markers.enabled {
-        true => Some(Markers {
-            publisher: ros::create_named_publisher::<MarkerArray>(
-                node,
-                &startup.namespace,
-                "markers",
-                depth,
-            )?,
-            period: Duration::from_millis(p.markers.period_ms),
-            last: None,
-            array: MarkerArray::default(),
-        }),
+        true => Some(MarkerPublisher::new(
+            ros::create_named_publisher::<MarkerArray>(node, &startup.namespace, "markers", depth)?,
+            Duration::from_millis(p.markers.period_ms),
+        )),
         false => None,
     };
     let lifecycle = LifecycleServer::create(node, &startup.fqn, "commands")?;
-    let reporter = PolicyDiagnostics::new(&startup.fqn, &p.diagnostics);
+    let reporter = Reporter::new(&startup.fqn, &p.diagnostics);
     let mut mn = ManagedNode::create(node, &lifecycle, managed, reporter, p.autostart)?;
     let period = Duration::from_secs_f64(p.diagnostics.period_s);
     let shutdown = startup.shutdown.clone();
@@ -300,7 +152,7 @@ fn run(startup: Startup<PolicyParams>) -> anyhow::Result<()> {
         let mut lp = Loop {
             origin,
             decisions: 0,
-            last_episode: None,
+            episodes: EpisodeLog::new("adapter reset"),
             bad_input: LogBudget::per_second(5),
             last_command: markers.as_ref().map(|_| ControlCommand::default()),
         };
@@ -323,9 +175,7 @@ fn run(startup: Startup<PolicyParams>) -> anyhow::Result<()> {
                         || observations.next().now_or_never().flatten(),
                         |(obs, _info)| (obs.episode_id, (obs, Instant::now())),
                         |e| {
-                            if let Some(more) = lp.bad_input.allow(Instant::now()) {
-                                tracing::warn!("cannot read an observation: {e:?}{more}");
-                            }
+                            lp.bad_input.warn(format_args!("cannot read an observation: {e:?}"));
                         },
                     );
                     while let Some(turn) = waiting.next_turn() {
@@ -336,37 +186,23 @@ fn run(startup: Startup<PolicyParams>) -> anyhow::Result<()> {
                             mn.ignore_input("observations");
                             continue;
                         };
-                        // Take any belief that is already waiting, then wait (at
-                        // most belief_wait) for the belief of this very step.
-                        while let Some(Some(r)) = beliefs.next().now_or_never() {
-                            take_belief(core, r, origin, &mut lp.bad_input);
-                        }
-                        let until = received + belief_wait;
-                        while !core.is_copy(Source::Observation, obs.episode_id, obs.step)
-                            && !core.has_belief_for(obs.episode_id, obs.step)
-                        {
-                            let mut timer = FutureExt::fuse(smol::Timer::at(until));
-                            futures::select_biased! {
-                                r = beliefs.select_next_some() => take_belief(core, r, origin, &mut lp.bad_input),
-                                _ = timer => break,
-                            }
-                        }
+                        // The belief of this very step, if it comes in time.
+                        let step = (obs.episode_id, obs.step);
+                        await_belief(core, &mut beliefs, step, received, origin, &mut lp.bad_input).await;
                         let answer = core.on_observation(&obs, received.duration_since(origin));
                         if let Some(decision) = answer.decision() {
                             let cmd = decision.to_command(&obs);
                             lp.send(core, &mut mn.reporter, cmd_pub, decision, cmd, received).await;
                         }
                     }
-                    mn.reporter.load.record_superseded_total(waiting.superseded());
+                    mn.reporter.load.record_superseded_totals(waiting.superseded(), 0);
                 }
                 r = scenes.select_next_some() => {
                     let received = Instant::now();
                     let scene = match r {
                         Ok((scene, _info)) => scene,
                         Err(e) => {
-                            if let Some(more) = lp.bad_input.allow(Instant::now()) {
-                                tracing::warn!("cannot read a scene: {e:?}{more}");
-                            }
+                            lp.bad_input.warn(format_args!("cannot read a scene: {e:?}"));
                             continue;
                         }
                     };
@@ -375,19 +211,8 @@ fn run(startup: Startup<PolicyParams>) -> anyhow::Result<()> {
                         continue;
                     };
                     // The same wait, for the per-track beliefs of this step.
-                    while let Some(Some(r)) = track_beliefs.next().now_or_never() {
-                        take_beliefs(core, r, origin, &mut lp.bad_input);
-                    }
-                    let until = received + belief_wait;
-                    while !core.is_copy(Source::Scene, scene.episode_id, scene.step)
-                        && !core.has_beliefs_for(scene.episode_id, scene.step)
-                    {
-                        let mut timer = FutureExt::fuse(smol::Timer::at(until));
-                        futures::select_biased! {
-                            r = track_beliefs.select_next_some() => take_beliefs(core, r, origin, &mut lp.bad_input),
-                            _ = timer => break,
-                        }
-                    }
+                    let step = (scene.episode_id, scene.step);
+                    await_belief(core, &mut track_beliefs, step, received, origin, &mut lp.bad_input).await;
                     let answer = core.on_scene(&scene, received.duration_since(origin));
                     if let Some(decision) = answer.decision() {
                         let cmd = decision.to_scene_command(&scene);
@@ -403,31 +228,14 @@ fn run(startup: Startup<PolicyParams>) -> anyhow::Result<()> {
                     None => mn.ignore_input("beliefs"),
                 },
                 r = track_beliefs.select_next_some() => match mn.managed.core_mut() {
-                    Some(core) => take_beliefs(core, r, origin, &mut lp.bad_input),
+                    Some(core) => take_belief(core, r, origin, &mut lp.bad_input),
                     None => mn.ignore_input("beliefs"),
                 },
             }
         }
         match mn.managed.core() {
-            Some(core) => {
-                let c = core.counts();
-                tracing::info!(
-                    "stopping: {} decisions ({} on scenes, {} copies dropped), {} on the fallback \
-                     prior, {} safety overrides ({} by the shield, {} assumption violations)",
-                    lp.decisions,
-                    c.scene_decisions,
-                    c.copies_dropped,
-                    c.fallback_steps,
-                    c.safety_overrides,
-                    c.shield_overrides,
-                    c.assumption_violations
-                );
-            }
-            None => tracing::info!(
-                "stopping ({}): {} decisions",
-                mn.managed.state().label(),
-                lp.decisions
-            ),
+            Some(core) => tracing::info!("stopping: {}", core.counts()),
+            None => tracing::info!("stopping ({}): {} decisions", mn.managed.state().label(), lp.decisions),
         }
         mn.finish(origin.elapsed()).await;
         Ok(())

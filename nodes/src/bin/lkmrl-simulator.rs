@@ -27,13 +27,13 @@ use lkmrl_msgs::{
     PedestrianBeliefArray, Scene, Time,
 };
 use lkmrl_nodes::cli::{args_os, CommonArgs};
-use lkmrl_nodes::config::{SimMode, SimulatorParams, INFERENCE_NODE, POLICY_NODE, SIMULATOR_NODE};
-use lkmrl_nodes::diagnostics::{status_prefix, PeerReports, SimView, SimulatorDiagnostics};
+use lkmrl_nodes::config::{SimMode, SimulatorParams, SIMULATOR_NODE};
+use lkmrl_nodes::diagnostics::SimulatorDiagnostics;
 use lkmrl_nodes::logging::LogBudget;
 use lkmrl_nodes::runtime::{self, Startup};
-use lkmrl_nodes::sim_core::{self, Output, SimProgress, SimRun};
-use lkmrl_nodes::{managed, models, ros, LkTopic};
-use ros2_client::{Node, Publisher, Subscription};
+use lkmrl_nodes::sim_core;
+use lkmrl_nodes::sim_io::{peer_diagnostics, perform, wait_for_peers, SimDiagnostics, Writers};
+use lkmrl_nodes::{managed, ros, LkTopic};
 use std::path::PathBuf;
 use std::pin::pin;
 use std::process::ExitCode;
@@ -75,184 +75,9 @@ fn main() -> ExitCode {
     })
 }
 
-/// The run from the parameters: scenario, models (a missing or corrupt
-/// file refuses start-up before the node joins the network).
-fn prepare(p: &SimulatorParams) -> anyhow::Result<SimRun> {
-    let scenario = models::load_node_scenario(&p.scenario_file, p.test_speed_kmh)?;
-    let level1 = if sim_core::uses_level1(p, &scenario) {
-        let (net, meta) = models::load_level1_pedestrian(&p.level1_pedestrian_model)?;
-        tracing::info!(
-            "level-1 pedestrian {} from {}",
-            meta.name,
-            p.level1_pedestrian_model
-        );
-        Some(net)
-    } else {
-        None
-    };
-    if !scenario.pedestrians.is_empty() || !scenario.occluders.is_empty() {
-        tracing::info!(
-            "scene {}: {} pedestrian(s), {} occluder(s)",
-            p.scenario_file,
-            scenario.pedestrians.len().max(1),
-            scenario.occluders.len()
-        );
-    }
-    SimRun::new(p, scenario, level1)
-}
-
-fn log(level: tracing::Level, line: &str) {
-    match level {
-        tracing::Level::ERROR => tracing::error!("{line}"),
-        tracing::Level::WARN => tracing::warn!("{line}"),
-        tracing::Level::INFO => tracing::info!("{line}"),
-        _ => tracing::debug!("{line}"),
-    }
-}
-
-/// The simulator's publishers.
-struct Writers<'a> {
-    observation: &'a Publisher<Observation>,
-    scene: &'a Publisher<Scene>,
-    status: &'a Publisher<EpisodeStatus>,
-}
-
-/// Publishes (and logs) what the run output.
-async fn perform(out: &mut Vec<Output>, w: &Writers<'_>) {
-    for o in out.drain(..) {
-        match o {
-            Output::Observation(m) => {
-                ros::publish(w.observation, LkTopic::Observation, m).await;
-            }
-            Output::Scene(m) => {
-                ros::publish(w.scene, LkTopic::Scene, m).await;
-            }
-            Output::Status(m) => {
-                ros::publish(w.status, LkTopic::EpisodeStatus, m).await;
-            }
-            Output::EpisodeDone(r) => tracing::info!("{}", r.line()),
-            Output::Log(level, line) => log(level, &line),
-        }
-    }
-}
-
-/// The simulator's `/diagnostics` reports.
-struct SimDiagnostics<'a> {
-    reporter: SimulatorDiagnostics,
-    publisher: &'a Publisher<DiagnosticArray>,
-    p: &'a SimulatorParams,
-    period: Duration,
-    last: Instant,
-}
-
-impl SimDiagnostics<'_> {
-    /// Publishes a report now.
-    async fn publish(&mut self, phase: &str, progress: SimProgress) {
-        let status = self.reporter.report(&SimView {
-            phase,
-            mode: self.p.mode.name(),
-            episodes_planned: self.p.episodes,
-            step_timeout_ms: self.p.step_timeout_ms,
-            default_action: self.p.default_action.name(),
-            progress,
-        });
-        managed::publish_diagnostics(self.publisher, status).await;
-        self.last = Instant::now();
-    }
-
-    /// Publishes a report when a period has passed since the last one.
-    async fn tick(&mut self, phase: &str, progress: SimProgress) {
-        if self.last.elapsed() >= self.period {
-            self.publish(phase, progress).await;
-        }
-    }
-}
-
-/// After the run: the first `/diagnostics` report of the inference and
-/// policy nodes stamped after `ended` (so its totals include the end),
-/// waiting at most two of our periods plus half a second.
-async fn peer_diagnostics(
-    sub: &Subscription<DiagnosticArray>,
-    namespace: &str,
-    period: Duration,
-    ended: Time,
-) -> String {
-    let expected = [INFERENCE_NODE, POLICY_NODE]
-        .map(|n| status_prefix(&ros::fully_qualified(namespace, n)))
-        .to_vec();
-    let mut peers = PeerReports::new(expected);
-    let mut arrays = pin!(sub.async_stream());
-    let mut timer = FutureExt::fuse(smol::Timer::after(period * 2 + Duration::from_millis(500)));
-    while !peers.complete() {
-        futures::select_biased! {
-            r = arrays.select_next_some() => match r {
-                Ok((a, _)) if a.header.stamp.as_nanos() >= ended.as_nanos() => peers.offer(&a),
-                Ok(_) => {}
-                Err(e) => tracing::warn!("cannot read a diagnostics report: {e:?}"),
-            },
-            _ = timer => break,
-        }
-    }
-    peers.render()
-}
-
-/// Waits until `p.wait_for_subscribers` observation subscribers and (in
-/// lock-step) a command publisher matched. `Ok(false)` when stopped first.
-async fn wait_for_peers(
-    node: &Node,
-    namespace: &str,
-    p: &SimulatorParams,
-    stop: &lkmrl_nodes::shutdown::Shutdown,
-    diag: &mut SimDiagnostics<'_>,
-) -> anyhow::Result<bool> {
-    let want_cmd = p.mode == SimMode::Lockstep && p.wait_for_command_publisher;
-    let obs_topic = LkTopic::Observation.full_name(namespace);
-    let cmd_topic = LkTopic::ControlCommand.full_name(namespace);
-    let started = Instant::now();
-    let mut last_report = started;
-    loop {
-        // Discovered endpoints on the DDS topics (this node has no reader of
-        // its own observations nor writer of commands, so all are remote).
-        let readers = node.subscription_count(&obs_topic);
-        let writers = node.publisher_count(&cmd_topic);
-        if readers >= p.wait_for_subscribers && (!want_cmd || writers >= 1) {
-            tracing::info!(
-                "peers matched after {:.2} s: {readers} observation subscriber(s), {writers} \
-                 command publisher(s)",
-                started.elapsed().as_secs_f64()
-            );
-            return Ok(true);
-        }
-        if p.start_timeout_s > 0.0 && started.elapsed().as_secs_f64() > p.start_timeout_s {
-            anyhow::bail!(
-                "gave up after {} s waiting for peers: {readers}/{} observation subscribers, \
-                 {writers} command publisher(s){} — start the inference and policy nodes \
-                 (launch_scripts/run_nodes.sh) in the same domain and namespace, or set \
-                 wait_for_subscribers:=0 / wait_for_command_publisher:=false",
-                p.start_timeout_s,
-                p.wait_for_subscribers,
-                if want_cmd { " (need 1)" } else { "" }
-            );
-        }
-        if last_report.elapsed() > Duration::from_secs(5) {
-            last_report = Instant::now();
-            tracing::info!(
-                "waiting for peers: {readers}/{} observation subscribers, {writers} command \
-                 publisher(s)",
-                p.wait_for_subscribers
-            );
-        }
-        if stop.requested() {
-            return Ok(false);
-        }
-        diag.tick("waiting for peers", SimProgress::default()).await;
-        smol::Timer::after(Duration::from_millis(50)).await;
-    }
-}
-
 fn run(startup: Startup<SimulatorParams>) -> anyhow::Result<()> {
     let p = startup.params.clone();
-    let mut sim = prepare(&p)?;
+    let mut sim = sim_core::prepare(&p)?;
     let mut handle = startup.create_node()?;
     let depth = p.qos_depth;
     let node = handle.node_mut();
@@ -289,13 +114,7 @@ fn run(startup: Startup<SimulatorParams>) -> anyhow::Result<()> {
     let (diag_pub, peer_diag_sub) = (&diag_pub, &peer_diag_sub);
 
     handle.run(move |node| async move {
-        let mut diag = SimDiagnostics {
-            reporter,
-            publisher: diag_pub,
-            p,
-            period,
-            last: Instant::now(),
-        };
+        let mut diag = SimDiagnostics::new(reporter, diag_pub, p, period);
         if p.wait_for_subscribers > 0 || p.mode == SimMode::Lockstep && p.wait_for_command_publisher
         {
             if !wait_for_peers(node, &namespace, p, &shutdown, &mut diag).await? {
@@ -305,25 +124,7 @@ fn run(startup: Startup<SimulatorParams>) -> anyhow::Result<()> {
             // Lets both sides of every reader/writer pair finish matching.
             smol::Timer::after(Duration::from_millis(p.start_delay_ms)).await;
         }
-        tracing::info!(
-            "{} mode, {} episodes of {}{}",
-            p.mode.name(),
-            if p.episodes == 0 {
-                "unlimited".to_string()
-            } else {
-                p.episodes.to_string()
-            },
-            String::from(p.pedestrian_model),
-            if p.pedestrian_model == lkmrl_nodes::config::PedestrianChoice::Mix {
-                format!(
-                    " {:?} ({:?})",
-                    lkmrl_nodes::config::model_names(&p.mix_models),
-                    p.mix_order
-                )
-            } else {
-                String::new()
-            }
-        );
+        tracing::info!("{}", p.run_description());
         let mut commands = pin!(cmd_sub.async_stream());
         let mut beliefs = pin!(belief_sub.async_stream());
         let mut track_beliefs = pin!(beliefs_sub.async_stream());
@@ -344,27 +145,15 @@ fn run(startup: Startup<SimulatorParams>) -> anyhow::Result<()> {
                 }
                 r = commands.select_next_some() => match r {
                     Ok((cmd, _)) => sim.on_command(&cmd, origin.elapsed(), &mut out),
-                    Err(e) => {
-                        if let Some(more) = bad_input.allow(Instant::now()) {
-                            tracing::warn!("cannot read a control command: {e:?}{more}");
-                        }
-                    }
+                    Err(e) => bad_input.warn(format_args!("cannot read a control command: {e:?}")),
                 },
                 r = beliefs.select_next_some() => match r {
                     Ok((b, _)) => sim.on_belief(&b),
-                    Err(e) => {
-                        if let Some(more) = bad_input.allow(Instant::now()) {
-                            tracing::warn!("cannot read a belief: {e:?}{more}");
-                        }
-                    }
+                    Err(e) => bad_input.warn(format_args!("cannot read a belief: {e:?}")),
                 },
                 r = track_beliefs.select_next_some() => match r {
                     Ok((b, _)) => sim.on_beliefs(&b),
-                    Err(e) => {
-                        if let Some(more) = bad_input.allow(Instant::now()) {
-                            tracing::warn!("cannot read track beliefs: {e:?}{more}");
-                        }
-                    }
+                    Err(e) => bad_input.warn(format_args!("cannot read track beliefs: {e:?}")),
                 },
                 _ = ticks.select_next_some() => diag.publish("running", sim.progress()).await,
                 _ = timer => sim.on_deadline(origin.elapsed(), &mut out),
@@ -381,10 +170,7 @@ fn run(startup: Startup<SimulatorParams>) -> anyhow::Result<()> {
             println!("/diagnostics of the peers after the run:\n{report}");
         }
         if !p.summary_json.is_empty() {
-            let json = serde_json::to_string_pretty(&summary)?;
-            std::fs::write(&p.summary_json, json + "\n").map_err(|e| {
-                anyhow::anyhow!("cannot write the summary to {}: {e}", p.summary_json)
-            })?;
+            summary.write_json(std::path::Path::new(&p.summary_json))?;
             tracing::info!("summary written to {}", p.summary_json);
         }
         // Keep the writers up so reliable readers get the final status.

@@ -163,9 +163,7 @@ fn run(startup: Startup<BridgeParams>) -> anyhow::Result<()> {
         let mut stop = pin!(shutdown.wait().fuse());
         let mut bad_input = LogBudget::per_second(5);
         let mut refused = |what: &str, e: &dyn std::fmt::Display| {
-            if let Some(more) = bad_input.allow(Instant::now()) {
-                tracing::warn!("{what}: {e}{more}");
-            }
+            bad_input.warn(format_args!("{what}: {e}"));
         };
         loop {
             let (mut out, mut scene): (Option<VehicleCommand>, Option<Scene>) = (None, None);
