@@ -54,9 +54,12 @@ def test_lockstep_faults_brake_and_are_counted_exactly(node_procs, ros, domain_i
     ros.subscribe(Observation, T_OBS, qos=QOS)
     cmd_pub = ros.publisher(ControlCommand, T_CMD, qos=QOS)
     summary = tmp_path / "summary.json"
+    # Debug lines of the node crate: an episode's missed deadlines after its
+    # first are logged at debug level (one path for every cause).
     sim = node_procs("lkmrl-simulator", domain_id,
                      *sim_args(summary, "-p", "episodes:=0", "-p", "step_timeout_ms:=150",
-                               "-p", "wait_for_subscribers:=1", "-p", "wait_for_command_publisher:=true"),
+                               "-p", "wait_for_subscribers:=1", "-p", "wait_for_command_publisher:=true",
+                               "--log-level", "info,lkmrl_nodes=debug"),
                      models=node_models)
     ros.wait_matched(cmd_pub, 1, 20)
     # The fault of each observation index (else a prompt CRUISE).
@@ -114,8 +117,9 @@ def test_lockstep_faults_brake_and_are_counted_exactly(node_procs, ros, domain_i
            "other": s["other_episode_commands"], "unknown": t["unknown_actions"]}
     report_totals("faults_lockstep", f"lock-step faults: {len(script)} scripted, counted {got}")
     assert got == want, (got, want)
-    assert "no command within 150 ms; applying BRAKE" in sim.log()
-    assert "unknown action code 5" in sim.log()
+    log = sim.log()
+    assert "no command within 150 ms; applying BRAKE" in log
+    assert re.search(r"(WARN|DEBUG) .*command has unknown action code 5; applying BRAKE \(a missed deadline\)", log), log[-3000:]
 
 
 def lockstep_core(node_procs, ros, domain, models, tmp_path, episodes: int, *sim_extra: str):

@@ -30,18 +30,10 @@ done
 if [[ -z "${LKMRL_BENCH_INNER:-}" ]]; then
     cargo build --release -q -p lkmrl-nodes --bins --example latency_probe --example make_test_models
     "$LKMRL_ROOT/launch_scripts/setup_python.sh" >/dev/null
-    if unshare -n true 2>/dev/null; then
-        export LKMRL_BENCH_INNER=1
-        exec bash -c 'source "$1/launch_scripts/common.sh"; shift; in_loopback_netns "$@"' _ "$ROOT" "$0" "${orig[@]}"
-    fi
 fi
+rerun_in_loopback_netns "$0" "${orig[@]}"
 mkdir -p "$out"
-models=models
-if [[ ! -f models/level1_car.safetensors || ! -f models/cola_buffer.safetensors || ! -f models/level1_pedestrian.safetensors ]]; then
-    models="$out/test-models"
-    target/release/examples/make_test_models "$models" >/dev/null
-    echo "latency.sh: trained models missing, using random test models in $models" >&2
-fi
+models="$(bench_models "$out")"
 PY="$LKMRL_VENV/bin/python"
 bin=target/release
 pids=()

@@ -321,7 +321,7 @@ impl LoadCounter {
         } else {
             (WARN, problems.join("; "))
         };
-        id.status("load")
+        id.status(policy_concern::LOAD)
             .level(level, message)
             .kv("superseded_observations", superseded)
             .kv("superseded_observations_total", self.superseded_total)
@@ -374,8 +374,20 @@ fn invalid_inputs(c: &PolicyCounts) -> u64 {
         .saturating_sub(c.out_of_order)
 }
 
-/// The policy node's statuses: lifecycle, models, belief, safety shield,
-/// deadlines, decision latency, cola, load.
+/// The policy node's concerns after lifecycle and models, in report order
+/// (status names `<node>: <concern>`; the tests read them from here).
+pub mod policy_concern {
+    pub const BELIEF: &str = "belief";
+    pub const SHIELD: &str = "safety shield";
+    pub const DEADLINES: &str = "deadlines";
+    pub const LATENCY: &str = "decision latency";
+    pub const COLA: &str = "cola";
+    /// [`super::LoadCounter`]'s status.
+    pub const LOAD: &str = "load";
+    pub const ALL: [&str; 6] = [BELIEF, SHIELD, DEADLINES, LATENCY, COLA, LOAD];
+}
+
+/// The policy node's statuses: lifecycle, models, then [`policy_concern::ALL`].
 pub struct PolicyDiagnostics {
     id: Identity,
     belief_stale_warn: Duration,
@@ -420,39 +432,15 @@ impl PolicyDiagnostics {
     }
 }
 
-impl Reporter<PolicyCore> for PolicyDiagnostics {
-    /// The statuses of the period ending at `now`; starts the next period.
-    fn report(
-        &mut self,
-        v: &ManagedView,
-        core: Option<&PolicyCore>,
+impl PolicyDiagnostics {
+    /// Belief freshness: its age now, and at the last decision (judged).
+    fn belief_status(
+        &self,
+        core: &PolicyCore,
+        d: &PolicyCounts,
+        counts: &PolicyCounts,
         now: Duration,
-    ) -> Vec<DiagnosticStatus> {
-        let counts = core.map(|c| *c.counts()).unwrap_or_default();
-        let d = policy_delta(&counts, &self.last);
-        self.last = counts;
-        let latency = self.latency.take();
-        let missed = std::mem::take(&mut self.missed);
-        let id = &self.id;
-        let mut out = vec![lifecycle_status(id, v), models_status(id, v)];
-        let core = match (v.state, core) {
-            (StateId::Active, Some(core)) => core,
-            (state, _) => {
-                for concern in [
-                    "belief",
-                    "safety shield",
-                    "deadlines",
-                    "decision latency",
-                    "cola",
-                    "load",
-                ] {
-                    out.push(not_active(id, concern, state));
-                }
-                return out;
-            }
-        };
-
-        // Belief freshness: its age now, and at the last decision (judged).
+    ) -> DiagnosticStatus {
         let stamp = core.last_belief();
         let age_now = stamp.map(|b| now.saturating_sub(b.received));
         let decided_at = self.last_decision_at.unwrap_or(now);
@@ -479,61 +467,26 @@ impl Reporter<PolicyCore> for PolicyDiagnostics {
                 Some(_) => (OK, format!("fresh: {age_ms} ms old at the last decision")),
             }
         };
-        out.push(
-            id.status("belief")
-                .level(level, message)
-                .kv("decisions", d.decisions)
-                .kv("fallback_steps", d.fallback_steps)
-                .kv("fallback_steps_total", counts.fallback_steps)
-                .kv("belief_age_ms", ms(age_now))
-                .kv("belief_age_at_last_decision_ms", &age_ms)
-                .kv("belief_episode", opt(stamp.map(|b| b.episode)))
-                .kv("belief_step", opt(stamp.map(|b| b.step)))
-                .kv("belief_stale_warn_ms", self.belief_stale_warn.as_millis())
-                .done(),
-        );
+        self.id
+            .status(policy_concern::BELIEF)
+            .level(level, message)
+            .kv("decisions", d.decisions)
+            .kv("fallback_steps", d.fallback_steps)
+            .kv("fallback_steps_total", counts.fallback_steps)
+            .kv("belief_age_ms", ms(age_now))
+            .kv("belief_age_at_last_decision_ms", &age_ms)
+            .kv("belief_episode", opt(stamp.map(|b| b.episode)))
+            .kv("belief_step", opt(stamp.map(|b| b.step)))
+            .kv("belief_stale_warn_ms", self.belief_stale_warn.as_millis())
+            .done()
+    }
 
-        // Safety shield.
-        let enabled = core.controller().shield().is_some();
-        let invalid = invalid_inputs(&d);
-        let mut warnings = Vec::new();
-        if !enabled {
-            warnings.push("shield disabled (safety.enabled false)".to_string());
-        }
-        if d.assumption_violations > 0 {
-            warnings.push(format!(
-                "assumption violated: {} commands braked for a pedestrian outside the assumed bounds",
-                d.assumption_violations
-            ));
-        }
-        if invalid > 0 {
-            warnings.push(format!("{invalid} invalid observations braked"));
-        }
-        let (level, message) = if warnings.is_empty() {
-            (
-                OK,
-                format!("{} shield overrides in the last period", d.shield_overrides),
-            )
-        } else {
-            (WARN, warnings.join("; "))
-        };
-        out.push(
-            id.status("safety shield")
-                .level(level, message)
-                .kv("enabled", enabled)
-                .kv("shield_overrides", d.shield_overrides)
-                .kv("shield_overrides_total", counts.shield_overrides)
-                .kv("assumption_violations", d.assumption_violations)
-                .kv("assumption_violations_total", counts.assumption_violations)
-                .kv("invalid_observations", invalid)
-                .kv("invalid_observations_total", invalid_inputs(&counts))
-                .kv("safety_overrides_total", counts.safety_overrides)
-                .kv("out_of_order_total", counts.out_of_order)
-                .kv("duplicates_total", counts.duplicates)
-                .done(),
-        );
-
-        // Deadlines.
+    fn deadlines_status(
+        &self,
+        missed: u64,
+        d: &PolicyCounts,
+        counts: &PolicyCounts,
+    ) -> DiagnosticStatus {
         let (level, message) = if missed > 0 {
             (
                 WARN,
@@ -545,21 +498,21 @@ impl Reporter<PolicyCore> for PolicyDiagnostics {
         } else {
             (OK, "no missed deadlines".to_string())
         };
-        out.push(
-            id.status("deadlines")
-                .level(level, message)
-                .kv("deadline_ms", self.deadline_us / 1e3)
-                .kv("missed_deadlines", missed)
-                .kv("missed_deadlines_total", self.missed_total)
-                .kv("decisions", d.decisions)
-                .kv("scene_decisions", d.scene_decisions)
-                .kv("copies_dropped_total", counts.copies_dropped)
-                .done(),
-        );
+        self.id
+            .status(policy_concern::DEADLINES)
+            .level(level, message)
+            .kv("deadline_ms", self.deadline_us / 1e3)
+            .kv("missed_deadlines", missed)
+            .kv("missed_deadlines_total", self.missed_total)
+            .kv("decisions", d.decisions)
+            .kv("scene_decisions", d.scene_decisions)
+            .kv("copies_dropped_total", counts.copies_dropped)
+            .done()
+    }
 
-        // Decision latency.
+    fn latency_status(&self, latency: Option<LatencySummary>) -> DiagnosticStatus {
         let warn_ms = self.latency_p99_warn_us / 1e3;
-        let s = id.status("decision latency");
+        let s = self.id.status(policy_concern::LATENCY);
         let s = match latency {
             None => s
                 .level(OK, "no decisions in the last period")
@@ -580,26 +533,106 @@ impl Reporter<PolicyCore> for PolicyDiagnostics {
                     .kv("max_us", format!("{:.1}", l.max_us))
             }
         };
-        out.push(s.kv("p99_warn_ms", warn_ms).done());
+        s.kv("p99_warn_ms", warn_ms).done()
+    }
+}
 
-        // COLA.
-        let cola = core.cola_enabled();
-        out.push(
-            id.status("cola")
-                .level(
-                    OK,
-                    if cola {
-                        format!("{} updates in the last period", d.cola_updates)
-                    } else {
-                        "COLA off: base policy as trained".to_string()
-                    },
-                )
-                .kv("enabled", cola)
-                .kv("updates", d.cola_updates)
-                .kv("updates_total", counts.cola_updates)
-                .kv("episode_updates", core.controller().cola_updates())
-                .done(),
-        );
+/// The shield: enabled, its overrides, assumption violations and the
+/// invalid inputs braked.
+fn shield_status(
+    id: &Identity,
+    core: &PolicyCore,
+    d: &PolicyCounts,
+    counts: &PolicyCounts,
+) -> DiagnosticStatus {
+    let enabled = core.controller().shield().is_some();
+    let invalid = invalid_inputs(d);
+    let mut warnings = Vec::new();
+    if !enabled {
+        warnings.push("shield disabled (safety.enabled false)".to_string());
+    }
+    if d.assumption_violations > 0 {
+        warnings.push(format!(
+            "assumption violated: {} commands braked for a pedestrian outside the assumed bounds",
+            d.assumption_violations
+        ));
+    }
+    if invalid > 0 {
+        warnings.push(format!("{invalid} invalid observations braked"));
+    }
+    let (level, message) = if warnings.is_empty() {
+        (
+            OK,
+            format!("{} shield overrides in the last period", d.shield_overrides),
+        )
+    } else {
+        (WARN, warnings.join("; "))
+    };
+    id.status(policy_concern::SHIELD)
+        .level(level, message)
+        .kv("enabled", enabled)
+        .kv("shield_overrides", d.shield_overrides)
+        .kv("shield_overrides_total", counts.shield_overrides)
+        .kv("assumption_violations", d.assumption_violations)
+        .kv("assumption_violations_total", counts.assumption_violations)
+        .kv("invalid_observations", invalid)
+        .kv("invalid_observations_total", invalid_inputs(counts))
+        .kv("safety_overrides_total", counts.safety_overrides)
+        .kv("out_of_order_total", counts.out_of_order)
+        .kv("duplicates_total", counts.duplicates)
+        .done()
+}
+
+/// COLA: enabled, its updates.
+fn cola_status(
+    id: &Identity,
+    core: &PolicyCore,
+    d: &PolicyCounts,
+    counts: &PolicyCounts,
+) -> DiagnosticStatus {
+    let cola = core.cola_enabled();
+    id.status(policy_concern::COLA)
+        .level(
+            OK,
+            if cola {
+                format!("{} updates in the last period", d.cola_updates)
+            } else {
+                "COLA off: base policy as trained".to_string()
+            },
+        )
+        .kv("enabled", cola)
+        .kv("updates", d.cola_updates)
+        .kv("updates_total", counts.cola_updates)
+        .kv("episode_updates", core.controller().cola_updates())
+        .done()
+}
+
+impl Reporter<PolicyCore> for PolicyDiagnostics {
+    /// The statuses of the period ending at `now`; starts the next period.
+    fn report(
+        &mut self,
+        v: &ManagedView,
+        core: Option<&PolicyCore>,
+        now: Duration,
+    ) -> Vec<DiagnosticStatus> {
+        let counts = core.map(|c| *c.counts()).unwrap_or_default();
+        let d = policy_delta(&counts, &self.last);
+        self.last = counts;
+        let latency = self.latency.take();
+        let missed = std::mem::take(&mut self.missed);
+        let id = &self.id;
+        let mut out = vec![lifecycle_status(id, v), models_status(id, v)];
+        let Some(core) = core.filter(|_| v.state == StateId::Active) else {
+            for concern in policy_concern::ALL {
+                out.push(not_active(id, concern, v.state));
+            }
+            return out;
+        };
+        out.push(self.belief_status(core, &d, &counts, now));
+        out.push(shield_status(id, core, &d, &counts));
+        out.push(self.deadlines_status(missed, &d, &counts));
+        out.push(self.latency_status(latency));
+        out.push(cola_status(id, core, &d, &counts));
         out.push(self.load.status(id, v.output));
         out
     }

@@ -183,11 +183,11 @@ pub struct SimCore {
     /// One agent per pedestrian of the scene, in track order.
     pedestrians: Vec<Box<dyn Agent>>,
     rng: SimRng,
-    pub episode_id: u32,
-    pub seed: u64,
+    episode_id: u32,
+    seed: u64,
     /// The schedule's model of this episode (pedestrians without one of
     /// their own in the scene file have it).
-    pub model: PedModel,
+    model: PedModel,
     /// Each pedestrian's model, in track order.
     models: Vec<PedestrianModel>,
     snapshot: SceneSnapshot,
@@ -195,8 +195,8 @@ pub struct SimCore {
     /// The scenario's road without pedestrians and parked vehicles (a
     /// protocol run's time-lost reference).
     empty_road: bool,
-    pub missed_deadlines: u32,
-    pub record: EpisodeRecord,
+    missed_deadlines: u32,
+    record: EpisodeRecord,
     sim_time_ns: i64,
 }
 
@@ -844,25 +844,19 @@ impl SimRun {
                 self.held.offer(cmd, self.sim.episode_id);
             }
             SimMode::Lockstep if m == CommandMatch::Current => {
-                let action = command_action(cmd).unwrap_or_else(|| {
-                    let level = if self.sim.record.unknown_actions <= 1 {
-                        tracing::Level::WARN
-                    } else {
-                        tracing::Level::DEBUG
-                    };
-                    out.push(Output::Log(
-                        level,
-                        format!(
-                            "episode {} step {step}: command has unknown action code {}; applying {} \
-                             (a missed deadline; further ones this episode at debug level)",
-                            self.sim.episode_id,
+                let action = match command_action(cmd) {
+                    Some(action) => action,
+                    None => {
+                        let default = self.settings.default_action;
+                        let message = format!(
+                            "command has unknown action code {}; applying {} (a missed deadline)",
                             cmd.action,
-                            self.settings.default_action.car_command_name()
-                        ),
-                    ));
-                    self.sim.missed_deadlines += 1;
-                    self.settings.default_action
-                });
+                            default.car_command_name()
+                        );
+                        self.count_missed_deadline(message, out);
+                        default
+                    }
+                };
                 self.advance(action, now, out);
             }
             SimMode::Lockstep => {}

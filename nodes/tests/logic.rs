@@ -418,11 +418,22 @@ fn a_belief_is_waited_for_by_step() {
     let deadline =
         |c: &PolicyCore, episode, step| c.belief_deadline(Source::Observation, episode, step, t);
     let waits = Some(t + BELIEF_WAIT);
-    assert_eq!(deadline(&c, 0, 0), waits);
+    // No belief has ever come (no inference node): nothing to wait for.
+    assert_eq!(deadline(&c, 0, 0), None);
     c.on_belief(&belief(0, 3, [0.25; 4]), t).unwrap();
     assert_eq!((deadline(&c, 0, 3), deadline(&c, 0, 2)), (None, None));
     assert_eq!((deadline(&c, 0, 4), deadline(&c, 1, 0)), (waits, waits));
-    // The scene topic waits for the per-track beliefs, not for this one.
+    // The scene topic reads the per-track beliefs: none came yet.
+    assert_eq!(c.belief_deadline(Source::Scene, 0, 3, t), None);
+    c.on_beliefs(
+        &lkmrl_msgs::PedestrianBeliefArray {
+            episode_id: 0,
+            step: 0,
+            ..Default::default()
+        },
+        t,
+    )
+    .unwrap();
     assert_eq!(c.belief_deadline(Source::Scene, 0, 3, t), waits);
     // A simulator restarted with the same episode id: the old run's belief
     // of step 3 is not the new run's belief of step 0.
@@ -442,8 +453,9 @@ fn a_belief_is_waited_for_by_step() {
     assert_eq!(c.belief_deadline(Source::Scene, 0, 1, t), None);
     assert_eq!(c.belief_deadline(Source::Scene, 0, 2, t), waits);
     // No wait configured: every input is decided at once.
-    let c = core_waiting(None, Duration::ZERO);
-    assert_eq!(deadline(&c, 0, 0), None);
+    let mut c = core_waiting(None, Duration::ZERO);
+    c.on_belief(&belief(0, 3, [0.25; 4]), t).unwrap();
+    assert_eq!(deadline(&c, 0, 4), None);
 }
 
 #[test]
@@ -1022,6 +1034,7 @@ mod diagnostics {
             t0 + Duration::from_millis(20),
         );
         let names: Vec<&str> = s.iter().map(|s| s.name.as_str()).collect();
+        // The names are the interface (docs/nodes.md): spelled out here.
         assert_eq!(
             names,
             [
@@ -1230,14 +1243,7 @@ mod diagnostics {
         );
         assert_eq!(value(l, "state"), "inactive");
         assert_eq!(value(l, "state_id"), "2");
-        for concern in [
-            "belief",
-            "safety shield",
-            "deadlines",
-            "decision latency",
-            "cola",
-            "load",
-        ] {
+        for concern in lkmrl_nodes::diagnostics::policy_concern::ALL {
             let st = find(&s, &format!("lkmrl_policy: {concern}"));
             assert_eq!(
                 (st.level, st.message.as_str()),
