@@ -71,9 +71,11 @@ fn experiments_json_holds_every_cell_and_the_tuning() {
     assert_eq!(doc["protocol"]["validation_episodes"], 6);
     assert_eq!(doc["tuning"], tuning, "the tuning as tuning.json has it");
     let cells = doc["cells"].as_array().unwrap();
-    // experiments::test: 4 pedestrians × 3 reference cars, per seed 4 × 7
-    // mode-1 cells and 11 mode-2 cells, and 3 buffer checks on the shipped seed.
-    assert_eq!(cells.len(), 12 + 28 + 11 + 3);
+    // experiments::test: 4 pedestrians × 4 reference cells (rule and
+    // Autoware-style car shielded, level-0 car with and without), per seed
+    // 4 × 7 mode-1 cells and 12 mode-2 cells, and 3 buffer checks on the
+    // shipped seed.
+    assert_eq!(cells.len(), 16 + 28 + 12 + 3);
     for c in cells {
         for field in ["car", "seed", "ped", "shield", "greedy"] {
             assert!(c["key"].get(field).is_some(), "key without {field}: {c}");
@@ -81,7 +83,8 @@ fn experiments_json_holds_every_cell_and_the_tuning() {
         assert_eq!(c["stats"]["episodes"], 12, "a test cell: {c}");
         assert!(c["stats"]["mean_reward"].is_f64());
         let seeded = !c["key"]["seed"].is_null();
-        let reference = c["key"]["car"] == "Rule" || c["key"]["car"] == "Level0";
+        let reference =
+            ["Rule", "Autoware", "Level0"].contains(&c["key"]["car"].as_str().unwrap_or(""));
         assert!(seeded || reference, "only reference cars are seedless: {c}");
     }
     let (again, _) = experiments(&dir, "b");
