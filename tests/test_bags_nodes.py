@@ -153,7 +153,11 @@ def test_node_suite_bag_roundtrips_through_play_and_record(bag_exe: Path, suite_
         _out, err = rec.communicate(timeout=30)
     assert rec.returncode == 0, err
     original, replayed = dump(bag_exe, bag, "--sorted"), dump(bag_exe, again, "--sorted")
-    assert len(replayed) == len(original)
+    # On a loss, say which topic lost what (by counts) and what the player
+    # and the recorder logged (play warns about unacknowledged topics).
+    counts = lambda ms: Counter(m["topic"] for m in ms)  # noqa: E731
+    lost = counts(original) - counts(replayed)
+    assert len(replayed) == len(original), f"lost {dict(lost)}; play: {play.stderr[-2000:]}; record: {err[-2000:]}"
     assert per_topic(replayed) == per_topic(original)
     # Per topic the order is DDS's guarantee (above); messages of different
     # topics within one step may swap places, as in any recording.
