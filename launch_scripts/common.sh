@@ -17,10 +17,12 @@ in_loopback_netns() {
 # namespace (once: LKMRL_BENCH_INNER marks the inner run); else returns and
 # the script goes on with loopback-only participants.
 rerun_in_loopback_netns() {
-  if [[ -z "${LKMRL_BENCH_INNER:-}" ]] && unshare -n true 2>/dev/null; then
+  [[ -n "${LKMRL_BENCH_INNER:-}" ]] && return 0
+  if unshare -n true 2>/dev/null; then
     export LKMRL_BENCH_INNER=1
     exec bash -c 'source "$1/launch_scripts/common.sh"; shift; in_loopback_netns "$@"' _ "$LKMRL_ROOT" "$@"
   fi
+  log "cannot create a network namespace here (unshare -n refused): running with loopback-only participants"
 }
 
 # For the benchmark scripts: the shipped models folder, or (when a trained

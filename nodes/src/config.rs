@@ -531,8 +531,8 @@ impl Default for ColaParams {
     fn default() -> Self {
         Self {
             enabled: true,
-            // Chosen on the validation seeds for the level-1 car
-            // (docs/results/mode1.md); the paper's is 1e-3.
+            // Chosen on the validation seeds for the level-1 and the
+            // level-2 car (docs/results/mode1.md, mode2.md); the paper's too.
             alpha: 1e-3,
             window_length: 10,
             draws: 200,

@@ -267,6 +267,9 @@ impl LatencyWindow {
 /// decides a few thousand times a second; at 20 Hz all are kept).
 pub const LATENCY_WINDOW: usize = 4096;
 
+/// The status name of [`LoadCounter`] (policy, inference, vehicle bridge).
+pub const LOAD_CONCERN: &str = "load";
+
 /// Load of a node that answers observations (policy, inference): the
 /// observations (and scenes) superseded by newer ones before their turn (newest first,
 /// [`crate::newest_first`]) and the answers that could not be published
@@ -321,7 +324,7 @@ impl LoadCounter {
         } else {
             (WARN, problems.join("; "))
         };
-        id.status(policy_concern::LOAD)
+        id.status(LOAD_CONCERN)
             .level(level, message)
             .kv("superseded_observations", superseded)
             .kv("superseded_observations_total", self.superseded_total)
@@ -383,7 +386,7 @@ pub mod policy_concern {
     pub const LATENCY: &str = "decision latency";
     pub const COLA: &str = "cola";
     /// [`super::LoadCounter`]'s status.
-    pub const LOAD: &str = "load";
+    pub const LOAD: &str = super::LOAD_CONCERN;
     pub const ALL: [&str; 6] = [BELIEF, SHIELD, DEADLINES, LATENCY, COLA, LOAD];
 }
 

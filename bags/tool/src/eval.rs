@@ -36,7 +36,7 @@ use lkmrl_nodes::config::{
 };
 use lkmrl_nodes::inference_core::{self, InferenceCore};
 use lkmrl_nodes::params::{self, ParamSources};
-use lkmrl_nodes::policy_core::{self, Answer, PolicyCore, PolicyDecision, Source};
+use lkmrl_nodes::policy_core::{self, Answer, BeliefInput, PolicyCore, PolicyDecision, Source};
 use lkmrl_nodes::ros::LkTopic;
 use lkmrl_sim::obs;
 use lkmrl_sim::{Action, Envelope, Observation as SimObservation, ScenarioConfig};
@@ -647,35 +647,27 @@ struct BeliefFeed {
 
 impl BeliefFeed {
     /// Feeds the policy every recorded belief, single and per track, that
-    /// had arrived by `answered` (a log time), in arrival order (a malformed one is
-    /// refused, as the node did).
+    /// had arrived by `by` (a log time), in arrival order (a malformed one
+    /// is refused, as the node did).
     fn up_to(
         &mut self,
-        answered: u64,
+        by: u64,
         rec: &Recording,
         policy: &mut PolicyCore,
         clock: &dyn Fn(u64) -> Duration,
     ) {
         loop {
-            let single = rec.beliefs.get(self.next).filter(|(t, _)| *t <= answered);
-            let tracks = rec
-                .track_beliefs
-                .get(self.next_tracks)
-                .filter(|(t, _)| *t <= answered);
-            match (single, tracks) {
-                (Some((ts, b)), Some((tt, _))) if ts <= tt => {
-                    let _ = policy.on_belief(b, clock(*ts));
-                    self.next += 1;
-                }
-                (_, Some((tt, a))) => {
-                    let _ = policy.on_beliefs(a, clock(*tt));
-                    self.next_tracks += 1;
-                }
-                (Some((ts, b)), None) => {
-                    let _ = policy.on_belief(b, clock(*ts));
-                    self.next += 1;
-                }
-                (None, None) => break,
+            let single = rec.beliefs.get(self.next).map(|(t, _)| *t);
+            let tracks = rec.track_beliefs.get(self.next_tracks).map(|(t, _)| *t);
+            // The earlier of the two next arrivals (the single belief first
+            // on a tie); done when neither had arrived by `by`.
+            let source = match (single, tracks) {
+                (Some(ts), Some(tt)) if ts <= tt => Source::Observation,
+                (_, Some(_)) => Source::Scene,
+                _ => Source::Observation,
+            };
+            if !self.next_of(source, by, rec, policy, clock) {
+                break;
             }
         }
     }
@@ -691,28 +683,33 @@ impl BeliefFeed {
         clock: &dyn Fn(u64) -> Duration,
     ) -> bool {
         match source {
-            Source::Observation => match rec.beliefs.get(self.next).filter(|(t, _)| *t <= limit) {
-                Some((t, b)) => {
-                    let _ = policy.on_belief(b, clock(*t));
-                    self.next += 1;
-                    true
-                }
-                None => false,
-            },
-            Source::Scene => match rec
-                .track_beliefs
-                .get(self.next_tracks)
-                .filter(|(t, _)| *t <= limit)
-            {
-                Some((t, a)) => {
-                    let _ = policy.on_beliefs(a, clock(*t));
-                    self.next_tracks += 1;
-                    true
-                }
-                None => false,
-            },
+            Source::Observation => feed_next(&rec.beliefs, &mut self.next, limit, policy, clock),
+            Source::Scene => feed_next(
+                &rec.track_beliefs,
+                &mut self.next_tracks,
+                limit,
+                policy,
+                clock,
+            ),
         }
     }
+}
+
+/// Stores `list[*next]` in the policy if it had arrived by `limit` (a
+/// malformed one is refused, as the node did) and moves `next` on.
+fn feed_next<M: BeliefInput>(
+    list: &[(u64, M)],
+    next: &mut usize,
+    limit: u64,
+    policy: &mut PolicyCore,
+    clock: &dyn Fn(u64) -> Duration,
+) -> bool {
+    let Some((t, belief)) = list.get(*next).filter(|(t, _)| *t <= limit) else {
+        return false;
+    };
+    let _ = belief.store(policy, clock(*t));
+    *next += 1;
+    true
 }
 
 /// The belief message of the oracle: the true model, one-hot.

@@ -93,6 +93,8 @@ pub fn record(opts: &RecordOptions) -> Result<RecordReport> {
     }
 
     let started = Instant::now();
+    let under_limit =
+        |w: &BagWriter| opts.max_messages == 0 || w.message_count() < opts.max_messages;
     let result: Result<()> = smol::block_on(async {
         let _spin = smol::spawn(spinner.spin());
         let streams = readers
@@ -110,7 +112,7 @@ pub fn record(opts: &RecordOptions) -> Result<RecordReport> {
                 item = merged.next() => {
                     let Some((i, sample)) = item else { break };
                     record_sample(&mut writer, &ids, &opts.topics, i, sample, &mut errors)?;
-                    if opts.max_messages > 0 && writer.message_count() >= opts.max_messages {
+                    if !under_limit(&writer) {
                         break;
                     }
                 }
@@ -138,8 +140,6 @@ pub fn record(opts: &RecordOptions) -> Result<RecordReport> {
         drop(merged);
         // Samples that arrived before the stop but were not taken yet go
         // into the bag too: a stop right after a burst loses nothing.
-        let under_limit =
-            |w: &BagWriter| opts.max_messages == 0 || w.message_count() < opts.max_messages;
         for (i, reader) in readers.iter().enumerate() {
             while under_limit(&writer) {
                 let Some(sample) = reader.try_take_one().transpose() else {

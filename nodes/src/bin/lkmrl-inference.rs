@@ -199,8 +199,6 @@ fn run(startup: Startup<InferenceParams>) -> anyhow::Result<()> {
                         }
                         log_events(events, &mut episodes, &mut bad_input);
                     }
-                    let superseded = (waiting.superseded(), waiting_scenes.superseded());
-                    mn.reporter.load.record_superseded_totals(superseded.0, superseded.1);
                 }
                 r = scenes.select_next_some() => {
                     // Newest first, as for observations: superseded scenes
@@ -229,10 +227,11 @@ fn run(startup: Startup<InferenceParams>) -> anyhow::Result<()> {
                         }
                         log_events(events, &mut episodes, &mut bad_input);
                     }
-                    let superseded = (waiting.superseded(), waiting_scenes.superseded());
-                    mn.reporter.load.record_superseded_totals(superseded.0, superseded.1);
                 }
             }
+            // The newest-first queues' totals, for the next load report.
+            let superseded = (waiting.superseded(), waiting_scenes.superseded());
+            mn.reporter.load.record_superseded_totals(superseded.0, superseded.1);
         }
         tracing::info!("stopping after {count} beliefs");
         mn.finish(origin.elapsed()).await;
