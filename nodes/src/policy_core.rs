@@ -384,9 +384,6 @@ pub struct PolicyCore {
     view: SceneView,
     /// The newest per-track beliefs (scene path).
     track_beliefs: Option<StoredTracks>,
-    /// Whether a belief (single, per-track) has ever been stored: without
-    /// an inference node there is nothing to wait for.
-    beliefs_seen: [bool; 2],
     /// Steps in order per input topic, to tell the other topic's copy of a
     /// decided step from a duplicate or a stale one.
     observation_order: StepOrder,
@@ -420,7 +417,6 @@ impl PolicyCore {
             events: Vec::with_capacity(8),
             view: SceneView::with_capacity(),
             track_beliefs: None,
-            beliefs_seen: [false; 2],
             observation_order: StepOrder::default(),
             scene_order: StepOrder::default(),
             tracker: SceneTracker::new(),
@@ -489,7 +485,6 @@ impl PolicyCore {
     /// previous belief kept.
     pub fn on_belief(&mut self, msg: &PedestrianBelief, now: Duration) -> Result<(), BeliefError> {
         self.map_belief(msg)?;
-        self.beliefs_seen[Source::Observation as usize] = true;
         match self.belief.as_mut() {
             Some(b) => {
                 b.episode = msg.episode_id;
@@ -528,7 +523,6 @@ impl PolicyCore {
                     problem: Box::new(problem),
                 })?;
         }
-        self.beliefs_seen[Source::Scene as usize] = true;
         let stored = self.track_beliefs.get_or_insert_with(|| StoredTracks {
             episode,
             step,
@@ -673,8 +667,7 @@ impl PolicyCore {
     /// `(episode, step)`, received at `received`, should wait for the
     /// belief of its own step before it is decided — `None` when it should
     /// be decided now: that belief (or a later one of the episode) is here,
-    /// no belief of this kind has ever come (no inference node: nothing to
-    /// wait for), the input is the copy of a step decided from the other
+    /// the input is the copy of a step decided from the other
     /// topic (no decision is coming), or `belief_wait` is zero. Past the deadline it
     /// is decided with what is stored (and [`Self::on_observation`] judges
     /// that belief's staleness). The node waits on its belief stream until
@@ -687,7 +680,6 @@ impl PolicyCore {
         received: Duration,
     ) -> Option<Duration> {
         let wait = !self.cfg.belief_wait.is_zero()
-            && self.beliefs_seen[source as usize]
             && !self.is_copy(source, episode, step)
             && !self.has_for(source, episode, step);
         wait.then(|| received + self.cfg.belief_wait)

@@ -418,13 +418,13 @@ fn a_belief_is_waited_for_by_step() {
     let deadline =
         |c: &PolicyCore, episode, step| c.belief_deadline(Source::Observation, episode, step, t);
     let waits = Some(t + BELIEF_WAIT);
-    // No belief has ever come (no inference node): nothing to wait for.
-    assert_eq!(deadline(&c, 0, 0), None);
+    assert_eq!(deadline(&c, 0, 0), waits);
     c.on_belief(&belief(0, 3, [0.25; 4]), t).unwrap();
     assert_eq!((deadline(&c, 0, 3), deadline(&c, 0, 2)), (None, None));
     assert_eq!((deadline(&c, 0, 4), deadline(&c, 1, 0)), (waits, waits));
-    // The scene topic reads the per-track beliefs: none came yet.
-    assert_eq!(c.belief_deadline(Source::Scene, 0, 3, t), None);
+    // The scene topic waits for the per-track beliefs, not for this one.
+    assert_eq!(c.belief_deadline(Source::Scene, 0, 3, t), waits);
+    // An array of step 0 is not the array of step 3.
     c.on_beliefs(
         &lkmrl_msgs::PedestrianBeliefArray {
             episode_id: 0,

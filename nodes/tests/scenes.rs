@@ -778,8 +778,7 @@ fn stale_or_missing_track_beliefs_fall_back_to_the_prior() {
         let t = Duration::from_secs(10);
         core.belief_deadline(Source::Scene, 0, step, t) == Some(t + Duration::from_millis(5))
     };
-    // No array has ever come: nothing to wait for.
-    assert!(!waits(&core, 0));
+    assert!(waits(&core, 0));
     // A fresh array waits for nothing; an old one is stale.
     let mut array = PedestrianBeliefArray {
         episode_id: 0,
