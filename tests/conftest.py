@@ -115,6 +115,13 @@ import time
 
 NODE_BINARIES = ("lkmrl-simulator", "lkmrl-inference", "lkmrl-policy")
 _domain_counter = itertools.count()
+# Observed here: rustdds participants that start within the first second of
+# a Fast DDS (rclpy) participant's life may never match some of its
+# endpoints (the first test of a pytest process failed 4 of 4 runs, none
+# after a 1 s pause). Node processes therefore start no earlier than this
+# after the youngest harness participant was created.
+RCLPY_SETTLE_S = 1.0
+_rclpy_created = [0.0]
 # Fast DDS keeps a dead participant's endpoints ~50 s: every test gets a
 # domain of its own (ids 120..219; RTPS ports stay below 65535).
 _DOMAIN_BASE = 120 + os.getpid() % 50
@@ -165,6 +172,7 @@ class NodeProcess:
                  name: str | None = None, env: dict | None = None):
         self.binary = binary
         self.name = name or binary
+        time.sleep(max(0.0, _rclpy_created[0] + RCLPY_SETTLE_S - time.monotonic()))
         self.log_path = log_dir / f"{self.name}-{next(_domain_counter)}.log"
         overrides = []
         if models is not None:
@@ -229,10 +237,12 @@ class Rclpy:
         self.context = rclpy.context.Context()
         rclpy.init(context=self.context, domain_id=domain)
         self.node = rclpy.create_node(name, context=self.context)
+        _rclpy_created[0] = time.monotonic()
         self.executor = SingleThreadedExecutor(context=self.context)
         self.executor.add_node(self.node)
         self.lock = threading.RLock()
         self.received: dict[str, list] = {}
+        self.subscriptions: dict[str, object] = {}
         self._thread = threading.Thread(target=self._spin, daemon=True)
         self._thread.start()
 
@@ -251,7 +261,7 @@ class Rclpy:
             with self.lock:
                 box.append((time.monotonic(), msg))
 
-        self.node.create_subscription(msg_type, topic, cb, qos)
+        self.subscriptions[topic] = self.node.create_subscription(msg_type, topic, cb, qos)
         return box
 
     def messages(self, topic: str) -> list:
@@ -277,6 +287,14 @@ class Rclpy:
     def wait_matched(self, publisher, count: int = 1, timeout: float = 15.0) -> None:
         self.wait_for(lambda: publisher.get_subscription_count() >= count, timeout,
                       f"{count} subscriber(s) of {publisher.topic_name}")
+
+    def wait_publishers(self, topic: str, count: int = 1, timeout: float = 15.0) -> None:
+        """Until `count` writers have matched our subscription of `topic`
+        (seeing them in the graph is not enough: a Volatile sample sent
+        before the match is lost)."""
+        sub = self.subscriptions[topic]
+        self.wait_for(lambda: sub.get_publisher_count() >= count, timeout,
+                      f"{count} publisher(s) matched on {topic}")
 
     def close(self) -> None:
         try:

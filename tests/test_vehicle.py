@@ -10,6 +10,12 @@ policy, rclpy plays the policy: stale odometry makes the bridge brake and
 report on /diagnostics, and fresh data recovers; odometry in another frame
 is refused.
 
+The same drive, written as a bag by the rosbags library alone (the
+vehicle's own message types, rclpy's CDR, a rosbags typestore built from
+msgs/upstream/), replays through `lkmrl-bag eval`: the vehicle bridge's core
+builds the same scenes offline and the replayed vehicle commands equal the
+ones the vehicle got.
+
 Lock-step in simulated time: each 50 ms step is published once the
 previous one was answered, so a loaded machine slows the test, not the
 car. Geometry: the ego path starts at map (0, 0) heading +x (the bridge's
@@ -18,11 +24,17 @@ default), so road x = map x and road y = lane_center_y (-1.75) + map y.
 
 from __future__ import annotations
 
+import json
 import math
 import time
+from pathlib import Path
 
 import pytest
-from conftest import start_core
+from conftest import REPO_ROOT, start_core
+from rclpy.serialization import serialize_message
+from rosbags.rosbag2 import StoragePlugin, Writer
+from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+from test_bags import bag_exe, run  # noqa: F401
 
 import lkmrl_msgs_env
 
@@ -43,7 +55,9 @@ from vision_msgs.msg import Detection3D, Detection3DArray, ObjectHypothesisWithP
 DT = 0.05
 LANE_Y = -1.75
 CAR_LENGTH, CAR_WIDTH, BRAKING = 4.5, 1.8, 5.0
-PED_X, PED_RADIUS, PED_SPEED = 30.0, 0.25, 1.4
+# The scenario's pedestrian (radius 0.3 m): the bridge also publishes the
+# 12-value observation, which describes only that one.
+PED_X, PED_RADIUS, PED_SPEED = 30.0, 0.3, 1.4
 T0 = 1.0
 STATUS = "lkmrl_vehicle_bridge: vehicle"
 
@@ -104,6 +118,13 @@ def detections(t: float, ped_y: float, _ped_vy: float) -> Detection3DArray:
     return msg
 
 
+def is_fallback(cmd) -> bool:
+    """The bridge's own brake: target speed 0 at full braking."""
+    if isinstance(cmd, Control):
+        return cmd.longitudinal.velocity == 0.0 and cmd.longitudinal.acceleration == -BRAKING
+    return cmd.drive.speed == 0.0 and cmd.drive.acceleration == BRAKING
+
+
 def collides(car_x: float, ped_y_road: float) -> bool:
     """The car's body (a box on its lane) and the pedestrian's disk overlap."""
     dx = max(abs(PED_X - car_x) - CAR_LENGTH / 2, 0.0)
@@ -131,6 +152,7 @@ def drive(ros, node_procs, domain, node_models, *, vision: bool) -> dict:
     cmd_type = AckermannDriveStamped if vision else Control
     vehicle_cmds = ros.subscribe(cmd_type, topics["cmd"])
     ros.subscribe(ControlCommand, "/lkmrl/control_command")
+    ros.subscribe(DiagnosticArray, "/diagnostics")
     scenes = ros.subscribe(Scene, "/lkmrl/scene")
     ros.subscribe(Observation, "/lkmrl/observation")
     odom_pub = ros.publisher(Odometry, topics["odom"])
@@ -138,26 +160,47 @@ def drive(ros, node_procs, domain, node_models, *, vision: bool) -> dict:
     ros.wait_matched(odom_pub, 1, 60)
     ros.wait_matched(objects_pub, 1, 60)
     ros.wait_for(lambda: ros.node.count_subscribers("/lkmrl/scene") >= 2, 60, "inference and policy on scene")
-    ros.wait_for(lambda: ros.node.count_publishers("/lkmrl/control_command") >= 1, 60, "the policy")
-    time.sleep(0.5)
+    for topic in ("/lkmrl/control_command", topics["cmd"], "/lkmrl/scene", "/lkmrl/observation"):
+        ros.wait_publishers(topic, 1, 60)
+    # Matched on our side is not matched on the writer's: a Volatile sample
+    # sent before is lost. Proof that the nodes' writers reach us: the
+    # bridge's fallback brakes (it brakes until the first input) and every
+    # node's /diagnostics report.
+    ros.wait_for(lambda: len(ros.messages(topics["cmd"])) > 0, 30, "the bridge's fallback brake")
+    ros.wait_for(lambda: {s.name.split(":")[0] for a in ros.messages("/diagnostics") for s in a.status}
+                 >= {"lkmrl_policy", "lkmrl_inference", "lkmrl_vehicle_bridge"}, 30, "every node's /diagnostics")
+    time.sleep(0.2)
     make_objects = detections if vision else predicted
     x, v = 0.0, 10.0
     ped_y = -3.25  # map y of the near curb (road y -5)
     trace = []
+    published = []  # (drive time, topic, message) as the vehicle sent them
     for k in range(90):
         t = T0 + k * DT
         walking = k >= 10
         if walking:
             ped_y += PED_SPEED * DT
         n = len(ros.messages(topics["cmd"]))
-        objects_pub.publish(make_objects(t, ped_y, PED_SPEED if walking else 0.0))
-        odom_pub.publish(odometry(t, x, v))
+        objects, odom = make_objects(t, ped_y, PED_SPEED if walking else 0.0), odometry(t, x, v)
+        objects_pub.publish(objects)
+        # Perception ahead of localization, as the bag's log times have it:
+        # the bridge takes the objects before the odometry that makes the
+        # step's scene (else the scene holds the previous objects, moved
+        # to the odometry's stamp).
+        time.sleep(0.02)
+        odom_pub.publish(odom)
+        published += [(t, topics["objects"], objects), (t, topics["odom"], odom)]
         ros.wait_for(lambda: any(m.step == k for m in ros.messages("/lkmrl/control_command")), 20,
                      f"the policy's command for step {k}")
         # The bridge's command for it (rclpy may deliver it before the
         # policy's; no fallback comes between, asserted below).
-        ros.wait_for(lambda: len(ros.messages(topics["cmd"])) > n, 5, f"the vehicle command after step {k}")
-        cmd = ros.messages(topics["cmd"])[n]
+        # Before the first input the bridge brakes on its own: skip those
+        # still in flight at step 0.
+        def answers():
+            return [c for c in ros.messages(topics["cmd"])[n:] if k > 0 or not is_fallback(c)]
+        ros.wait_for(lambda: answers(), 5, f"the vehicle command after step {k}")
+        cmd = answers()[0]
+        published.append((t, topics["cmd"], cmd))
         if vision:
             # Ackermann: the target speed, and the acceleration's magnitude.
             accel = math.copysign(cmd.drive.acceleration, cmd.drive.speed - v) if cmd.drive.speed != v else 0.0
@@ -170,7 +213,66 @@ def drive(ros, node_procs, domain, node_models, *, vision: bool) -> dict:
         assert not collides(x, ped_y + LANE_Y), f"collision at step {k}: car x {x:.2f}, trace {trace[-5:]}"
     return {"trace": trace, "scenes": ros.messages("/lkmrl/scene"), "cmds": ros.messages(topics["cmd"]),
             "observations": ros.messages("/lkmrl/observation"),
-            "policy": ros.messages("/lkmrl/control_command"), "bridge": bridge}
+            "policy": ros.messages("/lkmrl/control_command"), "bridge": bridge, "published": published}
+
+
+def upstream_typestore():
+    """rosbags' ROS 2 store plus the upstream packages it lacks (Autoware,
+    vision_msgs, ackermann_msgs, ...), from the definitions in msgs/upstream."""
+    store = get_typestore(Stores.ROS2_KILTED)
+    types = {}
+    for f in sorted((REPO_ROOT / "msgs" / "upstream").glob("*/msg/*.msg")):
+        name = f"{f.parent.parent.name}/msg/{f.stem}"
+        if name not in store.fielddefs:
+            types.update(get_types_from_msg(f.read_text(), name))
+    store.register(types)
+    return store
+
+
+def write_drive_bag(path: Path, published) -> None:
+    """The drive as a rosbag2 MCAP bag, written by rosbags: each message at
+    its drive time (objects, odometry, then the vehicle's command 10 ms
+    later), its CDR the bytes rclpy put on the wire."""
+    store = upstream_typestore()
+    connections = {}
+    with Writer(path, version=9, storage_plugin=StoragePlugin.MCAP) as writer:
+        for t, topic, msg in published:
+            msgtype = type(msg).__module__.split(".")[0] + "/msg/" + type(msg).__name__
+            if topic not in connections:
+                connections[topic] = writer.add_connection(topic, msgtype, typestore=store)
+            raw = serialize_message(msg)
+            # rosbags reads what rclpy wrote (values, not bytes: Fast CDR
+            # leaves alignment padding uninitialised).
+            store.deserialize_cdr(raw, msgtype)
+            lag = {Odometry: 1_000, Control: 10_000_000, AckermannDriveStamped: 10_000_000}.get(type(msg), 0)
+            writer.write(connections[topic], int(round(t * 1e9)) + lag, raw)
+
+
+def check_drive_bag(seen: dict, bag_exe: Path, models: Path, tmp_path: Path, extra=()) -> dict:
+    """The drive's bag replays through lkmrl-bag eval: the bridge's core
+    builds one scene per odometry, and the policy's replayed commands, turned
+    into vehicle commands, are the ones the vehicle got (the same cores with
+    the same parameters and seeds on the same inputs)."""
+    bag = tmp_path / "drive"
+    write_drive_bag(bag, seen["published"])
+    out = tmp_path / "drive_eval"
+    proc = run(bag_exe, "eval", bag, "--params-file", REPO_ROOT / "config" / "nodes.yaml",
+               "--policy", models / "level1_car", "--pedestrian-model", models / "level1_pedestrian",
+               "--cola-buffer", models / "cola_buffer.safetensors", *extra, "-o", out)
+    assert "agreement with recorded vehicle commands: 100.0 %" in proc.stdout, proc.stdout + proc.stderr
+    report = json.loads((out / "summary.json").read_text())
+    d = report["drive"]
+    steps = len(seen["trace"])
+    assert d["bridge"]["odometry"] == d["bridge"]["objects"] == d["bridge"]["scenes"] == steps, d
+    assert d["vehicle_commands_compared"] == d["vehicle_commands_agreeing"] == steps, d
+    # The bridge braked on its own only before the first odometry, as live.
+    assert d["bridge"]["fallbacks"] == 1 and d["fallback_commands"] >= 1, d
+    [episode] = report["episodes"]
+    assert episode["steps"] == steps and episode["shield_overrides"] > 0, episode
+    live_brakes = sum(1 for c in seen["policy"] if c.action == ControlCommand.BRAKE)
+    assert episode["decisions"][0] == live_brakes > 0, (episode["decisions"], live_brakes)
+    assert "vehicle drive through the vehicle bridge's core" in (out / "report.md").read_text()
+    return report
 
 
 def check_drive(seen: dict) -> None:
@@ -207,17 +309,22 @@ def check_drive(seen: dict) -> None:
     assert seen["bridge"].log().count("braking on its own") == 1, seen["bridge"].log()[-2000:]
 
 
-def test_autoware_drive_brakes_for_the_pedestrian(ros, node_procs, domain_id, node_models):
+def test_autoware_drive_brakes_for_the_pedestrian(ros, node_procs, domain_id, node_models, bag_exe, tmp_path):
     seen = drive(ros, node_procs, domain_id, node_models, vision=False)
     check_drive(seen)
     cmd = seen["cmds"][-1]
     assert cmd.longitudinal.is_defined_acceleration and cmd.lateral.steering_tire_angle == 0.0
+    check_drive_bag(seen, bag_exe, node_models, tmp_path)
 
 
-def test_carla_style_drive_with_detections_and_ackermann(ros, node_procs, domain_id, node_models):
+def test_carla_style_drive_with_detections_and_ackermann(ros, node_procs, domain_id, node_models, bag_exe,
+                                                        tmp_path):
     seen = drive(ros, node_procs, domain_id, node_models, vision=True)
     check_drive(seen)
     assert all(c.header.frame_id == "base_link" for c in seen["cmds"])
+    # The CARLA names: the bridge's topic parameters name nothing here, the
+    # types find the topics; the Ackermann type sets the comparison.
+    check_drive_bag(seen, bag_exe, node_models, tmp_path, extra=("--bridge-param", "output_type:=ackermann"))
 
 
 def bridge_alone(ros, node_procs, domain, *args):

@@ -313,6 +313,13 @@ impl CarController {
         self.shield.as_ref()
     }
 
+    /// See [`Shield::rename_track`] (nothing when unshielded).
+    pub fn rename_pedestrian(&mut self, from: u32, to: u32) {
+        if let Some(s) = self.shield.as_mut() {
+            s.rename_track(from, to);
+        }
+    }
+
     /// The COLA adapter, when the policy has one.
     pub fn cola(&self) -> Option<&ColaAdapter> {
         match &self.policy {

@@ -359,6 +359,19 @@ impl Shield {
         self.plan
     }
 
+    /// Re-keys the remembered pedestrian `from` as `to`: an input that
+    /// cannot name its pedestrian (the 12-value observation, track 0) saw
+    /// the one a scene now names `to`. Nothing when `from` is not
+    /// remembered or `to` is already.
+    pub fn rename_track(&mut self, from: u32, to: u32) {
+        if self.tracks.iter().any(|t| t.id == to) {
+            return;
+        }
+        if let Some(t) = self.tracks.iter_mut().find(|t| t.id == from) {
+            t.id = to;
+        }
+    }
+
     /// Pedestrians remembered but not seen at the last step.
     pub fn unseen_tracks(&self) -> usize {
         self.tracks.iter().filter(|t| !t.seen).count()

@@ -344,7 +344,7 @@ pub enum ObjectList {
 }
 
 /// Totals since start.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize)]
 pub struct BridgeCounts {
     pub odometry: u64,
     pub objects: u64,
@@ -732,7 +732,7 @@ impl BridgeCore {
         let stamp = Time::from_nanos(ego.stamp_ns);
         let objects = self.objects.as_ref().expect("scene only with objects");
         let c = &self.cfg;
-        let scene = Scene {
+        let mut scene = Scene {
             header: Header::new(stamp.clone(), "road"),
             episode_id: self.episode,
             step: self.step,
@@ -748,6 +748,17 @@ impl BridgeCore {
             pedestrians: objects.pedestrians.clone(),
             occluders: objects.occluders.clone(),
         };
+        // Objects measured before the odometry move to its stamp along their
+        // motion (constant velocity): the scene is one instant, whichever
+        // input arrived last. Without this a pedestrian would jump back and
+        // forth by a step as the two topics' arrival order changes, which
+        // the shield reads as leaving its motion bounds.
+        let lag_s = (ego.stamp_ns - objects.stamp_ns) as f64 * 1e-9;
+        if lag_s > 0.0 {
+            for p in &mut scene.pedestrians {
+                predict(p, lag_s);
+            }
+        }
         self.last_scene_stamp_ns = Some(ego.stamp_ns);
         if self.awaiting.is_none() {
             self.awaiting = Some((self.step, now));
@@ -758,16 +769,18 @@ impl BridgeCore {
     }
 
     /// The 12-value `Observation` of `scene` (published after it), only in
-    /// the paper's case, the one the message can describe: one pedestrian,
-    /// crossing from the near curb on the scenario's crossing line, no
-    /// occluders (the message has neither a crossing position nor
-    /// occluders). The t-1 half repeats t unless the previous scene had the
+    /// the paper's case, the one the message can describe: one pedestrian
+    /// of the scenario's radius, crossing from the near curb on the
+    /// scenario's crossing line, no occluders (the message has neither a
+    /// radius, a crossing position nor occluders: a policy deciding on it
+    /// takes the scenario's, and must see the scene its scene copy shows). The t-1 half repeats t unless the previous scene had the
     /// same track one step earlier.
     pub fn observation_for(&mut self, scene: &Scene) -> Option<Observation> {
-        let crossing_x = self.cfg.pedestrian.crossing_x;
+        let (crossing_x, radius) = (self.cfg.pedestrian.crossing_x, self.cfg.pedestrian.radius);
         let one = match scene.pedestrians.as_slice() {
             [p] if p.motion == ScenePedestrian::CROSSING_FROM_NEAR
                 && (p.line - crossing_x).abs() <= crate::scene_msg::SCENE_TOLERANCE_M
+                && (p.radius - radius).abs() <= crate::scene_msg::SCENE_TOLERANCE_M
                 && scene.occluders.is_empty() =>
             {
                 Some(p)
@@ -1265,6 +1278,18 @@ fn pedestrian(
         }
     }
     p
+}
+
+/// Moves a pedestrian `lag_s` ahead along its motion: a crossing one in y,
+/// a walker along the road in x (its other coordinate is its line).
+fn predict(p: &mut ScenePedestrian, lag_s: f64) {
+    if p.motion == ScenePedestrian::CROSSING_FROM_NEAR
+        || p.motion == ScenePedestrian::CROSSING_FROM_FAR
+    {
+        p.y = (p.y as f64 + p.vy as f64 * lag_s) as f32;
+    } else {
+        p.x = (p.x as f64 + p.vx as f64 * lag_s) as f32;
+    }
 }
 
 /// The road-frame box around a vehicle's footprint at (x, y), rotated by

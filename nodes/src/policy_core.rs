@@ -390,6 +390,9 @@ pub struct PolicyCore {
     scene_order: StepOrder,
     /// Scenes in, views out (history of each track).
     tracker: SceneTracker,
+    /// The episode whose observation-decided pedestrian (track 0 in the
+    /// shield's memory) no scene has named yet.
+    unnamed_pedestrian: Option<u32>,
     snapshot: SceneSnapshot,
     /// The topic the latest decision came from.
     decided_from: Source,
@@ -420,6 +423,7 @@ impl PolicyCore {
             observation_order: StepOrder::default(),
             scene_order: StepOrder::default(),
             tracker: SceneTracker::new(),
+            unnamed_pedestrian: None,
             snapshot: SceneSnapshot::default(),
             decided_from: Source::Observation,
         }
@@ -729,6 +733,15 @@ impl PolicyCore {
         let values = obs.values();
         self.view
             .set_from_observation(self.controller.scenario(), &values);
+        // The observation has no track id; its pedestrian is the one of this
+        // episode's newest scene, if it showed one (a vehicle bridge's ids
+        // are not the simulator's 0): the shield must remember one
+        // pedestrian whichever topic a step was decided from.
+        match self.single_scene_track(episode) {
+            Some(track) => self.view.pedestrians[0].track = track,
+            // No scene named it yet: track 0, re-keyed when one does.
+            None => self.unnamed_pedestrian = Some(episode),
+        }
         let belief_use = self.belief_use(Source::Observation, episode, step, now);
         let belief: &[f32] = match (&belief_use, &self.belief) {
             (BeliefUse::Fresh { .. }, Some(b)) => &b.probs,
@@ -768,9 +781,10 @@ impl PolicyCore {
                 }
                 Ok(()) => {
                     let belief_use = self.belief_use(Source::Scene, episode, step, now);
-                    let view = self
-                        .tracker
+                    self.tracker
                         .update(self.controller.scenario(), &self.snapshot);
+                    self.name_pedestrian(episode);
+                    let view = self.tracker.view();
                     let tracks = match (&belief_use, &self.track_beliefs) {
                         (BeliefUse::Fresh { .. }, Some(b)) => Some(b.tracks.as_slice()),
                         _ => None,
@@ -802,14 +816,36 @@ impl PolicyCore {
         ))
     }
 
+    /// The track of the one pedestrian of this episode's newest scene.
+    fn single_scene_track(&self, episode: u32) -> Option<u32> {
+        let same_episode = self.scene_order.latest().is_some_and(|(e, _)| e == episode);
+        match self.tracker.view().pedestrians.as_slice() {
+            [p] if same_episode => Some(p.track),
+            _ => None,
+        }
+    }
+
     /// Updates the tracker with a scene that is not decided on.
     fn track(&mut self, msg: &SceneMsg) {
         match scene_msg::read_scene(msg, self.controller.scenario(), &mut self.snapshot) {
             Ok(()) => {
                 self.tracker
                     .update(self.controller.scenario(), &self.snapshot);
+                self.name_pedestrian(msg.episode_id);
             }
             Err(_) => self.tracker.reset(),
+        }
+    }
+
+    /// After a scene of `episode`: the pedestrian an observation of this
+    /// episode decided on as track 0 is the scene's one pedestrian.
+    fn name_pedestrian(&mut self, episode: u32) {
+        if self.unnamed_pedestrian != Some(episode) {
+            return;
+        }
+        if let Some(track) = self.single_scene_track(episode) {
+            self.controller.rename_pedestrian(0, track);
+            self.unnamed_pedestrian = None;
         }
     }
 

@@ -499,7 +499,8 @@ fn bad_parameters_are_refused_with_their_name() {
 fn one_pedestrian_on_the_scenario_crossing_also_gives_the_observation() {
     let mut b = core(BridgeParams::default());
     // Path along +x from the origin: road x = map x, road y = -1.75 + map y.
-    let ped = |y: f64| object(1, PEDESTRIAN, 30.0, y, NORTH, 1.2, (0.5, 0.5));
+    // The scenario's pedestrian: radius 0.3 m.
+    let ped = |y: f64| object(1, PEDESTRIAN, 30.0, y, NORTH, 1.2, (0.6, 0.6));
     b.on_predicted_objects(&objects(1.0, vec![ped(-3.25)]), MS)
         .unwrap();
     let s0 = b
@@ -536,7 +537,12 @@ fn one_pedestrian_on_the_scenario_crossing_also_gives_the_observation() {
         "t-1 is the previous step"
     );
     assert!((o1.values()[1] - 9.94).abs() < 1e-4);
-    // Not the case the message can describe: another crossing line, or an occluder.
+    // Not the case the message can describe: another radius (a policy
+    // deciding on the observation would take the scenario's), another
+    // crossing line, or an occluder.
+    let mut child = s1.clone();
+    child.pedestrians[0].radius = 0.25;
+    assert_eq!(b.observation_for(&child), None);
     let mut other = s1.clone();
     other.pedestrians[0].x = 40.0;
     other.pedestrians[0].line = 40.0;
@@ -552,4 +558,38 @@ fn one_pedestrian_on_the_scenario_crossing_also_gives_the_observation() {
     // After a gap the history restarts.
     let o = b.observation_for(&s1).unwrap();
     assert_eq!(o.values()[..6], o.values()[6..]);
+}
+
+#[test]
+fn objects_older_than_the_odometry_move_to_its_stamp() {
+    let mut b = core(BridgeParams::default());
+    // Walking +y (north) at 1.2 m/s, measured at t = 1.0; odometry at 1.05.
+    b.on_predicted_objects(&objects(1.0, vec![ped_at(-3.25)]), MS)
+        .unwrap();
+    let s = b
+        .on_odometry(&odometry(1.05, 10.0, 0.0, 0.0, 8.0), MS)
+        .unwrap()
+        .unwrap();
+    // Road y = -1.75 + map y, moved 0.05 s along its crossing: -5 + 0.06.
+    let p = &s.pedestrians[0];
+    assert!((p.y - (-5.0 + 0.06)).abs() < 1e-5, "{p:?}");
+    assert_eq!(
+        (p.x, p.line),
+        (30.0, 30.0),
+        "a crossing pedestrian stays on its line"
+    );
+    // Objects of the odometry's own stamp are taken as they are.
+    let mut b = core(BridgeParams::default());
+    b.on_predicted_objects(&objects(1.05, vec![ped_at(-3.19)]), MS)
+        .unwrap();
+    let s = b
+        .on_odometry(&odometry(1.05, 10.0, 0.0, 0.0, 8.0), MS)
+        .unwrap()
+        .unwrap();
+    assert!((s.pedestrians[0].y - (-5.0 + 0.06)).abs() < 1e-5);
+}
+
+/// The scenario's pedestrian (radius 0.3 m) on its crossing, walking north.
+fn ped_at(y: f64) -> PredictedObject {
+    object(1, PEDESTRIAN, 30.0, y, NORTH, 1.2, (0.6, 0.6))
 }

@@ -572,82 +572,111 @@ fn shipped_inference_params(scenario_file: &str) -> InferenceParams {
     }
 }
 
+/// One type-2 episode of the SPEC scene through the inference and policy
+/// cores, each step on both topics, `first(step)` arriving first; the
+/// scene's pedestrian gets track id `track` (a vehicle bridge's are not
+/// the simulator's 0). The commands, and the copies dropped.
+fn both_topics_episode(first: impl Fn(u32) -> Source, track: u32) -> (Vec<ControlCommand>, u64) {
+    let cfg = ScenarioConfig::default();
+    let mut policy = policy_core::build(&shipped_policy_params("")).unwrap();
+    let mut infer = inference_core::build(&shipped_inference_params("")).unwrap();
+    let mut sim = SimCore::new(&cfg);
+    let model = PedestrianModel::Level0(lkmrl_sim::PedestrianType::Type2);
+    sim.begin(
+        0,
+        5,
+        PedModel::Level0Type2,
+        vec![(model, pedestrian_agent(model, &cfg, None).unwrap())],
+    );
+    let mut commands = Vec::new();
+    let t = |step: u32| Duration::from_millis(50 * u64::from(step));
+    loop {
+        let obs = sim.observation_msg().unwrap();
+        let mut scene = sim.scene_msg();
+        scene.pedestrians[0].track_id = track;
+        let step = obs.step;
+        // Both beliefs of the step arrive first (the node waits for them).
+        policy
+            .on_belief(&infer.on_observation(&obs).0.unwrap(), t(step))
+            .unwrap();
+        policy
+            .on_beliefs(&infer.on_scene(&scene).0.unwrap(), t(step))
+            .unwrap();
+        let by_obs = |policy: &mut PolicyCore| {
+            policy
+                .on_observation(&obs, t(step))
+                .decision()
+                .map(|d| d.to_command(&obs))
+        };
+        let by_scene = |policy: &mut PolicyCore| {
+            policy
+                .on_scene(&scene, t(step))
+                .decision()
+                .map(|d| d.to_scene_command(&scene))
+        };
+        let (a, b) = match first(step) {
+            Source::Observation => (by_obs(&mut policy), by_scene(&mut policy)),
+            Source::Scene => (by_scene(&mut policy), by_obs(&mut policy)),
+        };
+        assert!(b.is_none(), "the second copy of step {step} is dropped");
+        let cmd = a.expect("the first copy decides");
+        assert_eq!(policy.decided_from(), first(step));
+        let action = Action::from_code(cmd.action).unwrap();
+        commands.push(cmd);
+        if sim.step(action).is_some() {
+            break;
+        }
+    }
+    (commands, policy.counts().copies_dropped)
+}
+
+/// The commands' bytes without the step's (episode, step) header fields.
+fn same_commands(a: &[ControlCommand], b: &[ControlCommand], what: &str) {
+    assert_eq!(a.len(), b.len(), "{what}");
+    for (x, y) in a.iter().zip(b) {
+        assert_eq!(
+            lkmrl_msgs::to_cdr(x).unwrap(),
+            lkmrl_msgs::to_cdr(y).unwrap(),
+            "{what}: step {}",
+            x.step
+        );
+    }
+}
+
 #[test]
 fn one_decision_per_step_when_a_step_comes_on_both_topics() {
     // A one-pedestrian scene: the simulator publishes observation and scene.
-    let cfg = ScenarioConfig::default();
-    let episode = |first: Source| -> (Vec<ControlCommand>, u64) {
-        let mut policy = policy_core::build(&shipped_policy_params("")).unwrap();
-        let mut infer = inference_core::build(&shipped_inference_params("")).unwrap();
-        let mut sim = SimCore::new(&cfg);
-        let model = PedestrianModel::Level0(lkmrl_sim::PedestrianType::Type2);
-        sim.begin(
-            0,
-            5,
-            PedModel::Level0Type2,
-            vec![(model, pedestrian_agent(model, &cfg, None).unwrap())],
-        );
-        let mut commands = Vec::new();
-        let t = |step: u32| Duration::from_millis(50 * u64::from(step));
-        loop {
-            let obs = sim.observation_msg().unwrap();
-            let scene = sim.scene_msg();
-            let step = obs.step;
-            // Both beliefs of the step arrive first (the node waits for them).
-            policy
-                .on_belief(&infer.on_observation(&obs).0.unwrap(), t(step))
-                .unwrap();
-            policy
-                .on_beliefs(&infer.on_scene(&scene).0.unwrap(), t(step))
-                .unwrap();
-            let (a, b) = match first {
-                Source::Observation => (
-                    policy
-                        .on_observation(&obs, t(step))
-                        .decision()
-                        .map(|d| d.to_command(&obs)),
-                    policy
-                        .on_scene(&scene, t(step))
-                        .decision()
-                        .map(|d| d.to_scene_command(&scene)),
-                ),
-                Source::Scene => (
-                    policy
-                        .on_scene(&scene, t(step))
-                        .decision()
-                        .map(|d| d.to_scene_command(&scene)),
-                    policy
-                        .on_observation(&obs, t(step))
-                        .decision()
-                        .map(|d| d.to_command(&obs)),
-                ),
-            };
-            assert!(b.is_none(), "the second copy of step {step} is dropped");
-            let cmd = a.expect("the first copy decides");
-            assert_eq!(policy.decided_from(), first);
-            let action = Action::from_code(cmd.action).unwrap();
-            commands.push(cmd);
-            if sim.step(action).is_some() {
-                break;
-            }
-        }
-        (commands, policy.counts().copies_dropped)
-    };
-    let (by_obs, dropped_obs) = episode(Source::Observation);
-    let (by_scene, dropped_scene) = episode(Source::Scene);
+    let (by_obs, dropped_obs) = both_topics_episode(|_| Source::Observation, 0);
+    let (by_scene, dropped_scene) = both_topics_episode(|_| Source::Scene, 0);
     assert_eq!(dropped_obs, by_obs.len() as u64);
     assert_eq!(dropped_scene, by_scene.len() as u64);
     // Both paths decide the same, bit for bit (the golden master's claim,
     // here through the node cores and the messages).
-    assert_eq!(by_obs.len(), by_scene.len());
-    for (a, b) in by_obs.iter().zip(&by_scene) {
-        assert_eq!(
-            lkmrl_msgs::to_cdr(a).unwrap(),
-            lkmrl_msgs::to_cdr(b).unwrap(),
-            "step {}",
-            a.step
-        );
-    }
+    same_commands(&by_obs, &by_scene, "observation first vs scene first");
+}
+
+#[test]
+fn the_topic_order_does_not_matter_with_a_bridges_track_ids() {
+    // A vehicle bridge's track ids are hashes, and DDS delivers either copy
+    // first: the shield must still remember one pedestrian (observed on the
+    // vehicle-drive test: a spurious "reappeared" violation and a BRAKE when
+    // the observation's track 0 and the scene's id alternated; and, when
+    // an episode's first step came as the observation first, a BRAKE near
+    // the crossing for the "second" pedestrian remembered as track 0).
+    let (by_scene, _) = both_topics_episode(|_| Source::Scene, 825_148_437);
+    let (mixed, _) = both_topics_episode(
+        |step| {
+            if step % 3 == 1 {
+                Source::Observation
+            } else {
+                Source::Scene
+            }
+        },
+        825_148_437,
+    );
+    same_commands(&by_scene, &mixed, "scene first vs mixed order");
+    let (by_obs, _) = both_topics_episode(|_| Source::Observation, 825_148_437);
+    same_commands(&by_scene, &by_obs, "scene first vs observation first");
 }
 
 #[test]

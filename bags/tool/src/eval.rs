@@ -16,11 +16,18 @@
 //!   scene: the clearance to the nearest pedestrian, seen or not);
 //! - COLA updates applied (replayed, and recorded in the commands).
 //!
+//! A bag of a vehicle's own messages (odometry and an object list, no lkmrl
+//! topics) is a drive: the vehicle bridge's core builds the scenes first
+//! ([`drive`]), and the replayed commands are compared with the vehicle
+//! commands recorded.
+//!
 //! Output: `report.md`, `summary.json` and PNG plots in the output folder.
 
+mod drive;
 mod plots;
 mod report;
 
+pub use drive::DriveEval;
 pub use report::{EpisodeEval, EvalReport};
 
 use crate::topics::topic_name;
@@ -31,6 +38,7 @@ use lkmrl_msgs::{
     ControlCommand, EpisodeStatus, Observation, PedestrianBelief, PedestrianBeliefArray,
     RosMessage, Scene as SceneMsg, TrackBelief,
 };
+use lkmrl_nodes::bridge_core::{BridgeParams, BRIDGE_NODE};
 use lkmrl_nodes::config::{
     known_pedestrian_models, BasePolicy, InferenceParams, PolicyParams, LEVEL1, POLICY_NODE,
 };
@@ -112,6 +120,11 @@ pub struct EvalCliOptions {
     /// policy node received them: reproduces the recorded commands).
     #[arg(long, value_enum, default_value_t = BeliefSource::Replayed)]
     pub belief_source: BeliefSource,
+    /// Vehicle bridge parameter override `NAME:=VALUE` for a drive bag
+    /// (odometry and objects; the bridge's section of `--params-file` first);
+    /// repeatable.
+    #[arg(long = "bridge-param", value_name = "NAME:=VALUE")]
+    pub bridge_params: Vec<String>,
     /// Scenario YAML of the recording (default: the SPEC scenario).
     #[arg(long)]
     pub scenario: Option<PathBuf>,
@@ -393,8 +406,7 @@ struct Recording {
     messages: u64,
 }
 
-fn read_recording(bag_path: &Path) -> Result<Recording> {
-    let bag = BagReader::open(bag_path)?;
+fn read_recording(bag: &BagReader) -> Result<Recording> {
     let [t_obs, t_cmd, t_bel, t_sta, t_scene, t_beliefs] = [
         LkTopic::Observation,
         LkTopic::ControlCommand,
@@ -404,17 +416,6 @@ fn read_recording(bag_path: &Path) -> Result<Recording> {
         LkTopic::PedestrianBeliefs,
     ]
     .map(topic_name);
-    if bag.connection(&t_obs).is_none() && bag.connection(&t_scene).is_none() {
-        bail!(
-            "{}: no {t_obs} or {t_scene} topic to evaluate (topics: {})",
-            bag_path.display(),
-            bag.connections()
-                .iter()
-                .map(|c| c.topic.as_str())
-                .collect::<Vec<_>>()
-                .join(", ")
-        );
-    }
     let mut episodes: BTreeMap<u32, EpisodeData> = BTreeMap::new();
     let mut beliefs = Vec::new();
     let mut track_beliefs = Vec::new();
@@ -483,22 +484,113 @@ fn read_recording(bag_path: &Path) -> Result<Recording> {
     })
 }
 
+/// What a bag holds to evaluate: the suite's own topics, or a vehicle drive.
+enum Bag {
+    Suite(Recording),
+    // Boxed: a reader is several times a recording's few vectors.
+    Drive(Box<(BagReader, drive::DriveTopics, BridgeParams)>),
+}
+
+fn open_bag(bag_path: &Path, o: &EvalCliOptions) -> Result<Bag> {
+    let bag = BagReader::open(bag_path)?;
+    let [t_obs, t_scene] = [LkTopic::Observation, LkTopic::Scene].map(topic_name);
+    if bag.connection(&t_obs).is_some() || bag.connection(&t_scene).is_some() {
+        return Ok(Bag::Suite(read_recording(&bag)?));
+    }
+    let bridge = bridge_params(o)?;
+    match drive::DriveTopics::find(&bag, &bridge)? {
+        Some(topics) => Ok(Bag::Drive(Box::new((bag, topics, bridge)))),
+        None => bail!(
+            "{}: nothing to evaluate: no {t_obs} or {t_scene} topic, and no vehicle drive \
+             (a nav_msgs/msg/Odometry topic and a PredictedObjects or Detection3DArray topic); \
+             topics: {}",
+            bag_path.display(),
+            bag.connections()
+                .iter()
+                .map(|c| format!("{} ({})", c.topic, c.type_name))
+                .collect::<Vec<_>>()
+                .join(", ")
+        ),
+    }
+}
+
+/// The vehicle bridge's parameters for a drive: defaults, the bridge's
+/// section of `--params-file`, the scenario, then `--bridge-param`.
+fn bridge_params(o: &EvalCliOptions) -> Result<BridgeParams> {
+    let mut overrides = Vec::new();
+    if let Some(p) = &o.scenario {
+        overrides.push(format!(
+            "scenario_file:={}",
+            yaml_string(&p.display().to_string())
+        ));
+    }
+    overrides.extend(o.bridge_params.iter().cloned());
+    let sources = ParamSources {
+        files: o.params_files.clone(),
+        overrides,
+    };
+    Ok(params::load::<BridgeParams>(&format!("/lkmrl/{BRIDGE_NODE}"), &sources)?.params)
+}
+
+/// Every episode of the bag replayed: its results and plot traces, the
+/// replayed commands in replay order, the drive's totals (a drive bag) and
+/// the messages read.
+struct Evaluated {
+    episodes: Vec<(EpisodeEval, Vec<StepTrace>)>,
+    commands: Vec<ControlCommand>,
+    drive: Option<DriveEval>,
+    messages: u64,
+}
+
+fn evaluate(
+    bag: Bag,
+    scenario: &ScenarioConfig,
+    replay: &mut Replay,
+    o: &EvalCliOptions,
+) -> Result<Evaluated> {
+    let geometry = Geometry::new(scenario);
+    match bag {
+        Bag::Suite(rec) => {
+            let pb = indicatif::ProgressBar::new(rec.episodes.len() as u64);
+            let mut feed = BeliefFeed::default();
+            let mut episodes = Vec::new();
+            let mut commands = Vec::new();
+            for (id, ep) in &rec.episodes {
+                let (ev, trace, c) =
+                    evaluate_episode(*id, ep, &rec, &mut feed, replay, &geometry, o)?;
+                episodes.push((ev, trace));
+                commands.extend(c);
+                pb.inc(1);
+            }
+            pb.finish_and_clear();
+            Ok(Evaluated {
+                episodes,
+                commands,
+                drive: None,
+                messages: rec.messages,
+            })
+        }
+        Bag::Drive(d) => {
+            let (bag, topics, bridge) = *d;
+            let d = drive::replay(&bag, &topics, bridge, scenario, replay, &geometry, o)?;
+            Ok(Evaluated {
+                episodes: d.episodes,
+                commands: d.commands,
+                drive: Some(d.eval),
+                messages: d.messages,
+            })
+        }
+    }
+}
+
 /// The commands the policy node would have published for the bag's
 /// observations and scenes with these options, in replay order (`decision_latency_us`
 /// is 0: a replay has no wall-clock latency). This is what `eval` compares
 /// with the recorded commands.
 pub fn replay_commands(bag_path: &Path, o: &EvalCliOptions) -> Result<Vec<ControlCommand>> {
-    let rec = read_recording(bag_path)?;
+    let bag = open_bag(bag_path, o)?;
     let mut replay = build_replay(o)?;
-    let geometry = Geometry::new(&load_scenario(o)?);
-    let mut feed = BeliefFeed::default();
-    let mut out = Vec::new();
-    for (id, ep) in &rec.episodes {
-        let (_, _, commands) =
-            evaluate_episode(*id, ep, &rec, &mut feed, &mut replay, &geometry, o)?;
-        out.extend(commands);
-    }
-    Ok(out)
+    Ok(evaluate(bag, &load_scenario(o)?, &mut replay, o)?.commands)
 }
 
 fn load_scenario(o: &EvalCliOptions) -> Result<ScenarioConfig> {
@@ -511,9 +603,8 @@ fn load_scenario(o: &EvalCliOptions) -> Result<ScenarioConfig> {
 /// Runs the evaluation and writes the report.
 pub fn run_cli(bag_path: &Path, o: &EvalCliOptions) -> Result<EvalReport> {
     let scenario = load_scenario(o)?;
-    let rec = read_recording(bag_path)?;
+    let bag = open_bag(bag_path, o)?;
     let mut replay = build_replay(o)?;
-    let geometry = Geometry::new(&scenario);
     let hypotheses = replay.policy.hypotheses().to_vec();
 
     let out_dir = match &o.output {
@@ -529,31 +620,22 @@ pub fn run_cli(bag_path: &Path, o: &EvalCliOptions) -> Result<EvalReport> {
     std::fs::create_dir_all(&out_dir)
         .with_context(|| format!("cannot create {}", out_dir.display()))?;
 
-    let pb = indicatif::ProgressBar::new(rec.episodes.len() as u64);
-    let mut results = Vec::new();
-    let mut traces: Vec<(u32, Vec<StepTrace>, Option<usize>)> = Vec::new();
-    let mut observations = 0usize;
-    let mut feed = BeliefFeed::default();
-    for (id, ep) in &rec.episodes {
-        let (ev, trace, _) = evaluate_episode(*id, ep, &rec, &mut feed, &mut replay, &geometry, o)?;
+    let evaluated = evaluate(bag, &scenario, &mut replay, o)?;
+    let observations = evaluated.episodes.iter().map(|(e, _)| e.steps).sum();
+    let (results, traces): (Vec<EpisodeEval>, Vec<Vec<StepTrace>>) =
+        evaluated.episodes.into_iter().unzip();
+    let mut plots = Vec::new();
+    for (ev, trace) in results.iter().zip(&traces).take(o.max_plots) {
+        let id = ev.episode_id;
         let truth = ev
             .true_model
             .as_ref()
             .and_then(|m| hypotheses.iter().position(|h| h == m));
-        observations += ev.steps;
-        results.push(ev);
-        traces.push((*id, trace, truth));
-        pb.inc(1);
-    }
-    pb.finish_and_clear();
-
-    let mut plots = Vec::new();
-    for (id, trace, truth) in traces.iter().take(o.max_plots) {
         let p = out_dir.join(format!("episode_{id:04}_belief.png"));
-        plots::belief_plot(&p, *id, trace, &hypotheses, *truth)?;
+        plots::belief_plot(&p, id, trace, &hypotheses, truth)?;
         plots.push(p);
         let p = out_dir.join(format!("episode_{id:04}_safety.png"));
-        plots::safety_plot(&p, *id, trace)?;
+        plots::safety_plot(&p, id, trace)?;
         plots.push(p);
     }
     if !results.is_empty() {
@@ -592,7 +674,8 @@ pub fn run_cli(bag_path: &Path, o: &EvalCliOptions) -> Result<EvalReport> {
         },
         hypotheses: hypotheses.clone(),
         observations,
-        messages: rec.messages,
+        messages: evaluated.messages,
+        drive: evaluated.drive,
         overall_agreement: rate(agreement),
         overall_agreement_ci: interval(agreement),
         overall_belief_accuracy: rate(accuracy),
@@ -835,95 +918,115 @@ fn replay_episode(
     truth: &Truth,
     mut on_step: impl FnMut(ReplayedStep<'_>),
 ) -> Result<()> {
-    let hypotheses = r.policy.hypotheses().to_vec();
-    let clock = |t: u64| Duration::from_nanos(t.saturating_sub(rec.origin));
-    let uniform = vec![1.0 / hypotheses.len() as f32; hypotheses.len()];
     for step in ep.steps() {
-        let obs = ep.observations.get(&step);
-        let scene = ep.scenes.get(&step);
-        // Steps come sorted and unique here, so each input gets its beliefs.
-        let belief = obs.and_then(|(_, m)| r.inference.on_observation(m).0);
-        let tracks = scene.and_then(|(_, m)| r.inference.on_scene(m).0);
-        if o.oracle {
-            if let (Some((t, m)), Some(tr)) = (obs, truth.single) {
-                r.policy
-                    .on_belief(&oracle_belief(m, &hypotheses, tr), clock(*t))?;
-            }
-            if let Some((t, m)) = scene {
-                let a = oracle_beliefs(m, &hypotheses, &truth.tracks);
-                r.policy.on_beliefs(&a, clock(*t))?;
-            }
-        } else {
-            match o.belief_source {
-                BeliefSource::Replayed => {
-                    if let (Some(b), Some((t, _))) = (&belief, obs) {
-                        r.policy.on_belief(b, clock(*t))?;
-                    }
-                    if let (Some(a), Some((t, _))) = (&tracks, scene) {
-                        r.policy.on_beliefs(a, clock(*t))?;
-                    }
-                }
-                // Fed per input below, as the node received them.
-                BeliefSource::Recorded => {}
-            }
+        if let Some(s) = replay_step(step, ep, rec, feed, r, o, truth)? {
+            on_step(s);
         }
-        let recorded = !o.oracle && o.belief_source == BeliefSource::Recorded;
-        // When the node answered this step (its command's log time).
-        let answered = ep.commands.get(&step).map(|(tc, _)| *tc);
-        // The inputs in the order the node received them.
-        let mut inputs: Vec<(u64, Input<'_>)> = Vec::with_capacity(2);
-        inputs.extend(obs.map(|(t, m)| (*t, Input::Observation(m))));
-        inputs.extend(scene.map(|(t, m)| (*t, Input::Scene(m))));
-        inputs.sort_by_key(|(t, _)| *t);
-        let mut decided = None;
-        for (t, input) in inputs {
-            if recorded {
-                // What had arrived with the input; then the node's belief
-                // wait (the core's rule), which ended at its answer.
-                feed.up_to(t, rec, &mut r.policy, &clock);
-                let (source, at) = input.source();
-                while let Some(until) = r.policy.belief_deadline(source, at.0, at.1, clock(t)) {
-                    let limit = answered.unwrap_or(rec.origin + until.as_nanos() as u64);
-                    if !feed.next_of(source, limit, rec, &mut r.policy, &clock) {
-                        break;
-                    }
-                }
-            }
-            let (answer, command) = match input {
-                Input::Observation(m) => {
-                    let a = r.policy.on_observation(m, clock(t));
-                    (a, a.decision().map(|d| d.to_command(m)))
-                }
-                Input::Scene(m) => {
-                    let a = r.policy.on_scene(m, clock(t));
-                    (a, a.decision().map(|d| d.to_scene_command(m)))
-                }
-            };
-            if let (Answer::Decided(d), Some(c), None) = (answer, command, &decided) {
-                decided = Some((input, d, c));
-            }
-        }
-        let Some((input, decision, command)) = decided else {
-            continue;
-        };
-        let shown = match (&belief, &tracks) {
-            (Some(b), _) => reorder(b, &hypotheses),
-            (None, Some(a)) => a.beliefs.iter().find(|b| b.seen).map_or_else(
-                || uniform.clone(),
-                |b| reorder_probabilities(&b.hypotheses, &b.probabilities, &hypotheses),
-            ),
-            (None, None) => uniform.clone(),
-        };
-        on_step(ReplayedStep {
-            step,
-            input,
-            belief: shown,
-            tracks,
-            decision,
-            command,
-        });
     }
     Ok(())
+}
+
+/// One step of [`replay_episode`]: the beliefs of the step's inputs, then
+/// the policy's decision on the input that arrived first (`None` when the
+/// policy core did not decide).
+fn replay_step<'e>(
+    step: u32,
+    ep: &'e EpisodeData,
+    rec: &Recording,
+    feed: &mut BeliefFeed,
+    r: &mut Replay,
+    o: &EvalCliOptions,
+    truth: &Truth,
+) -> Result<Option<ReplayedStep<'e>>> {
+    let hypotheses = r.policy.hypotheses().to_vec();
+    let clock = |t: u64| Duration::from_nanos(t.saturating_sub(rec.origin));
+    let obs = ep.observations.get(&step);
+    let scene = ep.scenes.get(&step);
+    // Steps come sorted and unique, so each input gets its beliefs once.
+    let belief = obs.and_then(|(_, m)| r.inference.on_observation(m).0);
+    let tracks = scene.and_then(|(_, m)| r.inference.on_scene(m).0);
+    if o.oracle {
+        if let (Some((t, m)), Some(tr)) = (obs, truth.single) {
+            r.policy
+                .on_belief(&oracle_belief(m, &hypotheses, tr), clock(*t))?;
+        }
+        if let Some((t, m)) = scene {
+            let a = oracle_beliefs(m, &hypotheses, &truth.tracks);
+            r.policy.on_beliefs(&a, clock(*t))?;
+        }
+    } else {
+        match o.belief_source {
+            BeliefSource::Replayed => {
+                if let (Some(b), Some((t, _))) = (&belief, obs) {
+                    r.policy.on_belief(b, clock(*t))?;
+                }
+                if let (Some(a), Some((t, _))) = (&tracks, scene) {
+                    r.policy.on_beliefs(a, clock(*t))?;
+                }
+            }
+            // Fed per input below, as the node received them.
+            BeliefSource::Recorded => {}
+        }
+    }
+    let recorded = !o.oracle && o.belief_source == BeliefSource::Recorded;
+    // When the node answered this step (its command's log time).
+    let answered = ep.commands.get(&step).map(|(tc, _)| *tc);
+    // The inputs in the order the node received them.
+    let mut inputs: Vec<(u64, Input<'_>)> = Vec::with_capacity(2);
+    inputs.extend(obs.map(|(t, m)| (*t, Input::Observation(m))));
+    inputs.extend(scene.map(|(t, m)| (*t, Input::Scene(m))));
+    inputs.sort_by_key(|(t, _)| *t);
+    let mut decided = None;
+    for (t, input) in inputs {
+        if recorded {
+            // What had arrived with the input; then the node's belief
+            // wait (the core's rule), which ended at its answer.
+            feed.up_to(t, rec, &mut r.policy, &clock);
+            let (source, at) = input.source();
+            while let Some(until) = r.policy.belief_deadline(source, at.0, at.1, clock(t)) {
+                let limit = answered.unwrap_or(rec.origin + until.as_nanos() as u64);
+                if !feed.next_of(source, limit, rec, &mut r.policy, &clock) {
+                    break;
+                }
+            }
+        }
+        let (answer, command) = match input {
+            Input::Observation(m) => {
+                let a = r.policy.on_observation(m, clock(t));
+                (a, a.decision().map(|d| d.to_command(m)))
+            }
+            Input::Scene(m) => {
+                let a = r.policy.on_scene(m, clock(t));
+                (a, a.decision().map(|d| d.to_scene_command(m)))
+            }
+        };
+        if let (Answer::Decided(d), Some(c), None) = (answer, command, &decided) {
+            decided = Some((input, d, c));
+        }
+    }
+    let Some((input, decision, command)) = decided else {
+        return Ok(None);
+    };
+    let shown = match (&belief, &tracks) {
+        (Some(b), _) => reorder(b, &hypotheses),
+        (None, Some(a)) => a.beliefs.iter().find(|b| b.seen).map_or_else(
+            || uniform(&hypotheses),
+            |b| reorder_probabilities(&b.hypotheses, &b.probabilities, &hypotheses),
+        ),
+        (None, None) => uniform(&hypotheses),
+    };
+    Ok(Some(ReplayedStep {
+        step,
+        input,
+        belief: shown,
+        tracks,
+        decision,
+        command,
+    }))
+}
+
+fn uniform(hypotheses: &[String]) -> Vec<f32> {
+    vec![1.0 / hypotheses.len() as f32; hypotheses.len()]
 }
 
 /// The statistics of one episode's replay against its recording.

@@ -81,6 +81,8 @@ pub struct EvalReport {
     pub overall_belief_accuracy_ci: Option<(f64, f64)>,
     pub min_clearance_m: Option<f64>,
     pub min_ttc_s: Option<f64>,
+    /// A vehicle drive's bridge totals and vehicle-command agreement.
+    pub drive: Option<super::DriveEval>,
     pub plots: Vec<PathBuf>,
 }
 
@@ -100,6 +102,24 @@ impl std::fmt::Display for EvalReport {
             "  agreement with recorded commands: {}",
             pct_ci(self.overall_agreement, self.overall_agreement_ci)
         )?;
+        if let Some(d) = &self.drive {
+            writeln!(
+                f,
+                "  drive: {} scenes from {} odometry and {} object lists ({} refused), \
+                 {} vehicle commands, {} fallback brakes",
+                d.bridge.scenes,
+                d.bridge.odometry,
+                d.bridge.objects,
+                d.bridge.refused_frame + d.bridge.refused_non_finite + d.bridge.refused_paths,
+                d.vehicle_commands,
+                d.fallback_commands
+            )?;
+            writeln!(
+                f,
+                "  agreement with recorded vehicle commands: {}",
+                pct_ci(d.vehicle_agreement, d.vehicle_agreement_ci)
+            )?;
+        }
         writeln!(
             f,
             "  belief accuracy (replayed):       {}",
@@ -175,6 +195,47 @@ pub(crate) fn markdown(r: &EvalReport) -> String {
         "- agreement with the recorded commands: **{}**",
         pct_ci(r.overall_agreement, r.overall_agreement_ci)
     );
+    if let Some(d) = &r.drive {
+        let b = &d.bridge;
+        let _ = writeln!(
+            s,
+            "- vehicle drive through the vehicle bridge's core: odometry `{}`, objects `{}`, \
+             recorded commands {}",
+            d.odometry_topic,
+            d.objects_topic,
+            d.command_topic
+                .as_deref()
+                .map_or("none".into(), |t| format!(
+                    "`{t}` ({})",
+                    d.recorded_vehicle_commands
+                ))
+        );
+        let _ = writeln!(
+            s,
+            "- bridge: {} odometry, {} object lists, {} scenes; refused: {} frame, {} non-finite, \
+             {} paths; dropped objects: {} by class, {} out of range, {} over the limit; \
+             {} time jumps; {} fallbacks, {} fallback brakes",
+            b.odometry,
+            b.objects,
+            b.scenes,
+            b.refused_frame,
+            b.refused_non_finite,
+            b.refused_paths,
+            b.dropped_class,
+            b.dropped_out_of_range,
+            b.dropped_too_many,
+            b.time_jumps,
+            b.fallbacks,
+            d.fallback_commands
+        );
+        let _ = writeln!(
+            s,
+            "- agreement with the recorded vehicle commands (speed and acceleration within 1e-4): \
+             **{}** of {} compared",
+            pct_ci(d.vehicle_agreement, d.vehicle_agreement_ci),
+            d.vehicle_commands_compared
+        );
+    }
     let _ = writeln!(
         s,
         "- belief accuracy (replayed filter, most likely = true model): {}",
