@@ -24,7 +24,8 @@
 simulator:
   ros__parameters:
     # lockstep: publish step t, wait for the command of step t;
-    # realtime: step at rate_hz holding the latest command.
+    # realtime: step at rate_hz holding the latest command for the steps it
+    # covers (hold_steps), then its plan_action (docs/safety.md).
     mode: lockstep
     # Episodes to run (0 = until stopped).
     episodes: 32

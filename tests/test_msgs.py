@@ -172,6 +172,8 @@ SAMPLES: dict[str, dict] = {
         "proposed_action": 0,
         "belief_fallback": True,
         "decision_latency_us": 187.5,
+        "plan_action": 1,
+        "hold_steps": 2,
     },
     "lkmrl_msgs/msg/EpisodeStatus": {
         "header": {"stamp": {"sec": 30, "nanosec": 0}, "frame_id": "road"},

@@ -54,7 +54,7 @@ from vision_msgs.msg import Detection3D, Detection3DArray, ObjectHypothesisWithP
 
 DT = 0.05
 LANE_Y = -1.75
-CAR_LENGTH, CAR_WIDTH, BRAKING = 4.5, 1.8, 5.0
+CAR_LENGTH, CAR_WIDTH, BRAKING, ACCELERATION = 4.5, 1.8, 5.0, 2.5
 # The scenario's pedestrian (radius 0.3 m): the bridge also publishes the
 # 12-value observation, which describes only that one.
 PED_X, PED_RADIUS, PED_SPEED = 30.0, 0.3, 1.4
@@ -118,11 +118,16 @@ def detections(t: float, ped_y: float, _ped_vy: float) -> Detection3DArray:
     return msg
 
 
-def is_fallback(cmd) -> bool:
-    """The bridge's own brake: target speed 0 at full braking."""
+def forwards(cmd, action: int, v: float) -> bool:
+    """A vehicle command of the policy's `action` at speed `v` (acceleration
+    and, for BRAKE, the target speed; the bridge's own brake targets 0)."""
+    accel = {ControlCommand.ACCELERATE: ACCELERATION, ControlCommand.CRUISE: 0.0, ControlCommand.BRAKE: -BRAKING}
     if isinstance(cmd, Control):
-        return cmd.longitudinal.velocity == 0.0 and cmd.longitudinal.acceleration == -BRAKING
-    return cmd.drive.speed == 0.0 and cmd.drive.acceleration == BRAKING
+        a, target = cmd.longitudinal.acceleration, cmd.longitudinal.velocity
+    else:
+        a, target = math.copysign(cmd.drive.acceleration, accel[action]), cmd.drive.speed
+    brake_ok = action != ControlCommand.BRAKE or abs(target - max(v - BRAKING * DT, 0.0)) < 1e-4
+    return abs(a - accel[action]) < 1e-6 and brake_ok
 
 
 def collides(car_x: float, ped_y_road: float) -> bool:
@@ -192,12 +197,14 @@ def drive(ros, node_procs, domain, node_models, *, vision: bool) -> dict:
         published += [(t, topics["objects"], objects), (t, topics["odom"], odom)]
         ros.wait_for(lambda: any(m.step == k for m in ros.messages("/lkmrl/control_command")), 20,
                      f"the policy's command for step {k}")
-        # The bridge's command for it (rclpy may deliver it before the
-        # policy's; no fallback comes between, asserted below).
-        # Before the first input the bridge brakes on its own: skip those
-        # still in flight at step 0.
+        # The bridge's forwarding of the policy's command for this step (a
+        # loaded machine may also see, first, a fallback brake still in
+        # flight at step 0, or the previous command's plan action if the
+        # answer took longer than a step).
+        action = [m for m in ros.messages("/lkmrl/control_command") if m.step == k][-1].action
+
         def answers():
-            return [c for c in ros.messages(topics["cmd"])[n:] if k > 0 or not is_fallback(c)]
+            return [c for c in ros.messages(topics["cmd"])[n:] if forwards(c, action, v)]
         ros.wait_for(lambda: answers(), 5, f"the vehicle command after step {k}")
         cmd = answers()[0]
         published.append((t, topics["cmd"], cmd))

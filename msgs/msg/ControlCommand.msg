@@ -49,3 +49,11 @@ int8 proposed_action
 bool belief_fallback
 # Time from receiving the observation to publishing this command (microseconds).
 float32 decision_latency_us
+# What a vehicle applies when no fresh command arrives (docs/safety.md,
+# "Commands that come late"): this command covers the `hold_steps` steps
+# from `step` on (the shield's `safety.latency_steps`); after them the plan
+# the shield verified it with continues with `plan_action` (BRAKE for the
+# stop plan, ACCELERATE for the clear plan; BRAKE when no plan was verified:
+# unshielded, an input refused, an assumption violated).
+int8 plan_action
+uint8 hold_steps

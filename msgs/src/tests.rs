@@ -20,6 +20,8 @@ fn sample_command() -> ControlCommand {
         proposed_action: ControlCommand::ACCELERATE,
         belief_fallback: true,
         decision_latency_us: 1.5,
+        plan_action: ControlCommand::BRAKE,
+        hold_steps: 1,
     }
 }
 
@@ -222,6 +224,8 @@ fn control_command_cdr_is_byte_exact() {
         "01",       // belief_fallback = true                     64
         "000000",   // pad to 4                                   65
         "0000c03f", // decision_latency_us = 1.5                  68
+        "ff",       // plan_action = -1 (BRAKE)                   72
+        "01",       // hold_steps = 1                             73
     );
     assert_eq!(hex(&to_cdr(&sample_command()).unwrap()), expected);
 }

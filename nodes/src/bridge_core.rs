@@ -363,6 +363,9 @@ pub struct BridgeCounts {
     pub commands: u64,
     pub late_commands: u64,
     pub fallback_commands: u64,
+    /// Commands of the last command's plan action, sent when no fresh
+    /// command came within the steps it covers.
+    pub plan_commands: u64,
     pub fallbacks: u64,
 }
 
@@ -535,6 +538,8 @@ pub struct BridgeCore {
     /// (step, published at) of the last scene not answered yet.
     awaiting: Option<(u32, Duration)>,
     last_action: i8,
+    /// (plan_action, hold_steps) of the last policy command.
+    last_plan: Option<(i8, u8)>,
     fallback: Option<Fallback>,
     /// (track, episode, step, six values) of the last observation.
     last_six: Option<(u32, u32, u32, [f32; 6])>,
@@ -570,6 +575,7 @@ impl BridgeCore {
             last_scene_stamp_ns: None,
             awaiting: None,
             last_action: ControlCommand::CRUISE,
+            last_plan: None,
             fallback: None,
             last_six: None,
             counts: BridgeCounts::default(),
@@ -1170,29 +1176,50 @@ impl BridgeCore {
             self.awaiting = None;
         }
         self.last_action = cmd.action;
+        self.last_plan = Some((cmd.plan_action, cmd.hold_steps.max(1)));
         if self.update_fallback(now) {
             return None;
         }
         self.counts.commands += 1;
+        Some(self.command_for(cmd.action))
+    }
+
+    /// The vehicle command of a policy action at the current speed.
+    fn command_for(&self, action: i8) -> VehicleCommand {
         let v = self.ego.map_or(0.0, |e| e.speed) as f32;
         let c = &self.cfg.car;
         let dt = self.cfg.dt;
-        Some(match cmd.action {
+        match action {
             ControlCommand::ACCELERATE => VehicleCommand {
-                action: cmd.action,
+                action,
                 velocity: (v + c.acceleration * dt).min(c.max_speed),
                 acceleration: c.acceleration,
                 fallback: false,
             },
             ControlCommand::CRUISE => VehicleCommand {
-                action: cmd.action,
+                action,
                 velocity: v,
                 acceleration: 0.0,
                 fallback: false,
             },
             // BRAKE, and any code the message does not define.
             _ => self.brake(false),
-        })
+        }
+    }
+
+    /// The last command's plan action, once the scene awaiting an answer
+    /// is older than the steps that command covers (the vehicle would
+    /// otherwise keep the stale command beyond the shield's check).
+    fn plan_continuation(&mut self, now: Duration) -> Option<VehicleCommand> {
+        let (_, published) = self.awaiting?;
+        let (plan_action, hold_steps) = self.last_plan?;
+        let covered = f64::from(hold_steps) * f64::from(self.cfg.dt);
+        if now.saturating_sub(published).as_secs_f64() <= covered {
+            return None;
+        }
+        self.counts.plan_commands += 1;
+        self.last_action = plan_action;
+        Some(self.command_for(plan_action))
     }
 
     /// Re-evaluates the fallback; true while braking on its own.
@@ -1220,11 +1247,13 @@ impl BridgeCore {
         self.fallback.is_some()
     }
 
-    /// A periodic check (every scene period): the fallback brake while the
-    /// inputs or the policy fail, else nothing (the policy commands).
+    /// A periodic check (every 25 ms in the node): the fallback brake while
+    /// the inputs or the policy fail; the last command's plan action while
+    /// an answer is later than that command covers; else nothing (the
+    /// policy commands).
     pub fn tick(&mut self, now: Duration) -> Option<VehicleCommand> {
         if !self.update_fallback(now) {
-            return None;
+            return self.plan_continuation(now);
         }
         self.counts.fallback_commands += 1;
         self.last_action = ControlCommand::BRAKE;

@@ -204,7 +204,8 @@ pub enum SimMode {
     /// Publishes step t, waits for the command of step t (or the timeout).
     #[serde(alias = "lock_step", alias = "lock-step")]
     Lockstep,
-    /// Steps at `rate_hz` from the wall clock, holding the latest command.
+    /// Steps at `rate_hz` from the wall clock, holding the latest command for
+    /// the steps it covers, then its plan's action.
     #[serde(alias = "real_time", alias = "real-time")]
     Realtime,
 }

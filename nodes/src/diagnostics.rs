@@ -1008,6 +1008,7 @@ impl Reporter<crate::bridge_core::BridgeCore> for BridgeDiagnostics {
                 c.fallback_commands,
                 b.fallback_commands,
             ),
+            ("plan_commands", c.plan_commands, b.plan_commands),
             ("refused_frame", c.refused_frame, b.refused_frame),
             (
                 "refused_non_finite",

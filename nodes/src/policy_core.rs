@@ -142,6 +142,9 @@ pub struct PolicyDecision {
     pub belief: BeliefUse,
     /// True when this observation started a new episode (adapter reset).
     pub new_episode: bool,
+    /// Steps the command covers before its plan's action takes over (the
+    /// shield's latency; 1 unshielded).
+    pub hold_steps: u8,
 }
 
 /// `override_kind` of a command.
@@ -213,6 +216,8 @@ impl PolicyDecision {
             proposed_action: d.proposed.unwrap_or(Action::Decelerate).code(),
             belief_fallback: matches!(self.belief, BeliefUse::Fallback(_)),
             decision_latency_us: 0.0,
+            plan_action: d.plan.map_or(Action::Decelerate, |p| p.action()).code(),
+            hold_steps: self.hold_steps,
         }
     }
 }
@@ -952,6 +957,7 @@ impl PolicyCore {
             decision,
             belief,
             new_episode: arrival == Arrival::NewEpisode,
+            hold_steps: self.hold_steps(),
         };
         self.last_decision = Some(PolicyDecision {
             new_episode: false,
@@ -981,7 +987,15 @@ impl PolicyCore {
             decision,
             belief: BeliefUse::Prior,
             new_episode: false,
+            hold_steps: self.hold_steps(),
         }
+    }
+
+    /// The shield's latency in steps (1 unshielded).
+    fn hold_steps(&self) -> u8 {
+        self.controller.shield().map_or(1, |s| {
+            s.config().latency_steps.min(u32::from(u8::MAX)) as u8
+        })
     }
 
     fn note_belief_use(&mut self, episode: u32, step: u32, belief: &BeliefUse) {

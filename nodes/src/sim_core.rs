@@ -138,10 +138,22 @@ pub fn command_action(cmd: &ControlCommand) -> Option<Action> {
     Action::from_code(cmd.action)
 }
 
-/// Real-time mode: the command applied at a tick (latest command held).
+/// Real-time mode: the command applied at a tick. The latest command holds
+/// for the `hold_steps` steps it covers; after them its plan's action (the
+/// one the shield verified it with) continues until a fresh command
+/// arrives (docs/safety.md, "Commands that come late").
 #[derive(Debug, Clone, Default)]
 pub struct HeldCommand {
-    latest: Option<(u32, u32, Action)>,
+    latest: Option<Held>,
+}
+
+#[derive(Debug, Clone, Copy)]
+struct Held {
+    episode: u32,
+    step: u32,
+    action: Action,
+    plan_action: Action,
+    hold_steps: u32,
 }
 
 impl HeldCommand {
@@ -154,9 +166,16 @@ impl HeldCommand {
             return false;
         }
         match self.latest {
-            Some((e, s, _)) if e == episode && s > cmd.step => false,
+            Some(h) if h.episode == episode && h.step > cmd.step => false,
             _ => {
-                self.latest = Some((episode, cmd.step, action));
+                self.latest = Some(Held {
+                    episode,
+                    step: cmd.step,
+                    action,
+                    // An unknown plan code brakes.
+                    plan_action: Action::from_code(cmd.plan_action).unwrap_or(Action::Decelerate),
+                    hold_steps: u32::from(cmd.hold_steps.max(1)),
+                });
                 true
             }
         }
@@ -166,7 +185,13 @@ impl HeldCommand {
     /// command for `step` itself arrived in time (else a missed deadline).
     pub fn at_tick(&self, episode: u32, step: u32, default: Action) -> (Action, bool) {
         match self.latest {
-            Some((e, s, a)) if e == episode => (a, s == step),
+            Some(h) if h.episode == episode => {
+                let covered = step < h.step.saturating_add(h.hold_steps);
+                (
+                    if covered { h.action } else { h.plan_action },
+                    h.step == step,
+                )
+            }
             _ => (default, false),
         }
     }

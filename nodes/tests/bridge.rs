@@ -593,3 +593,56 @@ fn objects_older_than_the_odometry_move_to_its_stamp() {
 fn ped_at(y: f64) -> PredictedObject {
     object(1, PEDESTRIAN, 30.0, y, NORTH, 1.2, (0.6, 0.6))
 }
+
+#[test]
+fn a_late_answer_gets_the_last_commands_plan_not_the_stale_command() {
+    let mut b = core(north_params());
+    let cfg = ScenarioConfig::default();
+    let plan = |b: &mut BridgeCore, scene: &Scene, action, plan_action, now| {
+        let cmd = ControlCommand {
+            episode_id: scene.episode_id,
+            step: scene.step,
+            action,
+            plan_action,
+            hold_steps: 1,
+            ..ControlCommand::default()
+        };
+        b.on_command(&cmd, now)
+    };
+    let s0 = step(&mut b, 1.0, MS, vec![]);
+    // ACCELERATE, verified under the stop plan.
+    let a = plan(
+        &mut b,
+        &s0,
+        ControlCommand::ACCELERATE,
+        ControlCommand::BRAKE,
+        2 * MS,
+    );
+    assert_eq!(a.unwrap().action, ControlCommand::ACCELERATE);
+    // The next scene goes out at 50 ms; its answer is late.
+    let s1 = step(&mut b, 1.05, 50 * MS, vec![]);
+    assert_eq!(b.tick(75 * MS), None, "within the step the command covers");
+    let late = b
+        .tick(101 * MS)
+        .expect("the plan's action once it is not covered");
+    assert_eq!((late.action, late.fallback), (ControlCommand::BRAKE, false));
+    assert!((late.velocity - (8.0 - cfg.car.braking * cfg.dt)).abs() < 1e-5);
+    assert_eq!(b.counts().plan_commands, 1);
+    // The answer comes: forwarded, nothing more from the checks.
+    let c = plan(
+        &mut b,
+        &s1,
+        ControlCommand::CRUISE,
+        ControlCommand::ACCELERATE,
+        110 * MS,
+    );
+    assert_eq!(c.unwrap().action, ControlCommand::CRUISE);
+    assert_eq!(b.tick(120 * MS), None);
+    // The clear plan continues with ACCELERATE.
+    let _s2 = step(&mut b, 1.1, 150 * MS, vec![]);
+    let late = b.tick(201 * MS).unwrap();
+    assert_eq!(late.action, ControlCommand::ACCELERATE);
+    // The next scene reports the action the vehicle was given.
+    let s3 = step(&mut b, 1.15, 210 * MS, vec![]);
+    assert_eq!(s3.car_action, ControlCommand::ACCELERATE);
+}

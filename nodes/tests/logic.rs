@@ -475,11 +475,14 @@ fn lockstep_command_classification() {
 }
 
 #[test]
-fn realtime_holds_the_latest_command() {
-    let cmd = |e, s, a| ControlCommand {
+fn realtime_holds_a_command_for_its_steps_then_its_plan() {
+    // ACCELERATE verified under the stop plan, covering 1 step (latency 1).
+    let cmd = |e, s, a, plan, hold| ControlCommand {
         episode_id: e,
         step: s,
         action: a,
+        plan_action: plan,
+        hold_steps: hold,
         ..Default::default()
     };
     let mut h = HeldCommand::default();
@@ -488,21 +491,39 @@ fn realtime_holds_the_latest_command() {
         h.at_tick(0, 0, Action::Decelerate),
         (Action::Decelerate, false)
     );
-    assert!(h.offer(&cmd(0, 0, 1), 0));
+    assert!(h.offer(&cmd(0, 0, 1, -1, 1), 0));
     assert_eq!(
         h.at_tick(0, 0, Action::Decelerate),
         (Action::Accelerate, true)
     );
-    // The next tick without a command for step 1: held, but missed.
+    // The next ticks without a fresh command: the stop plan's BRAKE, not
+    // the stale ACCELERATE (the 2026-12-17 real-time collision), missed.
+    for step in 1..5 {
+        assert_eq!(
+            h.at_tick(0, step, Action::Cruise),
+            (Action::Decelerate, false),
+            "step {step}"
+        );
+    }
+    // The clear plan continues with ACCELERATE; a command covering 2 steps
+    // (latency 2) holds for one more first.
+    assert!(h.offer(&cmd(0, 5, 0, 1, 2), 0));
+    assert_eq!(h.at_tick(0, 5, Action::Decelerate), (Action::Cruise, true));
+    assert_eq!(h.at_tick(0, 6, Action::Decelerate), (Action::Cruise, false));
     assert_eq!(
-        h.at_tick(0, 1, Action::Decelerate),
+        h.at_tick(0, 7, Action::Decelerate),
         (Action::Accelerate, false)
     );
-    assert!(!h.offer(&cmd(1, 1, 0), 0), "other episode");
-    assert!(!h.offer(&cmd(0, 1, 7), 0), "unknown action code");
-    assert!(h.offer(&cmd(0, 2, -1), 0));
-    assert!(!h.offer(&cmd(0, 1, 0), 0), "older than the one held");
-    assert_eq!(h.at_tick(0, 2, Action::Cruise), (Action::Decelerate, true));
+    assert!(!h.offer(&cmd(1, 8, 0, -1, 1), 0), "other episode");
+    assert!(!h.offer(&cmd(0, 8, 7, -1, 1), 0), "unknown action code");
+    assert!(h.offer(&cmd(0, 9, 1, 5, 0), 0));
+    assert!(!h.offer(&cmd(0, 8, 0, -1, 1), 0), "older than the one held");
+    assert_eq!(h.at_tick(0, 9, Action::Cruise), (Action::Accelerate, true));
+    // An unknown plan code brakes; hold_steps 0 (a peer without the field) is 1.
+    assert_eq!(
+        h.at_tick(0, 10, Action::Cruise),
+        (Action::Decelerate, false)
+    );
     assert_eq!(h.at_tick(1, 0, Action::Cruise), (Action::Cruise, false));
 }
 
