@@ -412,7 +412,13 @@ def wait_ready(ros, pub, n_obs_readers: int = 2, timeout: float = 60.0) -> None:
     ros.wait_matched(pub, n_obs_readers, timeout)
     for topic in (T_BELIEF, T_CMD):
         ros.wait_for(lambda t=topic: ros.node.count_publishers(t) >= 1, timeout, f"a publisher on {topic}")
-    time.sleep(0.3)  # both directions of every pair matched
+        if topic in ros.subscriptions:
+            ros.wait_publishers(topic, 1, timeout)
+    # Matched on our side; a Rust node joining a running rclpy participant
+    # matches it on its side 0.2-1.2 s later (measured here), and a
+    # sample sent before that waits for a heartbeat (seen: the first
+    # observation reached the policy 2.8 s late).
+    time.sleep(1.2)
 
 
 def publish_stream(ros, pub, items, period: float = 0.003, answers=None, timeout: float = 10.0):

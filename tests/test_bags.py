@@ -298,7 +298,7 @@ def write_rosbags_bag(path: Path, plugin: StoragePlugin, version: int, compressi
             v = [float(k) + i * 0.25 for i in range(12)]
             o = Observation(header, 3, k, *v)
             msgs = [("/lkmrl/observation", t, store.serialize_cdr(o, o.__msgtype__))]
-            c = Command(header, 3, k, 1 if k % 3 == 0 else -1, 1.0, 0.0, np.array([0.1, 0.2, 0.7], dtype=np.float32), k // 10, k == 7, "stale belief" if k == 7 else "", 3 if k == 7 else 0, 1, k == 9, 12.5)
+            c = Command(header, 3, k, 1 if k % 3 == 0 else -1, 1.0, 0.0, np.array([0.1, 0.2, 0.7], dtype=np.float32), k // 10, k == 7, "stale belief" if k == 7 else "", 3 if k == 7 else 0, 1, k == 9, 12.5, -1, 1)
             msgs.append(("/lkmrl/control_command", t + 1000, store.serialize_cdr(c, c.__msgtype__)))
             if k % 2 == 0:
                 b = Belief(header, 3, k, ["level0_type1", "level1"], np.array([0.25, 0.75], dtype=np.float32), "level1", 0.56, k, False, "")

@@ -353,7 +353,7 @@ def test_inference_restart_policy_falls_back_and_recovers(node_procs, ros, domai
     assert sorted(cmds) == list(range(n)), "the policy kept commanding"
     stale = [s for s in range(n) if "stale belief" in cmds[s].override_reason]
     assert stale, "no fallback while the inference node was gone"
-    assert kill_at < min(stale) < restart_at, stale
+    assert kill_at < min(stale) < restart_at, [(s, cmds[s].override_reason) for s in stale[:3]]
     assert all(not cmds[s].safety_override for s in range(n))
     tail = [cmds[s].override_reason for s in range(n - 20, n)]
     assert tail == [""] * 20, f"no recovery after the restart (beliefs back at step {recovered_at}): {tail}"

@@ -54,6 +54,7 @@ float32 decision_latency_us
 # from `step` on (the shield's `safety.latency_steps`); after them the plan
 # the shield verified it with continues with `plan_action` (BRAKE for the
 # stop plan, ACCELERATE for the clear plan; BRAKE when no plan was verified:
-# unshielded, an input refused, an assumption violated).
+# unshielded, an input refused, an assumption violated). hold_steps 0 (a
+# sender that fills neither) reads as 1 step, then BRAKE.
 int8 plan_action
 uint8 hold_steps

@@ -1176,7 +1176,10 @@ impl BridgeCore {
             self.awaiting = None;
         }
         self.last_action = cmd.action;
-        self.last_plan = Some((cmd.plan_action, cmd.hold_steps.max(1)));
+        self.last_plan = Some((
+            crate::sim_core::plan_action(cmd).code(),
+            cmd.hold_steps.max(1),
+        ));
         if self.update_fallback(now) {
             return None;
         }

@@ -138,6 +138,16 @@ pub fn command_action(cmd: &ControlCommand) -> Option<Action> {
     Action::from_code(cmd.action)
 }
 
+/// The action a vehicle applies after the steps `cmd` covers: its plan's;
+/// BRAKE for an unknown code, and for a sender that filled neither plan
+/// field (`hold_steps` 0: its `plan_action` 0 would read as CRUISE).
+pub fn plan_action(cmd: &ControlCommand) -> Action {
+    match cmd.hold_steps {
+        0 => Action::Decelerate,
+        _ => Action::from_code(cmd.plan_action).unwrap_or(Action::Decelerate),
+    }
+}
+
 /// Real-time mode: the command applied at a tick. The latest command holds
 /// for the `hold_steps` steps it covers; after them its plan's action (the
 /// one the shield verified it with) continues until a fresh command
@@ -172,8 +182,7 @@ impl HeldCommand {
                     episode,
                     step: cmd.step,
                     action,
-                    // An unknown plan code brakes.
-                    plan_action: Action::from_code(cmd.plan_action).unwrap_or(Action::Decelerate),
+                    plan_action: plan_action(cmd),
                     hold_steps: u32::from(cmd.hold_steps.max(1)),
                 });
                 true

@@ -519,9 +519,16 @@ fn realtime_holds_a_command_for_its_steps_then_its_plan() {
     assert!(h.offer(&cmd(0, 9, 1, 5, 0), 0));
     assert!(!h.offer(&cmd(0, 8, 0, -1, 1), 0), "older than the one held");
     assert_eq!(h.at_tick(0, 9, Action::Cruise), (Action::Accelerate, true));
-    // An unknown plan code brakes; hold_steps 0 (a peer without the field) is 1.
+    // An unknown plan code brakes; hold_steps 0 (a sender that filled
+    // neither field) is 1 step, then BRAKE, not its plan_action 0 (CRUISE).
     assert_eq!(
         h.at_tick(0, 10, Action::Cruise),
+        (Action::Decelerate, false)
+    );
+    assert!(h.offer(&cmd(0, 11, 1, 0, 0), 0));
+    assert_eq!(h.at_tick(0, 11, Action::Cruise), (Action::Accelerate, true));
+    assert_eq!(
+        h.at_tick(0, 12, Action::Cruise),
         (Action::Decelerate, false)
     );
     assert_eq!(h.at_tick(1, 0, Action::Cruise), (Action::Cruise, false));
