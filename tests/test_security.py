@@ -370,7 +370,10 @@ def test_uncredentialed_rclpy_participant_is_never_matched(secure_run, plain_run
     assert all(n > 0 for n in p["received"].values()), p["received"]
     assert p["decisions"] > p["summary"]["steps"]
     assert p["summary"]["other_episode_commands"] > 0
-    assert sum(v for k, v in stray(p["summary"]).items() if k != "other_episode") > 0
+    # ... and shows up as stray commands (too many, late, early) or beliefs
+    # (beliefs_minus_steps may also go negative: under the flood the
+    # inference skips steps, newest first).
+    assert any(v > 0 for k, v in stray(p["summary"]).items() if k != "other_episode"), stray(p["summary"])
     # Secure: never matched, nothing received, nothing applied or used.
     assert s["matched"] == 0
     assert s["received"] == {t: 0 for t in s["received"]}
