@@ -499,9 +499,7 @@ fn bad_parameters_are_refused_with_their_name() {
 fn one_pedestrian_on_the_scenario_crossing_also_gives_the_observation() {
     let mut b = core(BridgeParams::default());
     // Path along +x from the origin: road x = map x, road y = -1.75 + map y.
-    // The scenario's pedestrian: radius 0.3 m.
-    let ped = |y: f64| object(1, PEDESTRIAN, 30.0, y, NORTH, 1.2, (0.6, 0.6));
-    b.on_predicted_objects(&objects(1.0, vec![ped(-3.25)]), MS)
+    b.on_predicted_objects(&objects(1.0, vec![ped_at(-3.25)]), MS)
         .unwrap();
     let s0 = b
         .on_odometry(&odometry(1.0, 10.0, 0.0, 0.0, 8.0), MS)
@@ -524,7 +522,7 @@ fn one_pedestrian_on_the_scenario_crossing_also_gives_the_observation() {
         (o0.episode_id, o0.step, &o0.header),
         (s0.episode_id, s0.step, &s0.header)
     );
-    b.on_predicted_objects(&objects(1.05, vec![ped(-3.19)]), 50 * MS)
+    b.on_predicted_objects(&objects(1.05, vec![ped_at(-3.19)]), 50 * MS)
         .unwrap();
     let s1 = b
         .on_odometry(&odometry(1.05, 10.4, 0.0, 0.0, 8.0), 50 * MS)
@@ -562,15 +560,18 @@ fn one_pedestrian_on_the_scenario_crossing_also_gives_the_observation() {
 
 #[test]
 fn objects_older_than_the_odometry_move_to_its_stamp() {
-    let mut b = core(BridgeParams::default());
-    // Walking +y (north) at 1.2 m/s, measured at t = 1.0; odometry at 1.05.
-    b.on_predicted_objects(&objects(1.0, vec![ped_at(-3.25)]), MS)
-        .unwrap();
-    let s = b
-        .on_odometry(&odometry(1.05, 10.0, 0.0, 0.0, 8.0), MS)
-        .unwrap()
-        .unwrap();
-    // Road y = -1.75 + map y, moved 0.05 s along its crossing: -5 + 0.06.
+    // Walking +y (north) at 1.2 m/s; objects at `t_objects`, odometry at 1.05.
+    let scene = |t_objects: f64, y: f64| {
+        let mut b = core(BridgeParams::default());
+        b.on_predicted_objects(&objects(t_objects, vec![ped_at(y)]), MS)
+            .unwrap();
+        b.on_odometry(&odometry(1.05, 10.0, 0.0, 0.0, 8.0), MS)
+            .unwrap()
+            .unwrap()
+    };
+    // Measured at 1.0: road y = -1.75 + map y, moved 0.05 s along its
+    // crossing: -5 + 0.06.
+    let s = scene(1.0, -3.25);
     let p = &s.pedestrians[0];
     assert!((p.y - (-5.0 + 0.06)).abs() < 1e-5, "{p:?}");
     assert_eq!(
@@ -579,14 +580,7 @@ fn objects_older_than_the_odometry_move_to_its_stamp() {
         "a crossing pedestrian stays on its line"
     );
     // Objects of the odometry's own stamp are taken as they are.
-    let mut b = core(BridgeParams::default());
-    b.on_predicted_objects(&objects(1.05, vec![ped_at(-3.19)]), MS)
-        .unwrap();
-    let s = b
-        .on_odometry(&odometry(1.05, 10.0, 0.0, 0.0, 8.0), MS)
-        .unwrap()
-        .unwrap();
-    assert!((s.pedestrians[0].y - (-5.0 + 0.06)).abs() < 1e-5);
+    assert!((scene(1.05, -3.19).pedestrians[0].y - (-5.0 + 0.06)).abs() < 1e-5);
 }
 
 /// The scenario's pedestrian (radius 0.3 m) on its crossing, walking north.
