@@ -122,6 +122,12 @@ _domain_counter = itertools.count()
 # after the youngest harness participant was created.
 RCLPY_SETTLE_S = 1.0
 _rclpy_created = [0.0]
+# Matched on rclpy's side is not matched on ours: a Rust node joining a
+# running rclpy participant matches it on its side 0.2-1.2 s later
+# (measured here), and a sample sent before that waits for a heartbeat
+# (seen: the first observation reached the policy 2.8 s late) or is lost
+# (an inactive policy counted 43 of 100 ignored observations).
+RUST_SIDE_MATCH_S = 1.2
 # Fast DDS keeps a dead participant's endpoints ~50 s: every test gets a
 # domain of its own (ids 120..219; RTPS ports stay below 65535).
 _DOMAIN_BASE = 120 + os.getpid() % 50
@@ -388,9 +394,9 @@ def streams(node_models) -> list[dict]:
     return [json.loads(line) for line in out.splitlines()]
 
 
-def start_core(node_procs, domain, models, *policy_args: str, inference_args=()):
-    inference = node_procs("lkmrl-inference", domain, *inference_args, models=models)
-    policy = node_procs("lkmrl-policy", domain, *policy_args, models=models)
+def start_core(node_procs, domain, models, *policy_args: str, inference_args=(), env: dict | None = None):
+    inference = node_procs("lkmrl-inference", domain, *inference_args, models=models, env=env)
+    policy = node_procs("lkmrl-policy", domain, *policy_args, models=models, env=env)
     return inference, policy
 
 
@@ -414,11 +420,7 @@ def wait_ready(ros, pub, n_obs_readers: int = 2, timeout: float = 60.0) -> None:
         ros.wait_for(lambda t=topic: ros.node.count_publishers(t) >= 1, timeout, f"a publisher on {topic}")
         if topic in ros.subscriptions:
             ros.wait_publishers(topic, 1, timeout)
-    # Matched on our side; a Rust node joining a running rclpy participant
-    # matches it on its side 0.2-1.2 s later (measured here), and a
-    # sample sent before that waits for a heartbeat (seen: the first
-    # observation reached the policy 2.8 s late).
-    time.sleep(1.2)
+    time.sleep(RUST_SIDE_MATCH_S)
 
 
 def publish_stream(ros, pub, items, period: float = 0.003, answers=None, timeout: float = 10.0):

@@ -25,7 +25,7 @@ import struct
 import time
 
 import pytest
-from conftest import T_BELIEF, T_CMD, T_OBS, make_obs, report_totals
+from conftest import RUST_SIDE_MATCH_S, T_BELIEF, T_CMD, T_OBS, make_obs, report_totals
 
 from lkmrl_msgs.msg import ControlCommand, EpisodeStatus, Observation, PedestrianBelief
 
@@ -246,7 +246,7 @@ def test_inference_node_survives_hostile_observations(node_procs, ros, domain_id
     pub = ros.publisher(Observation, T_OBS, qos=QOS)
     ros.wait_matched(pub, 1, 20)
     ros.wait_for(lambda: ros.node.count_publishers(T_BELIEF) >= 1, 20, "the belief publisher")
-    time.sleep(0.3)
+    time.sleep(RUST_SIDE_MATCH_S)
     ref = reference_obs(streams)
     templates = obs_templates(rng, streams)
     foreign = [serialize(b) for b in typed_beliefs(rng, 8, StepPicker(rng, HOSTILE_EPISODES))[1:]]
@@ -291,7 +291,7 @@ def test_policy_node_survives_hostile_observations_and_beliefs(node_procs, ros, 
     ros.wait_matched(obs_pub, 1, 20)
     ros.wait_matched(belief_pub, 1, 20)
     ros.wait_for(lambda: ros.node.count_publishers(T_CMD) >= 1, 20, "the command publisher")
-    time.sleep(0.3)
+    time.sleep(RUST_SIDE_MATCH_S)
     ref = reference_obs(streams)
     ref_beliefs = [PedestrianBelief(episode_id=REF_EPISODE, step=i, hypotheses=list(HYPS),
                                     probabilities=[0.1 + 0.1 * (i % 3), 0.2, 0.3, 0.4 - 0.1 * (i % 3)],

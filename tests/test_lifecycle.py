@@ -37,7 +37,7 @@ import time
 from pathlib import Path
 
 import pytest
-from conftest import NodeProcess, Rclpy, cargo_executable, next_domain_id, publish_stream
+from conftest import RUST_SIDE_MATCH_S, NodeProcess, Rclpy, cargo_executable, next_domain_id, publish_stream
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from lifecycle_msgs.msg import State, Transition, TransitionDescription, TransitionEvent
@@ -123,7 +123,7 @@ def subscribe_diagnostics(ros: Rclpy) -> None:
 def policy_ready(ros: Rclpy, pub, readers: int = 1) -> None:
     ros.wait_matched(pub, readers, 20)
     ros.wait_for(lambda: ros.node.count_publishers(T_CMD) >= 1, 20, "a command publisher")
-    time.sleep(0.3)
+    time.sleep(RUST_SIDE_MATCH_S)
 
 
 def copy_models(src: Path, dst: Path) -> Path:
@@ -241,7 +241,7 @@ def test_every_transition_through_the_lifecycle_services(node_procs, ros, domain
     events = ros.subscribe(TransitionEvent, f"{POLICY}/transition_event")
     lc = Lifecycle(ros, POLICY)
     ros.wait_for(lambda: ros.node.count_publishers(f"{POLICY}/transition_event") >= 1, 10, "event publisher")
-    time.sleep(0.3)
+    time.sleep(RUST_SIDE_MATCH_S)
     policy.wait_log(r"autostart off: unconfigured")
 
     assert lc.state() == (1, "unconfigured")

@@ -36,8 +36,8 @@ import time
 from pathlib import Path
 
 import pytest
-from conftest import (HYPOTHESES, NODE_BINARIES, NS, REPO_ROOT, T_BELIEF, T_CMD, T_OBS, T_STATUS, connect,
-                      publish_stream, release_binary, start_core, values_of, wait_ready)
+from conftest import (HYPOTHESES, NODE_BINARIES, NS, REPO_ROOT, RUST_SIDE_MATCH_S, T_BELIEF, T_CMD, T_OBS, T_STATUS,
+                      connect, publish_stream, release_binary, start_core, values_of, wait_ready)
 
 from lkmrl_msgs.msg import ControlCommand, EpisodeStatus, Observation, PedestrianBelief
 
@@ -192,7 +192,7 @@ def test_belief_converges_to_each_pedestrian_type(node_procs, ros, domain_id, no
     pub = ros.publisher(Observation, T_OBS)
     ros.wait_matched(pub, 1)
     ros.wait_for(lambda: ros.node.count_publishers(T_BELIEF) >= 1, 15, "belief publisher")
-    time.sleep(0.3)
+    time.sleep(RUST_SIDE_MATCH_S)
     items = [(HYPOTHESES.index(s["model"]), s["step"], s["values"]) for s in streams]
     publish_stream(ros, pub, items)
     ros.wait_for(lambda: len(beliefs) >= len(items), 15, f"{len(items)} beliefs")

@@ -8,7 +8,9 @@ achieves without security, so each assertion can fail.
   security it is never matched (no subscriber of its publishers, nothing
   received), the simulator applies none of its commands (every command
   counted is the policy's: one per step, none early / late / for another
-  episode) and the policy uses none of its observations (decisions = steps);
+  episode, except that a step which missed its deadline may have none or a
+  late one) and the policy uses none of its observations (decisions =
+  steps, less at most the missed ones);
   without security (control) all of that goes through.
 - A participant with a valid identity and validly signed permissions that do
   not allow publishing commands (the inference node's enclave), which skips
@@ -60,6 +62,7 @@ from conftest import (
     next_domain_id,
     release_binary,
     report_totals,
+    start_core,
 )
 
 MAKE_KEYSTORE = REPO_ROOT / "launch_scripts" / "make_keystore.sh"
@@ -74,6 +77,10 @@ INTRUDER_EPISODE = 4242
 # Long enough for valid secure peers to match under load (they take ~2 s
 # on an idle machine), short enough to keep the refusal tests quick.
 MATCH_TIMEOUT_S = 20
+# The plain intruder and the core nodes match within this (~1 s idle); the
+# secure run waits this long for a match that must not come.
+DISCOVERY_TIMEOUT_S = 30
+SECURE_WINDOW_S = 5
 
 
 def enforce(keystore: Path) -> dict:
@@ -129,16 +136,16 @@ def sim_params(tmp_path_factory) -> Path:
     return f
 
 
-def start_suite(node_procs, domain: int, models: Path, sim_params: Path, summary: Path,
-                env: dict | None = None, core_env: dict | None = None, sim_env: dict | None = None):
-    """Inference + policy + lock-step simulator, each with its enclave."""
-    core_env = env if core_env is None else core_env
-    sim_env = env if sim_env is None else sim_env
-    inference = node_procs("lkmrl-inference", domain, "--enclave", "/lkmrl/inference", models=models, env=core_env)
-    policy = node_procs("lkmrl-policy", domain, "--enclave", "/lkmrl/policy", models=models, env=core_env)
-    sim = node_procs("lkmrl-simulator", domain, "--enclave", "/lkmrl/simulator", "--params-file", str(sim_params),
-                     "--summary-json", str(summary), models=models, env=sim_env)
-    return inference, policy, sim
+def start_secure_core(node_procs, domain: int, models: Path, env: dict | None = None):
+    """Inference + policy, each with its enclave."""
+    return start_core(node_procs, domain, models, "--enclave", "/lkmrl/policy",
+                      inference_args=("--enclave", "/lkmrl/inference"), env=env)
+
+
+def start_simulator(node_procs, domain: int, models: Path, sim_params: Path, *args: str, env: dict | None = None):
+    """The lock-step simulator with its enclave."""
+    return node_procs("lkmrl-simulator", domain, "--enclave", "/lkmrl/simulator", "--params-file", str(sim_params),
+                      *args, models=models, env=env)
 
 
 def decisions(policy: NodeProcess) -> int:
@@ -167,7 +174,7 @@ class RclpyIntruder:
             T_OBS: self.ros.publisher(Observation, T_OBS),
             T_BELIEF: self.ros.publisher(PedestrianBelief, T_BELIEF),
         }
-        self.subs = {
+        self.subs = {  # topic -> received messages
             T_CMD: self.ros.subscribe(ControlCommand, T_CMD),
             T_OBS: self.ros.subscribe(Observation, T_OBS),
             T_BELIEF: self.ros.subscribe(PedestrianBelief, T_BELIEF),
@@ -211,6 +218,16 @@ class RclpyIntruder:
                 self.max_matched = max(self.max_matched,
                                        *(p.get_subscription_count() - 1 for p in self.pubs.values()))
             time.sleep(0.01)  # ~300 messages/s: leaves the GIL to its executor, which must keep up
+
+    def matched_core(self) -> bool:
+        """Whether the inference and policy nodes and this intruder matched
+        each other on every topic they share (its own endpoints on a topic
+        also count in rclpy's counts)."""
+        pubs = {T_OBS: 2, T_BELIEF: 1}  # readers of ours: inference + policy; policy
+        subs = {T_CMD: 1, T_BELIEF: 1}  # writers of ours: policy; inference
+        own = 1
+        return (all(self.pubs[t].get_subscription_count() >= n + own for t, n in pubs.items())
+                and all(self.ros.subscriptions[t].get_publisher_count() >= n + own for t, n in subs.items()))
 
     def received(self) -> dict:
         """Messages of others per topic."""
@@ -279,7 +296,7 @@ def attacked_run(tmp_path: Path, models: Path, sim_params: Path, env: dict | Non
     domain = next_domain_id()
     procs: list[NodeProcess] = []
 
-    def start(binary, *args, **kw):
+    def start(binary, domain, *args, **kw):  # node_procs' signature
         p = NodeProcess(binary, domain, tmp_path, *args, **kw)
         procs.append(p)
         return p
@@ -296,8 +313,21 @@ def attacked_run(tmp_path: Path, models: Path, sim_params: Path, env: dict | Non
                  "--wait-for-subscribers", "0", "--domain-id", str(domain), "--enclave", "/lkmrl/intruder"],
                 stdout=player_log, stderr=subprocess.STDOUT, env=dict(os.environ, **enforce(intruder_ks)))
         summary = tmp_path / "summary.json"
-        _, policy, sim = start_suite(lambda b, d, *a, **kw: start(b, *a, **kw), domain, models, sim_params,
-                                     summary, env=env)
+        _, policy = start_secure_core(start, domain, models, env=env)
+        # The lock-step run lasts ~3 s: the intruder must have discovered
+        # the suite before it starts, or the plain control shows a
+        # discovery race instead of what security prevents (seen in CI: a
+        # plain intruder that received nothing). The secure run gets the
+        # same window, and more, to match.
+        discovery_start = time.monotonic()
+        if env is None:
+            intruder.ros.wait_for(intruder.matched_core, DISCOVERY_TIMEOUT_S, "the intruder to match the core nodes")
+        else:
+            time.sleep(SECURE_WINDOW_S)
+        discovery_s = time.monotonic() - discovery_start
+        # The plain simulator also waits for the intruder's observation reader.
+        sim_args = ["--summary-json", str(summary)] + (["-p", "wait_for_subscribers:=3"] if env is None else [])
+        sim = start_simulator(start, domain, models, sim_params, *sim_args, env=env)
         assert sim.wait(timeout=MATCH_TIMEOUT_S + 120) == 0, sim.log()[-3000:]
         time.sleep(0.5)
         received = intruder.received()
@@ -323,6 +353,7 @@ def attacked_run(tmp_path: Path, models: Path, sim_params: Path, env: dict | Non
         "received": received,
         "matched": matched,
         "sent": sent,
+        "discovery_s": discovery_s,
         "marker_hits": pcap.count(MARKER),
         "pcap_bytes": len(pcap),
         "sim_log": sim.log(),
@@ -354,12 +385,23 @@ def stray(summary: dict) -> dict:
     }
 
 
+def assert_only_the_policys_commands(summary: dict) -> None:
+    """At most one command per step, none early or for another episode; a
+    late one, or none, only for a step that missed its deadline."""
+    missed = summary["total"]["missed_deadlines"]
+    st = stray(summary)
+    assert -missed <= st["commands_minus_steps"] <= 0, (st, missed)
+    assert st["late"] <= missed, (st, missed)
+    assert (st["early"], st["other_episode"]) == (0, 0), st
+
+
 def test_uncredentialed_rclpy_participant_is_never_matched(secure_run, plain_run):
     s, p = secure_run, plain_run
     report_totals("security_injection", "\n".join([
         f"rclpy intruder sent {s['sent']} messages (secure run), {p['sent']} (plain control)",
         f"secure: matched subscribers {s['matched']}, received {s['received']}, decisions {s['decisions']}, "
         f"steps {s['summary']['steps']}, stray {stray(s['summary'])}",
+        f"plain:  matched the core nodes in {p['discovery_s']:.1f} s (secure: none in {s['discovery_s']:.1f} s)",
         f"plain:  matched subscribers {p['matched']}, received {p['received']}, decisions {p['decisions']}, "
         f"steps {p['summary']['steps']}, stray {stray(p['summary'])}",
     ]))
@@ -377,15 +419,15 @@ def test_uncredentialed_rclpy_participant_is_never_matched(secure_run, plain_run
     # Secure: never matched, nothing received, nothing applied or used.
     assert s["matched"] == 0
     assert s["received"] == {t: 0 for t in s["received"]}
-    assert s["decisions"] == s["summary"]["steps"]
-    stray_secure = stray(s["summary"])
-    assert stray_secure["beliefs_minus_steps"] <= 0, stray_secure
-    # A late command is our own policy's only when its step missed the
-    # deadline (seen once in 817 steps on a loaded machine); an intruder's
-    # would be late without one.
-    assert stray_secure["late"] <= s["summary"]["total"]["missed_deadlines"], (stray_secure, s["summary"]["total"])
-    assert {k: v for k, v in stray_secure.items() if k not in ("beliefs_minus_steps", "late")} == {
-        "commands_minus_steps": 0, "early": 0, "other_episode": 0}
+    # A step that missed its deadline may have no decision: its observation
+    # can reach the policy late or, at the very start, not at all (seen:
+    # step 0 sent before the policy's side of the secure match was set up;
+    # the simulator braked). An intruder's message would add decisions,
+    # commands or late commands beyond those steps.
+    missed = s["summary"]["total"]["missed_deadlines"]
+    assert s["summary"]["steps"] - missed <= s["decisions"] <= s["summary"]["steps"], (s["decisions"], missed)
+    assert stray(s["summary"])["beliefs_minus_steps"] <= 0, stray(s["summary"])
+    assert_only_the_policys_commands(s["summary"])
     assert s["summary"]["total"]["episodes"] == EPISODES
 
 
@@ -399,9 +441,7 @@ def test_valid_identity_without_command_permission_gets_no_command_applied(secur
     assert re.search(r"WARN.*Access control check did not pass for authenticated participant .* to publish to "
                      r"topic rt/lkmrl/control_command", secure_run["sim_log"]), secure_run["sim_log"][-3000:]
     # ... and none of its commands was counted or applied.
-    assert stray(secure_run["summary"])["commands_minus_steps"] == 0
-    assert stray(secure_run["summary"])["early"] == 0
-    assert stray(secure_run["summary"])["late"] <= secure_run["summary"]["total"]["missed_deadlines"]
+    assert_only_the_policys_commands(secure_run["summary"])
 
 
 def test_capture_holds_no_plaintext_payload(secure_run, plain_run):
@@ -513,18 +553,14 @@ def test_remote_peers_that_must_not_match_do_not(node_procs, node_models, keysto
     runs = {}
     for name, (core_env, sim_env, _) in scenarios.items():
         domain = next_domain_id()
-        runs[name] = [domain, node_procs("lkmrl-inference", domain, "--enclave", "/lkmrl/inference",
-                                         models=node_models, env=core_env),
-                      node_procs("lkmrl-policy", domain, "--enclave", "/lkmrl/policy", models=node_models,
-                                 env=core_env)]
+        runs[name] = [domain, *start_secure_core(node_procs, domain, node_models, env=core_env)]
     # The expiring peers are up (they validated their certificates while
     # valid); the simulators start once those have expired.
     runs["certificates expired since the peers started"][2].wait_log(r"node /lkmrl/policy up", timeout=30)
     time.sleep(max(0.0, (until - datetime.datetime.now(datetime.timezone.utc)).total_seconds()) + 1)
     for name, (_, sim_env, _) in scenarios.items():
         domain = runs[name][0]
-        runs[name].append(node_procs("lkmrl-simulator", domain, "--enclave", "/lkmrl/simulator",
-                                     "--params-file", str(sim_params), models=node_models, env=sim_env))
+        runs[name].append(start_simulator(node_procs, domain, node_models, sim_params, env=sim_env))
     for name, (_, _, why) in scenarios.items():
         sim = runs[name][3]
         code = sim.wait(timeout=MATCH_TIMEOUT_S + 60)

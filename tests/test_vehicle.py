@@ -30,7 +30,7 @@ import time
 from pathlib import Path
 
 import pytest
-from conftest import REPO_ROOT, start_core
+from conftest import REPO_ROOT, RUST_SIDE_MATCH_S, start_core
 from rclpy.serialization import serialize_message
 from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
@@ -345,7 +345,7 @@ def bridge_alone(ros, node_procs, domain, *args):
     for pub in (odom_pub, objects_pub, policy_pub):
         ros.wait_matched(pub, 1, 60)
     ros.wait_for(lambda: ros.node.count_publishers("/lkmrl/scene") >= 1, 60, "the bridge's scene writer")
-    time.sleep(0.3)
+    time.sleep(RUST_SIDE_MATCH_S)
     return bridge, controls, scenes, odom_pub, objects_pub, policy_pub
 
 
