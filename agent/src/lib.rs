@@ -2,7 +2,7 @@
 //!
 //! - [`layout`]: the flat parameter layout shared with the trainer and the
 //!   COLA gradient buffer;
-//! - [`PolicyNet`]: the actor/critic forward pass (nalgebra, no allocation);
+//! - [`PolicyNet`]: the actor/critic forward pass (SIMD, no allocation);
 //! - [`load_model`] / [`save_model`]: safetensors + JSON sidecar model files;
 //! - [`BeliefFilter`]: Bayesian pedestrian-type inference (SPEC §4);
 //! - [`ColaAdapter`] / [`GradientBuffer`]: COLA online adaptation (paper

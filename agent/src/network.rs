@@ -1,14 +1,14 @@
 //! The policy network: actor `12 → 64 → 32 → 3` (ReLU, softmax) and critic
 //! `12 → 64 → 32 → 1` over fixed input normalisation, evaluated with
-//! static-size nalgebra matrices straight on the flat parameter vectors of
-//! [`crate::layout`]. Nothing on the forward path allocates.
+//! fixed-size dot products (nalgebra's summation order) straight on the flat
+//! parameter vectors of [`crate::layout`]. Nothing on the forward path
+//! allocates.
 
 use crate::layout::{
     slot, ParamTensor, ACTIONS, ACTOR_LAYOUT, ACTOR_PARAMS, CRITIC_LAYOUT, CRITIC_PARAMS, HIDDEN1,
     HIDDEN2, INPUTS,
 };
 use lkmrl_sim::{ActionProbs, Observation};
-use nalgebra::{SMatrixView, SVector, SVectorView};
 use serde::{Deserialize, Serialize};
 
 /// Why a network could not be built from the given numbers.
@@ -69,24 +69,91 @@ impl Normalization {
     /// Divides (rather than multiplying by a stored reciprocal) so the result
     /// is bit-identical to the trainer's torch expression.
     #[inline]
-    fn apply(&self, observation: &Observation) -> SVector<f32, INPUTS> {
-        SVector::from_fn(|i, _| (observation[i] - self.mean[i]) / self.std[i])
+    fn apply(&self, observation: &Observation) -> [f32; INPUTS] {
+        std::array::from_fn(|i| (observation[i] - self.mean[i]) / self.std[i])
     }
 }
 
-/// `W x + b` for a torch-layout weight (row-major `[OUT, IN]`). Read
-/// column-major, that memory is `Wᵀ` as an `IN × OUT` matrix, so `Wᵀᵀ x` is
-/// a contiguous dot product per output.
+/// `W x + b` (then ReLU when `relu_after`) for a torch-layout weight
+/// (row-major `[OUT, IN]`): one contiguous dot product per output, in
+/// nalgebra's summation order (see [`dot`]).
 #[inline]
 fn dense<const IN: usize, const OUT: usize>(
     params: &[f32],
     weight: &ParamTensor,
     bias: &ParamTensor,
-    x: &SVector<f32, IN>,
-) -> SVector<f32, OUT> {
-    let w_t = SMatrixView::<f32, IN, OUT>::from_slice(weight.of(params));
-    let b = SVectorView::<f32, OUT>::from_slice(bias.of(params));
-    w_t.tr_mul(x) + b
+    x: &[f32; IN],
+    relu_after: bool,
+) -> [f32; OUT] {
+    let w = weight.of(params);
+    let b = bias.of(params);
+    let mut y = [0.0f32; OUT];
+    for ((yj, row), bj) in y.iter_mut().zip(w.chunks_exact(IN)).zip(b) {
+        let v = dot(row, x) + bj;
+        *yj = if relu_after { relu(v) } else { v };
+    }
+    y
+}
+
+/// `a · b` with the operations, in the order, of nalgebra's dot product
+/// (`dotx` in its `blas.rs`, which the shipped results were computed with):
+/// eight partial sums over whole blocks of eight, folded as
+/// `0 + (s0 + s4) + (s1 + s5) + …`, then the rest added in order. The eight
+/// partial sums are independent, so they run as SIMD (nalgebra's generic
+/// loop did not: 2.3 instructions per multiply-add).
+#[inline(always)]
+fn dot(a: &[f32], b: &[f32]) -> f32 {
+    let (a_blocks, b_blocks) = (a.chunks_exact(8), b.chunks_exact(8));
+    let (a_rest, b_rest) = (a_blocks.remainder(), b_blocks.remainder());
+    let [s0, s1, s2, s3] = block_sums(a_blocks, b_blocks);
+    let mut res = 0.0f32;
+    res += s0;
+    res += s1;
+    res += s2;
+    res += s3;
+    for (ai, bi) in a_rest.iter().zip(b_rest) {
+        res += ai * bi;
+    }
+    res
+}
+
+/// `acc[k] + acc[k + 4]` for the eight partial sums `acc[k] = Σ a[8i + k] ·
+/// b[8i + k]` of [`dot`], as two SSE registers (every x86-64 has SSE2;
+/// separate multiply and add, never fused, as nalgebra's loop compiles).
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+fn block_sums(a: std::slice::ChunksExact<f32>, b: std::slice::ChunksExact<f32>) -> [f32; 4] {
+    use std::arch::x86_64::{_mm_add_ps, _mm_loadu_ps, _mm_mul_ps, _mm_setzero_ps, _mm_storeu_ps};
+    let mut out = [0.0f32; 4];
+    // SAFETY: SSE is part of every x86-64; `ab` and `bb` are chunks of
+    // exactly 8 f32 values, so the unaligned 4-value loads at offsets 0 and
+    // 4 stay inside them, and `out` holds the 4 values stored.
+    unsafe {
+        let (mut lo, mut hi) = (_mm_setzero_ps(), _mm_setzero_ps());
+        for (ab, bb) in a.zip(b) {
+            let (pa, pb) = (ab.as_ptr(), bb.as_ptr());
+            lo = _mm_add_ps(lo, _mm_mul_ps(_mm_loadu_ps(pa), _mm_loadu_ps(pb)));
+            hi = _mm_add_ps(
+                hi,
+                _mm_mul_ps(_mm_loadu_ps(pa.add(4)), _mm_loadu_ps(pb.add(4))),
+            );
+        }
+        _mm_storeu_ps(out.as_mut_ptr(), _mm_add_ps(lo, hi));
+    }
+    out
+}
+
+/// The portable form of the x86-64 [`block_sums`]: the same operations.
+#[cfg(not(target_arch = "x86_64"))]
+#[inline(always)]
+fn block_sums(a: std::slice::ChunksExact<f32>, b: std::slice::ChunksExact<f32>) -> [f32; 4] {
+    let mut acc = [0.0f32; 8];
+    for (ab, bb) in a.zip(b) {
+        for k in 0..8 {
+            acc[k] += ab[k] * bb[k];
+        }
+    }
+    std::array::from_fn(|k| acc[k] + acc[k + 4])
 }
 
 /// The shared `fc1 → ReLU → fc2 → ReLU → out` shape of both networks.
@@ -94,27 +161,28 @@ fn dense<const IN: usize, const OUT: usize>(
 fn mlp<const OUT: usize>(
     params: &[f32],
     layout: &[ParamTensor; 6],
-    x: &SVector<f32, INPUTS>,
-) -> SVector<f32, OUT> {
-    let h1 = dense::<INPUTS, HIDDEN1>(
+    x: &[f32; INPUTS],
+) -> [f32; OUT] {
+    let h1: [f32; HIDDEN1] = dense(
         params,
         &layout[slot::FC1_WEIGHT],
         &layout[slot::FC1_BIAS],
         x,
-    )
-    .map(relu);
-    let h2 = dense::<HIDDEN1, HIDDEN2>(
+        true,
+    );
+    let h2: [f32; HIDDEN2] = dense(
         params,
         &layout[slot::FC2_WEIGHT],
         &layout[slot::FC2_BIAS],
         &h1,
-    )
-    .map(relu);
+        true,
+    );
     dense(
         params,
         &layout[slot::OUT_WEIGHT],
         &layout[slot::OUT_BIAS],
         &h2,
+        false,
     )
 }
 
@@ -150,7 +218,7 @@ pub fn actor_logits(
     observation: &Observation,
 ) -> [f32; ACTIONS] {
     assert_eq!(actor.len(), ACTOR_PARAMS, "actor parameter vector length");
-    mlp::<ACTIONS>(actor, &ACTOR_LAYOUT, &norm.apply(observation)).into()
+    mlp::<ACTIONS>(actor, &ACTOR_LAYOUT, &norm.apply(observation))
 }
 
 /// Action probabilities (softmax of [`actor_logits`]).
@@ -170,11 +238,8 @@ pub const LANES: usize = 8;
 type Lanes = [f32; LANES];
 
 /// [`dense`] for `LANES` inputs side by side (`x[i][lane]`), each lane
-/// bit for bit what `dense` gives: nalgebra's dot product (`dotx` in its
-/// `blas.rs`) sums the products in eight partial sums over whole blocks of
-/// eight, folds them as `(0 + 4) + (1 + 5) + …`, then adds the rest in
-/// order; the same operations are done here in the same order per lane,
-/// with the lanes in the innermost loop so that they run as SIMD.
+/// bit for bit what `dense` gives: the operations of [`dot`] in its order
+/// per lane, the lanes as SIMD.
 #[inline]
 fn dense_lanes<const IN: usize, const OUT: usize>(
     params: &[f32],
@@ -185,36 +250,68 @@ fn dense_lanes<const IN: usize, const OUT: usize>(
 ) -> [Lanes; OUT] {
     let w = weight.of(params);
     let b = bias.of(params);
-    let blocks = IN / 8 * 8;
     let mut y = [[0.0; LANES]; OUT];
-    for (j, out) in y.iter_mut().enumerate() {
-        let row: &[f32; IN] = w[j * IN..(j + 1) * IN].try_into().expect("weight row");
-        let mut acc = [[0.0f32; LANES]; 8];
-        for block in (0..blocks).step_by(8) {
-            for (k, a) in acc.iter_mut().enumerate() {
-                let (wi, xi) = (row[block + k], &x[block + k]);
-                for lane in 0..LANES {
-                    a[lane] += wi * xi[lane];
-                }
+    for ((out, row), bj) in y.iter_mut().zip(w.chunks_exact(IN)).zip(b) {
+        *out = dot_lanes(row, x);
+        for v in out.iter_mut() {
+            *v += bj;
+            if relu_after {
+                *v = relu(*v);
             }
-        }
-        let mut res = [0.0f32; LANES];
-        for k in 0..4 {
-            for lane in 0..LANES {
-                res[lane] += acc[k][lane] + acc[k + 4][lane];
-            }
-        }
-        for i in blocks..IN {
-            for lane in 0..LANES {
-                res[lane] += row[i] * x[i][lane];
-            }
-        }
-        for lane in 0..LANES {
-            let v = res[lane] + b[j];
-            out[lane] = if relu_after { relu(v) } else { v };
         }
     }
     y
+}
+
+/// [`dot`] of `w` with each lane of `x`: partial sum `k` of every lane is
+/// accumulated over the blocks in order (one partial sum at a time, so two
+/// registers hold it), then folded and the rest added as `dot` does.
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+fn dot_lanes<const IN: usize>(w: &[f32], x: &[Lanes; IN]) -> Lanes {
+    use std::arch::x86_64::{
+        __m128, _mm_add_ps, _mm_loadu_ps, _mm_mul_ps, _mm_set1_ps, _mm_setzero_ps, _mm_storeu_ps,
+    };
+    let blocks = IN / 8;
+    let mut out = [0.0f32; LANES];
+    // SAFETY: SSE is part of every x86-64; each `x[i]` holds LANES = 8
+    // values, so the 4-value loads at offsets 0 and 4 stay inside it, and
+    // `out` holds the 8 values stored.
+    unsafe {
+        let zero = _mm_setzero_ps();
+        let mut acc: [(__m128, __m128); 8] = [(zero, zero); 8];
+        for (k, a) in acc.iter_mut().enumerate() {
+            for block in 0..blocks {
+                let i = block * 8 + k;
+                let (wi, xi) = (_mm_set1_ps(w[i]), x[i].as_ptr());
+                a.0 = _mm_add_ps(a.0, _mm_mul_ps(wi, _mm_loadu_ps(xi)));
+                a.1 = _mm_add_ps(a.1, _mm_mul_ps(wi, _mm_loadu_ps(xi.add(4))));
+            }
+        }
+        let (mut lo, mut hi) = (zero, zero);
+        for k in 0..4 {
+            lo = _mm_add_ps(lo, _mm_add_ps(acc[k].0, acc[k + 4].0));
+            hi = _mm_add_ps(hi, _mm_add_ps(acc[k].1, acc[k + 4].1));
+        }
+        for i in blocks * 8..IN {
+            let (wi, xi) = (_mm_set1_ps(w[i]), x[i].as_ptr());
+            lo = _mm_add_ps(lo, _mm_mul_ps(wi, _mm_loadu_ps(xi)));
+            hi = _mm_add_ps(hi, _mm_mul_ps(wi, _mm_loadu_ps(xi.add(4))));
+        }
+        _mm_storeu_ps(out.as_mut_ptr(), lo);
+        _mm_storeu_ps(out.as_mut_ptr().add(4), hi);
+    }
+    out
+}
+
+/// The portable form of the x86-64 [`dot_lanes`]: the same operations.
+#[cfg(not(target_arch = "x86_64"))]
+#[inline(always)]
+fn dot_lanes<const IN: usize>(w: &[f32], x: &[Lanes; IN]) -> Lanes {
+    std::array::from_fn(|lane| {
+        let column: [f32; IN] = std::array::from_fn(|i| x[i][lane]);
+        dot(w, &column)
+    })
 }
 
 /// [`actor_probabilities`] of each of `observations` into `out` (the same

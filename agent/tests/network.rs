@@ -225,3 +225,74 @@ fn batched_actor_matches_one_at_a_time_bit_for_bit() {
         }
     }
 }
+
+/// The forward pass is nalgebra's, bit for bit: the shipped models' results
+/// were computed with nalgebra's matrix-vector products (`Wᵀᵀ x + b` over
+/// torch's row-major weights), which this reference repeats, for the actor
+/// logits and the critic value of random networks, observations over ±50.
+#[test]
+fn forward_pass_matches_nalgebra_bit_for_bit() {
+    use lkmrl_agent::layout::{ParamTensor, HIDDEN1, INPUTS};
+    use lkmrl_agent::test_support::random_net;
+    use nalgebra::{SMatrixView, SVector, SVectorView};
+    use rand::Rng;
+
+    fn dense<const IN: usize, const OUT: usize>(
+        params: &[f32],
+        weight: &ParamTensor,
+        bias: &ParamTensor,
+        x: &SVector<f32, IN>,
+    ) -> SVector<f32, OUT> {
+        let w_t = SMatrixView::<f32, IN, OUT>::from_slice(weight.of(params));
+        w_t.tr_mul(x) + SVectorView::<f32, OUT>::from_slice(bias.of(params))
+    }
+    fn mlp<const OUT: usize>(
+        params: &[f32],
+        layout: &[ParamTensor; 6],
+        x: &SVector<f32, INPUTS>,
+    ) -> SVector<f32, OUT> {
+        let relu = |v: f32| v.max(0.0);
+        let h1: SVector<f32, HIDDEN1> = dense::<INPUTS, HIDDEN1>(
+            params,
+            &layout[slot::FC1_WEIGHT],
+            &layout[slot::FC1_BIAS],
+            x,
+        )
+        .map(relu);
+        let h2: SVector<f32, HIDDEN2> = dense::<HIDDEN1, HIDDEN2>(
+            params,
+            &layout[slot::FC2_WEIGHT],
+            &layout[slot::FC2_BIAS],
+            &h1,
+        )
+        .map(relu);
+        dense(
+            params,
+            &layout[slot::OUT_WEIGHT],
+            &layout[slot::OUT_BIAS],
+            &h2,
+        )
+    }
+
+    let mut rng = SimRng::seed_from_u64(12);
+    for seed in 0..8 {
+        let net = random_net(seed);
+        let norm = net.normalization();
+        for _ in 0..500 {
+            let o: [f32; INPUTS] = std::array::from_fn(|_| rng.random_range(-50.0..50.0));
+            let x = SVector::<f32, INPUTS>::from_fn(|i, _| (o[i] - norm.mean()[i]) / norm.std()[i]);
+            let logits: [f32; 3] = mlp::<3>(net.actor_params(), &ACTOR_LAYOUT, &x).into();
+            assert_eq!(
+                actor_logits(net.actor_params(), norm, &o).map(f32::to_bits),
+                logits.map(f32::to_bits),
+                "seed {seed}, {o:?}"
+            );
+            let value = mlp::<1>(net.critic_params(), &CRITIC_LAYOUT, &x)[0];
+            assert_eq!(
+                net.value(&o).to_bits(),
+                value.to_bits(),
+                "seed {seed}, {o:?}"
+            );
+        }
+    }
+}

@@ -1,6 +1,6 @@
 //! The reference ratio for the vehicle-side forward pass: the same actor
 //! (12→64→32→3 + softmax, same weights and normalisation) evaluated batch-1
-//! by tch/libtorch, as the trainer does, and by the agent crate's nalgebra
+//! by tch/libtorch, as the trainer does, and by the agent crate's own
 //! `PolicyNet`, as the nodes do.
 
 use criterion::{criterion_group, criterion_main, Criterion};
@@ -19,7 +19,7 @@ fn forward(c: &mut Criterion) {
     let observation = Env::new(&cfg).reset(3);
 
     let mut g = c.benchmark_group("actor_forward_batch1");
-    g.bench_function("nalgebra_agent_crate", |b| {
+    g.bench_function("agent_crate", |b| {
         b.iter(|| black_box(policy.probabilities(black_box(&observation))))
     });
     let _guard = tch::no_grad_guard();

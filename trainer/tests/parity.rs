@@ -1,4 +1,4 @@
-//! The trainer's tch forward pass and the agent crate's nalgebra forward
+//! The trainer's tch forward pass and the agent crate's forward
 //! pass agree on the same model file; and a short training run learns.
 
 use lkmrl_agent::{
@@ -77,7 +77,7 @@ fn check_file(path: &Path, cfg: &ScenarioConfig) {
 }
 
 #[test]
-fn tch_and_nalgebra_agree_on_a_model_file() {
+fn tch_and_the_agent_crate_agree_on_a_model_file() {
     let cfg = ScenarioConfig::default();
     let dir = temp_dir("parity");
     // Full-scale output layer, so the probabilities are far from uniform.
@@ -90,7 +90,7 @@ fn tch_and_nalgebra_agree_on_a_model_file() {
 }
 
 #[test]
-fn tch_and_nalgebra_agree_on_the_shipped_models() {
+fn tch_and_the_agent_crate_agree_on_the_shipped_models() {
     let cfg = ScenarioConfig::default();
     let models = Path::new(env!("CARGO_MANIFEST_DIR")).join("../models");
     // The shipped models are part of the repository: each one is checked.

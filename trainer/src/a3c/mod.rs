@@ -20,7 +20,7 @@
 //!   [`lkmrl_agent::layout`] order, with an Adam optimiser on flat vectors,
 //!   behind one `Mutex`.
 //! * Each of `workers` threads owns its environments and acts with the agent
-//!   crate's nalgebra [`PolicyNet`] (≈1 µs per decision, the same code the
+//!   crate's [`PolicyNet`] (≈1 µs per decision, the same code the
 //!   nodes run). After `n_steps` steps (or the episode's end) in each of its
 //!   environments it computes the gradient of the segments' loss with tch
 //!   (forward + backward on a batch of ≤ `n_steps × envs_per_worker` rows),
