@@ -14,8 +14,12 @@ import json
 import sys
 import time
 
+import lkmrl_msgs_env  # this script's directory (tests/) is first on sys.path
 import rclpy
-from lkmrl_msgs.msg import ControlCommand, PedestrianBelief
+
+lkmrl_msgs_env.activate()  # this tree's lkmrl_msgs build, before it is imported
+
+from lkmrl_msgs.msg import ControlCommand, PedestrianBelief  # noqa: E402
 
 
 def main() -> None:

@@ -17,13 +17,21 @@ import json
 import os
 import signal
 import struct
+import sys
 import time
+from pathlib import Path
 
 import numpy as np
 
 os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
 
 import rclpy  # noqa: E402
+
+# This tree's lkmrl_msgs build (tests/lkmrl_msgs_env.py), before it is imported.
+sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "tests"))
+import lkmrl_msgs_env  # noqa: E402
+
+lkmrl_msgs_env.activate()
 from lkmrl_msgs.msg import ControlCommand, Observation  # noqa: E402
 
 FIELDS = [
