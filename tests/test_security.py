@@ -77,8 +77,8 @@ INTRUDER_EPISODE = 4242
 # Long enough for valid secure peers to match under load (they take ~2 s
 # on an idle machine), short enough to keep the refusal tests quick.
 MATCH_TIMEOUT_S = 20
-# The plain intruder and the core nodes match within this (~1 s idle); the
-# secure run waits this long for a match that must not come.
+# The plain intruder and the core nodes match within this (0.2 s measured
+# here); the secure run waits SECURE_WINDOW_S for a match that must not come.
 DISCOVERY_TIMEOUT_S = 30
 SECURE_WINDOW_S = 5
 
@@ -136,7 +136,7 @@ def sim_params(tmp_path_factory) -> Path:
     return f
 
 
-def start_secure_core(node_procs, domain: int, models: Path, env: dict | None = None):
+def start_core_in_enclaves(node_procs, domain: int, models: Path, env: dict | None = None):
     """Inference + policy, each with its enclave."""
     return start_core(node_procs, domain, models, "--enclave", "/lkmrl/policy",
                       inference_args=("--enclave", "/lkmrl/inference"), env=env)
@@ -313,7 +313,7 @@ def attacked_run(tmp_path: Path, models: Path, sim_params: Path, env: dict | Non
                  "--wait-for-subscribers", "0", "--domain-id", str(domain), "--enclave", "/lkmrl/intruder"],
                 stdout=player_log, stderr=subprocess.STDOUT, env=dict(os.environ, **enforce(intruder_ks)))
         summary = tmp_path / "summary.json"
-        _, policy = start_secure_core(start, domain, models, env=env)
+        _, policy = start_core_in_enclaves(start, domain, models, env=env)
         # The lock-step run lasts ~3 s: the intruder must have discovered
         # the suite before it starts, or the plain control shows a
         # discovery race instead of what security prevents (seen in CI: a
@@ -553,7 +553,7 @@ def test_remote_peers_that_must_not_match_do_not(node_procs, node_models, keysto
     runs = {}
     for name, (core_env, sim_env, _) in scenarios.items():
         domain = next_domain_id()
-        runs[name] = [domain, *start_secure_core(node_procs, domain, node_models, env=core_env)]
+        runs[name] = [domain, *start_core_in_enclaves(node_procs, domain, node_models, env=core_env)]
     # The expiring peers are up (they validated their certificates while
     # valid); the simulators start once those have expired.
     runs["certificates expired since the peers started"][2].wait_log(r"node /lkmrl/policy up", timeout=30)

@@ -100,7 +100,7 @@ fn dense<const IN: usize, const OUT: usize>(
 /// eight partial sums over whole blocks of eight, folded as
 /// `0 + (s0 + s4) + (s1 + s5) + …`, then the rest added in order. The eight
 /// partial sums are independent, so they run as SIMD (nalgebra's generic
-/// loop did not: 2.3 instructions per multiply-add).
+/// loop did not vectorise them: docs/performance.md has the counts).
 #[inline(always)]
 fn dot(a: &[f32], b: &[f32]) -> f32 {
     let (a_blocks, b_blocks) = (a.chunks_exact(8), b.chunks_exact(8));
@@ -143,10 +143,14 @@ fn block_sums(a: std::slice::ChunksExact<f32>, b: std::slice::ChunksExact<f32>) 
     out
 }
 
-/// The portable form of the x86-64 [`block_sums`]: the same operations.
-#[cfg(not(target_arch = "x86_64"))]
+/// The portable form of the x86-64 [`block_sums`]: the same operations
+/// (compared bit for bit with it in this module's tests).
+#[cfg(any(test, not(target_arch = "x86_64")))]
 #[inline(always)]
-fn block_sums(a: std::slice::ChunksExact<f32>, b: std::slice::ChunksExact<f32>) -> [f32; 4] {
+fn block_sums_portable(
+    a: std::slice::ChunksExact<f32>,
+    b: std::slice::ChunksExact<f32>,
+) -> [f32; 4] {
     let mut acc = [0.0f32; 8];
     for (ab, bb) in a.zip(b) {
         for k in 0..8 {
@@ -304,10 +308,14 @@ fn dot_lanes<const IN: usize>(w: &[f32], x: &[Lanes; IN]) -> Lanes {
     out
 }
 
-/// The portable form of the x86-64 [`dot_lanes`]: the same operations.
 #[cfg(not(target_arch = "x86_64"))]
+use {block_sums_portable as block_sums, dot_lanes_portable as dot_lanes};
+
+/// The portable form of the x86-64 [`dot_lanes`]: the same operations
+/// (compared bit for bit with it in this module's tests).
+#[cfg(any(test, not(target_arch = "x86_64")))]
 #[inline(always)]
-fn dot_lanes<const IN: usize>(w: &[f32], x: &[Lanes; IN]) -> Lanes {
+fn dot_lanes_portable<const IN: usize>(w: &[f32], x: &[Lanes; IN]) -> Lanes {
     std::array::from_fn(|lane| {
         let column: [f32; IN] = std::array::from_fn(|i| x[i][lane]);
         dot(w, &column)
@@ -421,5 +429,44 @@ impl PolicyNet {
     #[inline]
     pub fn value(&self, observation: &Observation) -> f32 {
         mlp::<1>(&self.critic, &CRITIC_LAYOUT, &self.norm.apply(observation))[0]
+    }
+}
+
+#[cfg(all(test, target_arch = "x86_64"))]
+mod tests {
+    use super::*;
+    use lkmrl_sim::SimRng;
+    use rand::{Rng, SeedableRng};
+
+    fn values(rng: &mut SimRng, n: usize) -> Vec<f32> {
+        (0..n).map(|_| rng.random_range(-3.0..3.0)).collect()
+    }
+
+    /// The portable kernels other targets compile give the SSE kernels'
+    /// results to the bit (lengths with and without a partial block).
+    #[test]
+    fn portable_kernels_match_the_sse_ones_bit_for_bit() {
+        let mut rng = SimRng::seed_from_u64(3);
+        for n in [8, 12, 32, 64] {
+            for _ in 0..200 {
+                let (a, b) = (values(&mut rng, n), values(&mut rng, n));
+                let sse = block_sums(a.chunks_exact(8), b.chunks_exact(8));
+                let portable = block_sums_portable(a.chunks_exact(8), b.chunks_exact(8));
+                assert_eq!(
+                    sse.map(f32::to_bits),
+                    portable.map(f32::to_bits),
+                    "{n} values"
+                );
+            }
+        }
+        for _ in 0..200 {
+            let w = values(&mut rng, 12);
+            let x: [Lanes; 12] =
+                std::array::from_fn(|_| values(&mut rng, LANES).try_into().expect("8 values"));
+            assert_eq!(
+                dot_lanes(&w, &x).map(f32::to_bits),
+                dot_lanes_portable(&w, &x).map(f32::to_bits)
+            );
+        }
     }
 }
