@@ -128,6 +128,15 @@ _rclpy_created = [0.0]
 # (seen: the first observation reached the policy 2.8 s late) or is lost
 # (an inactive policy counted 43 of 100 ignored observations).
 RUST_SIDE_MATCH_S = 1.2
+
+
+def wait_service(client, timeout: float, what: str) -> None:
+    """`client`'s service discovered on rclpy's side, then RUST_SIDE_MATCH_S
+    for the Rust server to match our reply reader: a reply sent before that
+    is lost (a lifecycle change_state sent 0.3 s after the node started was
+    answered on the node's side and never arrived)."""
+    assert client.wait_for_service(timeout_sec=timeout), f"no {what} service"
+    time.sleep(RUST_SIDE_MATCH_S)
 # Fast DDS keeps a dead participant's endpoints ~50 s: every test gets a
 # domain of its own (ids 120..219; RTPS ports stay below 65535).
 _DOMAIN_BASE = 120 + os.getpid() % 50

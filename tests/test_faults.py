@@ -23,7 +23,7 @@ import subprocess
 import sys
 import time
 
-from conftest import T_BELIEF, T_CMD, T_OBS, T_STATUS, release_binary, report_totals
+from conftest import T_BELIEF, T_CMD, T_OBS, T_STATUS, release_binary, report_totals, wait_service
 
 from lkmrl_msgs.msg import ControlCommand, EpisodeStatus, Observation, PedestrianBelief
 
@@ -310,14 +310,14 @@ def test_set_parameters_is_refused_with_the_reason(node_procs, ros, domain_id, n
 
     node_procs("lkmrl-policy", domain_id, models=node_models)
     client = ros.node.create_client(SetParameters, "/lkmrl/policy/set_parameters")
-    assert client.wait_for_service(timeout_sec=15)
+    wait_service(client, 15, "set_parameters")
     value = ParameterValue(type=ParameterType.PARAMETER_DOUBLE, double_value=0.5)
     fut = client.call_async(SetParameters.Request(parameters=[Parameter(name="cola.alpha", value=value)]))
     ros.wait_for(fut.done, 10, "set_parameters reply")
     r = fut.result().results[0]
     assert not r.successful and "read at start-up" in r.reason and "-p cola.alpha:=" in r.reason, r
     get = ros.node.create_client(GetParameters, "/lkmrl/policy/get_parameters")
-    assert get.wait_for_service(timeout_sec=10)
+    wait_service(get, 10, "get_parameters")
     fut = get.call_async(GetParameters.Request(names=["cola.alpha"]))
     ros.wait_for(fut.done, 10, "get_parameters reply")
     assert fut.result().values[0].double_value == 0.001, "unchanged (config/nodes.yaml)"

@@ -71,6 +71,10 @@ class Lifecycle:
         }
         for name, client in self.clients.items():
             assert client.wait_for_service(timeout_sec=20), f"no {node}/{name} service"
+        # The node's reply writers match our readers on its side later (see
+        # conftest.wait_service): a change_state sent 0.3 s after the node
+        # started was answered there and never arrived.
+        time.sleep(RUST_SIDE_MATCH_S)
 
     def call(self, name: str, request=None, timeout: float = 10.0):
         client = self.clients[name]

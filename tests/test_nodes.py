@@ -37,7 +37,7 @@ from pathlib import Path
 
 import pytest
 from conftest import (HYPOTHESES, NODE_BINARIES, NS, REPO_ROOT, RUST_SIDE_MATCH_S, T_BELIEF, T_CMD, T_OBS, T_STATUS,
-                      connect, publish_stream, release_binary, start_core, values_of, wait_ready)
+                      connect, publish_stream, release_binary, start_core, values_of, wait_ready, wait_service)
 
 from lkmrl_msgs.msg import ControlCommand, EpisodeStatus, Observation, PedestrianBelief
 
@@ -141,7 +141,7 @@ def test_graph_nodes_topics_types_parameters(node_procs, ros, domain_id, node_mo
     # Parameters are real ROS 2 parameters (rcl_interfaces services).
     from rcl_interfaces.srv import GetParameters, ListParameters
     client = ros.node.create_client(GetParameters, f"{NS}/policy/get_parameters")
-    assert client.wait_for_service(timeout_sec=10), "no /lkmrl/policy/get_parameters service"
+    wait_service(client, 10, "/lkmrl/policy/get_parameters")
     fut = client.call_async(GetParameters.Request(names=["cola.alpha", "base_policy_model", "cola.window_length"]))
     ros.wait_for(fut.done, 10, "get_parameters reply")
     values = fut.result().values
@@ -149,7 +149,7 @@ def test_graph_nodes_topics_types_parameters(node_procs, ros, domain_id, node_mo
     assert values[1].string_value.endswith("level1_car")
     assert values[2].integer_value == 10
     client = ros.node.create_client(ListParameters, f"{NS}/inference/list_parameters")
-    assert client.wait_for_service(timeout_sec=10)
+    wait_service(client, 10, "/lkmrl/inference/list_parameters")
     fut = client.call_async(ListParameters.Request())
     ros.wait_for(fut.done, 10, "list_parameters reply")
     assert {"hypotheses", "switching_prior", "floor", "qos_depth"} <= set(fut.result().result.names)
