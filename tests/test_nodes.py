@@ -387,6 +387,9 @@ def lockstep_run(node_models, tmp_path_factory):
         ros.subscribe(DiagnosticArray, "/diagnostics", qos=100)
         for t in (T_BELIEF, T_CMD):
             ros.wait_for(lambda t=t: ros.node.count_publishers(t) >= 1, 20, f"publisher on {t}")
+        # ... and matched on the nodes' side too: the run lasts ~0.5 s, and
+        # an echo the policy's writer had not matched yet got no command.
+        time.sleep(RUST_SIDE_MATCH_S)
         summary = tmp / "summary.json"
         sim = NodeProcess("lkmrl-simulator", domain, tmp, *deep, "-p", "episodes:=4", "-p", "wait_for_subscribers:=3",
                           "--summary-json", str(summary), models=node_models)

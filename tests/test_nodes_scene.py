@@ -34,7 +34,7 @@ import json
 import time
 
 import pytest
-from conftest import NS, REPO_ROOT, T_CMD, T_OBS, T_STATUS, NodeProcess, Rclpy, next_domain_id
+from conftest import NS, REPO_ROOT, RUST_SIDE_MATCH_S, T_CMD, T_OBS, T_STATUS, NodeProcess, Rclpy, next_domain_id
 
 from lkmrl_msgs.msg import ControlCommand, EpisodeStatus, Observation, PedestrianBeliefArray, Scene
 from visualization_msgs.msg import Marker, MarkerArray
@@ -97,6 +97,8 @@ def street_run(node_models, tmp_path_factory):
         for t in (T_BELIEFS, T_CMD, T_MARKERS):
             ros.wait_for(lambda t=t: ros.node.count_publishers(t) >= 1, 30, f"a publisher on {t}")
         ros.wait_for(lambda: ros.node.count_subscribers(T_SCENE) >= 3, 30, "the scene readers")
+        # ... and the nodes' writers matched this echo on their side too.
+        time.sleep(RUST_SIDE_MATCH_S)
         summary = tmp / "summary.json"
         # The simulator starts once the three observation readers matched
         # (inference, policy and this echo, which also reads `observation`:
