@@ -23,6 +23,7 @@
 //! ```
 //! Prints p5/p50/p90/p99/max of the odometry → command time (µs).
 
+use clap::Parser;
 use futures::stream;
 use futures::{FutureExt, StreamExt};
 use lkmrl_msgs::autoware_control_msgs::Control;
@@ -52,32 +53,21 @@ const PED_SPEED: f64 = 1.4;
 /// The first step of a drive timed (see the module docs).
 const TIMED_FROM: u32 = 2;
 
+/// Odometry in → vehicle command out through the vehicle bridge, at 20 Hz.
+#[derive(Debug, Parser)]
 struct Args {
+    /// DDS domain of the suite.
+    #[arg(long = "domain-id", default_value_t = 96)]
     domain: u16,
+    /// Timed steps to collect (whole drives are run).
+    #[arg(long, default_value_t = 1000)]
     samples: usize,
+    /// Also write the report to this file.
+    #[arg(long)]
     json: Option<String>,
+    /// Also time the step's scene, belief array and policy command.
+    #[arg(long)]
     trace: bool,
-}
-
-fn parse() -> Result<Args, String> {
-    let mut a = Args {
-        domain: 96,
-        samples: 1000,
-        json: None,
-        trace: false,
-    };
-    let mut it = std::env::args().skip(1);
-    while let Some(k) = it.next() {
-        let mut v = || it.next().ok_or(format!("{k} needs a value"));
-        match k.as_str() {
-            "--domain-id" => a.domain = v()?.parse().map_err(|e| format!("{e}"))?,
-            "--samples" => a.samples = v()?.parse().map_err(|e| format!("{e}"))?,
-            "--json" => a.json = Some(v()?),
-            "--trace" => a.trace = true,
-            other => return Err(format!("unknown argument {other}")),
-        }
-    }
-    Ok(a)
 }
 
 fn header(t: f64) -> Header {
@@ -147,7 +137,7 @@ struct Tally {
 
 fn main() -> anyhow::Result<()> {
     lkmrl_nodes::ros::prepare_environment();
-    let a = parse().map_err(|e| anyhow::anyhow!(e))?;
+    let a = Args::parse();
     let dds = DdsOptions::resolve(Some(a.domain), true, None)?;
     let mut handle = NodeHandle::create(&dds, "/lkmrl", "vehicle_latency_probe")?;
     let node = handle.node_mut();
@@ -253,8 +243,8 @@ fn main() -> anyhow::Result<()> {
                         _ = deadline => break None,
                     }
                 };
+                let us = |d: Duration| d.as_secs_f64() * 1e6;
                 if k >= TIMED_FROM {
-                    let us = |d: Duration| d.as_secs_f64() * 1e6;
                     let lists = [&mut tally.scene, &mut tally.belief, &mut tally.command];
                     for (list, at) in lists.into_iter().zip(arrived) {
                         list.extend(at.map(us));
@@ -263,7 +253,7 @@ fn main() -> anyhow::Result<()> {
                 match got {
                     Some((latency, c)) => {
                         if k >= TIMED_FROM {
-                            tally.timed.push(latency.as_secs_f64() * 1e6);
+                            tally.timed.push(us(latency));
                         }
                         let a = f64::from(c.longitudinal.acceleration);
                         v = (v + a * dt).max(0.0);
