@@ -39,7 +39,9 @@ fn decision(c: &mut Criterion) {
 /// furthest ahead): over a stream of whole episodes (mostly far from any
 /// conflict, as driving is), and over the hard states only — the car within
 /// stopping distance of the crossing with the pedestrian able to reach the
-/// lane, where both fallback plans are simulated.
+/// lane, where both fallback plans are simulated. The stream's car is the
+/// unshielded level-0 car: most hard states admit no action at all, so
+/// their check simulates all four (action, plan) pairs to their failure.
 fn shield(c: &mut Criterion) {
     let cfg = ScenarioConfig::default();
     let s = Shield::new(&cfg, ShieldConfig::default()).unwrap();
