@@ -137,6 +137,8 @@ def wait_service(client, timeout: float, what: str) -> None:
     answered on the node's side and never arrived)."""
     assert client.wait_for_service(timeout_sec=timeout), f"no {what} service"
     time.sleep(RUST_SIDE_MATCH_S)
+
+
 # Fast DDS keeps a dead participant's endpoints ~50 s: every test gets a
 # domain of its own (ids 120..219; RTPS ports stay below 65535).
 _DOMAIN_BASE = 120 + os.getpid() % 50

@@ -30,10 +30,9 @@ use lkmrl_msgs::autoware_control_msgs::Control;
 use lkmrl_msgs::autoware_perception_msgs::{
     ObjectClassification, PredictedObject, PredictedObjects,
 };
-use lkmrl_msgs::builtin_interfaces::Time;
 use lkmrl_msgs::geometry_msgs::Quaternion;
 use lkmrl_msgs::nav_msgs::Odometry;
-use lkmrl_msgs::{ControlCommand, Header, PedestrianBeliefArray, Scene};
+use lkmrl_msgs::{ControlCommand, Header, PedestrianBeliefArray, Scene, Time};
 use lkmrl_nodes::report::percentile;
 use lkmrl_nodes::ros::{self, DdsOptions};
 use lkmrl_nodes::runtime::NodeHandle;
@@ -71,14 +70,7 @@ struct Args {
 }
 
 fn header(t: f64) -> Header {
-    let sec = t.floor();
-    Header::new(
-        Time {
-            sec: sec as i32,
-            nanosec: ((t - sec) * 1e9).round() as u32,
-        },
-        "map",
-    )
+    Header::new(Time::from_secs_f64(t), "map")
 }
 
 fn odometry(t: f64, x: f64, v: f64) -> Odometry {
